@@ -1,0 +1,200 @@
+"""MC-dropout inference benchmark: plain loop vs fast fp32 vs fast bf16.
+
+Run from the repository root:
+
+    .venv/bin/python benchmarks/perception.py [--runs 5] [--samples 8]
+
+Random weights give near-tied logits, where bf16 rounding flips the argmax and the
+agreement figure says nothing about a trained network. So the model is first fitted
+for a few dozen steps on synthetic colour blocks (colour -> class), which makes its
+predictions confident as a trained model's are; the printout says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.perception.erfnet import ERFNet, Width
+from service.perception.mc_dropout import MCResult, bf16_supported, mc_predict
+from service.perception.registry import initial_model
+
+FP32_FLOOR_S = 0.42  # T = 8, full ERFNet, 400x400 (from the design brief)
+BF16_FLOOR_S = 0.06
+TARGET_FP32_S = 0.55
+TARGET_BF16_S = 0.20
+TARGET_AGREEMENT = 0.99
+TARGET_RANK_CORR = 0.95
+
+PALETTE = np.array(
+    [[255, 255, 255], [0, 0, 255], [0, 255, 255], [0, 255, 0], [255, 255, 0], [255, 0, 0]],
+    np.float32,
+)
+
+
+def blob_batch(n: int, size: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images of random colour rectangles with noise; label = colour index + 1."""
+    rng = np.random.default_rng(seed)
+    images = np.empty((n, size, size, 3), np.float32)
+    labels = np.empty((n, size, size), np.int64)
+    for i in range(n):
+        lab = np.full((size, size), rng.integers(len(PALETTE)), np.int64)
+        for _ in range(12):
+            h, w = rng.integers(size // 10, size // 3, 2)
+            r, c = rng.integers(0, size - h), rng.integers(0, size - w)
+            lab[r : r + h, c : c + w] = rng.integers(len(PALETTE))
+        images[i] = PALETTE[lab] / 255.0
+        labels[i] = lab + 1
+    images += rng.normal(0.0, 0.04, images.shape).astype(np.float32)
+    x = torch.from_numpy(np.clip(images, 0, 1).transpose(0, 3, 1, 2).copy())
+    return x, torch.from_numpy(labels)
+
+
+def fit(model: ERFNet, steps: int, size: int) -> float:
+    """Briefly train on blob images (dropout on, as in real training); returns the loss."""
+    torch.manual_seed(0)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    model.train()
+    loss = torch.tensor(0.0)
+    for step in range(steps):
+        x, y = blob_batch(4, size, seed=step)
+        loss = F.cross_entropy(model(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    return float(loss)
+
+
+def gflop_per_pass(model: nn.Module, size: int) -> float:
+    total = 0
+
+    def hook(mod: nn.Module, inp: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
+        nonlocal total
+        assert isinstance(mod, nn.Conv2d | nn.ConvTranspose2d)
+        kernel = mod.kernel_size[0] * mod.kernel_size[1]
+        if isinstance(mod, nn.ConvTranspose2d):
+            total += 2 * inp[0].numel() * mod.out_channels * kernel
+        else:
+            total += 2 * out.numel() * mod.in_channels * kernel
+
+    handles = [
+        m.register_forward_hook(hook)
+        for m in model.modules()
+        if isinstance(m, nn.Conv2d | nn.ConvTranspose2d)
+    ]
+    with torch.no_grad():
+        model(torch.rand(1, 3, size, size))
+    for h in handles:
+        h.remove()
+    return total / 1e9
+
+
+def median_time(fn: Callable[[], MCResult], runs: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Spearman's rho: Pearson correlation of argsort ranks (ties broken by order)."""
+    x, y = a.flatten().double().numpy(), b.flatten().double().numpy()
+    rx = np.empty_like(x)
+    ry = np.empty_like(y)
+    rx[np.argsort(x, kind="stable")] = np.arange(x.size)
+    ry[np.argsort(y, kind="stable")] = np.arange(y.size)
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> None:
+    model = initial_model(width, 7, 0.5, seed=0)
+    t0 = time.perf_counter()
+    loss = fit(model, fit_steps, size=min(size, 128))
+    print(
+        f"\n== {width} ERFNet, 1x3x{size}x{size}, T = {samples} "
+        f"(fitted {fit_steps} steps on synthetic colour blocks in "
+        f"{time.perf_counter() - t0:.1f} s, final loss {loss:.3f}, so predictions are "
+        "confident; random weights would give near-tied logits)"
+    )
+    gflop = gflop_per_pass(model, size)
+    x, _ = blob_batch(1, size, seed=12345)
+    native = bf16_supported("cpu")
+
+    plain = median_time(lambda: mc_predict(model, x, samples, fast=False, bf16=False), runs)
+    fast32 = median_time(lambda: mc_predict(model, x, samples, fast=True, bf16=False), runs)
+    fast16 = median_time(lambda: mc_predict(model, x, samples, fast=True, bf16=True), runs)
+
+    def line(name: str, secs: float) -> str:
+        rate = gflop * samples / secs
+        return f"  {name:<34} {secs:7.3f} s/frame  ({rate:6.1f} GFLOP/s-equivalent)"
+
+    print(f"  {gflop:.2f} GFLOP per full forward pass; median of {runs} runs after warm-up")
+    print(line("(a) plain fp32 loop (baseline)", plain))
+    print(line("(b) fast fp32", fast32) + f"  speed-up x{plain / fast32:.2f}")
+    bf16_note = "native" if native else "EMULATED (no AMX/AVX512-BF16)"
+    print(line(f"(c) fast bf16 [{bf16_note}]", fast16) + f"  speed-up x{plain / fast16:.2f}")
+
+    ref = mc_predict(model, x, samples, fast=True, bf16=False, seed=0)
+    low = mc_predict(model, x, samples, fast=True, bf16=True, seed=0)
+    agreement = float((ref.probs.argmax(1) == low.probs.argmax(1)).float().mean())
+    rho = rank_correlation(ref.uncertainty, low.uncertainty)
+    print(
+        f"  bf16 vs fp32 fast (same masks): argmax agreement {agreement * 100:.2f} %, "
+        f"uncertainty rank correlation {rho:.4f}, max |dp| "
+        f"{float((ref.probs - low.probs).abs().max()):.3f}"
+    )
+
+    if width == "full" and size == 400 and samples == 8:
+        checks = [
+            ("fp32 fast", fast32, TARGET_FP32_S, FP32_FLOOR_S),
+            ("bf16 fast", fast16, TARGET_BF16_S, BF16_FLOOR_S),
+        ]
+        for name, secs, target, floor in checks:
+            verdict = "met" if secs <= target else "MISSED"
+            print(
+                f"  {name}: {secs:.3f} s = {secs / floor:.2f} x floor ({floor} s); "
+                f"target <= {target} s {verdict}"
+            )
+        for name, value, target in [
+            ("agreement", agreement, TARGET_AGREEMENT),
+            ("rank corr", rho, TARGET_RANK_CORR),
+        ]:
+            verdict = "met" if value >= target else "MISSED"
+            print(f"  {name}: {value:.4f}; target >= {target} {verdict}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--samples", type=int, default=8)
+    parser.add_argument("--fit-steps", type=int, default=50)
+    args = parser.parse_args()
+    threads = os.cpu_count() or 1
+    torch.set_num_threads(threads)
+    print(
+        f"torch {torch.__version__}, {threads} threads, CPU capability "
+        f"{torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16_supported('cpu')}"
+    )
+    bench("full", 400, args.samples, args.runs, args.fit_steps)
+    bench("lite", 200, args.samples, args.runs, args.fit_steps)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,201 @@
+"""The labelling queue: leases on tasks, handed out oldest first, one holder at a time.
+
+A lease is two columns of ``label_task`` (holder, expiry). Every change to them is a
+conditional UPDATE whose WHERE clause restates what the caller saw, so two annotators racing
+for one task cannot both win: on SQLite the write transaction (``BEGIN IMMEDIATE``)
+serialises them; on PostgreSQL the loser's UPDATE waits on the row lock, re-checks the
+condition and touches nothing. PostgreSQL also picks candidates with ``FOR UPDATE SKIP
+LOCKED`` so concurrent callers walk past each other instead of queueing on one row.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from sqlalchemy import ColumnElement, and_, case, false, func, or_, select, update
+from sqlalchemy.orm import Session
+
+from labeling_api.schemas import ClassOut, LeasedTask, QueryOut
+from service.errors import Conflict, NotFound
+from service.models import Environment, Frame, LabelTask, Mission, PixelQuery, Principal, utcnow
+
+# How often a caller tries another candidate after losing a race for one (PostgreSQL only;
+# each lost race means someone else got a task, so the queue is still moving).
+LEASE_ATTEMPTS = 50
+
+
+def _is_free(now: dt.datetime) -> ColumnElement[bool]:
+    return or_(
+        LabelTask.lease_holder_id.is_(None),
+        LabelTask.lease_expires_at.is_(None),
+        LabelTask.lease_expires_at <= now,
+    )
+
+
+def _is_held_by(principal_id: int, now: dt.datetime) -> ColumnElement[bool]:
+    return and_(
+        LabelTask.lease_holder_id == principal_id,
+        LabelTask.lease_expires_at > now,
+        LabelTask.status == "open",
+    )
+
+
+def _set_lease(
+    session: Session, task_id: int, condition: ColumnElement[bool], values: dict[str, object]
+) -> bool:
+    result = session.execute(
+        update(LabelTask)
+        .where(LabelTask.id == task_id, condition)
+        .values(**values)
+        .execution_options(synchronize_session=False)
+    )
+    return bool(result.rowcount == 1)  # type: ignore[attr-defined]
+
+
+def lease_next_task(*, session: Session, annotator: Principal, ttl_s: float) -> LabelTask | None:
+    """The task the annotator holds (lease renewed), else the oldest open task nobody holds
+    (or whose lease ran out), now leased to them; None when nothing is open."""
+    now = utcnow()
+    expires = now + dt.timedelta(seconds=ttl_s)
+    held = session.scalar(
+        select(LabelTask.id)
+        .where(_is_held_by(annotator.id, now))
+        .order_by(LabelTask.created_at, LabelTask.id)
+        .limit(1)
+    )
+    if held is not None and _set_lease(
+        session, held, _is_held_by(annotator.id, now), {"lease_expires_at": expires}
+    ):
+        return session.get(LabelTask, held, populate_existing=True)
+
+    candidates = (
+        select(LabelTask.id)
+        .where(LabelTask.status == "open", _is_free(now))
+        .order_by(LabelTask.created_at, LabelTask.id)
+        .limit(1)
+    )
+    if session.get_bind().dialect.name == "postgresql":
+        candidates = candidates.with_for_update(skip_locked=True)
+    for _ in range(LEASE_ATTEMPTS):
+        task_id = session.scalar(candidates)
+        if task_id is None:
+            return None
+        if _set_lease(
+            session,
+            task_id,
+            and_(LabelTask.status == "open", _is_free(now)),
+            {"lease_holder_id": annotator.id, "lease_expires_at": expires},
+        ):
+            return session.get(LabelTask, task_id, populate_existing=True)
+    raise Conflict(f"Lost the race for an open task {LEASE_ATTEMPTS} times in a row; try again.")
+
+
+def _refusal(task: LabelTask | None, task_id: int, annotator: Principal, now: dt.datetime) -> None:
+    """Raise the error that says why ``annotator`` does not hold ``task``."""
+    if task is None:
+        raise NotFound(f"Label task {task_id} does not exist.")
+    if task.status == "done":
+        raise Conflict(f"Label task {task_id} is done already; it takes no more labels.")
+    expires = task.lease_expires_at
+    live = expires is not None and expires > now
+    if task.lease_holder_id == annotator.id and expires is not None and not live:
+        raise Conflict(
+            f"Your lease on label task {task_id} expired at {expires.isoformat()}; "
+            "lease it again (POST /labeling/tasks/lease)."
+        )
+    if task.lease_holder_id is not None and task.lease_holder_id != annotator.id and live:
+        assert expires is not None
+        raise Conflict(
+            f"Label task {task_id} is leased to another annotator until {expires.isoformat()}."
+        )
+    raise Conflict(
+        f"You hold no lease on label task {task_id}; lease it first (POST /labeling/tasks/lease)."
+    )
+
+
+def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: float) -> LabelTask:
+    """Renew the caller's lease on ``task_id`` and return the task; 404 for an unknown task,
+    409 when the caller does not hold an unexpired lease on it (or it is done). The UPDATE
+    also takes the task's row lock on PostgreSQL, so one task's writes happen one at a time."""
+    now = utcnow()
+    expires = now + dt.timedelta(seconds=ttl_s)
+    if _set_lease(session, task_id, _is_held_by(annotator.id, now), {"lease_expires_at": expires}):
+        task = session.get(LabelTask, task_id, populate_existing=True)
+        assert task is not None
+        return task
+    _refusal(session.get(LabelTask, task_id), task_id, annotator, now)
+    raise AssertionError("unreachable")  # _refusal always raises
+
+
+def release_task(*, session: Session, task_id: int, annotator: Principal) -> bool:
+    """Give the task back to the queue, answers kept. False when the caller held no live
+    lease (nothing to do); 409 when someone else holds it, 404 for an unknown task."""
+    now = utcnow()
+    if _set_lease(
+        session,
+        task_id,
+        _is_held_by(annotator.id, now),
+        {"lease_holder_id": None, "lease_expires_at": None},
+    ):
+        return True
+    task = session.get(LabelTask, task_id)
+    if task is None:
+        raise NotFound(f"Label task {task_id} does not exist.")
+    expires = task.lease_expires_at
+    if (
+        task.status == "open"
+        and task.lease_holder_id not in (None, annotator.id)
+        and expires is not None
+        and expires > now
+    ):
+        raise Conflict(
+            f"Label task {task_id} is leased to another annotator until {expires.isoformat()}; "
+            "only the holder may release it."
+        )
+    return False
+
+
+def task_view(session: Session, task: LabelTask) -> LeasedTask:
+    """The leased task as the annotator sees it: open queries, classes, image URL."""
+    frame = session.get(Frame, task.frame_id)
+    mission = session.get(Mission, task.mission_id)
+    assert frame is not None and mission is not None
+    env = session.get(Environment, mission.environment_id)
+    assert env is not None and task.lease_expires_at is not None
+    total, answered = session.execute(
+        select(
+            func.count(PixelQuery.id),
+            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
+        ).where(PixelQuery.task_id == task.id)
+    ).one()
+    open_queries = session.execute(
+        select(PixelQuery.id, PixelQuery.row, PixelQuery.col)
+        .where(PixelQuery.task_id == task.id, PixelQuery.answered == false())
+        .order_by(PixelQuery.id)
+    ).all()
+    return LeasedTask(
+        id=task.id,
+        mission_id=task.mission_id,
+        frame_id=task.frame_id,
+        kind=task.kind,
+        total=int(total),
+        answered=int(answered),
+        queries=[QueryOut(id=q.id, row=q.row, col=q.col) for q in open_queries],
+        image_url=f"/labeling/tasks/{task.id}/image",
+        width_px=frame.width_px,
+        height_px=frame.height_px,
+        classes=[ClassOut.model_validate(c) for c in env.classes],
+        void_id=env.void_id,
+        lease_expires_at=task.lease_expires_at,
+    )
+
+
+def task_image(*, session: Session, task_id: int) -> bytes:
+    row = session.execute(
+        select(Frame.image_png)
+        .join(LabelTask, LabelTask.frame_id == Frame.id)
+        .where(LabelTask.id == task_id)
+    ).first()
+    if row is None:
+        raise NotFound(f"Label task {task_id} does not exist.")
+    return bytes(row.image_png)

@@ -1,0 +1,97 @@
+"""Request and response bodies of the annotator API."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from pydantic import BaseModel, ConfigDict, Field, StrictInt
+
+# One request may carry a whole task's answers; the cap keeps the IN (...) list of the
+# lookup under SQLite's parameter limit and a single request's work bounded.
+MAX_ANSWERS_PER_REQUEST = 5000
+
+
+class ClassOut(BaseModel):
+    id: int
+    name: str
+    color: list[int] = Field(description="RGB, 0..255 each")
+
+
+class QueryOut(BaseModel):
+    id: int
+    row: int
+    col: int
+
+
+class LeasedTask(BaseModel):
+    """A task leased to the caller: what to label and until when the lease holds."""
+
+    id: int
+    mission_id: int
+    frame_id: int
+    kind: str = Field(description="sparse: answer the queries; dense: PUT a mask")
+    total: int = Field(description="pixel queries of the task")
+    answered: int = Field(description="queries with an answer (unsure included)")
+    queries: list[QueryOut] = Field(description="the open (unanswered) queries, oldest first")
+    image_url: str
+    width_px: int
+    height_px: int
+    classes: list[ClassOut] = Field(description="the environment's classes, void included")
+    void_id: int = Field(description="the void class: never an answer")
+    lease_expires_at: dt.datetime
+
+
+class AnswerIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    query_id: StrictInt
+    class_id: StrictInt | None = Field(description="a class id, or null for unsure")
+
+
+class AnswerResult(BaseModel):
+    task_id: int
+    total: int
+    answered: int
+    open: int
+    recorded: int = Field(description="answers that were new or changed (history rows written)")
+    done: bool
+    lease_expires_at: dt.datetime | None = Field(description="null once the task is done")
+
+
+class MaskResult(BaseModel):
+    task_id: int
+    done: bool
+    width_px: int
+    height_px: int
+
+
+class ReleaseResult(BaseModel):
+    task_id: int
+    released: bool = Field(description="false when the caller held no lease (nothing to do)")
+
+
+class MissionProgress(BaseModel):
+    mission_id: int
+    status: str
+    tasks: int
+    tasks_done: int
+    tasks_leased: int = Field(description="open tasks under an unexpired lease")
+    queries: int
+    answered: int
+    unsure: int
+
+
+class AnnotatorProgress(BaseModel):
+    principal_id: int
+    name: str
+    tasks: int = Field(description="tasks holding a current answer or mask of theirs")
+    tasks_done: int
+    answers_given: int = Field(description="every answer submitted, changes included")
+    answered: int = Field(description="queries whose current answer is theirs")
+    unsure: int = Field(description="of those, answered unsure")
+    masks: int = Field(description="dense masks of theirs")
+
+
+class Progress(BaseModel):
+    missions: list[MissionProgress]
+    annotators: list[AnnotatorProgress]

@@ -1,0 +1,313 @@
+"""A campaign: N missions over one area, each flown, annotated by the oracle and trained on,
+with the mIoU history collected after every re-training (the paper's experiment, DESIGN.md §2).
+
+Roles stay separate as in a real deployment: the operator token creates the area and reads
+the history, the vehicle token flies, the annotator tokens label.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import httpx
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    SpinnerColumn,
+    TextColumn,
+    TimeElapsedColumn,
+)
+from rich.table import Table
+
+from mission_sim.camera import Camera
+from mission_sim.client import GroundStation, JSONObject
+from mission_sim.evalset import upload_evaluation_set
+from mission_sim.oracle import OracleStats, run_oracle
+from mission_sim.vehicle import FlightEvent, MissionSpec, fly_mission
+from mission_sim.world import World
+
+__all__ = [
+    "CampaignRow",
+    "create_environment_for",
+    "progress_bars",
+    "render_table",
+    "run_campaign",
+    "wait_for_training",
+]
+
+FINAL_STATUSES = ("done", "failed")
+
+
+@dataclass(frozen=True)
+class CampaignRow:
+    mission_index: int
+    mission_id: int
+    status: str  # the mission's final status: done | failed
+    waypoint_frames: int
+    in_between_frames: int
+    human_pixels: int | None  # None: no evaluation row (training failed)
+    pseudo_pixels: int | None
+    miou: float | None
+    accuracy: float | None
+    model_version: int | None
+    error: str | None = None
+
+
+def progress_bars(console: Console | None = None) -> Progress:
+    """The progress display shared by the CLI commands."""
+    return Progress(
+        SpinnerColumn(),
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def create_environment_for(client: GroundStation, world: World, name: str) -> JSONObject:
+    """An area with the world's extent and cell size, so map cells and world cells agree."""
+    return client.create_environment(
+        name=name,
+        width_m=world.width_m,
+        height_m=world.height_m,
+        resolution_m=world.resolution_m,
+    )
+
+
+def wait_for_training(
+    client: GroundStation,
+    mission_id: int,
+    *,
+    timeout_s: float,
+    poll_s: float = 2.0,
+) -> JSONObject:
+    """Poll the mission until training ended (``done`` or ``failed``); the final record.
+    Raises TimeoutError naming the status it was stuck in."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        mission = client.get_mission(mission_id)
+        if mission.get("status") in FINAL_STATUSES:
+            return mission
+        if time.monotonic() > deadline:
+            raise TimeoutError(
+                f"mission {mission_id} is still {mission.get('status')!r} after {timeout_s:.0f} s;"
+                " is a worker running (`ipp worker`, or `ipp serve` with its embedded worker)?"
+            )
+        time.sleep(poll_s)
+
+
+def _history_row(history: list[JSONObject], mission_id: int) -> JSONObject | None:
+    # The latest evaluation of this mission wins (a run may be retried and re-evaluated).
+    rows = [r for r in history if r.get("mission_id") == mission_id]
+    return rows[-1] if rows else None
+
+
+def run_campaign(
+    *,
+    base_url: str,
+    operator_token: str,
+    vehicle_token: str,
+    annotator_tokens: str | Sequence[str],
+    world: World,
+    mission_spec: MissionSpec,
+    missions: int,
+    env_id: int | None = None,
+    env_name: str | None = None,
+    n_test: int = 0,
+    n_val: int = 0,
+    noise_rate: float = 0.0,
+    annotators: int = 1,
+    seed: int = 0,
+    label_timeout_s: float = 3600.0,
+    training_timeout_s: float = 3600.0,
+    poll_s: float = 2.0,
+    console: Console | None = None,
+    transport: httpx.BaseTransport | None = None,
+) -> list[CampaignRow]:
+    """Fly ``missions`` missions one after another and return one row per mission.
+
+    Without ``env_id`` an area matching the world is created (named ``env_name``) and
+    ``n_test``/``n_val`` dense evaluation images are uploaded to it first. Mission k gets
+    seed ``mission_spec.seed + k`` so repeated missions do not replay the same draws."""
+    if missions < 1:
+        raise ValueError(f"missions must be at least 1, got {missions}")
+    console = console or Console()
+    operator = GroundStation(base_url, operator_token, transport=transport)
+    vehicle = GroundStation(base_url, vehicle_token, transport=transport)
+    rows: list[CampaignRow] = []
+    try:
+        if env_id is None:
+            env = create_environment_for(operator, world, env_name or f"campaign-{seed}")
+            env_id = int(env["id"])
+            console.print(
+                f"Created environment {env_id} ({env['rows']}x{env['cols']} cells "
+                f"at {env['resolution_m']} m)."
+            )
+            if n_test or n_val:
+                camera = Camera(mission_spec.camera_px, mission_spec.half_fov_deg)
+                uploaded = upload_evaluation_set(
+                    operator, env_id, world, camera, mission_spec.altitude_m, n_test, n_val, seed
+                )
+                console.print(
+                    f"Uploaded {len(uploaded)} evaluation images ({n_test} test, {n_val} val)."
+                )
+        with progress_bars(console) as bars:
+            overall = bars.add_task("campaign", total=missions, info=f"environment {env_id}")
+            for k in range(missions):
+                spec = dataclasses.replace(mission_spec, seed=mission_spec.seed + k)
+                row = _one_mission(
+                    bars,
+                    operator,
+                    vehicle,
+                    base_url,
+                    annotator_tokens,
+                    world,
+                    env_id,
+                    spec,
+                    number=k + 1,
+                    noise_rate=noise_rate,
+                    annotators=annotators,
+                    seed=seed + k,
+                    label_timeout_s=label_timeout_s,
+                    training_timeout_s=training_timeout_s,
+                    poll_s=poll_s,
+                    transport=transport,
+                )
+                rows.append(row)
+                miou = "–" if row.miou is None else f"{100 * row.miou:.1f} %"
+                bars.update(overall, advance=1, info=f"last mIoU {miou}")
+    finally:
+        operator.close()
+        vehicle.close()
+    console.print(render_table(rows, title=f"Campaign on environment {env_id}"))
+    return rows
+
+
+def _one_mission(
+    bars: Progress,
+    operator: GroundStation,
+    vehicle: GroundStation,
+    base_url: str,
+    annotator_tokens: str | Sequence[str],
+    world: World,
+    env_id: int,
+    spec: MissionSpec,
+    *,
+    number: int,
+    noise_rate: float,
+    annotators: int,
+    seed: int,
+    label_timeout_s: float,
+    training_timeout_s: float,
+    poll_s: float,
+    transport: httpx.BaseTransport | None,
+) -> CampaignRow:
+    # 1. Fly: the bar counts budget seconds spent, as the service accounts them.
+    flight = bars.add_task(f"mission {number}: flight", total=spec.budget_s, info="")
+
+    def on_frame(event: FlightEvent) -> None:
+        bars.update(
+            flight,
+            completed=event.budget_s - event.budget_left_s,
+            info=f"seq {event.seq} {event.kind}",
+        )
+
+    log = fly_mission(vehicle, env_id, world, spec, progress=on_frame)
+    bars.update(
+        flight,
+        completed=spec.budget_s,
+        info=f"{log.waypoint_frames} waypoint + {log.in_between_frames} in-between frames",
+    )
+
+    # 2. Label: the oracle answers every task of this mission.
+    tasks = int(log.mission.get("tasks", 0))
+    labelling = bars.add_task(f"mission {number}: labels", total=max(tasks, 1), info="")
+
+    def on_task(delta: OracleStats) -> None:
+        bars.update(labelling, advance=delta.tasks, info=f"{delta.answers} answers")
+
+    if log.mission.get("status") == "labelling":
+        stats = run_oracle(
+            base_url,
+            annotator_tokens,
+            world,
+            noise_rate=noise_rate,
+            annotators=annotators,
+            rng_seed=seed,
+            stop_when_idle=False,
+            mission_id=log.mission_id,
+            idle_poll_s=min(poll_s, 1.0),
+            timeout_s=label_timeout_s,
+            progress=on_task,
+            transport=transport,
+        )
+        info = f"{stats.answers} answers, {stats.unsure} unsure, {stats.masks} masks"
+    else:
+        info = "no tasks"
+    bars.update(labelling, completed=max(tasks, 1), info=info)
+
+    # 3. Train: the service's worker re-trains and evaluates; we only watch.
+    training = bars.add_task(f"mission {number}: training", total=None, info="")
+    mission = wait_for_training(
+        operator, log.mission_id, timeout_s=training_timeout_s, poll_s=poll_s
+    )
+    bars.update(training, total=1, completed=1, info=str(mission["status"]))
+
+    # 4. Collect the evaluation of the model trained after this mission.
+    history = _history_row(operator.history(env_id), log.mission_id)
+    return CampaignRow(
+        mission_index=int(mission.get("index", number)),
+        mission_id=log.mission_id,
+        status=str(mission["status"]),
+        waypoint_frames=log.waypoint_frames,
+        in_between_frames=log.in_between_frames,
+        human_pixels=None if history is None else int(history["human_pixels"]),
+        pseudo_pixels=None if history is None else int(history["pseudo_pixels"]),
+        miou=None if history is None else float(history["miou"]),
+        accuracy=None if history is None else float(history["accuracy"]),
+        model_version=None if history is None else int(history["model_version"]),
+        error=mission.get("error"),
+    )
+
+
+def render_table(rows: Sequence[CampaignRow], *, title: str = "Campaign") -> Table:
+    table = Table(title=title)
+    for name in (
+        "mission",
+        "waypoint frames",
+        "human pixels",
+        "pseudo pixels",
+        "mIoU",
+        "accuracy",
+        "model",
+        "status",
+    ):
+        table.add_column(name, justify="left" if name == "status" else "right")
+
+    def pct(value: float | None) -> str:
+        return "–" if value is None else f"{100 * value:.1f} %"
+
+    def count(value: int | None) -> str:
+        return "–" if value is None else f"{value:,}"
+
+    for r in rows:
+        status = r.status if r.error is None else f"{r.status}: {r.error[:60]}"
+        table.add_row(
+            str(r.mission_index),
+            str(r.waypoint_frames),
+            count(r.human_pixels),
+            count(r.pseudo_pixels),
+            pct(r.miou),
+            pct(r.accuracy),
+            "–" if r.model_version is None else f"v{r.model_version}",
+            status,
+        )
+    return table

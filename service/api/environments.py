@@ -1,0 +1,155 @@
+"""Operator endpoints of an area: create/list/get, evaluation images, maps, history."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from service import history, maps_view
+from service.area_maps import area_shape
+from service.deps import AnyRole, Operator, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.errors import ERROR_RESPONSES, Conflict, Unprocessable
+from service.images import decode_label_png, decode_rgb_png, sha256
+from service.missions import get_environment
+from service.models import Environment, EvaluationImage, ModelVersion
+from service.schemas import (
+    ClassSpec,
+    EnvironmentCreate,
+    EnvironmentOut,
+    EvaluationImageOut,
+    HistoryRow,
+)
+
+router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
+
+
+def environment_out(session: SessionDep, env: Environment) -> EnvironmentOut:
+    rows, cols = area_shape(env)
+    version = None
+    if env.current_model_id is not None:
+        version = session.scalar(
+            select(ModelVersion.version).where(ModelVersion.id == env.current_model_id)
+        )
+    return EnvironmentOut(
+        id=env.id,
+        name=env.name,
+        width_m=env.width_m,
+        height_m=env.height_m,
+        resolution_m=env.resolution_m,
+        rows=rows,
+        cols=cols,
+        classes=[ClassSpec.model_validate(c) for c in env.classes],
+        void_id=env.void_id,
+        current_model_version=version,
+        created_at=env.created_at,
+    )
+
+
+@router.post("/environments", status_code=201)
+def create_environment(
+    spec: EnvironmentCreate, session: SessionDep, _who: Operator
+) -> EnvironmentOut:
+    env = Environment(
+        name=spec.name,
+        width_m=spec.width_m,
+        height_m=spec.height_m,
+        resolution_m=spec.resolution_m,
+        classes=[c.model_dump() for c in spec.classes],
+        void_id=spec.void_id,
+    )
+    try:
+        with session.begin_nested():
+            session.add(env)
+    except IntegrityError as exc:
+        raise Conflict(f"An environment named {spec.name!r} exists already.") from exc
+    return environment_out(session, env)
+
+
+@router.get("/environments")
+def list_environments(session: SessionDep, _who: AnyRole) -> list[EnvironmentOut]:
+    envs = session.scalars(select(Environment).order_by(Environment.id)).all()
+    return [environment_out(session, e) for e in envs]
+
+
+@router.get("/environments/{env_id}")
+def get_environment_endpoint(env_id: int, session: SessionDep, _who: AnyRole) -> EnvironmentOut:
+    return environment_out(session, get_environment(session, env_id))
+
+
+@router.post("/environments/{env_id}/evaluation-images", status_code=201)
+def upload_evaluation_image(
+    env_id: int,
+    image: Annotated[UploadFile, File(description="RGB PNG")],
+    labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
+    split: Annotated[Literal["test", "val"], Form()],
+    session: SessionDep,
+    _who: OperatorOrVehicle,
+) -> EvaluationImageOut:
+    """A dense image and its label mask for evaluation (`test`) or model selection (`val`)."""
+    env = get_environment(session, env_id)
+    image_png, labels_png = image.file.read(), labels.file.read()
+    rgb = decode_rgb_png(image_png, "image")
+    mask = decode_label_png(labels_png, "labels")
+    if mask.shape != rgb.shape[:2]:
+        raise Unprocessable(
+            f"labels are {mask.shape[1]}x{mask.shape[0]} px but the image is "
+            f"{rgb.shape[1]}x{rgb.shape[0]}."
+        )
+    known = {c["id"] for c in env.classes}
+    unknown = sorted(set(np.unique(mask).tolist()) - known)
+    if unknown:
+        raise Unprocessable(f"labels hold class ids {unknown} not in environment {env.id}.")
+    row = EvaluationImage(
+        environment_id=env.id,
+        split=split,
+        width_px=rgb.shape[1],
+        height_px=rgb.shape[0],
+        image_png=image_png,
+        labels_png=labels_png,
+        sha256=sha256(image_png),
+    )
+    session.add(row)
+    session.flush()
+    return EvaluationImageOut(
+        id=row.id,
+        environment_id=env.id,
+        split=split,
+        width_px=row.width_px,
+        height_px=row.height_px,
+        sha256=row.sha256,
+    )
+
+
+@router.get(
+    "/environments/{env_id}/maps/{layer}.png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
+def map_picture(
+    env_id: int,
+    layer: Literal["semantics", "uncertainty", "coverage"],
+    runtime: RuntimeDep,
+    _who: AnyRole,
+    mission_id: Annotated[
+        int | None,
+        Query(description="The map as it stood at the end of this mission (its snapshot)"),
+    ] = None,
+    paths: Annotated[bool, Query(description="Draw the mission paths on top")] = True,
+) -> Response:
+    """A picture of one map layer with the flown paths drawn on top."""
+    png = maps_view.render_layer(
+        runtime=runtime, env_id=env_id, layer=layer, mission_id=mission_id, paths=paths
+    )
+    return Response(png, media_type="image/png")
+
+
+@router.get("/environments/{env_id}/history")
+def get_history(env_id: int, session: SessionDep, _who: AnyRole) -> list[HistoryRow]:
+    """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
+    per-class IoU, human and pseudo pixels used, model version."""
+    env = get_environment(session, env_id)
+    return history.rows(session, env)

@@ -1,0 +1,70 @@
+"""Training runs: queue one by hand, watch it, cancel it."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from service.deps import AnyRole, Operator, SessionDep
+from service.errors import ERROR_RESPONSES, NotFound
+from service.jobs import queue
+from service.missions import get_environment
+from service.models import Job
+from service.schemas import JobOut
+
+router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
+
+
+def job_out(job: Job) -> JobOut:
+    return JobOut(
+        id=job.id,
+        kind=job.kind,
+        environment_id=job.environment_id,
+        mission_id=job.mission_id,
+        status=job.status,
+        attempts=job.attempts,
+        max_attempts=job.max_attempts,
+        progress=job.progress or {},
+        result=job.result or {},
+        error=job.error,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+    )
+
+
+def _training_run(session: SessionDep, run_id: int) -> Job:
+    job = session.get(Job, run_id)
+    if job is None or job.kind != "train":
+        raise NotFound(f"Training run {run_id} does not exist.")
+    return job
+
+
+@router.post("/environments/{env_id}/training-runs", status_code=201)
+def queue_training_run(env_id: int, session: SessionDep, _who: Operator) -> JobOut:
+    """Re-train the area's model on every label so far (409 if a run is queued or running)."""
+    env = get_environment(session, env_id)
+    return job_out(queue.enqueue_training(session, environment_id=env.id, mission_id=None))
+
+
+@router.get("/environments/{env_id}/training-runs")
+def list_training_runs(env_id: int, session: SessionDep, _who: AnyRole) -> list[JobOut]:
+    from sqlalchemy import select
+
+    env = get_environment(session, env_id)
+    jobs = session.scalars(
+        select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)
+    ).all()
+    return [job_out(j) for j in jobs]
+
+
+@router.get("/training-runs/{run_id}")
+def get_training_run(run_id: int, session: SessionDep, _who: AnyRole) -> JobOut:
+    """Status (queued/running/succeeded/failed/cancelled), attempts, progress (epoch, val
+    mIoU), result and error."""
+    return job_out(_training_run(session, run_id))
+
+
+@router.post("/training-runs/{run_id}/cancel")
+def cancel_training_run(run_id: int, session: SessionDep, _who: Operator) -> JobOut:
+    """Cancel a queued run at once, or ask a running one to stop; the previous model stays."""
+    return job_out(queue.cancel(session, _training_run(session, run_id)))

@@ -1,0 +1,140 @@
+"""Vehicle and operator endpoints of a mission: create, fly (frames, next waypoint), complete."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Response, UploadFile
+from pydantic import ValidationError
+
+from service import labels, missions
+from service.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.errors import ERROR_RESPONSES, NotFound, Unprocessable
+from service.models import Frame
+from service.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
+
+router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
+
+
+def frame_out(frame: Frame) -> FrameOut:
+    return FrameOut(
+        id=frame.id,
+        mission_id=frame.mission_id,
+        seq=frame.seq,
+        kind=frame.kind,
+        pose=Pose(x=frame.x, y=frame.y, z=frame.z),
+        width_px=frame.width_px,
+        height_px=frame.height_px,
+        sha256=frame.sha256,
+        captured_at=frame.captured_at,
+        image_url=f"/frames/{frame.id}/image",
+    )
+
+
+@router.post("/environments/{env_id}/missions", status_code=201)
+def create_mission(
+    env_id: int, spec: MissionCreate, session: SessionDep, _who: OperatorOrVehicle
+) -> MissionOut:
+    """Start a mission; the response's `start_pose` is where the vehicle takes its first
+    (waypoint) frame before it asks for the next waypoint."""
+    env = missions.get_environment(session, env_id)
+    mission = missions.create_mission(session=session, env=env, spec=spec)
+    return missions.mission_out(session, mission)
+
+
+@router.get("/missions/{mission_id}")
+def get_mission(mission_id: int, session: SessionDep, _who: AnyRole) -> MissionOut:
+    return missions.mission_out(session, missions.get_mission(session, mission_id))
+
+
+def _parse_meta(meta: str) -> FrameMeta:
+    try:
+        return FrameMeta.model_validate(json.loads(meta))
+    except json.JSONDecodeError as exc:
+        raise Unprocessable(f"meta is not JSON ({exc.msg} at {exc.pos}): {meta[:80]!r}") from exc
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']} (got {e.get('input')!r})"
+            for e in exc.errors()
+        )
+        raise Unprocessable(f"meta is invalid: {problems}") from exc
+
+
+@router.post("/missions/{mission_id}/frames", status_code=201)
+def upload_frame(
+    mission_id: int,
+    image: Annotated[UploadFile, File(description="The frame as an RGB PNG.")],
+    meta: Annotated[str, Form(description='JSON {"seq", "kind", "pose": {"x","y","z"}}')],
+    response: Response,
+    runtime: RuntimeDep,
+    _who: OperatorOrVehicle,
+) -> FrameOut:
+    """Store a frame, then fuse it into the area's maps before answering (so the next
+    planning step sees it). Same seq and bytes again: 200 with the stored frame."""
+    frame_meta = _parse_meta(meta)
+    png = image.file.read()
+    with runtime.unit_of_work() as session:
+        mission = missions.get_mission(session, mission_id)
+        env = missions.get_environment(session, mission.environment_id)
+        frame, created = missions.store_frame(
+            session=session, env=env, mission=mission, meta=frame_meta, png=png
+        )
+    if not created:
+        response.status_code = 200
+    if runtime.settings.fuse_on_ingest:
+        runtime.refresh_area(env)
+    return frame_out(frame)
+
+
+@router.get("/missions/{mission_id}/next-waypoint")
+def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> NextWaypoint:
+    """Where to fly next, from the planner over the live maps; the flight time is charged to
+    the mission's budget here, so a vehicle can't overspend it."""
+    with runtime.sessions() as session:
+        mission = missions.get_mission(session, mission_id)
+        env = missions.get_environment(session, mission.environment_id)
+    area = runtime.refresh_area(env)
+    with runtime.unit_of_work() as session:
+        mission = missions.get_mission(session, mission_id, for_update=True)
+        target, eta, reason = missions.next_waypoint(
+            session=session, env=env, mission=mission, area=area
+        )
+        left = max(0.0, mission.budget_s - mission.budget_used_s)
+        if target is None:
+            return NextWaypoint(done=True, budget_left_s=left, reason=reason)
+        return NextWaypoint(
+            pose=Pose(x=target[0], y=target[1], z=mission.altitude_m),
+            eta_s=eta,
+            budget_left_s=left,
+        )
+
+
+@router.post("/missions/{mission_id}/complete")
+def complete_mission(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> MissionOut:
+    """End the flight: pick the human pixels per waypoint frame (Eq. 4) and queue them as
+    labelling tasks, render pseudo labels from the map, and snapshot the maps."""
+    labels.complete_mission(runtime=runtime, mission_id=mission_id)
+    with runtime.sessions() as session:
+        return missions.mission_out(session, missions.get_mission(session, mission_id))
+
+
+@router.get("/frames/{frame_id}")
+def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
+    """A frame's metadata: seq, kind, pose (annotators and tools use the pose)."""
+    frame = session.get(Frame, frame_id)
+    if frame is None:
+        raise NotFound(f"Frame {frame_id} does not exist.")
+    return frame_out(frame)
+
+
+@router.get(
+    "/frames/{frame_id}/image",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
+def frame_image(frame_id: int, session: SessionDep, _who: AnyRole) -> Response:
+    frame = session.get(Frame, frame_id)
+    if frame is None:
+        raise NotFound(f"Frame {frame_id} does not exist.")
+    return Response(frame.image_png, media_type="image/png")

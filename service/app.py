@@ -1,0 +1,128 @@
+"""The application factory: ``create_app(settings)``; the engine is made in the lifespan."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.db import engine_from_settings, make_sessionmaker
+from service.errors import error_body, install_error_handlers
+from service.migrate import upgrade
+from service.profiles import load_profile
+from service.runtime import Runtime
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+class UploadLimit:
+    """Refuse bodies over ``limit`` bytes with 413, by Content-Length and while streaming."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers", []))
+        length = headers.get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            await self._refuse(send, int(length))
+            return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge(seen)
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge as exc:
+            await self._refuse(send, exc.seen)
+
+    async def _refuse(self, send: Send, size: int) -> None:
+        import json
+
+        body = json.dumps(
+            error_body(
+                "PayloadTooLarge",
+                f"request body of {size} bytes is over the {self.limit}-byte limit",
+            )
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    def __init__(self, seen: int) -> None:
+        super().__init__(seen)
+        self.seen = seen
+
+
+def create_app(
+    settings: Settings | None = None, *, sessions: sessionmaker[Session] | None = None
+) -> FastAPI:
+    """The service. Pass ``sessions`` to run on a session factory you own (tests do, to
+    roll each test back); otherwise the engine is made, and migrated, at startup."""
+    settings = settings or Settings()
+    profile = load_profile(settings.profile)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = None
+        factory = sessions
+        if factory is None:
+            settings.data_dir.mkdir(parents=True, exist_ok=True)
+            upgrade(settings.effective_database_url)
+            engine = engine_from_settings(settings)
+            factory = make_sessionmaker(engine)
+        app.state.runtime = Runtime(settings=settings, profile=profile, sessions=factory)
+        try:
+            yield
+        finally:
+            if engine is not None:
+                engine.dispose()
+
+    app = FastAPI(
+        title="IPP ground station",
+        description="Semi-supervised active learning of semantic segmentation for UAV "
+        "missions: frames in, sparse labelling tasks out, re-training after each mission. "
+        'Every error is `{"error": "<Kind>", "detail": "..."}`.',
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    from labeling_api.router import router as labeling_router
+    from service.api import environments, jobs, missions
+
+    app.include_router(environments.router)
+    app.include_router(missions.router)
+    app.include_router(jobs.router)
+    app.include_router(labeling_router)
+
+    @app.get("/health", tags=["meta"])
+    def health() -> dict[str, str]:
+        return {"status": "ok"}
+
+    app.add_middleware(UploadLimit, limit=settings.max_upload_bytes)
+    return app

@@ -1,0 +1,142 @@
+"""The per-area maps as the service holds them: built from stored frames with one model.
+
+Maps are derived state (DESIGN.md §2): they can always be rebuilt from the frames and a
+model version. The web server keeps one live :class:`AreaMap` per area and fuses frames
+as they arrive; the worker rebuilds maps after a re-training and stores a snapshot that
+the server adopts, so the server never has to run inference over every frame itself.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+from torch import nn
+
+from service.images import decode_rgb_png
+from service.mapping import SemanticMap, Window, footprint_window
+from service.models import Environment, Frame, MapSnapshot, Mission
+from service.perception.mc_dropout import predict_image
+
+
+def area_shape(env: Environment) -> tuple[int, int]:
+    """Map size in cells (rows, cols)."""
+    return round(env.height_m / env.resolution_m), round(env.width_m / env.resolution_m)
+
+
+def waypoint_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
+    return int(y / env.resolution_m), int(x / env.resolution_m)
+
+
+@dataclass
+class AreaMap:
+    """One area's live maps, the model version they were made with, and what they hold."""
+
+    env_id: int
+    model_id: int | None
+    map: SemanticMap
+    last_frame_id: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def fuse(
+        self,
+        window: Window,
+        probs: npt.NDArray[np.float32],
+        uncertainty: npt.NDArray[np.float32],
+        *,
+        training: bool,
+        frame_id: int,
+    ) -> None:
+        with self.lock:
+            if frame_id <= self.last_frame_id:
+                return  # already in (a retried upload, or a rebuild that got there first)
+            self.map.fuse(window, probs, uncertainty, training=training)
+            self.last_frame_id = frame_id
+
+
+def new_area_map(env: Environment, model_id: int | None) -> AreaMap:
+    rows, cols = area_shape(env)
+    return AreaMap(env.id, model_id, SemanticMap(rows, cols, len(env.classes)))
+
+
+# Frames are read in chunks in short transactions, so inference never holds a database lock.
+_CHUNK = 16
+
+
+def fuse_stored_frames(
+    sessions: sessionmaker[Session],
+    env: Environment,
+    area: AreaMap,
+    model: nn.Module,
+    samples: int,
+    *,
+    progress: Callable[[int], None] | None = None,
+) -> int:
+    """Fuse every stored frame of the area newer than ``area.last_frame_id``, in arrival
+    order (the paper's informed prior after re-training). Returns how many were fused."""
+    fused = 0
+    while True:
+        with sessions() as session:
+            rows = session.execute(
+                select(
+                    Frame.id,
+                    Frame.kind,
+                    Frame.x,
+                    Frame.y,
+                    Frame.z,
+                    Frame.image_png,
+                    Mission.half_fov_deg,
+                )
+                .join(Mission, Frame.mission_id == Mission.id)
+                .where(Mission.environment_id == env.id, Frame.id > area.last_frame_id)
+                .order_by(Frame.id)
+                .limit(_CHUNK)
+            ).all()
+        if not rows:
+            return fused
+        for frame_id, kind, x, y, z, png, half_fov in rows:
+            # Seeded by frame id: a rebuild with the same model reproduces the live map exactly.
+            probs, uncertainty = predict_image(model, decode_rgb_png(png), samples, seed=frame_id)
+            window = footprint_window(x, y, z, half_fov, env.resolution_m)
+            area.fuse(window, probs, uncertainty, training=kind == "waypoint", frame_id=frame_id)
+            fused += 1
+            if progress is not None:
+                progress(fused)
+
+
+def snapshot(area: AreaMap, *, mission_id: int, kind: str) -> MapSnapshot:
+    with area.lock:
+        data = area.map.to_npz_bytes()
+        last = area.last_frame_id
+    return MapSnapshot(
+        environment_id=area.env_id,
+        mission_id=mission_id,
+        model_version_id=area.model_id,
+        kind=kind,
+        last_frame_id=last,
+        data_npz=data,
+    )
+
+
+def latest_snapshot(session: Session, env_id: int, model_id: int | None) -> MapSnapshot | None:
+    query = select(MapSnapshot).where(MapSnapshot.environment_id == env_id)
+    query = query.where(
+        MapSnapshot.model_version_id.is_(None)
+        if model_id is None
+        else MapSnapshot.model_version_id == model_id
+    )
+    return session.scalar(query.order_by(MapSnapshot.last_frame_id.desc(), MapSnapshot.id.desc()))
+
+
+def area_from_snapshot(env: Environment, snap: MapSnapshot) -> AreaMap:
+    return AreaMap(
+        env.id,
+        snap.model_version_id,
+        SemanticMap.from_npz_bytes(snap.data_npz),
+        last_frame_id=snap.last_frame_id,
+    )

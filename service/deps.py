@@ -1,0 +1,57 @@
+"""FastAPI dependency aliases: the session (one unit of work per request) and the caller."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Annotated
+
+from fastapi import Depends, Header, Request
+from sqlalchemy.orm import Session
+
+from service.auth import Role, authenticate
+from service.db import unit_of_work
+from service.errors import Forbidden
+from service.models import Principal
+from service.runtime import Runtime
+
+
+def get_runtime(request: Request) -> Runtime:
+    runtime: Runtime = request.app.state.runtime
+    return runtime
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    # Commits when the endpoint returns and before the response is sent (scope="function"),
+    # so a client never sees a 2xx for something that was not stored.
+    with unit_of_work(get_runtime(request).sessions) as session:
+        yield session
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+
+
+def current_principal(
+    session: SessionDep,
+    authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
+) -> Principal:
+    return authenticate(session=session, authorization=authorization)
+
+
+def require(*roles: Role) -> Callable[[Principal], Principal]:
+    allowed = {r.value for r in roles}
+
+    def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+        if principal.role not in allowed:
+            raise Forbidden(
+                f"Role {principal.role!r} may not do this; needs one of {sorted(allowed)}."
+            )
+        return principal
+
+    return check
+
+
+Operator = Annotated[Principal, Depends(require(Role.operator))]
+OperatorOrVehicle = Annotated[Principal, Depends(require(Role.operator, Role.vehicle))]
+Annotator = Annotated[Principal, Depends(require(Role.annotator))]
+AnyRole = Annotated[Principal, Depends(current_principal)]

@@ -1,0 +1,132 @@
+"""Errors that carry their HTTP status, and the one handler that renders them.
+
+    AppError (500)
+    ├── BadRequest (400)
+    ├── Unauthorized (401)      missing or unknown bearer token
+    ├── Forbidden (403)         the token's role may not do this
+    ├── NotFound (404)
+    ├── Conflict (409)          the request contradicts stored state
+    ├── PayloadTooLarge (413)
+    └── Unprocessable (422)     the request is well-formed but its values are not acceptable
+
+Every error body is ``{"error": "<Kind>", "detail": "<what and why, naming the bad value>"}``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger(__name__)
+
+
+class AppError(Exception):
+    status_code = 500
+    kind = "InternalError"
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+class BadRequest(AppError):
+    status_code = 400
+    kind = "BadRequest"
+
+
+class Unauthorized(AppError):
+    status_code = 401
+    kind = "Unauthorized"
+
+
+class Forbidden(AppError):
+    status_code = 403
+    kind = "Forbidden"
+
+
+class NotFound(AppError):
+    status_code = 404
+    kind = "NotFound"
+
+
+class Conflict(AppError):
+    status_code = 409
+    kind = "Conflict"
+
+
+class PayloadTooLarge(AppError):
+    status_code = 413
+    kind = "PayloadTooLarge"
+
+
+class Unprocessable(AppError):
+    status_code = 422
+    kind = "Unprocessable"
+
+
+_HTTP_KINDS = {
+    400: "BadRequest",
+    401: "Unauthorized",
+    403: "Forbidden",
+    404: "NotFound",
+    405: "MethodNotAllowed",
+    409: "Conflict",
+    413: "PayloadTooLarge",
+    415: "UnsupportedMediaType",
+    422: "Unprocessable",
+}
+
+
+def error_body(kind: str, detail: str) -> dict[str, str]:
+    return {"error": kind, "detail": detail}
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {
+        "description": kind,
+        "content": {"application/json": {"example": error_body(kind, "what and why")}},
+    }
+    for code, kind in _HTTP_KINDS.items()
+    if code in (401, 403, 404, 409, 413, 422)
+}
+
+
+def _describe_validation(exc: RequestValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
+        value = err.get("input")
+        shown = repr(value) if not isinstance(value, dict | list) else type(value).__name__
+        if len(shown) > 80:
+            shown = shown[:77] + "..."
+        parts.append(f"{where}: {err.get('msg', 'invalid')} (got {shown})")
+    return "; ".join(parts) or "invalid request"
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(AppError)
+    async def _app_error(_request: Request, exc: AppError) -> JSONResponse:
+        if exc.status_code >= 500:
+            log.error("internal error: %s", exc.detail)
+        return JSONResponse(error_body(exc.kind, exc.detail), status_code=exc.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(error_body("ValidationError", _describe_validation(exc)), 422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        kind = _HTTP_KINDS.get(exc.status_code, "HTTPError")
+        return JSONResponse(
+            error_body(kind, str(exc.detail)), status_code=exc.status_code, headers=exc.headers
+        )
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error")
+        return JSONResponse(error_body("InternalError", type(exc).__name__), status_code=500)

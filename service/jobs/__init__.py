@@ -1,0 +1,1 @@
+"""Jobs as rows (train, rebuild_maps, pretrain), claimed atomically by any number of workers."""

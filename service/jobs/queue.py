@@ -1,0 +1,220 @@
+"""The job table as a queue: enqueue, claim atomically, heartbeat, finish, requeue stale."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import and_, or_, select, update
+from sqlalchemy.orm import Session
+
+from service.errors import Conflict
+from service.models import Job, Mission, utcnow
+
+ACTIVE = ("queued", "running")
+
+
+def enqueue(
+    session: Session,
+    *,
+    kind: str,
+    environment_id: int,
+    mission_id: int | None = None,
+    payload: dict[str, Any] | None = None,
+    max_attempts: int = 3,
+) -> Job:
+    job = Job(
+        kind=kind,
+        environment_id=environment_id,
+        mission_id=mission_id,
+        status="queued",
+        payload=payload or {},
+        max_attempts=max_attempts,
+        progress={},
+        result={},
+    )
+    session.add(job)
+    session.flush()
+    return job
+
+
+def active_training(session: Session, environment_id: int) -> Job | None:
+    return session.scalar(
+        select(Job).where(
+            Job.environment_id == environment_id, Job.kind == "train", Job.status.in_(ACTIVE)
+        )
+    )
+
+
+def enqueue_training(
+    session: Session, *, environment_id: int, mission_id: int | None, max_attempts: int = 3
+) -> Job:
+    """Queue a re-training of the area; 409 if one is queued or running already."""
+    existing = active_training(session, environment_id)
+    if existing is not None:
+        raise Conflict(
+            f"Training run {existing.id} of environment {environment_id} is "
+            f"{existing.status} already."
+        )
+    return enqueue(
+        session,
+        kind="train",
+        environment_id=environment_id,
+        mission_id=mission_id,
+        max_attempts=max_attempts,
+    )
+
+
+def mission_labels_done(session: Session, mission: Mission, *, max_attempts: int = 3) -> Job | None:
+    """Call in the transaction that finished one of the mission's tasks. When every task is
+    done and the mission is still 'labelling', it moves to 'training' and its training run
+    is queued — exactly once, because the status change and the check happen under the
+    mission row's lock (SQLite: the write transaction; PostgreSQL: FOR UPDATE)."""
+    from service.models import LabelTask
+
+    session.refresh(mission, with_for_update=True)
+    if mission.status != "labelling":
+        return None
+    open_task = session.scalar(
+        select(LabelTask.id).where(LabelTask.mission_id == mission.id, LabelTask.status != "done")
+    )
+    if open_task is not None:
+        return None
+    mission.status = "training"
+    if active_training(session, mission.environment_id) is not None:
+        return None  # a hand-queued run will include these labels
+    return enqueue(
+        session,
+        kind="train",
+        environment_id=mission.environment_id,
+        mission_id=mission.id,
+        max_attempts=max_attempts,
+    )
+
+
+def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None) -> Job | None:
+    """Claim the oldest queued job atomically. PostgreSQL: SELECT ... FOR UPDATE SKIP LOCKED;
+    SQLite: a conditional UPDATE (status still 'queued') inside the write transaction."""
+    query = select(Job.id).where(Job.status == "queued").order_by(Job.id).limit(1)
+    if kinds:
+        query = query.where(Job.kind.in_(kinds))
+    now = utcnow()
+    if session.get_bind().dialect.name == "postgresql":
+        job_id = session.scalar(query.with_for_update(skip_locked=True))
+        if job_id is None:
+            return None
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(
+                status="running",
+                worker=worker,
+                heartbeat_at=now,
+                started_at=now,
+                attempts=Job.attempts + 1,
+            )
+        )
+    else:
+        job_id = session.scalar(query)
+        if job_id is None:
+            return None
+        claimed = session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued")
+            .values(
+                status="running",
+                worker=worker,
+                heartbeat_at=now,
+                started_at=now,
+                attempts=Job.attempts + 1,
+            )
+        )
+        if claimed.rowcount != 1:  # type: ignore[attr-defined]
+            return None
+    job = session.get(Job, job_id, populate_existing=True)
+    return job
+
+
+def heartbeat(
+    session: Session, job_id: int, worker: str, progress: dict[str, Any] | None = None
+) -> bool:
+    """Renew the claim; False when the job is no longer this worker's (cancelled, requeued)."""
+    values: dict[str, Any] = {"heartbeat_at": utcnow()}
+    if progress is not None:
+        values["progress"] = progress
+    result = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
+        .values(**values)
+    )
+    cancel = session.scalar(select(Job.cancel_requested).where(Job.id == job_id))
+    return result.rowcount == 1 and not cancel  # type: ignore[attr-defined]
+
+
+def finish(
+    session: Session,
+    job_id: int,
+    worker: str,
+    *,
+    status: str,
+    error: str | None = None,
+    result: dict[str, Any] | None = None,
+) -> bool:
+    values: dict[str, Any] = {"status": status, "finished_at": utcnow(), "error": error}
+    if result is not None:
+        values["result"] = result
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
+        .values(**values)
+    )
+    return done.rowcount == 1  # type: ignore[attr-defined]
+
+
+def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
+    """Jobs whose heartbeat stopped go back to the queue, or fail after their last attempt."""
+    cutoff = utcnow() - dt.timedelta(seconds=stale_after_s)
+    stale = session.scalars(
+        select(Job).where(
+            Job.status == "running", or_(Job.heartbeat_at.is_(None), Job.heartbeat_at < cutoff)
+        )
+    ).all()
+    moved = []
+    for job in stale:
+        if job.attempts >= job.max_attempts:
+            job.status, job.error = (
+                "failed",
+                (f"worker {job.worker!r} stopped heartbeating; {job.attempts} attempts used"),
+            )
+            job.finished_at = utcnow()
+        else:
+            job.status, job.worker = "queued", None
+        moved.append(job.id)
+    session.flush()
+    return moved
+
+
+def cancel(session: Session, job: Job) -> Job:
+    if job.status == "queued":
+        job.status, job.finished_at = "cancelled", utcnow()
+    elif job.status == "running":
+        job.cancel_requested = True
+    else:
+        raise Conflict(
+            f"Job {job.id} is {job.status}; only queued or running jobs can be cancelled."
+        )
+    session.flush()
+    return job
+
+
+__all__ = [
+    "and_",
+    "cancel",
+    "claim",
+    "enqueue",
+    "enqueue_training",
+    "finish",
+    "heartbeat",
+    "mission_labels_done",
+    "requeue_stale",
+]

@@ -1,0 +1,84 @@
+"""Entry point of one job's process: ``python -m service.jobs.run JOB_ID WORKER``."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import threading
+import traceback
+from typing import Any
+
+from service.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.jobs import queue
+from service.jobs.tasks import HANDLERS, JobCancelled
+from service.models import Job, Mission
+from service.profiles import load_profile
+from service.settings import Settings
+
+log = logging.getLogger("service.jobs.run")
+
+
+def run_job(settings: Settings, job_id: int, worker: str) -> int:
+    profile = load_profile(settings.profile)
+    engine = engine_from_settings(settings)
+    sessions = make_sessionmaker(engine)
+    with sessions() as session:
+        job = session.get(Job, job_id)
+        if job is None or job.status != "running" or job.worker != worker:
+            log.error("job %s is not running under %s", job_id, worker)
+            return 2
+        session.expunge(job)
+    # Under DDP every rank runs this; only rank 0 writes to the database.
+    rank_zero = (
+        int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
+    )
+    cancelled = threading.Event()
+
+    def progress(values: dict[str, Any]) -> None:
+        if not rank_zero:
+            return
+        with unit_of_work(sessions) as session:
+            if not queue.heartbeat(session, job_id, worker, progress=values):
+                cancelled.set()
+        if cancelled.is_set():
+            raise JobCancelled(f"job {job_id} was cancelled")
+
+    try:
+        result = HANDLERS[job.kind](settings, profile, sessions, job, progress)
+    except JobCancelled:
+        with unit_of_work(sessions) as session:
+            queue.finish(session, job_id, worker, status="cancelled", error="cancelled by request")
+        return 0
+    except Exception as exc:  # a failed job records its error; the model stays as it was
+        log.exception("job %s failed", job_id)
+        if rank_zero:
+            with unit_of_work(sessions) as session:
+                final = job.attempts >= job.max_attempts
+                detail = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+                if final:
+                    queue.finish(session, job_id, worker, status="failed", error=detail)
+                    if job.mission_id is not None:
+                        mission = session.get(Mission, job.mission_id)
+                        if mission is not None and mission.status == "training":
+                            mission.status, mission.error = "failed", detail[:2000]
+                else:
+                    queued = queue.finish(session, job_id, worker, status="queued", error=detail)
+                    if queued:
+                        session.get(Job, job_id).worker = None  # type: ignore[union-attr]
+        return 1
+    if rank_zero:
+        with unit_of_work(sessions) as session:
+            queue.finish(session, job_id, worker, status="succeeded", result=result)
+    engine.dispose()
+    return 0
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    job_id, worker = int(sys.argv[1]), sys.argv[2]
+    sys.exit(run_job(Settings(), job_id, worker))
+
+
+if __name__ == "__main__":
+    main()

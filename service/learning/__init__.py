@@ -1,0 +1,1 @@
+"""Lightning training core: arrays in, checkpoint and metrics out (no database)."""

@@ -1,0 +1,193 @@
+"""Lightning module around the Bayesian ERFNet: the semi-supervised loss (Eq. 3) and metrics.
+
+Batches are dicts of ``image`` float32 [N,3,H,W] in [0,1], ``mask`` int64 [N,H,W] (void where
+unlabelled) and ``source`` int64 [N] (``HUMAN`` = 0, ``PSEUDO`` = 1), as produced by
+:mod:`service.learning.data`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Final, Literal
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchmetrics.classification import MulticlassAccuracy, MulticlassJaccardIndex
+
+from service.perception.erfnet import build_model
+
+__all__ = [
+    "HUMAN",
+    "PSEUDO",
+    "SegmentationModule",
+    "StepOutput",
+    "real_class_argmax",
+    "semi_supervised_loss",
+]
+
+HUMAN: Final[int] = 0
+PSEUDO: Final[int] = 1
+
+Stage = Literal["train", "val", "test"]
+Batch = dict[str, torch.Tensor]
+StepOutput = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def semi_supervised_loss(
+    logits: torch.Tensor, target: torch.Tensor, source: torch.Tensor, void_id: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Eq. 3: masked cross entropy, human and pseudo terms each averaged over their own pixels.
+
+    ``logits`` [N,K,H,W], ``target`` [N,H,W] (void = ``void_id``), ``source`` [N] (0 human,
+    1 pseudo). The paper's normaliser N·α is the number of labelled pixels of that source in
+    the batch; a term is 0 when the batch holds no labelled pixel of its source.
+    Returns ``(loss, human_term, pseudo_term)``.
+    """
+    if logits.dim() != 4 or target.shape != (logits.shape[0], *logits.shape[2:]):
+        raise ValueError(
+            f"logits {tuple(logits.shape)} and target {tuple(target.shape)} do not match "
+            "[N,K,H,W] / [N,H,W]"
+        )
+    per_pixel = F.cross_entropy(logits.float(), target, ignore_index=void_id, reduction="none")
+    labelled = target != void_id
+    terms = []
+    for flag in (HUMAN, PSEUDO):
+        selected = labelled & (source == flag).view(-1, 1, 1)
+        count = selected.sum()
+        # where() rather than multiplication keeps a void pixel's (possibly inf) CE out.
+        total = torch.where(selected, per_pixel, torch.zeros_like(per_pixel)).sum()
+        terms.append(total / count.clamp(min=1))
+    human, pseudo = terms
+    return human + pseudo, human, pseudo
+
+
+def real_class_argmax(logits: torch.Tensor, void_id: int | None = 0) -> torch.Tensor:
+    """Predicted class per pixel, never the void channel (it is never a training target)."""
+    if void_id is None or logits.shape[1] == 1:
+        return logits.argmax(1)
+    masked = logits.clone()
+    masked[:, void_id] = torch.finfo(masked.dtype).min
+    return masked.argmax(1)
+
+
+class SegmentationModule(L.LightningModule):
+    """ERFNet trained with Eq. 3; logs ``{stage}/loss``, ``{stage}/miou``, ``{stage}/acc``.
+
+    ``weight_decay`` is the MC-dropout prior (1 − p) / (2N) computed by the caller
+    (:func:`service.learning.train.mc_dropout_weight_decay`); ``lr`` is the one-cycle maximum;
+    ``max_lr_steps`` overrides the one-cycle length (default: the trainer's estimated steps).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module | None = None,
+        *,
+        width: Literal["full", "lite", "tiny"] = "full",
+        num_classes: int = 7,
+        dropout_p: float = 0.5,
+        void_id: int = 0,
+        lr: float = 1e-3,
+        weight_decay: float = 0.0,
+        max_lr_steps: int | None = None,
+    ) -> None:
+        super().__init__()
+        if not 0 <= void_id < num_classes:
+            raise ValueError(f"void_id has value {void_id}; must lie in [0, {num_classes})")
+        self.save_hyperparameters(ignore=["net"])
+        self.net: nn.Module = net if net is not None else build_model(width, num_classes, dropout_p)
+        self.void_id = void_id
+        self.num_classes = num_classes
+        self.real_classes = [k for k in range(num_classes) if k != void_id]
+        # One metric object per stage: states must never mix train, val and test pixels.
+        iou = {
+            stage: MulticlassJaccardIndex(
+                num_classes, average="none", ignore_index=void_id, zero_division=float("nan")
+            )
+            for stage in ("train", "val", "test")
+        }
+        acc = {
+            stage: MulticlassAccuracy(num_classes, average="micro", ignore_index=void_id)
+            for stage in ("train", "val", "test")
+        }
+        self.train_iou, self.val_iou, self.test_iou = iou["train"], iou["val"], iou["test"]
+        self.train_acc, self.val_acc, self.test_acc = acc["train"], acc["val"], acc["test"]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        logits: torch.Tensor = self.net(x)
+        return logits
+
+    def model_step(self, batch: Batch) -> StepOutput:
+        """Shared by every stage: ``(loss, predictions [N,H,W], target [N,H,W])``."""
+        logits = self(batch["image"])
+        loss, _, _ = semi_supervised_loss(logits, batch["mask"], batch["source"], self.void_id)
+        return loss, real_class_argmax(logits.detach(), self.void_id), batch["mask"]
+
+    def _metrics(self, stage: Stage) -> tuple[MulticlassJaccardIndex, MulticlassAccuracy]:
+        iou: MulticlassJaccardIndex = getattr(self, f"{stage}_iou")
+        acc: MulticlassAccuracy = getattr(self, f"{stage}_acc")
+        return iou, acc
+
+    def _shared_step(self, batch: Batch, stage: Stage) -> torch.Tensor:
+        loss, preds, target = self.model_step(batch)
+        iou, acc = self._metrics(stage)
+        iou.update(preds, target)
+        acc.update(preds, target)
+        self.log(
+            f"{stage}/loss",
+            loss,
+            on_step=stage == "train",
+            on_epoch=True,
+            batch_size=int(target.shape[0]),
+            sync_dist=stage != "train",
+        )
+        return loss
+
+    def _log_epoch_metrics(self, stage: Stage) -> None:
+        iou, acc = self._metrics(stage)
+        per_class = iou.compute()[self.real_classes]
+        # Classes absent from GT and prediction are NaN (zero_division) and left out of the mean.
+        miou = torch.nan_to_num(per_class.nanmean(), nan=0.0)
+        self.log(f"{stage}/miou", miou)
+        self.log(f"{stage}/acc", acc.compute())
+        iou.reset()
+        acc.reset()
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._shared_step(batch, "train")
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._shared_step(batch, "val")
+
+    def test_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._shared_step(batch, "test")
+
+    def on_train_epoch_end(self) -> None:
+        self._log_epoch_metrics("train")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch_metrics("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_epoch_metrics("test")
+
+    def configure_optimizers(self) -> Any:
+        optimizer = torch.optim.AdamW(
+            self.parameters(), lr=self.hparams["lr"], weight_decay=self.hparams["weight_decay"]
+        )
+        total = self.hparams["max_lr_steps"]
+        if total is None:
+            estimated = self.trainer.estimated_stepping_batches
+            if not 0 < estimated < float("inf"):
+                raise ValueError(
+                    f"one-cycle LR needs a finite number of steps; the trainer estimates "
+                    f"{estimated}. Set max_epochs/max_steps or max_lr_steps."
+                )
+            total = int(estimated)
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=self.hparams["lr"], total_steps=max(1, int(total))
+        )
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1},
+        }

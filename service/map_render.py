@@ -1,0 +1,83 @@
+"""Colour renderings of map layers for the web UI and reports (pure numpy/cv2, RGB uint8)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+UNOBSERVED_GREY = (128, 128, 128)
+RGB = tuple[int, int, int]
+
+
+def colorize_semantics(
+    labels: npt.NDArray[np.integer], colors: dict[int, RGB]
+) -> npt.NDArray[np.uint8]:
+    """Class ids [H, W] -> RGB [H, W, 3] via a lookup table; ids without a colour are black."""
+    lut = np.zeros((256, 3), np.uint8)
+    for cls, rgb in colors.items():
+        lut[cls] = rgb
+    return lut[np.asarray(labels, np.uint8)]
+
+
+def _colormap(
+    values: npt.NDArray[np.floating], vmax: float, colormap: int
+) -> npt.NDArray[np.uint8]:
+    scaled = np.clip(values * (255.0 / vmax) if vmax > 0 else values * 0.0, 0.0, 255.0)
+    bgr = cv2.applyColorMap(scaled.astype(np.uint8), colormap)
+    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+
+def colorize_uncertainty(
+    unc: npt.NDArray[np.floating],
+    observed: npt.NDArray[np.bool_],
+    vmax: float | None = None,
+) -> npt.NDArray[np.uint8]:
+    """Uncertainty heat map (inferno, 0..vmax); unobserved cells grey.
+
+    ``vmax`` None scales to the largest observed value, so maps of one mission compare only
+    if the caller passes a common vmax.
+    """
+    if vmax is None:
+        vmax = float(unc[observed].max()) if observed.any() else 1.0
+    rgb = _colormap(np.asarray(unc, np.float32), vmax, cv2.COLORMAP_INFERNO)
+    rgb[~observed] = UNOBSERVED_GREY
+    return rgb
+
+
+def colorize_coverage(hits: npt.NDArray[np.integer]) -> npt.NDArray[np.uint8]:
+    """Hit counts on a log scale (viridis); never-observed cells grey."""
+    logh = np.log1p(np.asarray(hits, np.float32))
+    vmax = float(logh.max())
+    rgb = _colormap(logh, vmax if vmax > 0 else 1.0, cv2.COLORMAP_VIRIDIS)
+    rgb[hits == 0] = UNOBSERVED_GREY
+    return rgb
+
+
+def draw_paths(
+    rgb: npt.NDArray[np.uint8],
+    paths: Sequence[Sequence[tuple[int, int]]],
+    colors: Sequence[RGB],
+    *,
+    thickness: int = 2,
+    radius: int = 4,
+) -> npt.NDArray[np.uint8]:
+    """Copy of ``rgb`` with each path (list of (row, col)) as a polyline and dots at waypoints.
+
+    Path i uses ``colors[i % len(colors)]``.
+    """
+    out = np.ascontiguousarray(rgb).copy()
+    if not colors:
+        raise ValueError("need at least one colour")
+    for i, path in enumerate(paths):
+        if not path:
+            continue
+        color = tuple(int(v) for v in colors[i % len(colors)])
+        xy = np.asarray(path, np.int32)[:, ::-1].copy()  # (row, col) -> OpenCV's (x, y)
+        if len(xy) > 1:
+            cv2.polylines(out, [xy.reshape(-1, 1, 2)], False, color, thickness, cv2.LINE_AA)
+        for x, y in xy:
+            cv2.circle(out, (int(x), int(y)), radius, color, -1, cv2.LINE_AA)
+    return out

@@ -1,0 +1,310 @@
+"""Missions: creation with a start pose, the frame store, and the budget account."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service import planning
+from service.area_maps import AreaMap, area_shape
+from service.errors import Conflict, NotFound, Unprocessable
+from service.images import decode_rgb_png, sha256
+from service.mapping import footprint_window
+from service.models import Environment, Frame, LabelTask, Mission, utcnow
+from service.schemas import FrameMeta, MissionCreate, MissionOut, Pose
+from service.selection import scale_alpha
+
+
+def get_environment(session: Session, env_id: int) -> Environment:
+    env = session.get(Environment, env_id)
+    if env is None:
+        raise NotFound(f"Environment {env_id} does not exist.")
+    return env
+
+
+def get_mission(session: Session, mission_id: int, *, for_update: bool = False) -> Mission:
+    mission = session.get(Mission, mission_id, with_for_update=for_update)
+    if mission is None:
+        raise NotFound(f"Mission {mission_id} does not exist.")
+    return mission
+
+
+def footprint_cells(env: Environment, altitude_m: float, half_fov_deg: float) -> int:
+    return footprint_window(0.0, 0.0, altitude_m, half_fov_deg, env.resolution_m).rows
+
+
+def rc_to_xy(env: Environment, row: int, col: int) -> tuple[float, float]:
+    """The pose whose footprint is centred on cell corner (row, col) (CONVENTIONS.md)."""
+    return col * env.resolution_m, row * env.resolution_m
+
+
+def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -> Mission:
+    flying = session.scalar(
+        select(Mission.id).where(Mission.environment_id == env.id, Mission.status == "flying")
+    )
+    if flying is not None:
+        raise Conflict(
+            f"Mission {flying} of environment {env.id} is still flying; complete it "
+            "before starting another."
+        )
+    rows, cols = area_shape(env)
+    side = footprint_cells(env, spec.altitude_m, spec.half_fov_deg)
+    if side > min(rows, cols):
+        raise Unprocessable(
+            f"At altitude_m={spec.altitude_m} the footprint is {side} cells wide, larger than "
+            f"the {rows}x{cols}-cell area."
+        )
+    start_row, start_col = planning.start_pose_rc(rows, cols, side)
+    x, y = rc_to_xy(env, start_row, start_col)
+    index = (
+        session.scalar(select(func.max(Mission.index)).where(Mission.environment_id == env.id)) or 0
+    ) + 1
+    alpha = scale_alpha(1000, spec.camera_px)
+    mission = Mission(
+        environment_id=env.id,
+        index=index,
+        status="flying",
+        planner=spec.planner,
+        budget_s=spec.budget_s,
+        budget_used_s=0.0,
+        altitude_m=spec.altitude_m,
+        camera_px=spec.camera_px,
+        half_fov_deg=spec.half_fov_deg,
+        v_max=spec.v_max,
+        a_max=spec.a_max,
+        capture_spacing_m=spec.capture_spacing_m,
+        lane_spacing_m=spec.lane_spacing_m,
+        step_px=spec.step_px,
+        c_u=spec.c_u,
+        human_strategy=spec.human_strategy,
+        human_alpha=spec.human_alpha or alpha,
+        human_beta=spec.human_beta,
+        pseudo_strategy=spec.pseudo_strategy,
+        pseudo_alpha=spec.pseudo_alpha or alpha,
+        pseudo_beta=spec.pseudo_beta,
+        seed=spec.seed,
+        start_x=x,
+        start_y=y,
+        pose_x=x,
+        pose_y=y,
+        waypoints=[],
+    )
+    session.add(mission)
+    session.flush()
+    return mission
+
+
+def mission_out(session: Session, mission: Mission) -> MissionOut:
+    counts = session.execute(
+        select(func.count(Frame.id), func.count(Frame.id).filter(Frame.kind == "waypoint")).where(
+            Frame.mission_id == mission.id
+        )
+    ).one()
+    task_counts = session.execute(
+        select(
+            func.count(LabelTask.id), func.count(LabelTask.id).filter(LabelTask.status == "done")
+        ).where(LabelTask.mission_id == mission.id)
+    ).one()
+    return MissionOut(
+        id=mission.id,
+        environment_id=mission.environment_id,
+        index=mission.index,
+        status=mission.status,
+        planner=mission.planner,
+        budget_s=mission.budget_s,
+        budget_used_s=mission.budget_used_s,
+        budget_left_s=max(0.0, mission.budget_s - mission.budget_used_s),
+        altitude_m=mission.altitude_m,
+        camera_px=mission.camera_px,
+        half_fov_deg=mission.half_fov_deg,
+        capture_spacing_m=mission.capture_spacing_m,
+        human_strategy=mission.human_strategy,
+        human_alpha=mission.human_alpha,
+        human_beta=mission.human_beta,
+        pseudo_strategy=mission.pseudo_strategy,
+        pseudo_alpha=mission.pseudo_alpha,
+        pseudo_beta=mission.pseudo_beta,
+        start_pose=Pose(x=mission.start_x, y=mission.start_y, z=mission.altitude_m),
+        waypoints=[Pose(x=w[0], y=w[1], z=mission.altitude_m) for w in mission.waypoints],
+        frames=counts[0],
+        waypoint_frames=counts[1],
+        tasks=task_counts[0],
+        tasks_done=task_counts[1],
+        created_at=mission.created_at,
+        completed_at=mission.completed_at,
+        error=mission.error,
+    )
+
+
+def validate_frame(env: Environment, mission: Mission, meta: FrameMeta, png: bytes) -> None:
+    """Everything about an upload that can be refused, checked before anything is stored."""
+    if mission.status != "flying":
+        raise Conflict(
+            f"Mission {mission.id} is {mission.status!r}; frames are accepted only "
+            "while it is 'flying'."
+        )
+    if meta.pose.z <= 0:
+        raise Unprocessable(f"pose.z={meta.pose.z} is not a positive altitude.")
+    image = decode_rgb_png(png)
+    height, width = image.shape[:2]
+    if (height, width) != (mission.camera_px, mission.camera_px):
+        raise Unprocessable(
+            f"image is {width}x{height} px; mission {mission.id}'s camera takes "
+            f"{mission.camera_px}x{mission.camera_px}."
+        )
+    window = footprint_window(
+        meta.pose.x, meta.pose.y, meta.pose.z, mission.half_fov_deg, env.resolution_m
+    )
+    if not window.inside(area_shape(env)):
+        raise Unprocessable(
+            f"pose (x={meta.pose.x}, y={meta.pose.y}, z={meta.pose.z}) puts the footprint "
+            f"(rows {window.row0}..{window.row0 + window.rows}, cols {window.col0}.."
+            f"{window.col0 + window.cols}) outside the {env.width_m} m x {env.height_m} m area."
+        )
+
+
+def store_frame(
+    *, session: Session, env: Environment, mission: Mission, meta: FrameMeta, png: bytes
+) -> tuple[Frame, bool]:
+    """Store a frame; returns (frame, created). A retry with the same seq and bytes gets the
+    stored frame back; the same seq with other bytes is a conflict."""
+    digest = sha256(png)
+    existing = session.scalar(
+        select(Frame).where(Frame.mission_id == mission.id, Frame.seq == meta.seq)
+    )
+    if existing is not None:
+        return _same_or_conflict(existing, digest, meta), False
+    validate_frame(env, mission, meta, png)
+    frame = Frame(
+        mission_id=mission.id,
+        seq=meta.seq,
+        kind=meta.kind,
+        x=meta.pose.x,
+        y=meta.pose.y,
+        z=meta.pose.z,
+        width_px=mission.camera_px,
+        height_px=mission.camera_px,
+        image_png=png,
+        sha256=digest,
+        captured_at=utcnow(),
+    )
+    try:
+        with session.begin_nested():
+            session.add(frame)
+    except IntegrityError:
+        # Two uploads of one seq raced; the other one won.
+        existing = session.scalar(
+            select(Frame).where(Frame.mission_id == mission.id, Frame.seq == meta.seq)
+        )
+        assert existing is not None
+        return _same_or_conflict(existing, digest, meta), False
+    return frame, True
+
+
+def _same_or_conflict(existing: Frame, digest: str, meta: FrameMeta) -> Frame:
+    if existing.sha256 != digest:
+        raise Conflict(
+            f"Frame seq {meta.seq} of mission {existing.mission_id} is already stored with "
+            f"other image bytes (sha256 {existing.sha256[:12]}…, this upload {digest[:12]}…)."
+        )
+    return existing
+
+
+def next_waypoint(
+    *, session: Session, env: Environment, mission: Mission, area: AreaMap
+) -> tuple[tuple[float, float] | None, float, str | None]:
+    """Grant the next waypoint and charge its flight time to the mission budget.
+
+    Asking again before the granted waypoint's frame has arrived returns the same waypoint
+    (a vehicle retrying after a dropped connection is not charged twice)."""
+    if mission.status != "flying":
+        raise Conflict(f"Mission {mission.id} is {mission.status!r}; it has no next waypoint.")
+    waypoint_frames = (
+        session.scalar(
+            select(func.count(Frame.id)).where(
+                Frame.mission_id == mission.id, Frame.kind == "waypoint"
+            )
+        )
+        or 0
+    )
+    if waypoint_frames == 0:
+        raise Conflict(
+            f"Mission {mission.id} has no frame at its start pose yet; upload the "
+            "start pose's waypoint frame first."
+        )
+    if waypoint_frames <= len(mission.waypoints):
+        x, y, eta = mission.waypoints[-1]
+        return (x, y), float(eta), None
+    budget_left = mission.budget_s - mission.budget_used_s
+    rows, cols = area_shape(env)
+    side = footprint_cells(env, mission.altitude_m, mission.half_fov_deg)
+    current = (round(mission.pose_y / env.resolution_m), round(mission.pose_x / env.resolution_m))
+    rng = np.random.default_rng([mission.seed, mission.id, len(mission.waypoints)])
+    result: planning.PlanResult | None
+    with area.lock:
+        if mission.planner == "frontier":
+            result = planning.plan_next_waypoint(
+                known=area.map.observed,
+                uncertainty=area.map.uncertainty,
+                train_count=area.map.train_hits,
+                current_rc=current,
+                budget_left_s=budget_left,
+                resolution_m=env.resolution_m,
+                footprint_cells=side,
+                step_px=mission.step_px,
+                c_u=mission.c_u,
+                v_max=mission.v_max,
+                a_max=mission.a_max,
+                rng=rng,
+            )
+        elif mission.planner == "coverage":
+            result = _next_coverage(env, mission, rows, cols, side, current, budget_left)
+        else:
+            result = planning.random_waypoint(
+                rows,
+                cols,
+                side,
+                current,
+                budget_left,
+                env.resolution_m,
+                mission.v_max,
+                mission.a_max,
+                rng,
+            )
+    if result is None:
+        return None, 0.0, "no candidate pose is reachable within the remaining budget"
+    x, y = rc_to_xy(env, result.row, result.col)
+    mission.budget_used_s += result.eta_s
+    mission.pose_x, mission.pose_y = x, y
+    mission.waypoints = [*mission.waypoints, [x, y, result.eta_s]]
+    return (x, y), result.eta_s, None
+
+
+def _next_coverage(
+    env: Environment,
+    mission: Mission,
+    rows: int,
+    cols: int,
+    side: int,
+    current: tuple[int, int],
+    budget_left: float,
+) -> planning.PlanResult | None:
+    lane = mission.lane_spacing_m or 0.8 * side * env.resolution_m
+    lane_cells = max(1, round(lane / env.resolution_m))
+    start = (round(mission.start_y / env.resolution_m), round(mission.start_x / env.resolution_m))
+    path = planning.coverage_waypoints(rows, cols, side, lane_cells, start)
+    index = len(mission.waypoints)
+    while index < len(path) and tuple(path[index]) == current:
+        index += 1
+    if index >= len(path):
+        return None
+    row, col = path[index]
+    distance = math.hypot(row - current[0], col - current[1]) * env.resolution_m
+    eta = planning.flight_time(distance, mission.v_max, mission.a_max)
+    if eta > budget_left:
+        return None
+    return planning.PlanResult(row=int(row), col=int(col), score=0.0, eta_s=eta)

@@ -1,0 +1,1 @@
+"""Perception: Bayesian ERFNet, MC-dropout inference and the per-area model registry."""

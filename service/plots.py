@@ -1,0 +1,34 @@
+"""The mIoU plots: against the mission and against the labelled pixels."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from service.schemas import HistoryRow
+
+
+def plot_history(rows: Sequence[HistoryRow], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (by_mission, by_pixels) = plt.subplots(1, 2, figsize=(10, 4))
+    missions = [r.mission_index or i for i, r in enumerate(rows, start=1)]
+    miou = [100 * r.miou for r in rows]
+    by_mission.plot(missions, miou, marker="o")
+    by_mission.set_xlabel("mission")
+    by_mission.set_ylabel("mIoU [%]")
+    by_mission.grid(alpha=0.3)
+    by_pixels.plot([r.human_pixels for r in rows], miou, marker="o", label="human pixels")
+    by_pixels.plot([r.human_pixels + r.pseudo_pixels for r in rows], miou, marker="s",
+                   label="human + pseudo pixels")
+    by_pixels.set_xlabel("labelled pixels used for training")
+    by_pixels.set_ylabel("mIoU [%]")
+    by_pixels.legend()
+    by_pixels.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

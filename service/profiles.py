@@ -1,0 +1,146 @@
+"""Named presets of the one run configuration: ``tiny`` (tests), ``quick`` (CPU demo), ``paper``.
+
+Every figure of the method (DESIGN.md §6) is a field here, so a profile is the whole
+experiment: world, camera, flight, model, selection and training. Profiles can be
+overridden field by field from the CLI or from a YAML/TOML file (:func:`load_profile`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.settings import ProfileName
+
+
+class Profile(BaseModel):
+    """One experiment's configuration."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str
+    # World (synthetic orthomosaic; one cell = one image pixel at the camera's ground resolution)
+    world_size_px: int = Field(gt=0)
+    resolution_m: float = Field(gt=0)
+    world_seed: int = 7
+    source_seed: int = 1007
+    # Camera and flight
+    camera_px: int = Field(gt=0)
+    half_fov_deg: float = Field(default=45.0, gt=0, lt=90)
+    v_max: float = Field(default=2.0, gt=0)
+    a_max: float = Field(default=2.0, gt=0)
+    budget_s: float = Field(gt=0)
+    capture_spacing_m: float = Field(default=20.0, gt=0)
+    planner: Literal["frontier", "coverage", "random"] = "frontier"
+    step_px: int = Field(default=100, gt=0)
+    c_u: float = Field(default=0.2, ge=0)
+    missions: int = Field(gt=0)
+    # Model and inference
+    model_width: Literal["full", "lite", "tiny"]
+    dropout_p: float = Field(default=0.5, ge=0, lt=1)
+    mc_samples: int = Field(gt=0)
+    # Label selection (Eq. 4) and pseudo labels
+    human_strategy: str = "impurity_random"
+    pseudo_strategy: str = "uncertainty_random"
+    alpha_per_400: int = Field(default=1000, gt=0)
+    beta: float = Field(default=0.05, gt=0, le=1)
+    # Training (Eq. 3)
+    batch_size: int = Field(default=8, gt=0)
+    max_epochs: int = Field(gt=0)
+    min_epochs: int = Field(default=1, ge=0)
+    patience: int = Field(default=5, ge=0)
+    lr: float = Field(default=1e-3, gt=0)
+    pretrain_steps: int = Field(gt=0)
+    pretrain_lr: float = Field(default=2e-3, gt=0)
+    # Evaluation set, sampled at mission altitude
+    eval_test_images: int = Field(gt=0)
+    eval_val_images: int = Field(gt=0)
+
+    @property
+    def altitude_m(self) -> float:
+        """Altitude at which one image pixel is one map cell."""
+        side_m = self.camera_px * self.resolution_m
+        return side_m / (2.0 * math.tan(math.radians(self.half_fov_deg)))
+
+    @property
+    def alpha(self) -> int:
+        """α scaled with image area (1000 per 400² image in the paper)."""
+        return max(1, round(self.alpha_per_400 * (self.camera_px / 400) ** 2))
+
+
+PROFILES: dict[str, Profile] = {
+    "tiny": Profile(
+        name="tiny",
+        world_size_px=192,
+        resolution_m=0.6,
+        camera_px=48,
+        budget_s=150.0,
+        capture_spacing_m=12.0,
+        step_px=24,
+        missions=2,
+        model_width="tiny",
+        mc_samples=2,
+        max_epochs=3,
+        patience=2,
+        pretrain_steps=20,
+        eval_test_images=2,
+        eval_val_images=1,
+        batch_size=4,
+        world_seed=3,
+        source_seed=1003,
+    ),
+    "quick": Profile(
+        name="quick",
+        world_size_px=1200,
+        resolution_m=0.3,
+        camera_px=160,
+        budget_s=700.0,
+        step_px=60,
+        missions=3,
+        model_width="lite",
+        mc_samples=8,
+        max_epochs=12,
+        patience=4,
+        pretrain_steps=400,
+        eval_test_images=12,
+        eval_val_images=4,
+    ),
+    "paper": Profile(
+        name="paper",
+        world_size_px=6000,
+        resolution_m=0.15,
+        camera_px=400,
+        budget_s=1800.0,
+        step_px=100,
+        missions=10,
+        model_width="full",
+        mc_samples=50,
+        max_epochs=150,
+        patience=15,
+        pretrain_steps=20_000,
+        eval_test_images=100,
+        eval_val_images=30,
+    ),
+}
+
+
+def load_profile(
+    name: ProfileName | str, *, file: Path | None = None, overrides: dict[str, Any] | None = None
+) -> Profile:
+    """A named preset, updated from a YAML/TOML file and then from explicit overrides."""
+    if name not in PROFILES:
+        raise ValueError(f"Profile {name!r} is unknown; choose one of {sorted(PROFILES)}.")
+    values: dict[str, Any] = PROFILES[name].model_dump()
+    if file is not None:
+        text = file.read_text()
+        loaded = tomllib.loads(text) if file.suffix == ".toml" else yaml.safe_load(text)
+        if not isinstance(loaded, dict):
+            raise ValueError(f"Config file {file} must hold a mapping of profile fields.")
+        values.update(loaded)
+    values.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return Profile.model_validate(values)

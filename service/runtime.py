@@ -1,0 +1,117 @@
+"""What one service process holds besides the database: loaded models and live maps."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+
+from sqlalchemy.orm import Session, sessionmaker
+from torch import nn
+
+from service.area_maps import (
+    AreaMap,
+    area_from_snapshot,
+    fuse_stored_frames,
+    latest_snapshot,
+    new_area_map,
+)
+from service.db import unit_of_work
+from service.models import Environment, ModelVersion
+from service.perception.registry import (
+    CheckpointError,
+    LoadedModel,
+    ModelRegistry,
+    initial_model,
+    load_checkpoint,
+)
+from service.profiles import Profile
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+# A fresh model from a fixed seed stands in until an area has a model version.
+INITIAL_MODEL_SEED = 0
+
+
+def load_area_model(
+    session: Session, env: Environment, profile: Profile
+) -> tuple[int | None, nn.Module]:
+    """The area's current model, or the fixed-seed initial one when it has none."""
+    if env.current_model_id is not None:
+        version = session.get(ModelVersion, env.current_model_id)
+        assert version is not None
+        return version.id, load_checkpoint(version.checkpoint_path)
+    model = initial_model(
+        profile.model_width, len(env.classes), profile.dropout_p, seed=INITIAL_MODEL_SEED
+    )
+    return None, model
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    profile: Profile
+    sessions: sessionmaker[Session]
+    models: ModelRegistry = field(default_factory=ModelRegistry)
+    areas: dict[int, AreaMap] = field(default_factory=dict)
+    model_errors: dict[int, str] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def unit_of_work(self) -> AbstractContextManager[Session]:
+        return unit_of_work(self.sessions)
+
+    def model(self, session: Session, env: Environment) -> tuple[int | None, nn.Module]:
+        """The loaded model for ``env``, swapped when a new version was promoted. A checkpoint
+        that can't be loaded leaves the previous model in place and is reported."""
+        try:
+            loaded: LoadedModel | None = self.models.get(str(env.id))
+        except KeyError:
+            loaded = None
+        if loaded is not None and loaded.version == env.current_model_id:
+            return loaded.version, loaded.model
+        try:
+            version, model = load_area_model(session, env, self.profile)
+        except CheckpointError as exc:
+            self.model_errors[env.id] = str(exc)
+            log.error("area %s keeps its previous model: %s", env.id, exc)
+            if loaded is not None:
+                return loaded.version, loaded.model
+            version, model = (
+                None,
+                initial_model(
+                    self.profile.model_width,
+                    len(env.classes),
+                    self.profile.dropout_p,
+                    seed=INITIAL_MODEL_SEED,
+                ),
+            )
+        self.models.set(str(env.id), version, model)
+        self.model_errors.pop(env.id, None)
+        return version, model
+
+    def area(self, session: Session, env: Environment) -> AreaMap:
+        """The live maps of ``env``, made with its current model: adopted from the newest
+        snapshot of that model where there is one (bring them up to date with
+        :meth:`refresh_area`)."""
+        with self._lock:
+            area = self.areas.get(env.id)
+            version, model = self.model(session, env)
+            if area is None or area.model_id != version:
+                snap = latest_snapshot(session, env.id, version)
+                area = (
+                    area_from_snapshot(env, snap)
+                    if snap is not None
+                    else new_area_map(env, version)
+                )
+                self.areas[env.id] = area
+        return area
+
+    def refresh_area(self, env: Environment) -> AreaMap:
+        """The live maps of ``env`` with every stored frame fused (reads in short sessions)."""
+        with self.sessions() as session:
+            area = self.area(session, env)
+            _version, model = self.model(session, env)
+        fuse_stored_frames(self.sessions, env, area, model, self.profile.mc_samples)
+        return area

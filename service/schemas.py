@@ -1,0 +1,219 @@
+"""Request and response bodies of the operator / vehicle REST API."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+POTSDAM_CLASSES: list[dict[str, Any]] = [
+    {"id": 0, "name": "void", "color": [0, 0, 0]},
+    {"id": 1, "name": "impervious surfaces", "color": [255, 255, 255]},
+    {"id": 2, "name": "building", "color": [0, 0, 255]},
+    {"id": 3, "name": "low vegetation", "color": [0, 255, 255]},
+    {"id": 4, "name": "tree", "color": [0, 255, 0]},
+    {"id": 5, "name": "car", "color": [255, 255, 0]},
+    {"id": 6, "name": "clutter", "color": [255, 0, 0]},
+]
+
+HUMAN_STRATEGIES = (
+    "impurity_random",
+    "impurity_top",
+    "uncertainty_random",
+    "random_uncertainty",
+    "random",
+    "dense",
+)
+PSEUDO_STRATEGIES = ("uncertainty_random", "random", "dist_align", "none")
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ClassSpec(Strict):
+    id: int = Field(ge=0, le=255)
+    name: str = Field(min_length=1, max_length=100)
+    color: tuple[int, int, int]
+
+    @field_validator("color")
+    @classmethod
+    def _rgb(cls, value: tuple[int, int, int]) -> tuple[int, int, int]:
+        if any(not 0 <= c <= 255 for c in value):
+            raise ValueError(f"colour {value} has a channel outside 0..255")
+        return value
+
+
+class EnvironmentCreate(Strict):
+    name: str = Field(min_length=1, max_length=200)
+    width_m: float = Field(gt=0, le=100_000)
+    height_m: float = Field(gt=0, le=100_000)
+    resolution_m: float = Field(gt=0, le=100)
+    classes: list[ClassSpec] = Field(
+        default_factory=lambda: [ClassSpec.model_validate(c) for c in POTSDAM_CLASSES],
+        min_length=2,
+        max_length=64,
+    )
+    void_id: int = 0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> EnvironmentCreate:
+        ids = [c.id for c in self.classes]
+        if sorted(ids) != list(range(len(ids))):
+            raise ValueError(f"class ids must be 0..{len(ids) - 1} without gaps; got {ids}")
+        if self.void_id not in ids:
+            raise ValueError(f"void_id {self.void_id} is not one of the class ids {ids}")
+        cells = (self.width_m / self.resolution_m) * (self.height_m / self.resolution_m)
+        if cells > 100_000_000:
+            raise ValueError(f"the map would have {cells:.0f} cells; at most 1e8 are supported")
+        return self
+
+
+class EnvironmentOut(BaseModel):
+    id: int
+    name: str
+    width_m: float
+    height_m: float
+    resolution_m: float
+    rows: int
+    cols: int
+    classes: list[ClassSpec]
+    void_id: int
+    current_model_version: int | None
+    created_at: dt.datetime
+
+
+class Pose(Strict):
+    x: float
+    y: float
+    z: float
+
+
+class MissionCreate(Strict):
+    planner: Literal["frontier", "coverage", "random"] = "frontier"
+    budget_s: float = Field(gt=0, le=100_000)
+    altitude_m: float = Field(gt=0, le=10_000)
+    camera_px: int = Field(gt=0, le=4096)
+    half_fov_deg: float = Field(default=45.0, gt=0, lt=90)
+    v_max: float = Field(default=2.0, gt=0)
+    a_max: float = Field(default=2.0, gt=0)
+    capture_spacing_m: float = Field(default=20.0, gt=0)
+    lane_spacing_m: float | None = Field(default=None, gt=0)
+    step_px: int = Field(default=100, gt=0)
+    c_u: float = Field(default=0.2, ge=0)
+    human_strategy: Literal[
+        "impurity_random",
+        "impurity_top",
+        "uncertainty_random",
+        "random_uncertainty",
+        "random",
+        "dense",
+    ] = "impurity_random"
+    human_alpha: int | None = Field(default=None, gt=0)
+    human_beta: float = Field(default=0.05, gt=0, le=1)
+    pseudo_strategy: Literal["uncertainty_random", "random", "dist_align", "none"] = (
+        "uncertainty_random"
+    )
+    pseudo_alpha: int | None = Field(default=None, gt=0)
+    pseudo_beta: float = Field(default=0.05, gt=0, le=1)
+    seed: int = 0
+
+
+class MissionOut(BaseModel):
+    id: int
+    environment_id: int
+    index: int
+    status: str
+    planner: str
+    budget_s: float
+    budget_used_s: float
+    budget_left_s: float
+    altitude_m: float
+    camera_px: int
+    half_fov_deg: float
+    capture_spacing_m: float
+    human_strategy: str
+    human_alpha: int
+    human_beta: float
+    pseudo_strategy: str
+    pseudo_alpha: int
+    pseudo_beta: float
+    start_pose: Pose
+    waypoints: list[Pose]
+    frames: int
+    waypoint_frames: int
+    tasks: int
+    tasks_done: int
+    created_at: dt.datetime
+    completed_at: dt.datetime | None
+    error: str | None
+
+
+class FrameMeta(Strict):
+    seq: int = Field(ge=0)
+    kind: Literal["waypoint", "in_between"]
+    pose: Pose
+
+
+class FrameOut(BaseModel):
+    id: int
+    mission_id: int
+    seq: int
+    kind: str
+    pose: Pose
+    width_px: int
+    height_px: int
+    sha256: str
+    captured_at: dt.datetime
+    image_url: str
+
+
+class NextWaypoint(BaseModel):
+    done: bool = False
+    pose: Pose | None = None
+    eta_s: float | None = None
+    budget_left_s: float
+    reason: str | None = None
+
+
+class EvaluationImageOut(BaseModel):
+    id: int
+    environment_id: int
+    split: str
+    width_px: int
+    height_px: int
+    sha256: str
+
+
+class JobOut(BaseModel):
+    id: int
+    kind: str
+    environment_id: int
+    mission_id: int | None
+    status: str
+    attempts: int
+    max_attempts: int
+    progress: dict[str, Any]
+    result: dict[str, Any]
+    error: str | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+
+
+class HistoryRow(BaseModel):
+    mission_id: int | None
+    mission_index: int | None
+    model_version: int
+    miou: float
+    accuracy: float
+    per_class_iou: dict[str, float]
+    human_pixels: int
+    pseudo_pixels: int
+    human_images: int
+    pseudo_images: int
+    waypoint_frames: int
+    mission_started_at: dt.datetime | None
+    mission_completed_at: dt.datetime | None
+    evaluated_at: dt.datetime

@@ -1,0 +1,79 @@
+"""One settings object for the service, the worker and the `ipp` CLI (prefix ``IPP_``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ProfileName = Literal["tiny", "quick", "paper"]
+
+
+class Settings(BaseSettings):
+    """Read from the environment (``IPP_DATA_DIR``, ``IPP_DATABASE_URL``, ...)."""
+
+    model_config = SettingsConfigDict(env_prefix="IPP_", extra="ignore")
+
+    data_dir: Path = Field(
+        default=Path("data"),
+        description="Where the SQLite file, checkpoints and training logs live.",
+    )
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; a SQLite file in data_dir when unset."
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    profile: ProfileName = "quick"
+
+    max_upload_bytes: int = Field(default=20 * 1024 * 1024, gt=0)
+    lease_ttl_s: float = Field(default=600.0, gt=0)
+    sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
+
+    fuse_on_ingest: bool = Field(
+        default=True,
+        description="Run MC-dropout perception and fuse each frame into the map "
+        "before answering its upload (the planner needs it).",
+    )
+    embedded_worker: bool = Field(
+        default=True, description="`ipp serve` starts one job worker process beside the server."
+    )
+    job_heartbeat_s: float = Field(default=5.0, gt=0)
+    job_stale_after_s: float = Field(default=60.0, gt=0)
+    job_max_attempts: int = Field(default=3, ge=1)
+    job_poll_s: float = Field(default=1.0, gt=0)
+
+    train_accelerator: str = "auto"
+    train_devices: str = "auto"
+    train_strategy: str = "auto"
+    train_precision: str = "32-true"
+    retrain_from: Literal["pretrained", "current"] = Field(
+        default="pretrained",
+        description="Each re-training starts from the pretrained "
+        "checkpoint (the paper's choice) or fine-tunes the current version.",
+    )
+
+    cache_dir: Path = Field(
+        default=Path("~/.cache/ipp-ground-station"),
+        description="Pretrained checkpoints, keyed by their configuration, shared by runs.",
+    )
+
+    @field_validator("data_dir", "cache_dir")
+    @classmethod
+    def _absolute(cls, value: Path) -> Path:
+        return value.expanduser().resolve()
+
+    @property
+    def effective_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{self.data_dir / 'ipp.sqlite3'}"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return self.data_dir / "checkpoints"
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.data_dir / "runs"

@@ -1,0 +1,121 @@
+"""Shared fixtures.
+
+Databases: every test that asks for ``db_sessions`` runs on a migrated SQLite file, and
+also on PostgreSQL when ``IPP_TEST_DATABASE_URL`` is set (``.ci/run`` sets it). Each test's
+work happens inside an outer transaction that is rolled back afterwards; the code under
+test commits to a SAVEPOINT (``join_transaction_mode="create_savepoint"``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import Connection, Engine, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.app import create_app
+from service.auth import Role, create_token
+from service.db import make_engine
+from service.migrate import upgrade
+from service.settings import Settings
+
+BACKENDS = ["sqlite"] + (["postgres"] if os.environ.get("IPP_TEST_DATABASE_URL") else [])
+
+
+def reset_postgres(url: str) -> None:
+    """Drop everything in the test database's public schema."""
+    engine = make_engine(url)
+    with engine.begin() as conn:
+        conn.execute(text("DROP SCHEMA public CASCADE"))
+        conn.execute(text("CREATE SCHEMA public"))
+    engine.dispose()
+
+
+def fresh_database_url(backend: str, directory: Path) -> str:
+    if backend == "sqlite":
+        return f"sqlite:///{directory / 'test.sqlite3'}"
+    url = os.environ["IPP_TEST_DATABASE_URL"]
+    reset_postgres(url)
+    return url
+
+
+@pytest.fixture(scope="session", params=BACKENDS)
+def db_engine(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
+    url = fresh_database_url(request.param, tmp_path_factory.mktemp(f"db-{request.param}"))
+    upgrade(url)
+    engine = make_engine(url)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture
+def db_connection(db_engine: Engine) -> Iterator[Connection]:
+    connection = db_engine.connect()
+    outer = connection.begin()
+    yield connection
+    outer.rollback()
+    connection.close()
+
+
+@pytest.fixture
+def db_sessions(db_connection: Connection) -> sessionmaker[Session]:
+    return sessionmaker(
+        bind=db_connection, join_transaction_mode="create_savepoint", expire_on_commit=False
+    )
+
+
+@pytest.fixture
+def db_session(db_sessions: sessionmaker[Session]) -> Iterator[Session]:
+    with db_sessions() as session:
+        yield session
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    return Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False)
+
+
+@pytest.fixture
+def client(settings: Settings, db_sessions: sessionmaker[Session]) -> Iterator[TestClient]:
+    app = create_app(settings, sessions=db_sessions)
+    with TestClient(app, raise_server_exceptions=False) as test_client:
+        yield test_client
+
+
+@pytest.fixture
+def make_token(db_sessions: sessionmaker[Session]) -> Callable[[str], str]:
+    counter = iter(range(1_000_000))
+
+    def make(role: str) -> str:
+        with db_sessions() as session:
+            _principal, token = create_token(
+                session=session, role=Role(role), name=f"{role}-{next(counter)}"
+            )
+            session.commit()
+        return token
+
+    return make
+
+
+@pytest.fixture
+def operator(make_token: Callable[[str], str]) -> dict[str, str]:
+    return {"Authorization": f"Bearer {make_token('operator')}"}
+
+
+@pytest.fixture
+def vehicle(make_token: Callable[[str], str]) -> dict[str, str]:
+    return {"Authorization": f"Bearer {make_token('vehicle')}"}
+
+
+@pytest.fixture
+def annotator(make_token: Callable[[str], str]) -> dict[str, str]:
+    return {"Authorization": f"Bearer {make_token('annotator')}"}
+
+
+def database_backend(url: str) -> str:
+    return make_url(url).get_backend_name()
