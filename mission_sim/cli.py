@@ -22,7 +22,14 @@ from mission_sim.campaign import create_environment_for, progress_bars, run_camp
 from mission_sim.client import GroundStation, ServiceError
 from mission_sim.evalset import EvaluationPose, upload_evaluation_set
 from mission_sim.oracle import OracleStats, run_oracle
-from mission_sim.vehicle import FlightEvent, MissionSpec, fly_mission
+from mission_sim.vehicle import (
+    FlightEvent,
+    HumanStrategy,
+    MissionSpec,
+    Planner,
+    PseudoStrategy,
+    fly_mission,
+)
 from mission_sim.world import CLASS_NAMES, World, WorldError, generate_world, load_world, save_world
 
 __all__ = ["app", "main"]
@@ -39,7 +46,6 @@ errors = Console(stderr=True)
 P = ParamSpec("P")
 R = TypeVar("R")
 
-Planner = Literal["frontier", "coverage", "random"]
 Style = Literal["target", "source"]
 
 # ---------------------------------------------------------------- shared options
@@ -60,7 +66,7 @@ WorldDir = Annotated[
     ),
 ]
 EnvId = Annotated[int, typer.Option("--env", help="Environment (area) id.")]
-PlannerOpt = Annotated[str, typer.Option("--planner", help="frontier | coverage | random.")]
+PlannerOpt = Annotated[Planner, typer.Option("--planner", help="Where to fly next.")]
 Budget = Annotated[float, typer.Option("--budget", help="Flight-time budget in seconds.")]
 Altitude = Annotated[float, typer.Option("--altitude", help="Altitude in metres.")]
 CameraPx = Annotated[int, typer.Option("--camera-px", help="Image side in pixels.")]
@@ -70,8 +76,12 @@ AMax = Annotated[float, typer.Option("--a-max", help="Maximum acceleration, m/sÂ
 Spacing = Annotated[
     float, typer.Option("--spacing", help="Metres between in-between images along a segment.")
 ]
-HumanStrategy = Annotated[str, typer.Option("--human-strategy", help="Human pixel selection.")]
-PseudoStrategy = Annotated[str, typer.Option("--pseudo-strategy", help="Pseudo label selection.")]
+HumanStrategyOpt = Annotated[
+    HumanStrategy, typer.Option("--human-strategy", help="Human pixel selection.")
+]
+PseudoStrategyOpt = Annotated[
+    PseudoStrategy, typer.Option("--pseudo-strategy", help="Pseudo label selection.")
+]
 HumanAlpha = Annotated[
     int | None, typer.Option("--human-alpha", help="Human pixels per image (service default).")
 ]
@@ -86,7 +96,7 @@ Annotators = Annotated[int, typer.Option("--annotators", min=1, help="Concurrent
 
 
 def _mission_spec(
-    planner: str,
+    planner: Planner,
     budget: float,
     altitude: float,
     camera_px: int,
@@ -94,16 +104,14 @@ def _mission_spec(
     v_max: float,
     a_max: float,
     spacing: float,
-    human_strategy: str,
-    pseudo_strategy: str,
+    human_strategy: HumanStrategy,
+    pseudo_strategy: PseudoStrategy,
     human_alpha: int | None,
     pseudo_alpha: int | None,
     seed: int,
 ) -> MissionSpec:
-    if planner not in ("frontier", "coverage", "random"):
-        raise typer.BadParameter(f"--planner {planner!r} is not frontier, coverage or random")
     return MissionSpec(
-        planner=planner,  # type: ignore[arg-type]  # checked just above
+        planner=planner,
         budget_s=budget,
         altitude_m=altitude,
         camera_px=camera_px,
@@ -159,15 +167,13 @@ def _reports_errors(command: Callable[P, R]) -> Callable[P, R]:
 def world(
     out: Annotated[Path, typer.Option("--out", help="Directory to write the world to.")],
     seed: Annotated[int, typer.Option("--seed", help="World seed.")] = 0,
-    style: Annotated[str, typer.Option("--style", help="target | source.")] = "target",
+    style: Annotated[Style, typer.Option("--style", help="Look of the world.")] = "target",
     size: Annotated[int, typer.Option("--size", help="Side in cells.")] = 2000,
     resolution: Annotated[float, typer.Option("--resolution", help="Metres per cell.")] = 0.15,
 ) -> None:
     """Generate a synthetic world (RGB orthomosaic + exact labels) and save it."""
-    if style not in ("target", "source"):
-        raise typer.BadParameter(f"--style {style!r} is not target or source")
     with console.status(f"Generating a {size}x{size} {style} world (seed {seed})..."):
-        made = generate_world(size=size, seed=seed, style=style, resolution_m=resolution)  # type: ignore[arg-type]
+        made = generate_world(size=size, seed=seed, style=style, resolution_m=resolution)
         meta = save_world(made, out)
     table = Table(title=f"World {out}")
     table.add_column("class")
@@ -214,8 +220,8 @@ def fly(
     v_max: VMax = 2.0,
     a_max: AMax = 2.0,
     spacing: Spacing = 20.0,
-    human_strategy: HumanStrategy = "impurity_random",
-    pseudo_strategy: PseudoStrategy = "uncertainty_random",
+    human_strategy: HumanStrategyOpt = "impurity_random",
+    pseudo_strategy: PseudoStrategyOpt = "uncertainty_random",
     human_alpha: HumanAlpha = None,
     pseudo_alpha: PseudoAlpha = None,
     seed: Seed = 0,
@@ -409,8 +415,8 @@ def campaign(
     v_max: VMax = 2.0,
     a_max: AMax = 2.0,
     spacing: Spacing = 20.0,
-    human_strategy: HumanStrategy = "impurity_random",
-    pseudo_strategy: PseudoStrategy = "uncertainty_random",
+    human_strategy: HumanStrategyOpt = "impurity_random",
+    pseudo_strategy: PseudoStrategyOpt = "uncertainty_random",
     human_alpha: HumanAlpha = None,
     pseudo_alpha: PseudoAlpha = None,
     seed: Seed = 0,

@@ -17,7 +17,23 @@ from mission_sim.camera import Camera, in_between_points
 from mission_sim.client import FrameKind, GroundStation, JSONObject, Pose
 from mission_sim.world import World
 
-__all__ = ["FlightEvent", "FlightLog", "MissionSpec", "encode_png", "fly_mission"]
+__all__ = [
+    "FlightEvent",
+    "FlightLog",
+    "HumanStrategy",
+    "MissionSpec",
+    "Planner",
+    "PseudoStrategy",
+    "encode_png",
+    "fly_mission",
+]
+
+# The choices the service accepts (its MissionCreate); checked here so a typo fails early.
+Planner = Literal["frontier", "coverage", "random"]
+HumanStrategy = Literal[
+    "impurity_random", "impurity_top", "uncertainty_random", "random_uncertainty", "random", "dense"
+]
+PseudoStrategy = Literal["uncertainty_random", "random", "dist_align", "none"]
 
 
 @dataclass(frozen=True)
@@ -27,7 +43,7 @@ class MissionSpec:
     Defaults are the paper's configuration (DESIGN.md §6); ``None`` leaves a value to the
     service (which scales α with the camera resolution, for instance)."""
 
-    planner: Literal["frontier", "coverage", "random"] = "frontier"
+    planner: Planner = "frontier"
     budget_s: float = 1800.0
     altitude_m: float = 30.0
     camera_px: int = 400
@@ -35,8 +51,8 @@ class MissionSpec:
     v_max: float = 2.0
     a_max: float = 2.0
     capture_spacing_m: float = 20.0
-    human_strategy: str = "impurity_random"
-    pseudo_strategy: str = "uncertainty_random"
+    human_strategy: HumanStrategy = "impurity_random"
+    pseudo_strategy: PseudoStrategy = "uncertainty_random"
     seed: int = 0
     human_alpha: int | None = None
     human_beta: float | None = None

@@ -39,7 +39,7 @@ def footprint_cells(env: Environment, altitude_m: float, half_fov_deg: float) ->
 
 def rc_to_xy(env: Environment, row: int, col: int) -> tuple[float, float]:
     """The pose whose footprint is centred on cell corner (row, col) (CONVENTIONS.md)."""
-    return col * env.resolution_m, row * env.resolution_m
+    return round(col * env.resolution_m, 6), round(row * env.resolution_m, 6)
 
 
 def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -> Mission:
