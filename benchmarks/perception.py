@@ -65,7 +65,7 @@ def blob_batch(n: int, size: int, seed: int) -> tuple[torch.Tensor, torch.Tensor
 def fit(model: ERFNet, steps: int, size: int) -> float:
     """Briefly train on blob images (dropout on, as in real training); returns the loss."""
     torch.manual_seed(0)
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=5e-3)
     model.train()
     loss = torch.tensor(0.0)
     for step in range(steps):
@@ -75,7 +75,7 @@ def fit(model: ERFNet, steps: int, size: int) -> float:
         loss.backward()
         opt.step()
     model.eval()
-    return float(loss)
+    return float(loss.detach())
 
 
 def gflop_per_pass(model: nn.Module, size: int) -> float:
@@ -126,12 +126,12 @@ def rank_correlation(a: torch.Tensor, b: torch.Tensor) -> float:
 def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> None:
     model = initial_model(width, 7, 0.5, seed=0)
     t0 = time.perf_counter()
-    loss = fit(model, fit_steps, size=min(size, 128))
+    loss = fit(model, fit_steps, size=64)
     print(
         f"\n== {width} ERFNet, 1x3x{size}x{size}, T = {samples} "
         f"(fitted {fit_steps} steps on synthetic colour blocks in "
-        f"{time.perf_counter() - t0:.1f} s, final loss {loss:.3f}, so predictions are "
-        "confident; random weights would give near-tied logits)"
+        f"{time.perf_counter() - t0:.1f} s, final loss {loss:.3f}: random weights would give "
+        "near-tied logits and a meaningless bf16 agreement figure)"
     )
     gflop = gflop_per_pass(model, size)
     x, _ = blob_batch(1, size, seed=12345)
@@ -154,8 +154,10 @@ def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> N
     ref = mc_predict(model, x, samples, fast=True, bf16=False, seed=0)
     low = mc_predict(model, x, samples, fast=True, bf16=True, seed=0)
     agreement = float((ref.probs.argmax(1) == low.probs.argmax(1)).float().mean())
+    confidence = float(ref.probs.amax(1).mean())
     rho = rank_correlation(ref.uncertainty, low.uncertainty)
     print(
+        f"  mean max-probability of the fp32 MC mean {confidence:.3f}\n"
         f"  bf16 vs fp32 fast (same masks): argmax agreement {agreement * 100:.2f} %, "
         f"uncertainty rank correlation {rho:.4f}, max |dp| "
         f"{float((ref.probs - low.probs).abs().max()):.3f}"
@@ -190,7 +192,8 @@ def main() -> None:
     torch.set_num_threads(threads)
     print(
         f"torch {torch.__version__}, {threads} threads, CPU capability "
-        f"{torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16_supported('cpu')}"
+        f"{torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16_supported('cpu')}, "
+        f"load average {os.getloadavg()[0]:.2f} (other processes distort timings)"
     )
     bench("full", 400, args.samples, args.runs, args.fit_steps)
     bench("lite", 200, args.samples, args.runs, args.fit_steps)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -20,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mission_sim.world import CLASS_NAMES, REAL_CLASSES, World, generate_world  # noqa: E402
+from mission_sim.world import CLASS_NAMES, REAL_CLASSES, World, generate_world
 
 
 def colour_only_miou(world: World, bits: int = 4) -> tuple[float, dict[int, float]]:
@@ -51,11 +52,11 @@ def colour_only_miou(world: World, bits: int = 4) -> tuple[float, dict[int, floa
 
 def _child(size: int, res: float, style: str, seed: int) -> None:
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     generate_world(size=size, seed=seed, style=style, resolution_m=res)  # type: ignore[arg-type]
-    dt = time.perf_counter() - t
+    dt, dc = time.perf_counter() - t, time.process_time() - c
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"seconds": dt, "peak_rss_kib": peak, "import_rss_kib": base}))
+    print(json.dumps({"seconds": dt, "cpu_s": dc, "peak_rss_kib": peak, "import_rss_kib": base}))
 
 
 def _timed(size: int, res: float, style: str, seed: int) -> dict[str, float]:
@@ -98,13 +99,16 @@ def main() -> None:
         per = " ".join(f"{CLASS_NAMES[c][:4]}={ious[c]:.2f}" for c in REAL_CLASSES)
         print(f"  {style} 2000² @ {res} m: mIoU {miou:.3f}   ({per})")
 
-    print("\ngeneration (fresh subprocess per size; peak RSS includes numpy/cv2 imports)")
+    print("\ngeneration (fresh subprocess per run; peak RSS includes numpy/cv2 imports)")
+    load = os.getloadavg()[0]
+    print(f"  (load average {load:.1f} on {os.cpu_count()} CPUs; wall time is shared)")
     sizes = [(2000, 0.15), (2000, 0.3)] + ([] if args.quick else [(6000, 0.15)])
     for size, res in sizes:
         for style in ("target", "source"):
             r = _timed(size, res, style, args.seed)
             print(
-                f"  {style} {size}² @ {res} m: {r['seconds']:6.2f} s, "
+                f"  {style} {size}² @ {res} m: {r['seconds']:6.2f} s wall, "
+                f"{r['cpu_s']:6.2f} s CPU, "
                 f"peak RSS {r['peak_rss_kib'] / 2**20:5.2f} GiB "
                 f"(after imports {r['import_rss_kib'] / 2**20:4.2f} GiB)"
             )

@@ -67,9 +67,26 @@ def _class_ids(env: Environment) -> set[int]:
     return {int(c["id"]) for c in env.classes}
 
 
-def _complete(session: Session, task: LabelTask) -> None:
+def _complete(
+    session: Session,
+    task: LabelTask,
+    *,
+    mask_png: bytes | None = None,
+    mask_by_id: int | None = None,
+) -> None:
     """Mark the task done and, in the same transaction, let the mission move on to training
     once it was its last open task (``mission_labels_done`` queues that run exactly once)."""
+    # Lock the mission row before the task row is written a second time in this transaction:
+    # PostgreSQL re-checks the foreign keys of a row that the same transaction already
+    # updated (``hold_lease`` did), which takes a KEY SHARE lock on the mission. Two
+    # annotators finishing tasks together would each hold that lock and then both wait for
+    # the FOR UPDATE in ``mission_labels_done``: a deadlock. Taking FOR UPDATE first makes
+    # them queue instead. (SQLite ignores FOR UPDATE; its write transaction serialises.)
+    with session.no_autoflush:
+        session.execute(select(Mission.id).where(Mission.id == task.mission_id).with_for_update())
+    if mask_png is not None:
+        task.mask_png = mask_png
+        task.mask_by_id = mask_by_id
     task.status = "done"
     task.completed_at = utcnow()
     task.lease_holder_id = None
@@ -192,7 +209,5 @@ def submit_mask(
             f"mask holds class ids {unknown} that environment {env.id} does not have "
             f"(its ids are {sorted(known)})."
         )
-    task.mask_png = png
-    task.mask_by_id = annotator.id
-    _complete(session, task)
+    _complete(session, task, mask_png=png, mask_by_id=annotator.id)
     return task, frame

@@ -112,7 +112,7 @@ def _dense(
     )
     if frame_id is not None:
         query = query.where(LabelTask.frame_id == frame_id)
-    return list(session.execute(query).tuples())
+    return list(session.execute(query))
 
 
 def _pseudo(session: Session, mission_id: int, frame_id: int | None) -> list[PseudoLabels]:
@@ -125,7 +125,7 @@ def _pseudo(session: Session, mission_id: int, frame_id: int | None) -> list[Pse
     if frame_id is not None:
         query = query.where(PseudoLabel.frame_id == frame_id)
     newest: dict[int, PseudoLabels] = {}
-    for label, width, height in session.execute(query).tuples():
+    for label, width, height in session.execute(query):
         newest[label.frame_id] = PseudoLabels(
             frame_id=label.frame_id,
             pseudo_label_id=label.id,

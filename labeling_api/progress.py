@@ -36,7 +36,7 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
         .where(_in_mission(mission_id))
         .group_by(LabelTask.mission_id, Mission.status)
         .order_by(LabelTask.mission_id)
-    ).tuples()
+    )
     queries: dict[int, tuple[int, int, int]] = {
         mid: (n, answered, unsure)
         for mid, n, answered, unsure in session.execute(
@@ -49,7 +49,7 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
             .join(LabelTask, LabelTask.id == PixelQuery.task_id)
             .where(_in_mission(mission_id))
             .group_by(LabelTask.mission_id)
-        ).tuples()
+        )
     }
     out = []
     for mid, status, n_tasks, n_done, n_leased in tasks:
@@ -78,7 +78,7 @@ def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgr
             .join(LabelTask, LabelTask.id == PixelQuery.task_id)
             .where(PixelQuery.answered, answered_by.is_not(None), _in_mission(mission_id))
             .group_by(answered_by)
-        ).tuples()
+        )
         if who is not None
     }
     given: dict[int, int] = {
@@ -89,7 +89,7 @@ def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgr
             .join(LabelTask, LabelTask.id == PixelQuery.task_id)
             .where(_in_mission(mission_id))
             .group_by(PixelAnswer.principal_id)
-        ).tuples()
+        )
     }
     # A task counts for everyone with a current answer in it, and for its mask's author;
     # UNION (not UNION ALL) leaves one row per (annotator, task).
@@ -115,7 +115,7 @@ def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgr
             )
             .join(LabelTask, LabelTask.id == contributions.c.task_id)
             .group_by(contributions.c.who)
-        ).tuples()
+        )
         if who is not None
     }
     ids = set(current) | set(given) | set(tasks)
@@ -123,7 +123,7 @@ def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgr
         pid: name
         for pid, name in session.execute(
             select(Principal.id, Principal.name).where(Principal.id.in_(ids))
-        ).tuples()
+        )
     }
     out = []
     for who in sorted(ids):

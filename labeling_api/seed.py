@@ -152,7 +152,7 @@ def oracle_answers(session: Session, task_id: int) -> dict[int, int]:
         .join(LabelTask, LabelTask.id == PixelQuery.task_id)
         .join(Frame, Frame.id == LabelTask.frame_id)
         .where(PixelQuery.task_id == task_id)
-    ).tuples()
+    )
     return {qid: truth_class(seq, row, col) for qid, row, col, seq in rows}
 
 

@@ -34,7 +34,7 @@ def random_poses(
     """``n`` poses at ``altitude_m`` whose footprints lie inside the world, uniform over
     every such footprint position."""
     res = world.resolution_m
-    side = footprint_window(0.0, 0.0, altitude_m, camera.half_fov_deg, res).rows
+    _row0, _col0, side = footprint_window(0.0, 0.0, altitude_m, camera.half_fov_deg, res)
     if side > min(world.height, world.width):
         raise ValueError(
             f"at altitude {altitude_m} m the footprint is {side} cells wide, larger than the "
@@ -49,9 +49,9 @@ def random_poses(
         for r, c in zip(rows0.tolist(), cols0.tolist(), strict=True)
     ]
     for pose, r, c in zip(poses, rows0.tolist(), cols0.tolist(), strict=True):
-        window = footprint_window(pose.x, pose.y, pose.z, camera.half_fov_deg, res)
-        if (window.row0, window.col0) != (r, c):
-            raise AssertionError(f"pose {pose} maps to window {window}, not ({r}, {c})")
+        row0, col0, _side = footprint_window(pose.x, pose.y, pose.z, camera.half_fov_deg, res)
+        if (row0, col0) != (r, c):
+            raise AssertionError(f"pose {pose} maps to window ({row0}, {col0}), not ({r}, {c})")
     return poses
 
 

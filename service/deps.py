@@ -32,10 +32,13 @@ SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 
 
 def current_principal(
-    session: SessionDep,
+    runtime: RuntimeDep,
     authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> Principal:
-    return authenticate(session=session, authorization=authorization)
+    # A session of its own, closed at once: on SQLite every transaction holds the write lock,
+    # so the caller check must not stay open while the endpoint runs its own units of work.
+    with runtime.sessions() as session:
+        return authenticate(session=session, authorization=authorization)
 
 
 def require(*roles: Role) -> Callable[[Principal], Principal]:

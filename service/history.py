@@ -10,16 +10,13 @@ from service.schemas import HistoryRow
 
 
 def rows(session: Session, env: Environment) -> list[HistoryRow]:
-    waypoint_counts = dict(
-        session.execute(
-            select(Frame.mission_id, func.count(Frame.id))
-            .join(Mission, Frame.mission_id == Mission.id)
-            .where(Mission.environment_id == env.id, Frame.kind == "waypoint")
-            .group_by(Frame.mission_id)
-        )
-        .tuples()
-        .all()
-    )
+    counted = session.execute(
+        select(Frame.mission_id, func.count(Frame.id))
+        .join(Mission, Frame.mission_id == Mission.id)
+        .where(Mission.environment_id == env.id, Frame.kind == "waypoint")
+        .group_by(Frame.mission_id)
+    ).all()
+    waypoint_counts = {mission_id: count for mission_id, count in counted}
     result = session.execute(
         select(Evaluation, ModelVersion.version, Mission)
         .join(ModelVersion, Evaluation.model_version_id == ModelVersion.id)

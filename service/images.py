@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import hashlib
+import struct
+import zlib
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -24,6 +27,64 @@ def _check_png(data: bytes, what: str) -> None:
         raise Unprocessable(f"{what} is not a PNG image (first bytes {data[:8]!r}).")
     if not data.rstrip(b"\x00").endswith(PNG_IEND):
         raise Unprocessable(f"{what} is a truncated PNG ({len(data)} bytes, no IEND chunk).")
+
+
+@dataclass(frozen=True)
+class PngInfo:
+    width: int
+    height: int
+    channels: int
+    bit_depth: int
+
+
+_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # PNG colour type -> samples per pixel
+
+
+def inspect_png(data: bytes, what: str = "image") -> PngInfo:
+    """Check a PNG completely without reconstructing its pixels: signature, every chunk's
+    CRC, the IHDR, the IEND, and that the compressed data inflates to exactly the size the
+    header promises with valid row filters. About 3x faster than a full decode, which is
+    what the frame store needs (perception decodes the frames it uses anyway)."""
+    _check_png(data, what)
+    pos, header, idat = 8, None, []
+    while pos + 12 <= len(data):
+        (length,) = struct.unpack_from(">I", data, pos)
+        kind = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + length]
+        if len(body) != length or pos + 12 + length > len(data):
+            raise Unprocessable(f"{what} is a truncated PNG (chunk {kind!r} cut short).")
+        (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
+        if zlib.crc32(kind + body) != crc:
+            raise Unprocessable(f"{what} is a corrupt PNG (bad CRC in chunk {kind!r}).")
+        if kind == b"IHDR":
+            header = struct.unpack(">IIBBBBB", body)
+        elif kind == b"IDAT":
+            idat.append(body)
+        elif kind == b"IEND":
+            break
+        pos += 12 + length
+    if header is None or not idat:
+        raise Unprocessable(f"{what} is a PNG without {'IHDR' if header is None else 'IDAT'}.")
+    width, height, depth, colour, _compression, _filter, interlace = header
+    if colour not in _CHANNELS:
+        raise Unprocessable(f"{what} has an unknown PNG colour type {colour}.")
+    info = PngInfo(width, height, _CHANNELS[colour], depth)
+    if interlace:
+        decode_rgb_png(data, what)  # Adam7 row layout: let the decoder check it
+        return info
+    try:
+        raw = zlib.decompress(b"".join(idat))
+    except zlib.error as exc:
+        raise Unprocessable(f"{what} has corrupt PNG image data ({exc}).") from exc
+    stride = 1 + (width * info.channels * depth + 7) // 8
+    if len(raw) != stride * height:
+        raise Unprocessable(
+            f"{what} holds {len(raw)} bytes of pixel data; a {width}x{height} PNG needs "
+            f"{stride * height}."
+        )
+    if height and int(np.frombuffer(raw, np.uint8)[::stride].max()) > 4:
+        raise Unprocessable(f"{what} has an invalid PNG row filter.")
+    return info
 
 
 def decode_rgb_png(data: bytes, what: str = "image") -> npt.NDArray[np.uint8]:

@@ -6,7 +6,7 @@ Storage (per cell, K classes), chosen so that a 6000 x 6000 map with K = 7 stays
 
 * semantics: int16 fixed-point *evidence* e = (l - l0) * 1600 in a [K, H, W] array, where l is the
   per-class binary log-odds and l0 = logit(1/K) the prior. Storing the offset from the prior makes
-  a fresh map all zeros (lazily allocated by the OS), and fixed point gives a uniform resolution
+  a fresh map all zeros (np.zeros), and fixed point gives a uniform resolution
   of 1/1600 nat (float16 would give only 1/64 nat near |l| = 16). int16 saturation at +-32767
   doubles as the customary log-odds clamp (+-20.5 nat relative to the prior), which keeps a
   confident cell able to change its mind after a bounded number of contrary measurements.
@@ -112,7 +112,15 @@ def _resize(img: npt.NDArray[Any], rows: int, cols: int) -> npt.NDArray[Any]:
 class SemanticMap:
     """One 2D semantic map of an area (see the module docstring for the layers)."""
 
-    def __init__(self, height: int, width: int, num_classes: int) -> None:
+    def __init__(
+        self, height: int, width: int, num_classes: int, *, preallocate: bool = True
+    ) -> None:
+        """Empty map (prior everywhere).
+
+        ``preallocate`` touches all layers now (about 0.3 s for 6000 x 6000): otherwise the OS
+        zeroes the pages on the first fusion into each region, which makes those fusions ~6x
+        slower. Pass False for short-lived or mostly empty maps.
+        """
         if height <= 0 or width <= 0:
             raise ValueError(f"map size must be positive, got {height} x {width}")
         if num_classes < 2:
@@ -127,6 +135,9 @@ class SemanticMap:
         self.uncertainty = np.zeros((height, width), np.float32)
         self.hits = np.zeros((height, width), np.uint16)
         self.train_hits = np.zeros((height, width), np.uint16)
+        if preallocate:
+            for layer in (self.evidence, self.uncertainty, self.hits, self.train_hits):
+                layer.fill(0)
         self._buffers: dict[tuple[int, ...], _Buffers] = {}
 
     @property

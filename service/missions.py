@@ -12,8 +12,8 @@ from sqlalchemy.orm import Session
 from service import planning
 from service.area_maps import AreaMap, area_shape
 from service.errors import Conflict, NotFound, Unprocessable
-from service.images import decode_rgb_png, sha256
-from service.mapping import footprint_window
+from service.images import PngInfo
+from service.mapping import footprint_center_xy, footprint_window
 from service.models import Environment, Frame, LabelTask, Mission, utcnow
 from service.schemas import FrameMeta, MissionCreate, MissionOut, Pose
 from service.selection import scale_alpha
@@ -37,9 +37,15 @@ def footprint_cells(env: Environment, altitude_m: float, half_fov_deg: float) ->
     return footprint_window(0.0, 0.0, altitude_m, half_fov_deg, env.resolution_m).rows
 
 
-def rc_to_xy(env: Environment, row: int, col: int) -> tuple[float, float]:
-    """The pose whose footprint is centred on cell corner (row, col) (CONVENTIONS.md)."""
-    return round(col * env.resolution_m, 6), round(row * env.resolution_m, 6)
+def rc_to_xy(env: Environment, row: int, col: int, side: int) -> tuple[float, float]:
+    """The pose whose footprint is the planner's footprint of side ``side`` at (row, col)."""
+    x, y = footprint_center_xy(row, col, side, env.resolution_m)
+    return round(x, 6), round(y, 6)
+
+
+def pose_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
+    """The planner cell of a pose made by :func:`rc_to_xy` (inverse for either parity)."""
+    return math.floor(y / env.resolution_m + 1e-6), math.floor(x / env.resolution_m + 1e-6)
 
 
 def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -> Mission:
@@ -59,7 +65,7 @@ def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -
             f"the {rows}x{cols}-cell area."
         )
     start_row, start_col = planning.start_pose_rc(rows, cols, side)
-    x, y = rc_to_xy(env, start_row, start_col)
+    x, y = rc_to_xy(env, start_row, start_col, side)
     index = (
         session.scalar(select(func.max(Mission.index)).where(Mission.environment_id == env.id)) or 0
     ) + 1
@@ -140,7 +146,7 @@ def mission_out(session: Session, mission: Mission) -> MissionOut:
     )
 
 
-def validate_frame(env: Environment, mission: Mission, meta: FrameMeta, png: bytes) -> None:
+def validate_frame(env: Environment, mission: Mission, meta: FrameMeta, info: PngInfo) -> None:
     """Everything about an upload that can be refused, checked before anything is stored."""
     if mission.status != "flying":
         raise Conflict(
@@ -149,8 +155,11 @@ def validate_frame(env: Environment, mission: Mission, meta: FrameMeta, png: byt
         )
     if meta.pose.z <= 0:
         raise Unprocessable(f"pose.z={meta.pose.z} is not a positive altitude.")
-    image = decode_rgb_png(png)
-    height, width = image.shape[:2]
+    if (info.channels, info.bit_depth) != (3, 8):
+        raise Unprocessable(
+            f"image must be 8-bit RGB; got {info.channels} channel(s) of {info.bit_depth} bits."
+        )
+    height, width = info.height, info.width
     if (height, width) != (mission.camera_px, mission.camera_px):
         raise Unprocessable(
             f"image is {width}x{height} px; mission {mission.id}'s camera takes "
@@ -168,17 +177,18 @@ def validate_frame(env: Environment, mission: Mission, meta: FrameMeta, png: byt
 
 
 def store_frame(
-    *, session: Session, env: Environment, mission: Mission, meta: FrameMeta, png: bytes
+    *, session: Session, env: Environment, mission: Mission, meta: FrameMeta, png: bytes,
+    info: PngInfo, digest: str,
 ) -> tuple[Frame, bool]:
-    """Store a frame; returns (frame, created). A retry with the same seq and bytes gets the
-    stored frame back; the same seq with other bytes is a conflict."""
-    digest = sha256(png)
+    """Store a frame whose PNG was inspected (``info``, ``digest``, outside the transaction);
+    returns (frame, created). A retry with the same seq and bytes gets the stored frame back;
+    the same seq with other bytes is a conflict."""
     existing = session.scalar(
         select(Frame).where(Frame.mission_id == mission.id, Frame.seq == meta.seq)
     )
     if existing is not None:
         return _same_or_conflict(existing, digest, meta), False
-    validate_frame(env, mission, meta, png)
+    validate_frame(env, mission, meta, info)
     frame = Frame(
         mission_id=mission.id,
         seq=meta.seq,
@@ -242,7 +252,7 @@ def next_waypoint(
     budget_left = mission.budget_s - mission.budget_used_s
     rows, cols = area_shape(env)
     side = footprint_cells(env, mission.altitude_m, mission.half_fov_deg)
-    current = (round(mission.pose_y / env.resolution_m), round(mission.pose_x / env.resolution_m))
+    current = pose_rc(env, mission.pose_x, mission.pose_y)
     rng = np.random.default_rng([mission.seed, mission.id, len(mission.waypoints)])
     result: planning.PlanResult | None
     with area.lock:
@@ -277,7 +287,7 @@ def next_waypoint(
             )
     if result is None:
         return None, 0.0, "no candidate pose is reachable within the remaining budget"
-    x, y = rc_to_xy(env, result.row, result.col)
+    x, y = rc_to_xy(env, result.row, result.col, side)
     mission.budget_used_s += result.eta_s
     mission.pose_x, mission.pose_y = x, y
     mission.waypoints = [*mission.waypoints, [x, y, result.eta_s]]
@@ -295,7 +305,7 @@ def _next_coverage(
 ) -> planning.PlanResult | None:
     lane = mission.lane_spacing_m or 0.8 * side * env.resolution_m
     lane_cells = max(1, round(lane / env.resolution_m))
-    start = (round(mission.start_y / env.resolution_m), round(mission.start_x / env.resolution_m))
+    start = pose_rc(env, mission.start_x, mission.start_y)
     path = planning.coverage_waypoints(rows, cols, side, lane_cells, start)
     index = len(mission.waypoints)
     while index < len(path) and tuple(path[index]) == current:

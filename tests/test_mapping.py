@@ -221,8 +221,8 @@ def test_snapshot_round_trip_and_copy() -> None:
 
 
 def test_memory_of_a_potsdam_map_is_below_one_gib() -> None:
-    # np.zeros maps lazily zeroed pages, so this is quick and touches (almost) no memory.
-    m = SemanticMap(6000, 6000, 7)
+    # Without preallocation the pages stay lazily zeroed: quick, and (almost) no memory touched.
+    m = SemanticMap(6000, 6000, 7, preallocate=False)
     assert m.nbytes <= 1024**3
     assert m.nbytes == 6000 * 6000 * (7 * 2 + 4 + 2 + 2)
 

@@ -34,9 +34,16 @@ SPEC = MissionSpec(
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    world = generate_world(size=192, seed=3, resolution_m=RES)
-    assert (world.labels == VOID).any(), "the test needs void pixels to check 'unsure'"
-    return world
+    """The tiny world with its class boundaries marked void, as in the Potsdam ground truth
+    (the synthetic generator draws none), so 'unsure' answers are exercised."""
+    made = generate_world(size=192, seed=3, resolution_m=RES)
+    labels = made.labels
+    boundary = np.zeros(labels.shape, dtype=bool)
+    boundary[:-1, :] |= labels[:-1, :] != labels[1:, :]
+    boundary[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    voided = np.where(boundary, np.uint8(VOID), labels).astype(np.uint8)
+    assert 0.01 < (voided == VOID).mean() < 0.3
+    return World(rgb=made.rgb, labels=voided, resolution_m=RES, style=made.style, seed=made.seed)
 
 
 @pytest.fixture(scope="module")

@@ -331,7 +331,8 @@ def test_random_waypoint_is_reachable_and_inside(
     half = fp // 2
     rows, cols = np.mgrid[half : h - fp + half + 1, half : w - fp + half + 1]
     dist = np.hypot(rows - cur[0], cols - cur[1]) * 0.5
-    eta = np.array([flight_time(d, 2.0, 2.0) for d in dist.ravel()]).reshape(dist.shape)
+    # v = a = 2: trapezoid from v^2 / a = 2 m on (closed form, independent of the module).
+    eta = np.where(dist >= 2.0, dist / 2.0 + 1.0, 2.0 * np.sqrt(dist / 2.0))
     feasible = (eta <= budget) & ((rows != cur[0]) | (cols != cur[1]))
     if res is None:
         assert not feasible.any()

@@ -24,9 +24,9 @@ from service.models import Frame
 RES = 0.6
 CAMERA_PX = 48
 ALTITUDE = CAMERA_PX * RES / (2 * math.tan(math.radians(45)))
-SPACING = 7.0
+SPACING = 9.0
 SPEC = MissionSpec(
-    budget_s=90.0,
+    budget_s=60.0,
     altitude_m=ALTITUDE,
     camera_px=CAMERA_PX,
     capture_spacing_m=SPACING,

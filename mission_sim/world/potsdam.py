@@ -19,9 +19,7 @@ __all__ = ["POTSDAM_GSD_M", "colours_to_ids", "load_potsdam", "tile_paths"]
 POTSDAM_GSD_M = 0.05  # ground sampling distance of the released tiles
 
 
-def tile_paths(
-    folder: Path, row: int, col: int, label_suffix: str = "label"
-) -> tuple[Path, Path]:
+def tile_paths(folder: Path, row: int, col: int, label_suffix: str = "label") -> tuple[Path, Path]:
     """Paths of one tile's RGB image and label image."""
     base = f"top_potsdam_{row}_{col}"
     return folder / f"{base}_RGB.tif", folder / f"{base}_{label_suffix}.tif"

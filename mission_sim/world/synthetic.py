@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
-from pathlib import Path
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 from typing import Any, Final, Literal
 
 import cv2
@@ -190,6 +190,8 @@ class _Style:
     pile: tuple[RGB, ...]
     water: tuple[RGB, ...]
     soil: tuple[RGB, ...]
+    sports: tuple[RGB, ...]
+    pool: tuple[RGB, ...]
     sun_az_deg: tuple[float, float]
     sun_el_deg: tuple[float, float]
     gains: tuple[float, float, float]
@@ -205,13 +207,13 @@ class _Style:
 # grass, containers ~ cars/roofs, sand piles ~ pavers, water ~ dark crowns/shadow.
 _TARGET = _Style(
     block_m=(70.0, 115.0),
-    street_m=(6.5, 10.0),
-    sidewalk_m=(1.8, 3.0),
+    street_m=(6.0, 9.0),
+    sidewalk_m=(1.5, 2.6),
     drop_edge=0.15,
     node_jitter_m=3.0,
     slant=0.06,
     arterials=1,
-    arterial_m=(11.0, 15.0),
+    arterial_m=(10.0, 13.0),
     block_weights=(0.30, 0.32, 0.12, 0.06, 0.20),
     street_tree_p=0.6,
     street_parking_p=0.75,
@@ -248,6 +250,8 @@ _TARGET = _Style(
     pile=((190, 176, 142), (122, 118, 112), (92, 78, 62), (44, 44, 46), (160, 150, 134)),
     water=((56, 72, 66), (46, 62, 70), (70, 86, 72)),
     soil=((132, 112, 84), (150, 128, 98), (112, 96, 76)),
+    sports=((170, 92, 62), (150, 72, 60), (86, 128, 72), (64, 92, 128), (120, 120, 116)),
+    pool=((92, 168, 178), (60, 120, 150), (70, 90, 96)),
     sun_az_deg=(135.0, 165.0),
     sun_el_deg=(42.0, 55.0),
     gains=(1.0, 1.0, 1.0),
@@ -263,14 +267,14 @@ _TARGET = _Style(
 # warmer roofs and dry grass, low western sun with long shadows, warm colour cast.
 _SOURCE = _Style(
     block_m=(55.0, 95.0),
-    street_m=(5.5, 8.5),
-    sidewalk_m=(1.5, 2.5),
+    street_m=(5.0, 8.0),
+    sidewalk_m=(1.2, 2.2),
     drop_edge=0.08,
     node_jitter_m=1.5,
     slant=0.03,
     arterials=2,
-    arterial_m=(9.0, 13.0),
-    block_weights=(0.44, 0.14, 0.10, 0.12, 0.20),
+    arterial_m=(8.0, 11.0),
+    block_weights=(0.46, 0.14, 0.10, 0.08, 0.22),
     street_tree_p=0.35,
     street_parking_p=0.85,
     parking_gap_m=(0.5, 2.5),
@@ -297,6 +301,8 @@ _SOURCE = _Style(
     pile=((214, 190, 146), (150, 140, 126), (110, 86, 62)),
     water=((40, 70, 90), (50, 84, 96)),
     soil=((170, 134, 92), (186, 150, 104)),
+    sports=((196, 100, 56), (120, 150, 70), (70, 110, 160)),
+    pool=((80, 180, 200), (60, 140, 180)),
     sun_az_deg=(230.0, 260.0),
     sun_el_deg=(28.0, 36.0),
     gains=(1.08, 1.0, 0.88),
@@ -347,13 +353,14 @@ class _Canvas:
     def _px(self, pts_m: F64) -> npt.NDArray[np.int32]:
         # Cell centres sit at (i + 0.5) * res; cv2 pixel centres at integers; 4 fraction bits.
         px = pts_m / self.res - 0.5 - np.array([self.x0, self.y0])
-        return np.round(px * 16.0).astype(np.int32)
+        return np.asarray(np.round(px * 16.0), np.int32)
 
     def fill(self, mask: BoolA, cls: int, mat: int, col: RGB, h_m: float = 0.0) -> None:
-        self.lab[mask] = cls
-        self.mat[mask] = mat
-        self.col[mask] = col
-        self.hgt[mask] = int(min(25.5, h_m) * 10)
+        np.putmask(self.lab, mask, cls)
+        np.putmask(self.mat, mask, mat)
+        np.putmask(self.hgt, mask, int(min(25.5, h_m) * 10))
+        for k in range(3):
+            np.putmask(self.col[..., k], mask, col[k])
 
     def poly(self, pts_m: F64, cls: int, mat: int, col: RGB, h_m: float = 0.0) -> None:
         p = [self._px(pts_m)]
@@ -411,7 +418,7 @@ class _Block:
         """Local (col, row) indices of points in metres."""
         res = self.canvas.res
         px = np.floor(pts_m / res) - np.array([self.x0, self.y0])
-        return px.astype(np.intp)
+        return np.asarray(px, np.intp)
 
     def fits(self, poly_m: F64, clear_m: float) -> bool:
         """Corners, edge midpoints and centre at least ``clear_m`` inside the block."""
@@ -435,6 +442,27 @@ class _Block:
         res = self.canvas.res
         jitter = rng.random((pick.size, 2))
         return np.stack([(cols + self.x0 + jitter[:, 0]), (rows + self.y0 + jitter[:, 1])], 1) * res
+
+
+class _Plan:
+    """Deferred drawing of a residential block plus an occupancy mask of placed houses."""
+
+    def __init__(self, block: _Block, occ: U8) -> None:
+        self.block = block
+        self.occ = occ
+        self.ground: list[Callable[[], None]] = []
+        self.roofs: list[Callable[[], None]] = []
+
+    def free(self, poly_m: F64) -> bool:
+        """No corner, edge midpoint or centre of the polygon on a placed house."""
+        mids = (poly_m + np.roll(poly_m, -1, axis=0)) / 2.0
+        ij = self.block.local(np.vstack([poly_m, mids, poly_m.mean(axis=0, keepdims=True)]))
+        h, w = self.occ.shape
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        return not bool(self.occ[ij[ok, 1], ij[ok, 0]].any())
+
+    def take(self, poly_m: F64) -> None:
+        cv2.fillPoly(self.occ, [self.block.canvas._px(poly_m)], (1,), cv2.LINE_8, 4)
 
 
 # --------------------------------------------------------------------------- generator
@@ -609,7 +637,7 @@ class _Generator:
         free = (self.cv.lab == VOID).astype(np.uint8)
         n, comp, stats, _ = cv2.connectedComponentsWithStats(free, connectivity=4)
         del free
-        res, rng = self.res, self.rng
+        res = self.res
         infos: list[_Block] = []
         for k in range(1, n):
             x0, y0, bw, bh, area = (int(v) for v in stats[k])
@@ -639,12 +667,13 @@ class _Generator:
         kinds = self._assign(infos)
         for blk, kind in zip(infos, kinds, strict=True):
             self._fillers()[kind](blk)
-            sl = (slice(blk.y0, blk.y0 + blk.mask.shape[0]), slice(blk.x0, blk.x0 + blk.mask.shape[1]))
+            bh, bw = blk.mask.shape
+            sl = (slice(blk.y0, blk.y0 + bh), slice(blk.x0, blk.x0 + bw))
             m, loc = blk.mask, blk.canvas
-            self.cv.lab[sl][m] = loc.lab[m]
-            self.cv.mat[sl][m] = loc.mat[m]
-            self.cv.col[sl][m] = loc.col[m]
-            self.cv.hgt[sl][m] = loc.hgt[m]
+            np.copyto(self.cv.lab[sl], loc.lab, where=m)
+            np.copyto(self.cv.mat[sl], loc.mat, where=m)
+            np.copyto(self.cv.hgt[sl], loc.hgt, where=m)
+            np.copyto(self.cv.col[sl], loc.col, where=m[..., None])
 
     def _fillers(self) -> dict[str, Callable[[_Block], None]]:
         return {
@@ -698,41 +727,59 @@ class _Generator:
                 r = rng.uniform(1.0, 3.0)
                 b.canvas.circle(c, r, CLUTTER, _SOIL, self.pick(st.soil), 0.3)
 
+    def _block_edges(self, b: _Block, min_len: float) -> list[tuple[F64, F64, float]]:
+        """Straight edges of the block outline: (start, unit direction, length), metres."""
+        m8 = b.mask.view(np.uint8)
+        contours, _ = cv2.findContours(m8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cnt = max(contours, key=cv2.contourArea)
+        poly = cv2.approxPolyDP(cnt, max(1.0, 2.0 / self.res), True).reshape(-1, 2)
+        pts = (poly.astype(np.float64) + np.array([b.x0, b.y0]) + 0.5) * self.res
+        out = []
+        for k in range(len(pts)):
+            p, q = pts[k], pts[(k + 1) % len(pts)]
+            length = float(np.linalg.norm(q - p))
+            if length >= min_len:
+                out.append((p, (q - p) / length, length))
+        return out
+
+    def _inward(self, b: _Block, p: F64, e: F64, length: float) -> F64 | None:
+        """The normal of an outline edge that points into the block (None if unclear)."""
+        n = np.array([-e[1], e[0]])
+        mid = p + e * length / 2
+        probe = b.local(np.stack([mid + n * 4.0, mid - n * 4.0]))
+        h, w = b.mask.shape
+        vals = []
+        for cx, cy in probe:
+            inside = 0 <= cx < w and 0 <= cy < h
+            vals.append(float(b.dt_m[cy, cx]) if inside else -1.0)
+        if max(vals) <= 0.0:
+            return None
+        return n if vals[0] >= vals[1] else -n
+
     def _residential(self, b: _Block) -> None:
         rng, st, f, cv = self.rng, self.st, b.frame, b.canvas
         grass = self.pick(st.grass)
         cv.fill(b.mask, LOW_VEGETATION, _GRASS, grass)
-        setback = rng.uniform(3.0, 7.0)
-        # Rows of houses: (front line, direction the front faces, where lots/driveways end,
-        # deepest house). Thin blocks get one row; deep ones an access lane with two more.
-        rows: list[tuple[float, float, float, float]] = []
-        if f.lv >= 14.0:
-            setback = min(setback, f.lv - 12.5)
-            for side in (-1.0, 1.0):
-                rows.append((side * (f.lv - setback), side, side * (f.lv + 1), 13.0))
-        else:
-            setback = min(setback, 2.0)
-            rows.append((f.lv - setback, 1.0, f.lv + 1, 2 * f.lv - setback - 2.0))
-        # Deep or merged blocks: access lanes with a row of houses either side.
+        setback = min(rng.uniform(3.0, 7.0), max(1.0, f.lv - 10.0))
+        occ = np.zeros(b.mask.shape, np.uint8)  # placed houses, grown by a margin
+        plan = _Plan(b, occ)
+        # Rows along every straight stretch of the outline, fronts facing the street.
+        for p, e, length in self._block_edges(b, 12.0):
+            n_in = self._inward(b, p, e, length)
+            if n_in is None:
+                continue
+            self._row(plan, p, e, n_in, length, setback, grass, dmax=min(13.0, f.lv * 1.6))
+        # Deep or merged blocks: access lanes through the middle with houses either side.
         n_lanes = int((2 * f.lv - 2 * (setback + 13.0 + 10.0)) // 52.0)
         for k in range(n_lanes):
             mid = -f.lv + setback + 23.0 + (k + 0.5) * (2 * f.lv - 2 * setback - 46.0) / n_lanes
             lane = f.box(-f.lu - 5, f.lu + 5, mid - 2.5, mid + 2.5)
             cv.poly(lane, IMPERVIOUS, _ASPHALT, self.pick(st.asphalt))
             for side in (-1.0, 1.0):
-                rows.append((mid + side * 5.5, -side, mid + side * 2.0, 12.0))
-        ground: list[Callable[[], None]] = []
-        roofs: list[Callable[[], None]] = []
-        for front, side, edge, dmax in rows:
-            a = -f.lu + rng.uniform(1.0, 6.0)
-            while a < f.lu - 6.0:
-                w, gap = self.u(st.house_w_m), rng.uniform(3.0, 8.0)
-                d = min(rng.uniform(9.0, 13.0), dmax)
-                if d >= 6.0:
-                    self._house(b, a, w, d, gap, front, side, edge, grass, ground, roofs)
-                a += w + gap
-        # Lots before houses, so no lot paints over the opposite row.
-        for op in ground + roofs:
+                p = f.pt(-f.lu, mid + side * 2.5)
+                self._row(plan, p, f.u, f.v * side, 2 * f.lu, 3.0, grass, dmax=12.0)
+        # Lots before houses, so no lot paints over a neighbouring row.
+        for op in plan.ground + plan.roofs:
             op()
         # Garden extras go on garden cells only.
         garden = (b.dt_m > setback + 3.0) & (cv.lab == LOW_VEGETATION)
@@ -740,64 +787,89 @@ class _Generator:
         for c in b.sample(rng, garden, int(n_x * st.garden_trees * 2)):
             self.add_tree(c, rng.uniform(1.8, 4.5))
         for c in b.sample(rng, garden, max(1, n_x)):
-            k = rng.random()
+            pick = rng.random()
             u = _rot(f.u, rng.uniform(-10, 10))
-            if k < 0.55:
+            if pick < 0.55:
                 poly = _rect(c, u, rng.uniform(0.8, 2.0), rng.uniform(0.8, 1.8))
                 cv.poly(poly, CLUTTER, _CONTAINER, self.pick(st.container + st.soil), 0.8)
-            elif k < 0.8:
+            elif pick < 0.8:
                 cv.poly(_rect(c, u, 1.5, 1.2), BUILDING, _FLAT_ROOF, self.pick(st.flat_roof), 2.5)
             else:
                 cv.circle(c, rng.uniform(1.5, 3.0), CLUTTER, _SOIL, self.pick(st.soil), 0.2)
 
+    def _row(
+        self,
+        plan: _Plan,
+        p: F64,
+        e: F64,
+        n_in: F64,
+        length: float,
+        setback: float,
+        grass: RGB,
+        dmax: float,
+    ) -> None:
+        """Houses along a street front from p in direction e, set back towards n_in."""
+        rng, st = self.rng, self.st
+        a = rng.uniform(1.0, 5.0)
+        while a < length - 6.0:
+            w, gap = self.u(st.house_w_m), rng.uniform(3.0, 8.0)
+            d = min(rng.uniform(9.0, 13.0), dmax)
+            if d >= 6.0 and a + w <= length:
+                self._house(plan, p, e, n_in, a, w, d, gap, setback, grass)
+            a += w + gap
+
     def _house(
         self,
-        b: _Block,
+        plan: _Plan,
+        p: F64,
+        e: F64,
+        n_in: F64,
         a: float,
         w: float,
         d: float,
         gap: float,
-        front: float,
-        side: float,
-        edge: float,
+        setback: float,
         grass: RGB,
-        ground: list[Callable[[], None]],
-        roofs: list[Callable[[], None]],
     ) -> None:
-        """Plan one house with its lot, patio, driveway and car; queue the drawing."""
-        rng, st, cv, f = self.rng, self.st, b.canvas, b.frame
-        bc = front - side * d / 2 - side * rng.uniform(0.0, 1.5)
-        ac = a + w / 2
-        u = _rot(f.u, rng.normal(0.0, 2.0))
-        c = f.pt(ac, bc)
+        """Plan one house with its lot, patio, driveway, car and garden; queue the drawing."""
+        rng, st, b = self.rng, self.st, plan.block
+        cv = b.canvas
+        back = setback + rng.uniform(0.0, 1.5)
+        u = _rot(e, rng.normal(0.0, 2.0))
+        c = p + e * (a + w / 2) + n_in * (back + d / 2)
         body = _rect(c, u, w / 2, d / 2)
-        if not b.fits(body, 1.0):
+        if not b.fits(body, 1.0) or not plan.free(body):
             return
-        lot = f.box(a - gap / 2, a + w + gap / 2, edge, bc - side * (d / 2 + 14))
+        plan.take(_rect(c, u, w / 2 + 1.5, d / 2 + 1.5))
+
+        def strip(a0: float, a1: float, n0: float, n1: float) -> F64:
+            return np.stack([p + e * a0 + n_in * n0, p + e * a1 + n_in * n0,
+                             p + e * a1 + n_in * n1, p + e * a0 + n_in * n1])  # fmt: skip
+
+        lot = strip(a - gap / 2, a + w + gap / 2, -1.0, back + d + 14.0)
         if rng.random() < 0.05:
             # Construction site: bare soil and material heaps (clutter), no house yet.
             soil = self.pick(st.soil)
-            ground.append(lambda: cv.poly(lot, CLUTTER, _SOIL, soil))
+            plan.ground.append(lambda: cv.poly(lot, CLUTTER, _SOIL, soil))
             heap = _rect(c, u, w / 3, d / 3)
             heap_col = self.pick(st.pile)
-            roofs.append(lambda: cv.poly(heap, CLUTTER, _PILE, heap_col, 1.5))
+            plan.roofs.append(lambda: cv.poly(heap, CLUTTER, _PILE, heap_col, 1.5))
             return
         lot_col = self.pick((grass,), 7.0)
-        ground.append(lambda: cv.poly(lot, LOW_VEGETATION, _GRASS, lot_col))
+        plan.ground.append(lambda: cv.poly(lot, LOW_VEGETATION, _GRASS, lot_col))
         if rng.random() < 0.5:
-            pw = w * rng.uniform(0.4, 0.7)
-            pd = rng.uniform(2.5, 4.0)
-            patio = _rect(c - f.v * side * (d / 2 + pd / 2), u, pw / 2, pd / 2)
+            pw, pd = w * rng.uniform(0.4, 0.7), rng.uniform(2.5, 4.0)
+            patio = _rect(c + n_in * (d / 2 + pd / 2), u, pw / 2, pd / 2)
             p_col = self.pick(st.pavers)
-            roofs.append(lambda: cv.poly(patio, IMPERVIOUS, _PAVERS, p_col))
+            plan.roofs.append(lambda: cv.poly(patio, IMPERVIOUS, _PAVERS, p_col))
         if gap >= 4.0:
-            dw0 = a + w + 0.4
-            drive = f.box(dw0, dw0 + 2.8, bc, edge + side * 2.0)
+            drive = strip(a + w + 0.4, a + w + 3.2, -3.0, back + d * 0.8)
             d_mat = _PAVERS if rng.random() < 0.6 else _ASPHALT
             d_col = self.pick(st.pavers if d_mat == _PAVERS else st.asphalt)
-            roofs.append(lambda: cv.poly(drive, IMPERVIOUS, d_mat, d_col))
+            plan.roofs.append(lambda: cv.poly(drive, IMPERVIOUS, d_mat, d_col))
             if rng.random() < 0.45:
-                self.add_car(f.pt(dw0 + 1.4, front + side * rng.uniform(-3.0, 1.0)), f.v)
+                spot = p + e * (a + w + 1.8) + n_in * rng.uniform(2.5, max(2.6, back))
+                self.add_car(spot, n_in)
         h = rng.uniform(6.5, 11.0)
         roof = self.pick(st.roof)
         if rng.random() < st.gable_p:
@@ -808,18 +880,23 @@ class _Generator:
             for sgn in (-1.0, 1.0):
                 half = _rect(c + nrm * sgn * across / 4, ridge, along / 2, across / 4)
                 h_col = _scale(roof, self.roof_shade(nrm * sgn))
-                roofs.append(partial(cv.poly, half, BUILDING, _ROOF, h_col, h))
+                plan.roofs.append(partial(cv.poly, half, BUILDING, _ROOF, h_col, h))
         else:
             fr = self.pick(st.flat_roof)
-            roofs.append(lambda: cv.poly(body, BUILDING, _FLAT_ROOF, fr, h))
+            plan.roofs.append(lambda: cv.poly(body, BUILDING, _FLAT_ROOF, fr, h))
         if rng.random() < 0.35:
             win = _rect(c + u * rng.uniform(-w / 4, w / 4), u, 0.6, 0.5)
-            roofs.append(lambda: cv.poly(win, BUILDING, _GLASS, (48, 52, 60), h))
+            plan.roofs.append(lambda: cv.poly(win, BUILDING, _GLASS, (48, 52, 60), h))
+        if rng.random() < 0.07:
+            pool = _rect(c + n_in * (d / 2 + 8), u, rng.uniform(3, 5), rng.uniform(1.8, 2.5))
+            if b.fits(pool, 0.5) and plan.free(pool):
+                pool_col = self.pick(st.pool, 5.0)
+                plan.roofs.append(lambda: cv.poly(pool, CLUTTER, _WATER, pool_col))
         if rng.random() < 0.25:
-            shed = _rect(c - f.v * side * (d / 2 + 9), u, 1.5, 1.2)
-            if b.fits(shed, 0.5):
+            shed = _rect(c + n_in * (d / 2 + 9), u, 1.5, 1.2)
+            if b.fits(shed, 0.5) and plan.free(shed):
                 s_col = self.pick(st.flat_roof + st.roof)
-                roofs.append(lambda: cv.poly(shed, BUILDING, _FLAT_ROOF, s_col, 2.5))
+                plan.roofs.append(lambda: cv.poly(shed, BUILDING, _FLAT_ROOF, s_col, 2.5))
 
     def _perimeter(self, b: _Block) -> None:
         rng, st, f, cv = self.rng, self.st, b.frame, b.canvas
@@ -911,6 +988,17 @@ class _Generator:
             for c in b.sample(rng, dt > 10.0, 1):
                 poly = _rect(c, f.u, rng.uniform(5, 8), rng.uniform(4, 6))
                 cv.poly(poly, CLUTTER, _PILE, self.pick(st.pile[:1] + st.soil), 0.0)
+        if rng.random() < 0.6:
+            # Sports ground: clay, tartan or turf, with white lines; clutter in Potsdam.
+            hl, hw = rng.uniform(14.0, 22.0), rng.uniform(8.0, 15.0)
+            for c in b.sample(rng, dt > hw + 1.0, 1):
+                court = _rect(c, f.u, hl, hw)
+                if b.fits(court, 1.0):
+                    cv.poly(court, CLUTTER, _GROUND, self.pick(st.sports, 5.0))
+                    lines = np.vstack([court, court[:1]])
+                    cv.line(lines, 0.15, CLUTTER, _PAINT, (226, 226, 222))
+                    mid = (court[0] + court[1]) / 2, (court[2] + court[3]) / 2
+                    cv.line(np.stack(mid), 0.15, CLUTTER, _PAINT, (226, 226, 222))
         n_trees = int(b.area_m2 / st.park_m2_per_tree)
         centres = b.sample(rng, dt > 3.0, max(1, n_trees // 6))
         if len(centres):
@@ -918,7 +1006,9 @@ class _Generator:
                 c = centres[int(rng.integers(len(centres)))] + rng.normal(0.0, 9.0, 2)
                 ij = b.local(c[None, :])[0]
                 hh, ww = b.mask.shape
-                if 0 <= ij[0] < ww and 0 <= ij[1] < hh and dt[ij[1], ij[0]] > 1.0:
+                inside = 0 <= ij[0] < ww and 0 <= ij[1] < hh
+                # Trees on lawn only, not in the pond or on the sports ground.
+                if inside and dt[ij[1], ij[0]] > 1.0 and cv.lab[ij[1], ij[0]] == LOW_VEGETATION:
                     self.add_tree(c, rng.uniform(2.5, 6.0))
 
     def _parking(self, b: _Block) -> None:
@@ -957,6 +1047,8 @@ class _Generator:
                 self.pick(st.grass))  # fmt: skip
         nu = max(1, round(2 * f.lu / rng.uniform(35.0, 60.0)))
         nv = max(1, round(2 * f.lv / rng.uniform(30.0, 50.0)))
+        if nu * nv == 1 and f.lu > 15.0:
+            nu = 2  # room for a hall and a yard
         cu, cvv = 2 * f.lu / nu, 2 * f.lv / nv
         cells = {
             "hall": self._cell_hall,
@@ -964,11 +1056,15 @@ class _Generator:
             "piles": self._cell_piles,
             "lot": self._cell_lot,
         }
-        kinds = tuple(cells)
+        names = tuple(cells)
+        kinds = [names[int(k)] for k in rng.choice(4, size=nu * nv, p=[0.44, 0.24, 0.24, 0.08])]
+        if not {"containers", "piles"} & set(kinds):
+            # Every works has a storage yard: the main source of clutter.
+            kinds[int(rng.integers(len(kinds)))] = "containers" if rng.random() < 0.5 else "piles"
         for i in range(nu):
             for j in range(nv):
                 a0, b0 = -f.lu + i * cu, -f.lv + j * cvv
-                kind = kinds[int(rng.choice(4, p=[0.5, 0.22, 0.2, 0.08]))]
+                kind = kinds[i * nv + j]
                 m = rng.uniform(2.5, 5.0)
                 cell = (a0 + m, a0 + cu - m, b0 + m, b0 + cvv - m)
                 if cell[1] - cell[0] < 6 or cell[3] - cell[2] < 6:
@@ -1062,18 +1158,25 @@ class _Generator:
             cv.circle(c, r, TREE, _TREE_M, col, h)
 
     # ------------------------------------------------------------------ rendering
+    def white(self, amplitude: float) -> F32:
+        """Uniform white noise with standard deviation ``amplitude`` (cheap int8 draws)."""
+        q = self.rng.integers(-63, 64, (self.n, self.n), dtype=np.int8)
+        out = q.astype(np.float32)
+        out *= np.float32(amplitude / 36.95)  # std of U{-63..63} is 36.95
+        return out
+
     def noise(self, scale_m: float) -> F32:
         """Unit-variance smooth noise with features of about ``scale_m`` metres."""
         n = self.n
         s = scale_m / self.res
         if s < 1.5:
-            return self.rng.standard_normal((n, n), dtype=np.float32)
+            return self.white(1.0)
         g = max(2, math.ceil(n / s) + 1)
         grid = self.rng.standard_normal((g, g), dtype=np.float32)
-        big = cv2.resize(grid, (n, n), interpolation=cv2.INTER_CUBIC)
+        big = np.asarray(cv2.resize(grid, (n, n), interpolation=cv2.INTER_CUBIC), np.float32)
         std = float(big[:: max(1, n // 200), :: max(1, n // 200)].std()) + 1e-6
         big *= np.float32(1.0 / std)
-        return np.asarray(big, np.float32)
+        return big
 
     def shadows(self) -> U8:
         """Soft cast-shadow mask (0..255) from heights along the sun direction."""
@@ -1092,40 +1195,40 @@ class _Generator:
                 dst = s[max(0, dy) : n - max(0, -dy), max(0, dx) : n - max(0, -dx)]
                 np.maximum(dst, src, out=dst)
             step *= 2
-        mask = ((s > h + 3) * 255).astype(np.uint8)
+        h += 3  # tolerance: a surface does not shadow itself
+        mask = (s > h).view(np.uint8) * np.uint8(255)
         del s, h
         k = max(3, 2 * round(0.3 / self.res) + 1)
         return np.asarray(cv2.blur(mask, (k, k)), np.uint8)
 
     def crown_relief(self, mult: F32) -> None:
         """Shade tree crowns as domes lit from the sun (multiplies ``mult`` in place)."""
-        tree = (self.cv.lab == TREE).astype(np.uint8)
-        if not tree.any():
+        tree = (self.cv.lab == TREE).view(np.uint8)
+        idx = np.flatnonzero(tree)
+        if idx.size == 0:
             return
         radius = 3.0
-        dt = cv2.distanceTransform(tree, cv2.DIST_L2, 3)
+        dt = np.asarray(cv2.distanceTransform(tree, cv2.DIST_L2, 3), np.float32)
         dt *= np.float32(self.res)
         np.minimum(dt, np.float32(radius), out=dt)
-        gx = cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(dt, cv2.CV_32F, 0, 1, ksize=3)
-        # dz/d(dt) of a dome, steep at the rim and flat at the top.
-        dt *= np.float32(-1.8 / radius)
-        dt += np.float32(1.8)
-        dt *= np.float32(1.0 / (8.0 * self.res))  # Sobel gain and metres per pixel
-        gx *= dt
-        gy *= dt
+        gx = np.asarray(cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3), np.float32).ravel()[idx]
+        gy = np.asarray(cv2.Sobel(dt, cv2.CV_32F, 0, 1, ksize=3), np.float32).ravel()[idx]
+        d = dt.ravel()[idx]
         del dt
+        # dz/d(dt) of a dome: steep at the rim, flat on top; Sobel gain 8, metres per px.
+        slope = (np.float32(1.8) - d * np.float32(1.8 / radius)) * np.float32(1 / (8 * self.res))
+        gx *= slope
+        gy *= slope
         el = self.sun_el
         lx, ly = self.sun_xy * math.cos(el)
         lz = math.sin(el)
         lam = (np.float32(lz) - gx * np.float32(lx) - gy * np.float32(ly)) / np.sqrt(
             gx * gx + gy * gy + np.float32(1.0)
         )
-        del gx, gy
         lam *= np.float32(1.0 / lz)
         np.clip(lam, 0.35, 1.5, out=lam)
-        sel = tree.astype(bool)
-        mult[sel] *= lam[sel]
+        flat = mult.reshape(-1)
+        flat[idx] *= lam
 
     def render(self) -> U8:
         st, n, cv = self.st, self.n, self.cv
@@ -1142,32 +1245,32 @@ class _Generator:
         drift += np.float32(1.0)
         ang = self.rng.uniform(0, 2 * math.pi)
         ramp = np.linspace(-0.5, 0.5, n, dtype=np.float32) * np.float32(st.illum_amp)
-        drift += ramp[:, None] * np.float32(math.sin(ang)) + ramp[None, :] * np.float32(
-            math.cos(ang)
-        )
+        drift += ramp[:, None] * np.float32(math.sin(ang))
+        drift += ramp[None, :] * np.float32(math.cos(ang))
         mult *= drift
         del drift
         hue = self.noise(25.0)
         hue *= _TEX_HUE[cv.mat]
         shadow = self.shadows()
+        levels = np.arange(256, dtype=np.float32) / np.float32(255.0)
         out = np.empty((n, n, 3), np.uint8)
         for ch in range(3):
             x = cv.col[..., ch].astype(np.float32)
             x *= mult
-            x *= (1.0 - np.arange(256, dtype=np.float32) * np.float32(st.shadow_strength[ch] / 255))[
-                shadow
-            ]
+            # Shadow darkening, channel gain and contrast folded into one lookup.
+            gain = st.gains[ch] * st.contrast
+            x *= (np.float32(gain) * (1 - levels * np.float32(st.shadow_strength[ch])))[shadow]
             if ch == 0:
-                x *= 1.0 + hue
+                hue += np.float32(1.0)
+                x *= hue
             elif ch == 2:
-                x *= 1.0 - hue
-            x *= np.float32(st.gains[ch] * st.contrast)
-            x += np.float32(st.haze[ch] - 128.0 * (st.contrast - 1.0))
+                np.subtract(np.float32(2.0), hue, out=hue)  # 1 - original hue
+                x *= hue
+            x += np.float32(st.haze[ch] - 128.0 * (st.contrast - 1.0) + 0.5)
             x = np.asarray(cv2.GaussianBlur(x, (0, 0), st.blur_px), np.float32)
-            x += self.rng.standard_normal((n, n), dtype=np.float32) * np.float32(st.noise_sigma)
-            x += np.float32(0.5)
+            x += self.white(st.noise_sigma)
             np.clip(x, 0.0, 255.0, out=x)
-            out[..., ch] = x.astype(np.uint8)
+            out[..., ch] = x  # truncation after +0.5 rounds
             del x
         return out
 
@@ -1257,6 +1360,6 @@ def load_world(directory: Path) -> World:
         raise WorldError(f"{d}: image sizes {bgr.shape[:2]}/{labels.shape} != world.json {shape}")
     if int(labels.max()) >= NUM_CLASSES:
         raise WorldError(f"{d / 'labels.png'} holds class id {int(labels.max())} > 6")
-    rgb = np.ascontiguousarray(bgr[..., ::-1])
-    return World(rgb=rgb, labels=np.asarray(labels, np.uint8), resolution_m=res, style=style,
-                 seed=seed)  # fmt: skip
+    rgb = np.ascontiguousarray(np.asarray(bgr, np.uint8)[..., ::-1])
+    lab = np.asarray(labels, np.uint8)
+    return World(rgb=rgb, labels=lab, resolution_m=res, style=style, seed=seed)

@@ -11,6 +11,7 @@ from pydantic import ValidationError
 from service import labels, missions
 from service.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
 from service.errors import ERROR_RESPONSES, NotFound, Unprocessable
+from service.images import inspect_png, sha256
 from service.models import Frame
 from service.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
 
@@ -74,11 +75,14 @@ def upload_frame(
     planning step sees it). Same seq and bytes again: 200 with the stored frame."""
     frame_meta = _parse_meta(meta)
     png = image.file.read()
+    # The expensive checks run before the write transaction, which stays short.
+    info, digest = inspect_png(png), sha256(png)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id)
         env = missions.get_environment(session, mission.environment_id)
         frame, created = missions.store_frame(
-            session=session, env=env, mission=mission, meta=frame_meta, png=png
+            session=session, env=env, mission=mission, meta=frame_meta, png=png, info=info,
+            digest=digest,
         )
     if not created:
         response.status_code = 200

@@ -92,18 +92,23 @@ class Worker:
             time.sleep(min(self.settings.job_heartbeat_s, 1.0))
             with unit_of_work(self.sessions) as session:
                 mine = queue.heartbeat(session, job_id, self.name)
-            if not mine and child.poll() is None:
-                log.warning("job %s was cancelled or taken away; stopping it", job_id)
-                child.terminate()
-                try:
-                    child.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    child.kill()
-                with unit_of_work(self.sessions) as session:
-                    queue.finish(
-                        session, job_id, self.name, status="cancelled", error="cancelled by request"
-                    )
-                return
+            if mine or child.poll() is not None:
+                continue
+            with self.sessions() as session:
+                job = session.get(Job, job_id)
+                cancelled = job is not None and job.status == "running" and job.cancel_requested
+            if not cancelled:
+                continue  # the job process finished the job itself and is exiting
+            log.warning("job %s was cancelled; stopping its process", job_id)
+            child.terminate()
+            try:
+                child.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                child.kill()
+            with unit_of_work(self.sessions) as session:
+                queue.finish(session, job_id, self.name, status="cancelled",
+                             error="cancelled by request")
+            return
         if child.returncode != 0:
             with unit_of_work(self.sessions) as session:
                 job = session.get(Job, job_id)

@@ -1,0 +1,57 @@
+"""A real uvicorn server on loopback in a process of its own, for benchmarks (so the client's
+work does not share the server's GIL)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import httpx
+
+from service.auth import Role, create_token
+from service.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.settings import Settings
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def live_server(settings: Settings) -> Iterator[str]:
+    port = free_port()
+    env = {**os.environ, **{f"IPP_{k.upper()}": str(v)
+                            for k, v in settings.model_dump(mode="json").items() if v is not None}}
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
+                             "--port", str(port)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(f"{url}/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        else:
+            raise RuntimeError("server did not start")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def token(settings: Settings, role: str) -> str:
+    engine = engine_from_settings(settings)
+    with unit_of_work(make_sessionmaker(engine)) as session:
+        _p, value = create_token(session=session, role=Role(role), name=f"bench-{role}")
+    engine.dispose()
+    return value

@@ -1,0 +1,164 @@
+"""Benchmark of the semantic map and the frontier planner on a Potsdam-sized (6000 x 6000) area.
+
+Run: .venv/bin/python benchmarks/planning.py
+Prints: fusing one 400 x 400 frame (K = 7), map memory, one planning step with all frontier
+candidates (vs. a dense cv2.integral baseline), and the per-candidate scoring cost for several
+footprint sizes (vs. direct window sums).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import cv2
+import numpy as np
+
+from service.mapping import SemanticMap, Window
+from service.planning import (
+    _TILE,
+    _active_tiles,
+    _scores,
+    _SparsePrefix,
+    frontier_candidates,
+    information_scores,
+    plan_next_waypoint,
+)
+
+H = W = 6000
+K = 7
+FRAME = 400
+
+
+def median_ms(fn: Callable[[], Any], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def random_frame(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    logits = rng.normal(size=(K, FRAME, FRAME)).astype(np.float32)
+    probs = np.exp(logits)
+    probs /= probs.sum(axis=0)
+    return probs, rng.random((FRAME, FRAME), dtype=np.float32)
+
+
+def dense_scores(
+    unknown: np.ndarray,
+    unc: np.ndarray,
+    tc: np.ndarray,
+    centers: np.ndarray,
+    half: int,
+    c_u: float,
+) -> np.ndarray:
+    """Baseline: per-cell value over the whole map and one dense float64 summed-area table."""
+    value = unc / np.maximum(tc, 1).astype(np.float32)
+    value[unknown] = c_u
+    sat = cv2.integral(value, sdepth=cv2.CV_64F)
+    r0 = np.clip(centers[:, 0] - half, 0, H)
+    r1 = np.clip(centers[:, 0] + half + 1, 0, H)
+    c0 = np.clip(centers[:, 1] - half, 0, W)
+    c1 = np.clip(centers[:, 1] + half + 1, 0, W)
+    return np.asarray(sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0])
+
+
+def naive_scores(value: np.ndarray, centers: np.ndarray, half: int) -> np.ndarray:
+    """Baseline: sum each window directly (cost grows with the footprint area)."""
+    out = np.empty(len(centers))
+    for i, (r, c) in enumerate(centers):
+        out[i] = value[max(r - half, 0) : r + half + 1, max(c - half, 0) : c + half + 1].sum()
+    return out
+
+
+def main() -> None:
+    rng = np.random.default_rng(0)
+    print(f"OpenCV threads: {cv2.getNumThreads()}")
+    t0 = time.perf_counter()
+    m = SemanticMap(H, W, K)
+    print(f"map construction (preallocated): {(time.perf_counter() - t0) * 1e3:.0f} ms")
+    print(f"map memory (all layers, {H}x{W}, K={K}): {m.nbytes / 2**20:.0f} MiB")
+
+    # Fusion into a preallocated map; see SemanticMap(preallocate=False) for lazy pages.
+    frames = [random_frame(rng) for _ in range(4)]
+    windows = [
+        Window(int(rng.integers(0, H - FRAME)), int(rng.integers(0, W - FRAME)), FRAME, FRAME)
+        for _ in range(30)
+    ]
+    cold = []
+    for i, win in enumerate(windows):
+        probs, unc = frames[i % 4]
+        t0 = time.perf_counter()
+        m.fuse(win, probs, unc, training=i % 3 == 0)
+        cold.append(time.perf_counter() - t0)
+    probs, unc = frames[0]
+    warm = median_ms(lambda: m.fuse(windows[0], probs, unc, training=False), 30)
+    print(
+        f"fuse one {FRAME}^2 frame: {np.median(cold) * 1e3:.2f} ms median over 30 new windows, "
+        f"{warm:.2f} ms median re-fusing one window"
+    )
+    small = np.ascontiguousarray(probs[:, ::2, ::2]), np.ascontiguousarray(unc[::2, ::2])
+    resized = median_ms(lambda: m.fuse(windows[1], *small, training=False), 10)
+    print(f"fuse one 200^2 frame enlarged to a 400^2 window: {resized:.2f} ms median")
+
+    # Planning on the 30-footprint map.
+    known, uncertainty, train = m.observed, m.uncertainty, m.train_hits
+    print(f"observed: {known.mean() * 100:.1f} % of the map")
+    result: list[Any] = []
+
+    def step() -> None:
+        result.append(
+            plan_next_waypoint(
+                known=known,
+                uncertainty=uncertainty,
+                train_count=train,
+                current_rc=(3000, 3000),
+                budget_left_s=1800.0,
+                resolution_m=0.15,
+                footprint_cells=FRAME,
+                rng=np.random.default_rng(0),
+            )
+        )
+
+    plan_ms = median_ms(step, 7)
+    cands = frontier_candidates(known, 100)
+    print(
+        f"planning step: {plan_ms:.1f} ms median, {len(cands)} frontier candidates, "
+        f"best {result[-1]}"
+    )
+    unknown = ~known
+    dense_ms = median_ms(lambda: dense_scores(unknown, uncertainty, train, cands, 200, 0.2), 3)
+    contour_ms = median_ms(
+        lambda: cv2.findContours(known.view(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE), 3
+    )
+    print(
+        f"  baseline: dense value map + cv2.integral scoring {dense_ms:.1f} ms "
+        f"+ whole-map findContours {contour_ms:.1f} ms"
+    )
+    ours = information_scores(unknown, uncertainty, train, cands, 200, 0.2)
+    base = dense_scores(unknown, uncertainty, train, cands, 200, 0.2)
+    print(f"  max |ours - dense| = {np.abs(ours - base).max():.2e} (score scale {base.max():.0f})")
+
+    # Per-candidate scoring cost vs the footprint half size, after the (footprint-independent)
+    # prefix tables are built once: 20000 random centres per size.
+    value = np.where(unknown, np.float32(0.2), uncertainty / np.maximum(train, 1))
+    many = np.stack([rng.integers(0, H, 20000), rng.integers(0, W, 20000)], axis=1)
+    build_ms = median_ms(
+        lambda: _SparsePrefix(known, uncertainty, train, 0.2, _active_tiles(known, _TILE)), 3
+    )
+    prefix = _SparsePrefix(known, uncertainty, train, 0.2, _active_tiles(known, _TILE))
+    print(f"per-candidate scoring cost (prefix tables built once in {build_ms:.1f} ms):")
+    for half in (50, 200, 800):
+        ours = median_ms(lambda h=half: _scores(prefix, (H, W), many, h, 0.2), 5)
+        naive = median_ms(lambda h=half: naive_scores(value, many[:50], h), 1)
+        print(
+            f"  half size {half:4d}: ours {ours / len(many) * 1e3:6.2f} us/candidate, "
+            f"direct window sums {naive / 50 * 1e3:9.1f} us/candidate"
+        )
+
+
+if __name__ == "__main__":
+    main()

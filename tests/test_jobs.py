@@ -1,0 +1,179 @@
+"""The job queue and the worker: atomic claims, stale heartbeats, retries, cancellation,
+and the whole train → evaluate → promote → rebuild chain on real processes."""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.history import rows as history_rows
+from service.jobs import queue
+from service.jobs.worker import Worker
+from service.migrate import upgrade
+from service.models import Environment, Evaluation, Job, Mission, ModelVersion, MapSnapshot
+from service.settings import Settings
+from tests.seed import seed_labelled_area
+
+
+def test_claim_is_exclusive_and_oldest_first(db_session: Session) -> None:
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    first = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id)
+    second = queue.enqueue(db_session, kind="rebuild_maps", environment_id=seeded.env_id)
+    a = queue.claim(db_session, worker="a")
+    b = queue.claim(db_session, worker="b")
+    assert (a.id, a.worker, a.status, a.attempts) == (first.id, "a", "running", 1)
+    assert b is not None and b.id == second.id
+    assert queue.claim(db_session, worker="c") is None
+
+
+def test_stale_job_is_requeued_then_fails_after_its_attempts(db_session: Session) -> None:
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id, max_attempts=2)
+    for attempt in (1, 2):
+        claimed = queue.claim(db_session, worker=f"w{attempt}")
+        assert claimed is not None and claimed.attempts == attempt
+        claimed.heartbeat_at = claimed.heartbeat_at - dt.timedelta(seconds=120)
+        db_session.flush()
+        assert queue.requeue_stale(db_session, stale_after_s=60) == [job.id]
+    db_session.refresh(job)
+    assert job.status == "failed" and "stopped heartbeating" in (job.error or "")
+
+
+def test_heartbeat_reports_cancellation(db_session: Session) -> None:
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    queue.enqueue(db_session, kind="train", environment_id=seeded.env_id)
+    job = queue.claim(db_session, worker="w")
+    assert job is not None and queue.heartbeat(db_session, job.id, "w")
+    queue.cancel(db_session, job)
+    assert not queue.heartbeat(db_session, job.id, "w")
+    assert not queue.heartbeat(db_session, job.id, "someone-else")
+
+
+def test_training_queued_once_per_area(db_session: Session) -> None:
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    queue.enqueue_training(db_session, environment_id=seeded.env_id, mission_id=None)
+    with pytest.raises(Exception, match="already"):
+        queue.enqueue_training(db_session, environment_id=seeded.env_id, mission_id=None)
+
+
+# --- real processes on a SQLite file --------------------------------------------------------
+
+
+@pytest.fixture
+def file_settings(tmp_path: Path) -> Settings:
+    settings = Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False,
+                        job_stale_after_s=3.0, job_heartbeat_s=0.5, job_poll_s=0.2,
+                        cache_dir=tmp_path / "cache")
+    settings.data_dir.mkdir(parents=True)
+    upgrade(settings.effective_database_url)
+    return settings
+
+
+@pytest.fixture
+def file_sessions(file_settings: Settings) -> sessionmaker[Session]:
+    engine = engine_from_settings(file_settings)
+    yield make_sessionmaker(engine)
+    engine.dispose()
+
+
+def _env(settings: Settings) -> dict[str, str]:
+    return {**os.environ, **{f"IPP_{k.upper()}": str(v) for k, v in
+                             settings.model_dump(mode="json").items() if v is not None}}
+
+
+def _wait(sessions: sessionmaker[Session], job_id: int, statuses: set[str],
+          timeout: float = 120, stage: str | None = None) -> Job:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with sessions() as session:
+            job = session.get(Job, job_id)
+            assert job is not None
+            if job.status in statuses and (stage is None or job.progress.get("stage") == stage):
+                return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} did not reach {statuses}: {job.status} {job.error}")
+
+
+@pytest.mark.slow
+def test_train_evaluate_promote_rebuild(file_settings: Settings,
+                                        file_sessions: sessionmaker[Session]) -> None:
+    with unit_of_work(file_sessions) as session:
+        seeded = seed_labelled_area(session)
+        job = queue.enqueue_training(session, environment_id=seeded.env_id,
+                                     mission_id=seeded.mission_id)
+    assert Worker(file_settings).run(max_jobs=2) == 2
+    with file_sessions() as session:
+        train = session.get(Job, job.id)
+        assert train is not None and train.status == "succeeded", train.error
+        env = session.get(Environment, seeded.env_id)
+        assert env is not None and env.current_model_id is not None
+        version = session.get(ModelVersion, env.current_model_id)
+        assert version is not None and Path(version.checkpoint_path).exists()
+        evaluation = session.scalar(select(Evaluation))
+        assert evaluation is not None and 0.0 <= evaluation.miou <= 1.0
+        assert evaluation.human_pixels == session.scalar(select(func.count()).select_from(
+            __import__("service.models", fromlist=["PixelQuery"]).PixelQuery).where(
+            __import__("service.models", fromlist=["PixelQuery"]).PixelQuery.class_id.is_not(None)))
+        assert train.result["test_miou"] == pytest.approx(evaluation.miou)
+        rebuild = session.scalar(select(Job).where(Job.kind == "rebuild_maps"))
+        assert rebuild is not None and rebuild.status == "succeeded", rebuild.error
+        assert session.scalar(select(MapSnapshot).where(MapSnapshot.kind == "rebuild"))
+        mission = session.get(Mission, seeded.mission_id)
+        assert mission is not None and mission.status == "done"
+        (row,) = history_rows(session, env)
+        assert row.miou == evaluation.miou and row.mission_index == 1
+
+
+@pytest.mark.slow
+def test_failing_job_records_error_and_keeps_the_model(
+    file_settings: Settings, file_sessions: sessionmaker[Session]
+) -> None:
+    with unit_of_work(file_sessions) as session:
+        seeded = seed_labelled_area(session, queries=0)  # nothing labelled: fit must refuse
+        job = queue.enqueue(session, kind="train", environment_id=seeded.env_id,
+                            mission_id=seeded.mission_id, max_attempts=1)
+    Worker(file_settings).run(max_jobs=1)
+    with file_sessions() as session:
+        failed = session.get(Job, job.id)
+        assert failed is not None and failed.status == "failed"
+        assert "no labelled pixels" in (failed.error or "")
+        env = session.get(Environment, seeded.env_id)
+        assert env is not None and env.current_model_id is None
+        mission = session.get(Mission, seeded.mission_id)
+        assert mission is not None and mission.status == "failed"
+
+
+@pytest.mark.slow
+def test_worker_killed_mid_run_is_retried_by_another(
+    file_settings: Settings, file_sessions: sessionmaker[Session]
+) -> None:
+    with unit_of_work(file_sessions) as session:
+        seeded = seed_labelled_area(session)
+        job = queue.enqueue_training(session, environment_id=seeded.env_id,
+                                     mission_id=seeded.mission_id)
+    command = [sys.executable, "-m", "service.cli", "worker", "--max-jobs", "1"]
+    first = subprocess.Popen(command, env=_env(file_settings))
+    running = _wait(file_sessions, job.id, {"running"}, stage="fitting")
+    first_worker = running.worker
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait()
+    second = subprocess.Popen(command, env=_env(file_settings))
+    try:
+        done = _wait(file_sessions, job.id, {"succeeded", "failed"}, timeout=180)
+    finally:
+        second.wait(timeout=120)
+    assert done.status == "succeeded", done.error
+    assert done.attempts == 2 and done.worker != first_worker
+    with file_sessions() as session:
+        assert session.scalar(select(func.count()).select_from(Evaluation)) == 1
+        assert session.scalar(select(func.count()).select_from(ModelVersion)) == 1
