@@ -11,6 +11,7 @@ LOCKED`` so concurrent callers walk past each other instead of queueing on one r
 from __future__ import annotations
 
 import datetime as dt
+from dataclasses import dataclass
 
 from sqlalchemy import ColumnElement, and_, case, false, func, or_, select, update
 from sqlalchemy.orm import Session
@@ -113,18 +114,41 @@ def _refusal(task: LabelTask | None, task_id: int, annotator: Principal, now: dt
     )
 
 
-def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: float) -> LabelTask:
-    """Renew the caller's lease on ``task_id`` and return the task; 404 for an unknown task,
-    409 when the caller does not hold an unexpired lease on it (or it is done). The UPDATE
-    also takes the task's row lock on PostgreSQL, so one task's writes happen one at a time."""
+@dataclass(frozen=True)
+class HeldTask:
+    """What a writer needs to know about a task it holds (read by the renewing UPDATE)."""
+
+    id: int
+    mission_id: int
+    frame_id: int
+    kind: str
+    lease_expires_at: dt.datetime
+
+
+def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: float) -> HeldTask:
+    """Renew the caller's lease on ``task_id``; 404 for an unknown task, 409 when the caller
+    does not hold an unexpired lease on it (or it is done). The UPDATE also takes the task's
+    row lock on PostgreSQL, so the writes to one task happen one transaction at a time."""
     now = utcnow()
     expires = now + dt.timedelta(seconds=ttl_s)
-    if _set_lease(session, task_id, _is_held_by(annotator.id, now), {"lease_expires_at": expires}):
-        task = session.get(LabelTask, task_id, populate_existing=True)
-        assert task is not None
-        return task
-    _refusal(session.get(LabelTask, task_id), task_id, annotator, now)
-    raise AssertionError("unreachable")  # _refusal always raises
+    # One statement on the hot path: renew and read back (RETURNING: SQLite >= 3.35, PG).
+    row = session.execute(
+        update(LabelTask)
+        .where(LabelTask.id == task_id, _is_held_by(annotator.id, now))
+        .values(lease_expires_at=expires)
+        .returning(LabelTask.mission_id, LabelTask.frame_id, LabelTask.kind)
+        .execution_options(synchronize_session=False)
+    ).first()
+    if row is None:
+        _refusal(session.get(LabelTask, task_id), task_id, annotator, now)
+        raise AssertionError("unreachable")  # _refusal always raises
+    return HeldTask(
+        id=task_id,
+        mission_id=row.mission_id,
+        frame_id=row.frame_id,
+        kind=row.kind,
+        lease_expires_at=expires,
+    )
 
 
 def release_task(*, session: Session, task_id: int, annotator: Principal) -> bool:
@@ -157,11 +181,15 @@ def release_task(*, session: Session, task_id: int, annotator: Principal) -> boo
 
 def task_view(session: Session, task: LabelTask) -> LeasedTask:
     """The leased task as the annotator sees it: open queries, classes, image URL."""
-    frame = session.get(Frame, task.frame_id)
-    mission = session.get(Mission, task.mission_id)
-    assert frame is not None and mission is not None
-    env = session.get(Environment, mission.environment_id)
-    assert env is not None and task.lease_expires_at is not None
+    context = session.execute(
+        select(Frame.width_px, Frame.height_px, Environment.classes, Environment.void_id)
+        .select_from(LabelTask)
+        .join(Frame, Frame.id == LabelTask.frame_id)
+        .join(Mission, Mission.id == LabelTask.mission_id)
+        .join(Environment, Environment.id == Mission.environment_id)
+        .where(LabelTask.id == task.id)
+    ).one()
+    assert task.lease_expires_at is not None
     total, answered = session.execute(
         select(
             func.count(PixelQuery.id),
@@ -182,10 +210,10 @@ def task_view(session: Session, task: LabelTask) -> LeasedTask:
         answered=int(answered),
         queries=[QueryOut(id=q.id, row=q.row, col=q.col) for q in open_queries],
         image_url=f"/labeling/tasks/{task.id}/image",
-        width_px=frame.width_px,
-        height_px=frame.height_px,
-        classes=[ClassOut.model_validate(c) for c in env.classes],
-        void_id=env.void_id,
+        width_px=context.width_px,
+        height_px=context.height_px,
+        classes=[ClassOut.model_validate(c) for c in context.classes],
+        void_id=context.void_id,
         lease_expires_at=task.lease_expires_at,
     )
 

@@ -16,8 +16,10 @@ from rich.table import Table
 
 from service.settings import Settings
 
-app = typer.Typer(help="IPP ground station: semi-supervised active learning for UAV missions.",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="IPP ground station: semi-supervised active learning for UAV missions.",
+    no_args_is_help=True,
+)
 db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
 token_app = typer.Typer(help="Bearer tokens.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
@@ -53,8 +55,7 @@ def serve(
         env = {**os.environ, "IPP_DATA_DIR": str(settings.data_dir)}
         child = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env)
     try:
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                    log_level="info")
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
     finally:
         if child is not None:
             child.send_signal(signal.SIGTERM)
@@ -67,7 +68,9 @@ def serve(
 @app.command("worker")
 def worker_command(
     max_jobs: Annotated[int | None, typer.Option(help="Exit after this many jobs")] = None,
-    idle_exit: Annotated[float | None, typer.Option(help="Exit after this many idle seconds")] = None,
+    idle_exit: Annotated[
+        float | None, typer.Option(help="Exit after this many idle seconds")
+    ] = None,
 ) -> None:
     """Claim and run jobs (training, map rebuilds, pretraining) from the shared database."""
     from service.jobs.worker import Worker
@@ -132,8 +135,7 @@ def pretrain(
     settings = _settings()
     engine = engine_from_settings(settings)
     with unit_of_work(make_sessionmaker(engine)) as session:
-        job = queue.enqueue(session, kind="pretrain", environment_id=env,
-                            payload={"init": init})
+        job = queue.enqueue(session, kind="pretrain", environment_id=env, payload={"init": init})
         job_id = job.id
     engine.dispose()
     worker = Worker(settings)
@@ -154,7 +156,9 @@ def _print_job(settings: Settings, job_id: int) -> None:
     with make_sessionmaker(engine)() as session:
         job = session.get(Job, job_id)
         assert job is not None
-        console.print(f"job {job.id} ({job.kind}): {job.status} {job.result or ''} {job.error or ''}")
+        console.print(
+            f"job {job.id} ({job.kind}): {job.status} {job.result or ''} {job.error or ''}"
+        )
     engine.dispose()
 
 
@@ -174,13 +178,26 @@ def history(
         history_rows = rows(session, get_environment(session, env))
     engine.dispose()
     table = Table(title=f"Environment {env}: mIoU per mission")
-    for column in ("mission", "model", "waypoint frames", "human px", "pseudo px", "mIoU",
-                   "accuracy"):
+    for column in (
+        "mission",
+        "model",
+        "waypoint frames",
+        "human px",
+        "pseudo px",
+        "mIoU",
+        "accuracy",
+    ):
         table.add_column(column, justify="right")
     for r in history_rows:
-        table.add_row(str(r.mission_index or "-"), f"v{r.model_version}", str(r.waypoint_frames),
-                      str(r.human_pixels), str(r.pseudo_pixels), f"{r.miou:.3f}",
-                      f"{r.accuracy:.3f}")
+        table.add_row(
+            str(r.mission_index or "-"),
+            f"v{r.model_version}",
+            str(r.waypoint_frames),
+            str(r.human_pixels),
+            str(r.pseudo_pixels),
+            f"{r.miou:.3f}",
+            f"{r.accuracy:.3f}",
+        )
     console.print(table)
     if plot is not None:
         from service.plots import plot_history

@@ -111,7 +111,7 @@ def decode_label_png(data: bytes, what: str = "label mask") -> npt.NDArray[np.ui
             f"{what} must be a single-channel 8-bit PNG of class ids; got dtype {array.dtype} "
             f"with shape {array.shape}."
         )
-    return array
+    return np.asarray(array, np.uint8)
 
 
 def encode_png(array: npt.NDArray[np.uint8], *, rgb: bool = True, level: int = 1) -> bytes:

@@ -78,7 +78,8 @@ def human_class_counts(session: Session, env: Environment) -> npt.NDArray[np.int
         return None
     counts = np.zeros(len(env.classes), np.int64)
     for class_id, count in rows:
-        counts[int(class_id)] = int(count)
+        if class_id is not None:
+            counts[class_id] = int(count)
     return counts
 
 
@@ -139,7 +140,7 @@ def store_pseudo_labels(
                 "after_mission_id": after_mission_id,
                 "strategy": strategy,
                 "pixels": p.pixels.tolist(),
-                "count": int(len(p.pixels)),
+                "count": len(p.pixels),
                 "created_at": utcnow(),
             }
             for p in labels

@@ -177,8 +177,14 @@ def validate_frame(env: Environment, mission: Mission, meta: FrameMeta, info: Pn
 
 
 def store_frame(
-    *, session: Session, env: Environment, mission: Mission, meta: FrameMeta, png: bytes,
-    info: PngInfo, digest: str,
+    *,
+    session: Session,
+    env: Environment,
+    mission: Mission,
+    meta: FrameMeta,
+    png: bytes,
+    info: PngInfo,
+    digest: str,
 ) -> tuple[Frame, bool]:
     """Store a frame whose PNG was inspected (``info``, ``digest``, outside the transaction);
     returns (frame, created). A retry with the same seq and bytes gets the stored frame back;

@@ -22,8 +22,12 @@ def plot_history(rows: Sequence[HistoryRow], out: Path) -> None:
     by_mission.set_ylabel("mIoU [%]")
     by_mission.grid(alpha=0.3)
     by_pixels.plot([r.human_pixels for r in rows], miou, marker="o", label="human pixels")
-    by_pixels.plot([r.human_pixels + r.pseudo_pixels for r in rows], miou, marker="s",
-                   label="human + pseudo pixels")
+    by_pixels.plot(
+        [r.human_pixels + r.pseudo_pixels for r in rows],
+        miou,
+        marker="s",
+        label="human + pseudo pixels",
+    )
     by_pixels.set_xlabel("labelled pixels used for training")
     by_pixels.set_ylabel("mIoU [%]")
     by_pixels.legend()

@@ -97,7 +97,7 @@ class Runtime:
         :meth:`refresh_area`)."""
         with self._lock:
             area = self.areas.get(env.id)
-            version, model = self.model(session, env)
+            version, _model = self.model(session, env)
             if area is None or area.model_id != version:
                 snap = latest_snapshot(session, env.id, version)
                 area = (

@@ -81,7 +81,12 @@ def upload_frame(
         mission = missions.get_mission(session, mission_id)
         env = missions.get_environment(session, mission.environment_id)
         frame, created = missions.store_frame(
-            session=session, env=env, mission=mission, meta=frame_meta, png=png, info=info,
+            session=session,
+            env=env,
+            mission=mission,
+            meta=frame_meta,
+            png=png,
+            info=info,
             digest=digest,
         )
     if not created:

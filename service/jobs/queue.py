@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict
@@ -168,7 +168,7 @@ def finish(
         .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
         .values(**values)
     )
-    return done.rowcount == 1  # type: ignore[attr-defined]
+    return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
 
 
 def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
@@ -208,7 +208,6 @@ def cancel(session: Session, job: Job) -> Job:
 
 
 __all__ = [
-    "and_",
     "cancel",
     "claim",
     "enqueue",

@@ -37,7 +37,7 @@ from service.models import (
     PixelQuery,
     PseudoLabel,
 )
-from service.perception.registry import load_checkpoint, save_checkpoint, initial_model
+from service.perception.registry import initial_model, load_checkpoint, save_checkpoint
 from service.profiles import Profile
 from service.settings import Settings
 

@@ -106,8 +106,9 @@ class Worker:
             except subprocess.TimeoutExpired:
                 child.kill()
             with unit_of_work(self.sessions) as session:
-                queue.finish(session, job_id, self.name, status="cancelled",
-                             error="cancelled by request")
+                queue.finish(
+                    session, job_id, self.name, status="cancelled", error="cancelled by request"
+                )
             return
         if child.returncode != 0:
             with unit_of_work(self.sessions) as session:
