@@ -3,32 +3,49 @@
 ``pixel_query`` holds each query's current answer; ``pixel_answer`` gets one row per new or
 changed answer (who, what, when), so a re-sent identical answer writes nothing. A batch is
 one SELECT of the queries it names, one executemany UPDATE and one executemany INSERT,
-whatever its size: the web page and the oracle send 20-50 answers per request.
+whatever its size. Those are Core statements built once: the ORM's bulk-by-primary-key path
+costs about three times as much per batch, and the web page and the oracle annotators send
+a batch every 20-50 answers.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from sqlalchemy import case, func, insert, select, update
+from sqlalchemy import bindparam, case, func, insert, select, update
 from sqlalchemy.orm import Session
 
-from labeling_api.queue import hold_lease
+from labeling_api.queue import HeldTask, hold_lease
 from service.errors import Unprocessable
 from service.images import decode_label_png
 from service.jobs.queue import mission_labels_done
 from service.models import (
+    Base,
     Environment,
     Frame,
     LabelTask,
     Mission,
-    PixelAnswer,
     PixelQuery,
     Principal,
     utcnow,
 )
+
+_queries = Base.metadata.tables["pixel_query"]
+_SET_ANSWER = (
+    update(_queries)
+    .where(_queries.c.id == bindparam("query"))
+    .values(
+        answered=True,
+        class_id=bindparam("class_"),
+        answered_by_id=bindparam("by"),
+        answered_at=bindparam("at"),
+    )
+)
+_RECORD_ANSWER = insert(Base.metadata.tables["pixel_answer"])
 
 
 @dataclass(frozen=True)
@@ -39,41 +56,36 @@ class Answer:
 
 @dataclass(frozen=True)
 class AnswerOutcome:
-    task: LabelTask
+    task_id: int
     total: int
     answered: int
     recorded: int
+    done: bool
+    lease_expires_at: dt.datetime | None  # None once the task is done
 
     @property
     def open(self) -> int:
         return self.total - self.answered
 
-    @property
-    def done(self) -> bool:
-        return self.task.status == "done"
+
+@dataclass(frozen=True)
+class MaskOutcome:
+    task_id: int
+    width_px: int
+    height_px: int
 
 
-def _environment(session: Session, task: LabelTask) -> Environment:
-    env = session.scalar(
-        select(Environment)
+def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]:
+    """(environment id, its class ids, its void id) for the mission."""
+    env_id, classes, void_id = session.execute(
+        select(Environment.id, Environment.classes, Environment.void_id)
         .join(Mission, Mission.environment_id == Environment.id)
-        .where(Mission.id == task.mission_id)
-    )
-    assert env is not None  # foreign keys
-    return env
+        .where(Mission.id == mission_id)
+    ).one()
+    return env_id, {int(c["id"]) for c in classes}, void_id
 
 
-def _class_ids(env: Environment) -> set[int]:
-    return {int(c["id"]) for c in env.classes}
-
-
-def _complete(
-    session: Session,
-    task: LabelTask,
-    *,
-    mask_png: bytes | None = None,
-    mask_by_id: int | None = None,
-) -> None:
+def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     """Mark the task done and, in the same transaction, let the mission move on to training
     once it was its last open task (``mission_labels_done`` queues that run exactly once)."""
     # Lock the mission row before the task row is written a second time in this transaction:
@@ -82,16 +94,19 @@ def _complete(
     # annotators finishing tasks together would each hold that lock and then both wait for
     # the FOR UPDATE in ``mission_labels_done``: a deadlock. Taking FOR UPDATE first makes
     # them queue instead. (SQLite ignores FOR UPDATE; its write transaction serialises.)
-    with session.no_autoflush:
-        session.execute(select(Mission.id).where(Mission.id == task.mission_id).with_for_update())
-    if mask_png is not None:
-        task.mask_png = mask_png
-        task.mask_by_id = mask_by_id
-    task.status = "done"
-    task.completed_at = utcnow()
-    task.lease_holder_id = None
-    task.lease_expires_at = None
-    session.flush()
+    session.execute(select(Mission.id).where(Mission.id == task.mission_id).with_for_update())
+    session.execute(
+        update(LabelTask)
+        .where(LabelTask.id == task.id)
+        .values(
+            status="done",
+            completed_at=utcnow(),
+            lease_holder_id=None,
+            lease_expires_at=None,
+            **values,
+        )
+        .execution_options(synchronize_session=False)
+    )
     mission = session.get(Mission, task.mission_id)
     assert mission is not None
     mission_labels_done(session, mission)
@@ -126,18 +141,18 @@ def submit_answers(
             f"(PUT /labeling/tasks/{task_id}/mask), not pixel answers."
         )
     latest = {a.query_id: a.class_id for a in answers}
-    env = _environment(session, task)
-    answerable = _class_ids(env) - {env.void_id}
+    env_id, class_ids, void_id = _environment(session, task.mission_id)
+    answerable = class_ids - {void_id}
     bad = sorted({c for c in latest.values() if c is not None and c not in answerable})
     if bad:
         raise Unprocessable(
-            f"class_id {bad[0]} is not an answer in environment {env.id}: answers are the "
-            f"class ids {sorted(answerable)} (void {env.void_id} is not one), or null for unsure."
+            f"class_id {bad[0]} is not an answer in environment {env_id}: answers are the "
+            f"class ids {sorted(answerable)} (void {void_id} is not one), or null for unsure."
         )
 
     current = session.execute(
-        select(PixelQuery.id, PixelQuery.answered, PixelQuery.class_id).where(
-            PixelQuery.task_id == task_id, PixelQuery.id.in_(latest)
+        select(_queries.c.id, _queries.c.answered, _queries.c.class_id).where(
+            _queries.c.task_id == task_id, _queries.c.id.in_(latest)
         )
     ).all()
     unknown = sorted(set(latest) - {row.id for row in current})
@@ -149,20 +164,11 @@ def submit_answers(
     if changed:
         now = utcnow()
         session.execute(
-            update(PixelQuery),
-            [
-                {
-                    "id": q,
-                    "answered": True,
-                    "class_id": latest[q],
-                    "answered_by_id": annotator.id,
-                    "answered_at": now,
-                }
-                for q in changed
-            ],
+            _SET_ANSWER,
+            [{"query": q, "class_": latest[q], "by": annotator.id, "at": now} for q in changed],
         )
         session.execute(
-            insert(PixelAnswer),
+            _RECORD_ANSWER,
             [
                 {
                     "query_id": q,
@@ -174,14 +180,22 @@ def submit_answers(
             ],
         )
     total, answered = _counts(session, task_id)
-    if answered == total and total > 0:
+    done = answered == total and total > 0
+    if done:
         _complete(session, task)
-    return AnswerOutcome(task=task, total=total, answered=answered, recorded=len(changed))
+    return AnswerOutcome(
+        task_id=task_id,
+        total=total,
+        answered=answered,
+        recorded=len(changed),
+        done=done,
+        lease_expires_at=None if done else task.lease_expires_at,
+    )
 
 
 def submit_mask(
     *, session: Session, task_id: int, annotator: Principal, png: bytes, ttl_s: float
-) -> tuple[LabelTask, Frame]:
+) -> MaskOutcome:
     """Store the dense mask (a single-channel PNG of class ids, the frame's size) of a dense
     task the caller holds; the task is done. Void is allowed in the mask: it marks pixels
     left unlabelled, which training masks out. 404/409 as for answers; 422 for a sparse
@@ -192,22 +206,22 @@ def submit_mask(
             f"Label task {task_id} is {task.kind!r}: answer its pixel queries "
             f"(POST /labeling/tasks/{task_id}/answers), not a mask."
         )
-    frame = session.get(Frame, task.frame_id)
-    assert frame is not None
+    width_px, height_px = session.execute(
+        select(Frame.width_px, Frame.height_px).where(Frame.id == task.frame_id)
+    ).one()
     mask = decode_label_png(png, "mask")
     height, width = mask.shape
-    if (height, width) != (frame.height_px, frame.width_px):
+    if (height, width) != (height_px, width_px):
         raise Unprocessable(
-            f"mask is {width}x{height} px but frame {frame.id} of label task {task_id} is "
-            f"{frame.width_px}x{frame.height_px} px."
+            f"mask is {width}x{height} px but frame {task.frame_id} of label task {task_id} "
+            f"is {width_px}x{height_px} px."
         )
-    env = _environment(session, task)
-    known = _class_ids(env)
-    unknown = sorted(set(np.unique(mask).tolist()) - known)
+    env_id, class_ids, _void = _environment(session, task.mission_id)
+    unknown = sorted(set(np.unique(mask).tolist()) - class_ids)
     if unknown:
         raise Unprocessable(
-            f"mask holds class ids {unknown} that environment {env.id} does not have "
-            f"(its ids are {sorted(known)})."
+            f"mask holds class ids {unknown} that environment {env_id} does not have "
+            f"(its ids are {sorted(class_ids)})."
         )
     _complete(session, task, mask_png=png, mask_by_id=annotator.id)
-    return task, frame
+    return MaskOutcome(task_id=task_id, width_px=width_px, height_px=height_px)

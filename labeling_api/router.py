@@ -76,7 +76,7 @@ def answer(
         open=outcome.open,
         recorded=outcome.recorded,
         done=outcome.done,
-        lease_expires_at=outcome.task.lease_expires_at,
+        lease_expires_at=outcome.lease_expires_at,
     )
 
 
@@ -96,7 +96,7 @@ def put_mask(
     annotator: Annotator,
 ) -> MaskResult:
     """Label a leased dense task with one mask; the task is done."""
-    task, frame = submit_mask(
+    outcome = submit_mask(
         session=session,
         task_id=task_id,
         annotator=annotator,
@@ -104,10 +104,7 @@ def put_mask(
         ttl_s=runtime.settings.lease_ttl_s,
     )
     return MaskResult(
-        task_id=task.id,
-        done=task.status == "done",
-        width_px=frame.width_px,
-        height_px=frame.height_px,
+        task_id=outcome.task_id, done=True, width_px=outcome.width_px, height_px=outcome.height_px
     )
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import httpx
@@ -88,14 +88,18 @@ def wait_for_training(
     *,
     timeout_s: float,
     poll_s: float = 2.0,
+    on_poll: Callable[[JSONObject], None] | None = None,
 ) -> JSONObject:
     """Poll the mission until training ended (``done`` or ``failed``); the final record.
-    Raises TimeoutError naming the status it was stuck in."""
+    ``on_poll`` sees every record polled. Raises TimeoutError naming the status it was
+    stuck in."""
     deadline = time.monotonic() + timeout_s
     while True:
         mission = client.get_mission(mission_id)
         if mission.get("status") in FINAL_STATUSES:
             return mission
+        if on_poll is not None:
+            on_poll(mission)
         if time.monotonic() > deadline:
             raise TimeoutError(
                 f"mission {mission_id} is still {mission.get('status')!r} after {timeout_s:.0f} s;"
@@ -173,6 +177,7 @@ def run_campaign(
                     env_id,
                     spec,
                     number=k + 1,
+                    of=missions,
                     noise_rate=noise_rate,
                     annotators=annotators,
                     seed=seed + k,
@@ -202,6 +207,7 @@ def _one_mission(
     spec: MissionSpec,
     *,
     number: int,
+    of: int,
     noise_rate: float,
     annotators: int,
     seed: int,
@@ -211,7 +217,7 @@ def _one_mission(
     transport: httpx.BaseTransport | None,
 ) -> CampaignRow:
     # 1. Fly: the bar counts budget seconds spent, as the service accounts them.
-    flight = bars.add_task(f"mission {number}: flight", total=spec.budget_s, info="")
+    flight = bars.add_task(f"{number}/{of} flight", total=spec.budget_s, info="")
 
     def on_frame(event: FlightEvent) -> None:
         bars.update(
@@ -229,7 +235,7 @@ def _one_mission(
 
     # 2. Label: the oracle answers every task of this mission.
     tasks = int(log.mission.get("tasks", 0))
-    labelling = bars.add_task(f"mission {number}: labels", total=max(tasks, 1), info="")
+    labelling = bars.add_task(f"{number}/{of} labels", total=max(tasks, 1), info="")
 
     def on_task(delta: OracleStats) -> None:
         bars.update(labelling, advance=delta.tasks, info=f"{delta.answers} answers")
@@ -255,9 +261,24 @@ def _one_mission(
     bars.update(labelling, completed=max(tasks, 1), info=info)
 
     # 3. Train: the service's worker re-trains and evaluates; we only watch.
-    training = bars.add_task(f"mission {number}: training", total=None, info="")
+    training = bars.add_task(f"{number}/{of} training", total=None, info="")
+
+    def on_poll(mission: JSONObject) -> None:
+        runs = [
+            r for r in operator.list_training_runs(env_id) if r.get("mission_id") == log.mission_id
+        ]
+        if runs:
+            run = runs[-1]
+            shown = ", ".join(
+                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                for k, v in run.get("progress", {}).items()
+            )
+            bars.update(training, info=f"run {run['id']} {run['status']} {shown}".strip())
+        else:
+            bars.update(training, info=str(mission.get("status")))
+
     mission = wait_for_training(
-        operator, log.mission_id, timeout_s=training_timeout_s, poll_s=poll_s
+        operator, log.mission_id, timeout_s=training_timeout_s, poll_s=poll_s, on_poll=on_poll
     )
     bars.update(training, total=1, completed=1, info=str(mission["status"]))
 

@@ -255,7 +255,7 @@ def fly(
 
         log = fly_mission(client, env_id, loaded, spec, progress=on_frame)
         bars.update(task, completed=budget)
-    table = Table(title=f"Mission {log.mission_id}")
+    table = Table(title=f"Mission {log.mission_id}", show_header=False)
     table.add_column("")
     table.add_column("", justify="right")
     for label, value in (

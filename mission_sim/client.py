@@ -223,6 +223,9 @@ class GroundStation:
     def get_training_run(self, run_id: int) -> JSONObject:
         return self._json("GET", f"/training-runs/{run_id}")
 
+    def list_training_runs(self, env_id: int) -> list[JSONObject]:
+        return self._json_list("GET", f"/environments/{env_id}/training-runs")
+
     # ------------------------------------------------------------------ missions
     def create_mission(self, env_id: int, spec: Mapping[str, Any]) -> JSONObject:
         return self._json(

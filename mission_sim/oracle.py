@@ -280,11 +280,16 @@ def run_oracle(
     def expired() -> bool:
         return deadline is not None and time.monotonic() > deadline
 
+    # Idle annotators ask whether the mission is through: one client of its own, shared
+    # under a lock, so no annotator's client is used from two threads at once.
+    watcher = GroundStation(base_url, token_list[0], transport=transport)
+    watcher_lock = threading.Lock()
+
     def finished() -> bool:
-        # Only asked while idle, so it costs one GET per idle poll.
         if mission_id is None:
             return False
-        mission = workers[0].client.get_mission(mission_id)
+        with watcher_lock:
+            mission = watcher.get_mission(mission_id)
         return bool(
             mission.get("status") != "labelling"
             or mission.get("tasks_done") == mission.get("tasks")
@@ -332,4 +337,5 @@ def run_oracle(
         for w in workers:
             total.add(w.stats, w.number)
             w.client.close()
+        watcher.close()
     return total

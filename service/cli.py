@@ -206,6 +206,32 @@ def history(
         console.print(f"plot written to {plot}")
 
 
+@app.command()
+def demo(
+    profile: Annotated[str, typer.Option(help="tiny | quick | paper")] = "quick",
+    missions: Annotated[int | None, typer.Option(help="Missions to fly")] = None,
+    out: Annotated[Path, typer.Option(help="Report folder")] = Path("demo-out"),
+    config: Annotated[Path | None, typer.Option(help="YAML/TOML file of profile fields")] = None,
+) -> None:
+    """The whole loop on the embedded default (SQLite, synthetic world, simulated annotator):
+    pretrain, fly, label, re-train; prints the per-mission table and writes a report."""
+    from service.demo import run_demo
+    from service.profiles import load_profile
+
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        chosen = load_profile(profile, file=config, overrides={"missions": missions})
+    except ValueError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    result = run_demo(chosen, out, console=console)
+    failed = [r for r in result.rows if r.status != "done"]
+    if failed:
+        console.print(f"[red]{len(failed)} mission(s) did not finish: "
+                      f"{[r.error for r in failed]}[/red]")
+        raise typer.Exit(1)
+
+
 def main() -> None:
     app()
 

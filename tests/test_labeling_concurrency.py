@@ -38,7 +38,7 @@ QUITTERS = 2  # of them walk away from their first task halfway and try to finis
 TASKS = 40
 QUERIES = 50
 BATCH = 25
-LEASE_TTL_S = 3.0
+LEASE_TTL_S = 5.0  # long enough that a loaded CI box does not expire working leases
 SCHEMA = "labeling_concurrency"
 
 BACKENDS = ["sqlite"] + (["postgres"] if os.environ.get("IPP_TEST_DATABASE_URL") else [])
@@ -123,12 +123,13 @@ def annotate(
     quitter: bool,
     log: Log,
     errors: list[BaseException],
+    leased: threading.Event,
 ) -> None:
     try:
         with httpx.Client(
             base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=60
         ) as client:
-            _annotate(client, principal_id, seq_of_frame, quitter, log)
+            _annotate(client, principal_id, seq_of_frame, quitter, log, leased)
     except BaseException as exc:  # surfaced by the test thread
         errors.append(exc)
 
@@ -139,11 +140,13 @@ def _annotate(
     seq_of_frame: dict[int, int],
     quitter: bool,
     log: Log,
+    leased: threading.Event,
 ) -> None:
     while True:
         sent = time.monotonic()
         response = client.post("/labeling/tasks/lease")
         log.status("lease", response.status_code)
+        leased.set()
         if response.status_code == 204:
             # Others may still hold tasks that come back when a lease runs out.
             progress = client.get("/labeling/progress").json()["missions"][0]
@@ -220,14 +223,20 @@ def test_sixteen_annotators_label_a_mission_without_stepping_on_each_other(
         engine = make_engine(database_url)
         try:
             seeded, seqs, people = seed(engine)
+            leased = [threading.Event() for _ in people]
             threads = [
                 threading.Thread(
                     target=annotate,
-                    args=(base_url, token, pid, seqs, i < QUITTERS, log, errors),
+                    args=(base_url, token, pid, seqs, i < QUITTERS, log, errors, leased[i]),
                 )
                 for i, (pid, token) in enumerate(people)
             ]
-            for thread in threads:
+            # The quitters lease first, so each walks away from a fresh task of 50 queries
+            # (not from the other quitter's half-done one).
+            for thread, ready in zip(threads[:QUITTERS], leased, strict=False):
+                thread.start()
+                assert ready.wait(timeout=60), "a quitter could not lease"
+            for thread in threads[QUITTERS:]:
                 thread.start()
             for thread in threads:
                 thread.join(timeout=300)

@@ -20,7 +20,13 @@ from service.learning.data import (
     dihedral,
     pseudo_share,
 )
-from service.learning.module import HUMAN, PSEUDO, SegmentationModule, semi_supervised_loss
+from service.learning.module import (
+    HUMAN,
+    PSEUDO,
+    SegmentationModule,
+    labelled_predictions,
+    semi_supervised_loss,
+)
 from service.learning.train import (
     TrainConfig,
     _load_net_weights,
@@ -222,6 +228,25 @@ def test_evaluate_hand_made_prediction() -> None:
     assert result.accuracy == pytest.approx(10 / 12)
     assert result.confusion.sum() == 24 and result.confusion[0].sum() == 0
     assert result.confusion[1, 2] == 2 and result.confusion[3, 1] == 2
+
+
+def test_labelled_predictions_skip_void_pixels_and_channel() -> None:
+    logits = torch.zeros(1, 3, 2, 2)
+    logits[0, 0] = 9.0  # void channel highest everywhere
+    logits[0, 2, 0, 1] = 1.0
+    target = torch.tensor([[[0, 2], [1, 0]]])
+    preds, labels = labelled_predictions(logits, target)
+    assert labels.tolist() == [2, 1] and preds.tolist() == [2, 1]
+
+
+def test_evaluate_groups_images_of_different_sizes() -> None:
+    rng = np.random.default_rng(10)
+    images = [grid_image(rng, 32), grid_image(rng, 48, cell=16), grid_image(rng, 32)]
+    torch.manual_seed(0)
+    net = SegmentationModule(width="tiny", num_classes=6)
+    result = evaluate(checkpoint_or_module=net, images=images, num_classes=6, batch_size=2)
+    assert result.confusion.sum() == 2 * 32 * 32 + 48 * 48
+    assert net.training  # evaluate restores the mode it found
 
 
 def test_metrics_from_confusion_rejects_empty() -> None:

@@ -8,6 +8,7 @@ any point leaves the previous model current and loses no label, frame or metric.
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 import logging
 import shutil
@@ -415,8 +416,9 @@ def pretrained_checkpoint(
             num_classes=num_classes,
             dropout_p=profile.dropout_p,
             batch_size=profile.batch_size,
-            max_epochs=10_000,
-            max_steps=profile.pretrain_steps,
+            # Whole epochs (so each ends with a validation) adding up to pretrain_steps.
+            max_epochs=max(1, math.ceil(profile.pretrain_steps
+                                        / math.ceil(len(train) / profile.batch_size))),
             patience=10_000,
             lr=profile.pretrain_lr,
             seed=profile.source_seed,

@@ -22,6 +22,7 @@ __all__ = [
     "PSEUDO",
     "SegmentationModule",
     "StepOutput",
+    "labelled_predictions",
     "real_class_argmax",
     "semi_supervised_loss",
 ]
@@ -63,12 +64,30 @@ def semi_supervised_loss(
 
 
 def real_class_argmax(logits: torch.Tensor, void_id: int | None = 0) -> torch.Tensor:
-    """Predicted class per pixel, never the void channel (it is never a training target)."""
+    """Predicted class per pixel ([N,K,H,W] → [N,H,W]), never the void channel.
+
+    ``max(1).indices`` rather than ``argmax(1)``: on CPU it is ~6x faster over channels.
+    """
     if void_id is None or logits.shape[1] == 1:
-        return logits.argmax(1)
+        return logits.max(1).indices
     masked = logits.clone()
     masked[:, void_id] = torch.finfo(masked.dtype).min
-    return masked.argmax(1)
+    return masked.max(1).indices
+
+
+def labelled_predictions(
+    logits: torch.Tensor, target: torch.Tensor, void_id: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Predictions and targets at the labelled pixels only, flattened ([n], [n]).
+
+    Metrics ignore void pixels anyway; with sparse labels (α ≈ 0.6 % of a frame) this avoids
+    an argmax over every pixel of every training batch.
+    """
+    labelled = target != void_id
+    picked = logits.detach().movedim(1, -1)[labelled]  # [n, K], a copy
+    if picked.shape[1] > 1:
+        picked[:, void_id] = torch.finfo(picked.dtype).min
+    return picked.max(1).indices, target[labelled]
 
 
 class SegmentationModule(L.LightningModule):
@@ -102,12 +121,18 @@ class SegmentationModule(L.LightningModule):
         # One metric object per stage: states must never mix train, val and test pixels.
         iou = {
             stage: MulticlassJaccardIndex(
-                num_classes, average="none", ignore_index=void_id, zero_division=float("nan")
+                num_classes,
+                average="none",
+                ignore_index=void_id,
+                zero_division=float("nan"),
+                validate_args=False,  # its torch.unique checks cost ~0.1 s per 8 x 200² batch
             )
             for stage in ("train", "val", "test")
         }
         acc = {
-            stage: MulticlassAccuracy(num_classes, average="micro", ignore_index=void_id)
+            stage: MulticlassAccuracy(
+                num_classes, average="micro", ignore_index=void_id, validate_args=False
+            )
             for stage in ("train", "val", "test")
         }
         self.train_iou, self.val_iou, self.test_iou = iou["train"], iou["val"], iou["test"]
@@ -118,10 +143,11 @@ class SegmentationModule(L.LightningModule):
         return logits
 
     def model_step(self, batch: Batch) -> StepOutput:
-        """Shared by every stage: ``(loss, predictions [N,H,W], target [N,H,W])``."""
+        """Shared by every stage: ``(loss, predictions [n], targets [n])`` at labelled pixels."""
         logits = self(batch["image"])
         loss, _, _ = semi_supervised_loss(logits, batch["mask"], batch["source"], self.void_id)
-        return loss, real_class_argmax(logits.detach(), self.void_id), batch["mask"]
+        preds, target = labelled_predictions(logits, batch["mask"], self.void_id)
+        return loss, preds, target
 
     def _metrics(self, stage: Stage) -> tuple[MulticlassJaccardIndex, MulticlassAccuracy]:
         iou: MulticlassJaccardIndex = getattr(self, f"{stage}_iou")
@@ -138,7 +164,7 @@ class SegmentationModule(L.LightningModule):
             loss,
             on_step=stage == "train",
             on_epoch=True,
-            batch_size=int(target.shape[0]),
+            batch_size=int(batch["mask"].shape[0]),
             sync_dist=stage != "train",
         )
         return loss

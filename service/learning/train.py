@@ -244,7 +244,9 @@ def _confusion_from_model(
     batch_size: int,
     device: torch.device,
 ) -> npt.NDArray[np.int64]:
-    confusion = MulticlassConfusionMatrix(num_classes, ignore_index=void_id).to(device)
+    confusion = MulticlassConfusionMatrix(
+        num_classes, ignore_index=void_id, validate_args=False
+    ).to(device)
     by_size: dict[tuple[int, int], list[LabelledImage]] = defaultdict(list)
     for image in images:
         by_size[image.size].append(image)  # dense test images and frames may differ in size
