@@ -227,8 +227,9 @@ def demo(
     result = run_demo(chosen, out, console=console)
     failed = [r for r in result.rows if r.status != "done"]
     if failed:
-        console.print(f"[red]{len(failed)} mission(s) did not finish: "
-                      f"{[r.error for r in failed]}[/red]")
+        console.print(
+            f"[red]{len(failed)} mission(s) did not finish: {[r.error for r in failed]}[/red]"
+        )
         raise typer.Exit(1)
 
 

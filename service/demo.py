@@ -56,8 +56,10 @@ def _free_port() -> int:
 
 def _env(settings: Settings) -> dict[str, str]:
     values = settings.model_dump(mode="json")
-    return {**os.environ, **{f"IPP_{k.upper()}": str(v) for k, v in values.items()
-                             if v is not None}}
+    return {
+        **os.environ,
+        **{f"IPP_{k.upper()}": str(v) for k, v in values.items() if v is not None},
+    }
 
 
 @contextmanager
@@ -65,8 +67,12 @@ def running_service(settings: Settings, log: Path) -> Iterator[str]:
     """``ipp serve`` (with its embedded worker) as a child process; stopped cleanly."""
     url = f"http://{settings.host}:{settings.port}"
     with log.open("w") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"],
-                                env=_env(settings), stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve"],
+            env=_env(settings),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
         try:
             deadline = time.monotonic() + 120
             while True:
@@ -94,8 +100,9 @@ def _tokens(settings: Settings) -> dict[str, str]:
     tokens = {}
     with unit_of_work(make_sessionmaker(engine)) as session:
         for role in Role:
-            _principal, tokens[role.value] = create_token(session=session, role=role,
-                                                          name=f"demo-{role.value}")
+            _principal, tokens[role.value] = create_token(
+                session=session, role=role, name=f"demo-{role.value}"
+            )
     engine.dispose()
     return tokens
 
@@ -106,10 +113,15 @@ def _pretrain(settings: Settings, env_id: int, console: Console) -> None:
     engine = engine_from_settings(settings)
     sessions = make_sessionmaker(engine)
     with unit_of_work(sessions) as session:
-        job_id = queue.enqueue(session, kind="pretrain", environment_id=env_id,
-                               payload={"init": "source"}).id
-    with Progress(TextColumn("[bold]pretraining[/bold] {task.description}"), BarColumn(),
-                  TimeElapsedColumn(), console=console) as bars:
+        job_id = queue.enqueue(
+            session, kind="pretrain", environment_id=env_id, payload={"init": "source"}
+        ).id
+    with Progress(
+        TextColumn("[bold]pretraining[/bold] {task.description}"),
+        BarColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bars:
         bar = bars.add_task("queued", total=None)
         while True:
             with sessions() as session:
@@ -119,16 +131,23 @@ def _pretrain(settings: Settings, env_id: int, console: Console) -> None:
             if status in ("succeeded", "failed", "cancelled"):
                 break
             epoch = progress.get("epoch")
-            bars.update(bar, description=f"{status} epoch {epoch}" if epoch is not None
-                        else status)
+            bars.update(bar, description=f"{status} epoch {epoch}" if epoch is not None else status)
             time.sleep(0.5)
     engine.dispose()
     if status != "succeeded":
         raise RuntimeError(f"pretraining {status}: {error}")
 
 
-def _write_report(out: Path, url: str, token: str, env_id: int, rows: list[CampaignRow],
-                  settings: Settings, profile: Profile, seconds: float) -> Path:
+def _write_report(
+    out: Path,
+    url: str,
+    token: str,
+    env_id: int,
+    rows: list[CampaignRow],
+    settings: Settings,
+    profile: Profile,
+    seconds: float,
+) -> Path:
     pictures = out / "maps"
     pictures.mkdir(parents=True, exist_ok=True)
     engine = engine_from_settings(settings)
@@ -150,6 +169,12 @@ def _write_report(out: Path, url: str, token: str, env_id: int, rows: list[Campa
         "mIoU | accuracy | model |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    for h in history:
+        if h.mission_id is None:
+            lines.append(
+                f"| pretrained | - | - | 0 | 0 | {100 * h.miou:.1f} % | "
+                f"{100 * h.accuracy:.1f} % | v{h.model_version} |"
+            )
     for r in rows:
         lines.append(
             f"| {r.mission_index} | {r.waypoint_frames} | {r.in_between_frames} | "
@@ -165,8 +190,9 @@ def _write_report(out: Path, url: str, token: str, env_id: int, rows: list[Campa
             lines.append(f"## Mission {r.mission_index}")
             lines.append("")
             for layer in ("semantics", "uncertainty", "coverage"):
-                response = http.get(f"/environments/{env_id}/maps/{layer}.png",
-                                    params={"mission_id": r.mission_id})
+                response = http.get(
+                    f"/environments/{env_id}/maps/{layer}.png", params={"mission_id": r.mission_id}
+                )
                 if response.status_code != 200:
                     lines.append(f"({layer}: {response.json().get('detail')})")
                     continue
@@ -179,8 +205,9 @@ def _write_report(out: Path, url: str, token: str, env_id: int, rows: list[Campa
     return report
 
 
-def run_demo(profile: Profile, out: Path, *, console: Console | None = None,
-             keep_data: bool = False) -> DemoResult:
+def run_demo(
+    profile: Profile, out: Path, *, console: Console | None = None, keep_data: bool = False
+) -> DemoResult:
     console = console or Console()
     started = time.monotonic()
     out = out.resolve()
@@ -188,11 +215,20 @@ def run_demo(profile: Profile, out: Path, *, console: Console | None = None,
     if data_dir.exists() and not keep_data:
         shutil.rmtree(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
-    settings = Settings(data_dir=data_dir, profile=profile.name,  # type: ignore[arg-type]
-                        host="127.0.0.1", port=_free_port(), embedded_worker=True)
+    settings = Settings(
+        data_dir=data_dir,
+        profile=profile.name,  # type: ignore[arg-type]
+        host="127.0.0.1",
+        port=_free_port(),
+        embedded_worker=True,
+    )
     with console.status("generating the target world"):
-        world: World = generate_world(size=profile.world_size_px, seed=profile.world_seed,
-                                      style="target", resolution_m=profile.resolution_m)
+        world: World = generate_world(
+            size=profile.world_size_px,
+            seed=profile.world_seed,
+            style="target",
+            resolution_m=profile.resolution_m,
+        )
         save_world(world, out / "world")
     upgrade(settings.effective_database_url)
     tokens = _tokens(settings)
@@ -200,34 +236,59 @@ def run_demo(profile: Profile, out: Path, *, console: Console | None = None,
     with running_service(settings, out / "service.log") as url:
         console.print(f"service running at {url} (docs at {url}/docs)")
         operator = GroundStation(url, tokens["operator"])
-        env = operator.create_environment(name="demo", width_m=world.width_m,
-                                          height_m=world.height_m,
-                                          resolution_m=world.resolution_m)
+        env = operator.create_environment(
+            name="demo",
+            width_m=world.width_m,
+            height_m=world.height_m,
+            resolution_m=world.resolution_m,
+        )
         env_id = int(env["id"])
-        _pretrain(settings, env_id, console)
         with console.status("uploading the evaluation set"):
-            upload_evaluation_set(operator, env_id, world,
-                                  Camera(profile.camera_px, profile.half_fov_deg),
-                                  profile.altitude_m, profile.eval_test_images,
-                                  profile.eval_val_images, seed=profile.world_seed)
+            upload_evaluation_set(
+                operator,
+                env_id,
+                world,
+                Camera(profile.camera_px, profile.half_fov_deg),
+                profile.altitude_m,
+                profile.eval_test_images,
+                profile.eval_val_images,
+                seed=profile.world_seed,
+            )
+        _pretrain(settings, env_id, console)
         spec = MissionSpec(
-            planner=profile.planner, budget_s=profile.budget_s, altitude_m=profile.altitude_m,
-            camera_px=profile.camera_px, half_fov_deg=profile.half_fov_deg,
-            v_max=profile.v_max, a_max=profile.a_max,
+            planner=profile.planner,
+            budget_s=profile.budget_s,
+            altitude_m=profile.altitude_m,
+            camera_px=profile.camera_px,
+            half_fov_deg=profile.half_fov_deg,
+            v_max=profile.v_max,
+            a_max=profile.a_max,
             capture_spacing_m=profile.capture_spacing_m,
             human_strategy=profile.human_strategy,  # type: ignore[arg-type]
             pseudo_strategy=profile.pseudo_strategy,  # type: ignore[arg-type]
-            human_alpha=profile.alpha, human_beta=profile.beta, pseudo_alpha=profile.alpha,
-            pseudo_beta=profile.beta, step_px=profile.step_px, c_u=profile.c_u,
+            human_alpha=profile.alpha,
+            human_beta=profile.beta,
+            pseudo_alpha=profile.alpha,
+            pseudo_beta=profile.beta,
+            step_px=profile.step_px,
+            c_u=profile.c_u,
         )
         rows = run_campaign(
-            base_url=url, operator_token=tokens["operator"], vehicle_token=tokens["vehicle"],
-            annotator_tokens=tokens["annotator"], world=world, mission_spec=spec,
-            missions=profile.missions, env_id=env_id, console=console,
-            training_timeout_s=3600.0, poll_s=1.0,
+            base_url=url,
+            operator_token=tokens["operator"],
+            vehicle_token=tokens["vehicle"],
+            annotator_tokens=tokens["annotator"],
+            world=world,
+            mission_spec=spec,
+            missions=profile.missions,
+            env_id=env_id,
+            console=console,
+            training_timeout_s=3600.0,
+            poll_s=1.0,
         )
         seconds = time.monotonic() - started
-        report = _write_report(out, url, tokens["operator"], env_id, rows, settings, profile,
-                               seconds)
+        report = _write_report(
+            out, url, tokens["operator"], env_id, rows, settings, profile, seconds
+        )
     console.print(f"report: {report}  ({seconds / 60:.1f} min)")
     return DemoResult(rows, report, seconds)

@@ -81,6 +81,7 @@ class EnvironmentOut(BaseModel):
     classes: list[ClassSpec]
     void_id: int
     current_model_version: int | None
+    model_error: str | None = None  # why the current version could not be loaded, if so
     created_at: dt.datetime
 
 

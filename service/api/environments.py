@@ -27,7 +27,7 @@ from service.schemas import (
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
 
 
-def environment_out(session: SessionDep, env: Environment) -> EnvironmentOut:
+def environment_out(session: SessionDep, env: Environment, runtime: RuntimeDep) -> EnvironmentOut:
     rows, cols = area_shape(env)
     version = None
     if env.current_model_id is not None:
@@ -45,13 +45,14 @@ def environment_out(session: SessionDep, env: Environment) -> EnvironmentOut:
         classes=[ClassSpec.model_validate(c) for c in env.classes],
         void_id=env.void_id,
         current_model_version=version,
+        model_error=runtime.model_errors.get(env.id),
         created_at=env.created_at,
     )
 
 
 @router.post("/environments", status_code=201)
 def create_environment(
-    spec: EnvironmentCreate, session: SessionDep, _who: Operator
+    spec: EnvironmentCreate, session: SessionDep, runtime: RuntimeDep, _who: Operator
 ) -> EnvironmentOut:
     env = Environment(
         name=spec.name,
@@ -66,18 +67,22 @@ def create_environment(
             session.add(env)
     except IntegrityError as exc:
         raise Conflict(f"An environment named {spec.name!r} exists already.") from exc
-    return environment_out(session, env)
+    return environment_out(session, env, runtime)
 
 
 @router.get("/environments")
-def list_environments(session: SessionDep, _who: AnyRole) -> list[EnvironmentOut]:
+def list_environments(
+    session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+) -> list[EnvironmentOut]:
     envs = session.scalars(select(Environment).order_by(Environment.id)).all()
-    return [environment_out(session, e) for e in envs]
+    return [environment_out(session, e, runtime) for e in envs]
 
 
 @router.get("/environments/{env_id}")
-def get_environment_endpoint(env_id: int, session: SessionDep, _who: AnyRole) -> EnvironmentOut:
-    return environment_out(session, get_environment(session, env_id))
+def get_environment_endpoint(
+    env_id: int, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+) -> EnvironmentOut:
+    return environment_out(session, get_environment(session, env_id), runtime)
 
 
 @router.post("/environments/{env_id}/evaluation-images", status_code=201)

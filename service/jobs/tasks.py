@@ -417,8 +417,9 @@ def pretrained_checkpoint(
             dropout_p=profile.dropout_p,
             batch_size=profile.batch_size,
             # Whole epochs (so each ends with a validation) adding up to pretrain_steps.
-            max_epochs=max(1, math.ceil(profile.pretrain_steps
-                                        / math.ceil(len(train) / profile.batch_size))),
+            max_epochs=max(
+                1, math.ceil(profile.pretrain_steps / math.ceil(len(train) / profile.batch_size))
+            ),
             patience=10_000,
             lr=profile.pretrain_lr,
             seed=profile.source_seed,
@@ -452,7 +453,19 @@ def run_pretrain(
         env = session.get(Environment, job.environment_id)
         assert env is not None
         num_classes = len(env.classes)
+        test = evaluation_images(session, env.id, "test")
     checkpoint = pretrained_checkpoint(settings, profile, num_classes, init, progress)
+    # The starting point of the history: what the model scores before any mission.
+    scores = None
+    if test:
+        progress({"stage": "evaluating"})
+        scores = evaluate(
+            checkpoint_or_module=checkpoint,
+            images=test,
+            num_classes=num_classes,
+            void_id=env.void_id,
+            batch_size=profile.batch_size,
+        )
     with unit_of_work(sessions) as session:
         env = session.get(Environment, job.environment_id, with_for_update=True)
         assert env is not None
@@ -468,11 +481,28 @@ def run_pretrain(
         )
         env.pretrained_model_id = row.id
         env.current_model_id = row.id
+        if scores is not None:
+            session.add(
+                Evaluation(
+                    environment_id=env.id,
+                    mission_id=None,
+                    model_version_id=row.id,
+                    job_id=job.id,
+                    miou=scores.miou,
+                    accuracy=scores.accuracy,
+                    per_class_iou={str(k): v for k, v in scores.per_class_iou.items()},
+                    human_pixels=0,
+                    pseudo_pixels=0,
+                    human_images=0,
+                    pseudo_images=0,
+                )
+            )
     return {
         "model_version": row.version,
         "model_version_id": row.id,
         "init": init,
         "checkpoint": str(checkpoint),
+        "test_miou": scores.miou if scores else None,
     }
 
 

@@ -1,0 +1,49 @@
+"""The whole loop on the tiny profile: a real `ipp serve` (uvicorn on loopback, with its
+embedded worker process), two missions flown by the simulator, oracle annotation over REST,
+two trainings, and a history whose numbers are the stored evaluations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+
+from service.db import make_engine, make_sessionmaker
+from service.demo import run_demo
+from service.models import Evaluation, Job, Mission, ModelVersion, PixelQuery
+from service.profiles import load_profile
+
+
+@pytest.mark.slow
+def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("IPP_CACHE_DIR", str(tmp_path / "cache"))
+    result = run_demo(load_profile("tiny", overrides={"missions": 2}), tmp_path / "out")
+    assert [r.status for r in result.rows] == ["done", "done"]
+    engine = make_engine(f"sqlite:///{tmp_path / 'out' / 'data' / 'ipp.sqlite3'}")
+    with make_sessionmaker(engine)() as session:
+        evaluations = session.scalars(select(Evaluation).order_by(Evaluation.id)).all()
+        missions = session.scalars(select(Mission).order_by(Mission.id)).all()
+        trains = session.scalars(select(Job).where(Job.kind == "train")).all()
+        versions = session.scalars(select(ModelVersion).order_by(ModelVersion.version)).all()
+        answered = session.scalars(select(PixelQuery).where(PixelQuery.answered)).all()
+    engine.dispose()
+    assert [m.status for m in missions] == ["done", "done"]
+    assert len(trains) == 2 and all(t.status == "succeeded" for t in trains)
+    assert [v.version for v in versions] == [0, 1, 2]  # pretrained, then one per mission
+    mission_evals = [e for e in evaluations if e.mission_id is not None]
+    assert [e.mission_id for e in mission_evals] == [m.id for m in missions]
+    for row, evaluation in zip(result.rows, mission_evals, strict=True):
+        assert row.miou == pytest.approx(evaluation.miou)
+        assert row.human_pixels == evaluation.human_pixels
+        assert row.pseudo_pixels == evaluation.pseudo_pixels
+    # the second training used the first mission's labels too
+    assert mission_evals[1].human_pixels > mission_evals[0].human_pixels > 0
+    assert mission_evals[1].human_pixels == sum(q.class_id is not None for q in answered)
+    report = result.report.read_text()
+    assert "| 1 |" in report and "| 2 |" in report
+    for mission in (1, 2):
+        for layer in ("semantics", "uncertainty", "coverage"):
+            picture = result.report.parent / "maps" / f"mission{mission}-{layer}.png"
+            assert picture.read_bytes().startswith(b"\x89PNG")
+    assert (result.report.parent / "miou.png").stat().st_size > 1000
