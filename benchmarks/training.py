@@ -9,7 +9,8 @@ are not timed. Lightning's share includes ``SegmentationModule``'s per-step metr
 subprocess that runs a few Lightning steps of the full model at batch 8 × 400².
 
     .venv/bin/python -m benchmarks.training [--steps 3] [--rounds 2] [--warmup 1] [--threads N]
-    .venv/bin/python -m benchmarks.training --quick     # lite only, fewer steps
+    .venv/bin/python -m benchmarks.training --quick     # lite only, no RSS run
+    .venv/bin/python -m benchmarks.training --configs full:200,full:400
 """
 
 from __future__ import annotations
@@ -153,6 +154,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     parser.add_argument("--quick", action="store_true", help="lite only, no RSS run")
+    parser.add_argument("--configs", default=None, help="e.g. full:200,full:400 (no RSS run)")
     parser.add_argument("--rss-child", nargs=5, metavar=("MODE", "WIDTH", "SIZE", "BATCH", "N"))
     args = parser.parse_args()
     if args.threads:
@@ -172,6 +174,8 @@ def main() -> None:
     configs = [("lite", 200), ("lite", 400)] + (
         [] if args.quick else [("full", 200), ("full", 400)]
     )
+    if args.configs:
+        configs = [(w, int(px)) for w, px in (c.split(":") for c in args.configs.split(","))]
     print(
         f"{'model':>6} {'crop':>5} {'plain steps/s':>14} {'Lightning steps/s':>18} {'overhead':>9}"
     )
@@ -188,7 +192,7 @@ def main() -> None:
             f"{width:>6} {size:>4}² {1 / t_plain:14.3f} {1 / t_light:18.3f} "
             f"{100 * (t_light / t_plain - 1):8.1f}%"
         )
-    if not args.quick:
+    if not (args.quick or args.configs):
         for mode in ("lightning", "plain"):
             gib = peak_rss_gib(mode, "full", 400, args.batch_size, 2)
             print(f"peak RSS, full ERFNet, batch {args.batch_size} x 400², {mode}: {gib:.2f} GiB")

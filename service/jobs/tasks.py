@@ -8,9 +8,9 @@ any point leaves the previous model current and loses no label, frame or metric.
 from __future__ import annotations
 
 import hashlib
-import math
 import json
 import logging
+import math
 import shutil
 from collections.abc import Callable
 from pathlib import Path
