@@ -217,7 +217,7 @@ def run_demo(
     data_dir.mkdir(parents=True, exist_ok=True)
     settings = Settings(
         data_dir=data_dir,
-        profile=profile.name,  # type: ignore[arg-type]
+        profile=profile.name,
         host="127.0.0.1",
         port=_free_port(),
         embedded_worker=True,
