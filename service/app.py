@@ -13,7 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.db import engine_from_settings, make_sessionmaker
 from service.errors import error_body, install_error_handlers
 from service.migrate import upgrade
-from service.profiles import load_profile
+from service.profiles import settings_profile
 from service.runtime import Runtime
 from service.settings import Settings
 
@@ -85,7 +85,7 @@ def create_app(
     """The service. Pass ``sessions`` to run on a session factory you own (tests do, to
     roll each test back); otherwise the engine is made, and migrated, at startup."""
     settings = settings or Settings()
-    profile = load_profile(settings.profile)
+    profile = settings_profile(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

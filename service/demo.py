@@ -221,7 +221,10 @@ def run_demo(
         host="127.0.0.1",
         port=_free_port(),
         embedded_worker=True,
+        profile_file=out / "profile.json",
     )
+    # The service and its worker run exactly this profile, overrides included.
+    (out / "profile.json").write_text(profile.model_dump_json(indent=2))
     with console.status("generating the target world"):
         world: World = generate_world(
             size=profile.world_size_px,
@@ -235,44 +238,44 @@ def run_demo(
     console.print(f"service data in {data_dir}; operator token {tokens['operator']}")
     with running_service(settings, out / "service.log") as url:
         console.print(f"service running at {url} (docs at {url}/docs)")
-        operator = GroundStation(url, tokens["operator"])
-        env = operator.create_environment(
-            name="demo",
-            width_m=world.width_m,
-            height_m=world.height_m,
-            resolution_m=world.resolution_m,
-        )
-        env_id = int(env["id"])
-        with console.status("uploading the evaluation set"):
-            upload_evaluation_set(
-                operator,
-                env_id,
-                world,
-                Camera(profile.camera_px, profile.half_fov_deg),
-                profile.altitude_m,
-                profile.eval_test_images,
-                profile.eval_val_images,
-                seed=profile.world_seed,
+        with GroundStation(url, tokens["operator"]) as operator:
+            env = operator.create_environment(
+                name="demo",
+                width_m=world.width_m,
+                height_m=world.height_m,
+                resolution_m=world.resolution_m,
             )
-        _pretrain(settings, env_id, console)
-        spec = MissionSpec(
-            planner=profile.planner,
-            budget_s=profile.budget_s,
-            altitude_m=profile.altitude_m,
-            camera_px=profile.camera_px,
-            half_fov_deg=profile.half_fov_deg,
-            v_max=profile.v_max,
-            a_max=profile.a_max,
-            capture_spacing_m=profile.capture_spacing_m,
-            human_strategy=profile.human_strategy,  # type: ignore[arg-type]
-            pseudo_strategy=profile.pseudo_strategy,  # type: ignore[arg-type]
-            human_alpha=profile.alpha,
-            human_beta=profile.beta,
-            pseudo_alpha=profile.alpha,
-            pseudo_beta=profile.beta,
-            step_px=profile.step_px,
-            c_u=profile.c_u,
-        )
+            env_id = int(env["id"])
+            with console.status("uploading the evaluation set"):
+                upload_evaluation_set(
+                    operator,
+                    env_id,
+                    world,
+                    Camera(profile.camera_px, profile.half_fov_deg),
+                    profile.altitude_m,
+                    profile.eval_test_images,
+                    profile.eval_val_images,
+                    seed=profile.world_seed,
+                )
+            _pretrain(settings, env_id, console)
+            spec = MissionSpec(
+                planner=profile.planner,
+                budget_s=profile.budget_s,
+                altitude_m=profile.altitude_m,
+                camera_px=profile.camera_px,
+                half_fov_deg=profile.half_fov_deg,
+                v_max=profile.v_max,
+                a_max=profile.a_max,
+                capture_spacing_m=profile.capture_spacing_m,
+                human_strategy=profile.human_strategy,  # type: ignore[arg-type]
+                pseudo_strategy=profile.pseudo_strategy,  # type: ignore[arg-type]
+                human_alpha=profile.alpha,
+                human_beta=profile.beta,
+                pseudo_alpha=profile.alpha,
+                pseudo_beta=profile.beta,
+                step_px=profile.step_px,
+                c_u=profile.c_u,
+            )
         rows = run_campaign(
             base_url=url,
             operator_token=tokens["operator"],

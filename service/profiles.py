@@ -15,7 +15,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.settings import ProfileName
+from service.settings import ProfileName, Settings
 
 
 class Profile(BaseModel):
@@ -144,3 +144,8 @@ def load_profile(
         values.update(loaded)
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})
     return Profile.model_validate(values)
+
+
+def settings_profile(settings: Settings) -> Profile:
+    """The profile a service or worker runs with: the preset, updated from its file."""
+    return load_profile(settings.profile, file=settings.profile_file)

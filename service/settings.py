@@ -26,6 +26,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
     profile: ProfileName = "quick"
+    profile_file: Path | None = Field(
+        default=None, description="YAML/TOML/JSON of profile fields overriding the preset."
+    )
 
     max_upload_bytes: int = Field(default=20 * 1024 * 1024, gt=0)
     lease_ttl_s: float = Field(default=600.0, gt=0)

@@ -13,14 +13,14 @@ from service.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.jobs import queue
 from service.jobs.tasks import HANDLERS, JobCancelled
 from service.models import Job, Mission
-from service.profiles import load_profile
+from service.profiles import settings_profile
 from service.settings import Settings
 
 log = logging.getLogger("service.jobs.run")
 
 
 def run_job(settings: Settings, job_id: int, worker: str) -> int:
-    profile = load_profile(settings.profile)
+    profile = settings_profile(settings)
     engine = engine_from_settings(settings)
     sessions = make_sessionmaker(engine)
     with sessions() as session:
