@@ -103,10 +103,14 @@ PROFILES: dict[str, Profile] = {
         step_px=60,
         missions=3,
         model_width="lite",
+        # p = 0.5 in every block (the paper's) keeps the lite network from learning within
+        # a CPU budget: 0.19 vs 0.38 mIoU after 600 steps (benchmarks/world_learnability.py).
+        dropout_p=0.1,
         mc_samples=8,
-        max_epochs=12,
-        patience=4,
-        pretrain_steps=400,
+        max_epochs=25,
+        patience=6,
+        pretrain_steps=1200,
+        pretrain_lr=5e-3,
         eval_test_images=12,
         eval_val_images=4,
     ),

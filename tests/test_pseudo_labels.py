@@ -1,0 +1,69 @@
+"""Pseudo labels rendered from the map (§III-D): on the chosen pixels they are the map's
+argmax over the frame's footprint, drawn from the lowest-uncertainty share, never void."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.labels import PseudoSpec, render_pseudo_labels
+from service.mapping import footprint_window
+from service.models import Environment, Frame
+from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+
+Headers = dict[str, str]
+
+
+def _area_with_frames(client: TestClient, headers: Headers) -> int:
+    env = client.post("/environments", json=TINY_ENV, headers=headers).json()
+    mission = client.post(f"/environments/{env['id']}/missions", json=TINY_MISSION,
+                          headers=headers).json()
+    for seq, (x, y, kind) in enumerate([(14.4, 14.4, "waypoint"), (30.0, 20.0, "in_between"),
+                                        (45.0, 26.0, "in_between"), (60.0, 30.0, "waypoint")]):
+        r = client.post(f"/missions/{mission['id']}/frames", headers=headers,
+                        files={"image": ("f.png", png(seed=seq), "image/png")},
+                        data={"meta": meta(seq, x=x, y=y, kind=kind)})
+        assert r.status_code == 201, r.text
+    return int(env["id"])
+
+
+def test_pseudo_labels_are_the_map_argmax_on_low_uncertainty_pixels(
+    client: TestClient, operator: Headers, db_session: Session
+) -> None:
+    env_id = _area_with_frames(client, operator)
+    runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    env = db_session.get(Environment, env_id)
+    assert env is not None
+    area = runtime.areas[env_id]
+    spec = PseudoSpec("uncertainty_random", alpha=30, beta=0.1, seed=0)
+    labels = render_pseudo_labels(runtime.sessions, env, area, spec)
+    in_between = db_session.scalars(
+        select(Frame).where(Frame.kind == "in_between").order_by(Frame.id)).all()
+    assert [p.frame_id for p in labels] == [f.id for f in in_between]
+    argmax = area.map.argmax(real_classes_only=True)
+    for pseudo, frame in zip(labels, in_between, strict=True):
+        assert len(pseudo.pixels) == 30
+        window = footprint_window(frame.x, frame.y, frame.z, 45.0, env.resolution_m)
+        assert window.rows == frame.width_px  # one image pixel is one cell in this profile
+        rows, cols, classes = pseudo.pixels.T
+        expected = argmax[window.row0 + rows, window.col0 + cols]
+        np.testing.assert_array_equal(classes, expected)
+        assert (classes != env.void_id).all()
+        # drawn from the β = 10 % lowest-uncertainty pixels of the rendered footprint
+        uncertainty = area.map.uncertainty[window.row0:window.row0 + window.rows,
+                                           window.col0:window.col0 + window.cols]
+        threshold = np.quantile(uncertainty, 0.1)
+        assert (uncertainty[rows, cols] <= threshold + 1e-6).all()
+
+
+def test_no_pseudo_labels_for_strategy_none(
+    client: TestClient, operator: Headers, db_session: Session
+) -> None:
+    env_id = _area_with_frames(client, operator)
+    runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    env = db_session.get(Environment, env_id)
+    assert env is not None
+    assert render_pseudo_labels(runtime.sessions, env, runtime.areas[env_id],
+                                PseudoSpec("none", 30, 0.1, 0)) == []
