@@ -111,8 +111,8 @@ PROFILES: dict[str, Profile] = {
         patience=6,
         pretrain_steps=1200,
         pretrain_lr=5e-3,
-        eval_test_images=12,
-        eval_val_images=4,
+        eval_test_images=16,
+        eval_val_images=8,
     ),
     "paper": Profile(
         name="paper",

@@ -1,0 +1,63 @@
+"""Model versions: numbered per area, checkpoints copied under the data dir."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from service.models import Environment, ModelVersion
+from service.settings import Settings
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+def store_model_version(
+    session: Session,
+    settings: Settings,
+    env: Environment,
+    checkpoint: Path,
+    *,
+    width: str,
+    job_id: int | None,
+    val_miou: float | None,
+    parent_id: int | None,
+) -> ModelVersion:
+    version = (
+        session.scalar(
+            select(func.max(ModelVersion.version)).where(ModelVersion.environment_id == env.id)
+        )
+        or 0
+    ) + (0 if env.pretrained_model_id is None and env.current_model_id is None else 1)
+    target = settings.checkpoints_dir / f"env{env.id}-v{version}-{checkpoint.stem}.ckpt"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if checkpoint.resolve() != target.resolve():
+        shutil.copyfile(checkpoint, target)
+    row = ModelVersion(
+        environment_id=env.id,
+        version=version,
+        parent_id=parent_id,
+        checkpoint_path=str(target),
+        width=width,
+        job_id=job_id,
+        val_miou=val_miou,
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def init_checkpoint(session: Session, settings: Settings, env: Environment) -> Path | None:
+    model_id = (
+        env.pretrained_model_id
+        if settings.retrain_from == "pretrained"
+        else (env.current_model_id or env.pretrained_model_id)
+    )
+    if model_id is None:
+        return None
+    version = session.get(ModelVersion, model_id)
+    return Path(version.checkpoint_path) if version is not None else None
