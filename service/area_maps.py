@@ -42,6 +42,9 @@ class AreaMap:
     map: SemanticMap
     last_frame_id: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # Held while frames are fetched and fused, so concurrent uploads fuse in id order and
+    # none is skipped (a later frame fused first would move last_frame_id past an earlier one).
+    ingest: threading.Lock = field(default_factory=threading.Lock)
 
     def fuse(
         self,
@@ -79,6 +82,18 @@ def fuse_stored_frames(
 ) -> int:
     """Fuse every stored frame of the area newer than ``area.last_frame_id``, in arrival
     order (the paper's informed prior after re-training). Returns how many were fused."""
+    with area.ingest:
+        return _fuse_newer_frames(sessions, env, area, model, samples, progress)
+
+
+def _fuse_newer_frames(
+    sessions: sessionmaker[Session],
+    env: Environment,
+    area: AreaMap,
+    model: nn.Module,
+    samples: int,
+    progress: Callable[[int], None] | None,
+) -> int:
     fused = 0
     while True:
         with sessions() as session:
