@@ -1,4 +1,4 @@
-# CPU image by default; for CUDA: --build-arg BASE=nvidia/cuda:12.4.1-runtime-ubuntu22.04
+# CPU image by default; for CUDA: --build-arg BASE=pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime
 # --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu124
 ARG BASE=python:3.11-slim
 FROM ${BASE}
@@ -13,10 +13,6 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     IPP_HOST=0.0.0.0 \
     IPP_PORT=8000
 
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
-    && rm -rf /var/lib/apt/lists/*
-
 WORKDIR /app
 RUN pip install --index-url "${TORCH_INDEX}" "torch==${TORCH_VERSION}"
 COPY pyproject.toml README.md ./
@@ -24,11 +20,14 @@ COPY service ./service
 COPY labeling_api ./labeling_api
 COPY mission_sim ./mission_sim
 COPY migrations ./migrations
+# The project itself, at the version of this checkout (its own dependencies carry bounds).
+# hadolint ignore=DL3013
 RUN pip install ".[postgres]"
 
 RUN useradd --create-home --uid 1000 ipp && mkdir -p /data && chown ipp /data
-USER ipp
+USER 1000
 VOLUME ["/data"]
 EXPOSE 8000
-HEALTHCHECK --interval=30s --timeout=5s CMD python -c "import urllib.request,sys; urllib.request.urlopen('http://127.0.0.1:8000/health'); sys.exit(0)"
+HEALTHCHECK --interval=30s --timeout=5s \
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health')"]
 CMD ["ipp", "serve", "--no-worker"]
