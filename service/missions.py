@@ -19,8 +19,8 @@ from service.schemas import FrameMeta, MissionCreate, MissionOut, Pose
 from service.selection import scale_alpha
 
 
-def get_environment(session: Session, env_id: int) -> Environment:
-    env = session.get(Environment, env_id)
+def get_environment(session: Session, env_id: int, *, for_update: bool = False) -> Environment:
+    env = session.get(Environment, env_id, with_for_update=for_update)
     if env is None:
         raise NotFound(f"Environment {env_id} does not exist.")
     return env

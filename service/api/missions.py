@@ -39,7 +39,8 @@ def create_mission(
 ) -> MissionOut:
     """Start a mission; the response's `start_pose` is where the vehicle takes its first
     (waypoint) frame before it asks for the next waypoint."""
-    env = missions.get_environment(session, env_id)
+    # The area's row lock orders concurrent creations (index numbering, one flying mission).
+    env = missions.get_environment(session, env_id, for_update=True)
     mission = missions.create_mission(session=session, env=env, spec=spec)
     return missions.mission_out(session, mission)
 

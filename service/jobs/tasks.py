@@ -210,6 +210,9 @@ def run_rebuild_maps(
     pseudo = render_pseudo_labels(sessions, env, area, pseudo_spec(mission)) if mission else []
     with unit_of_work(sessions) as session:
         if mission is not None:
+            # Lock the mission before inserting rows that refer to it: on PostgreSQL those
+            # inserts take a shared lock on it, and two rebuilds upgrading theirs deadlock.
+            live = session.get(Mission, mission.id, with_for_update=True)
             session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
             store_pseudo_labels(
                 session,
@@ -218,7 +221,6 @@ def run_rebuild_maps(
                 after_mission_id=mission.id,
                 strategy=mission.pseudo_strategy,
             )
-            live = session.get(Mission, mission.id, with_for_update=True)
             if live is not None and live.status == "training":
                 live.status = "done"
     return {"frames": fused, "pseudo_frames": len(pseudo)}
