@@ -17,16 +17,6 @@ POTSDAM_CLASSES: list[dict[str, Any]] = [
     {"id": 6, "name": "clutter", "color": [255, 0, 0]},
 ]
 
-HUMAN_STRATEGIES = (
-    "impurity_random",
-    "impurity_top",
-    "uncertainty_random",
-    "random_uncertainty",
-    "random",
-    "dense",
-)
-PSEUDO_STRATEGIES = ("uncertainty_random", "random", "dist_align", "none")
-
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")

@@ -186,3 +186,14 @@ def test_next_waypoint_charges_the_budget_once(
     assert first["budget_left_s"] == pytest.approx(150.0 - first["eta_s"])
     repeat = client.get(f"/missions/{mid}/next-waypoint", headers=vehicle).json()
     assert repeat == first  # no frame at the waypoint yet: same answer, not charged twice
+
+
+def test_mission_strategies_are_the_selection_strategies() -> None:
+    from typing import get_args
+
+    from service.schemas import MissionCreate
+    from service.selection import HUMAN_STRATEGIES, PSEUDO_STRATEGIES
+
+    fields = MissionCreate.model_fields
+    assert get_args(fields["human_strategy"].annotation) == HUMAN_STRATEGIES
+    assert get_args(fields["pseudo_strategy"].annotation) == PSEUDO_STRATEGIES

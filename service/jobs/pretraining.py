@@ -14,9 +14,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import unit_of_work
 from service.jobs.training_data import evaluation_images
-from service.jobs.versions import Progress, store_model_version
+from service.jobs.versions import Progress, evaluation_row, store_model_version
 from service.learning.train import TrainConfig, evaluate, fit
-from service.models import Environment, Evaluation, Job
+from service.models import Environment, Job
 from service.perception.registry import initial_model, save_checkpoint
 from service.profiles import Profile
 from service.settings import Settings
@@ -138,18 +138,12 @@ def run_pretrain(
         env.current_model_id = row.id
         if scores is not None:
             session.add(
-                Evaluation(
+                evaluation_row(
+                    scores,
                     environment_id=env.id,
                     mission_id=None,
                     model_version_id=row.id,
                     job_id=job.id,
-                    miou=scores.miou,
-                    accuracy=scores.accuracy,
-                    per_class_iou={str(k): v for k, v in scores.per_class_iou.items()},
-                    human_pixels=0,
-                    pseudo_pixels=0,
-                    human_images=0,
-                    pseudo_images=0,
                 )
             )
     return {

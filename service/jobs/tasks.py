@@ -18,10 +18,15 @@ from service.area_maps import fuse_stored_frames, new_area_map, snapshot
 from service.db import unit_of_work
 from service.jobs.pretraining import run_pretrain
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
-from service.jobs.versions import Progress, init_checkpoint, store_model_version
+from service.jobs.versions import (
+    Progress,
+    evaluation_row,
+    init_checkpoint,
+    store_model_version,
+)
 from service.labels import pseudo_spec, render_pseudo_labels, store_pseudo_labels
 from service.learning.train import EvalResult, TrainConfig, evaluate, fit
-from service.models import Environment, Evaluation, Job, Mission, ModelVersion
+from service.models import Environment, Job, Mission, ModelVersion
 from service.perception.registry import initial_model, load_checkpoint
 from service.profiles import Profile
 from service.settings import Settings
@@ -136,14 +141,12 @@ def run_train(
         env.current_model_id = row.id
         if scores is not None:
             session.add(
-                Evaluation(
+                evaluation_row(
+                    scores,
                     environment_id=env.id,
                     mission_id=job.mission_id,
                     model_version_id=row.id,
                     job_id=job.id,
-                    miou=scores.miou,
-                    accuracy=scores.accuracy,
-                    per_class_iou={str(k): v for k, v in scores.per_class_iou.items()},
                     human_pixels=human_pixels,
                     pseudo_pixels=pseudo_pixels,
                     human_images=len(humans),

@@ -10,7 +10,8 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.models import Environment, ModelVersion
+from service.learning.train import EvalResult
+from service.models import Environment, Evaluation, ModelVersion
 from service.settings import Settings
 
 Progress = Callable[[dict[str, Any]], None]
@@ -61,3 +62,31 @@ def init_checkpoint(session: Session, settings: Settings, env: Environment) -> P
         return None
     version = session.get(ModelVersion, model_id)
     return Path(version.checkpoint_path) if version is not None else None
+
+
+def evaluation_row(
+    scores: EvalResult,
+    *,
+    environment_id: int,
+    mission_id: int | None,
+    model_version_id: int,
+    job_id: int,
+    human_pixels: int = 0,
+    pseudo_pixels: int = 0,
+    human_images: int = 0,
+    pseudo_images: int = 0,
+) -> Evaluation:
+    """One history entry: the test scores of a model version and the labels it used."""
+    return Evaluation(
+        environment_id=environment_id,
+        mission_id=mission_id,
+        model_version_id=model_version_id,
+        job_id=job_id,
+        miou=scores.miou,
+        accuracy=scores.accuracy,
+        per_class_iou={str(k): v for k, v in scores.per_class_iou.items()},
+        human_pixels=human_pixels,
+        pseudo_pixels=pseudo_pixels,
+        human_images=human_images,
+        pseudo_images=pseudo_images,
+    )
