@@ -8,6 +8,12 @@ from pathlib import Path
 from service.schemas import HistoryRow
 
 
+def mission_axis(rows: Sequence[HistoryRow]) -> list[int]:
+    """Each row's place on the mission axis: the pretrained model's row (it has no mission)
+    is the starting point, mission 0."""
+    return [r.mission_index if r.mission_index is not None else 0 for r in rows]
+
+
 def plot_history(rows: Sequence[HistoryRow], out: Path) -> None:
     import matplotlib
 
@@ -15,10 +21,11 @@ def plot_history(rows: Sequence[HistoryRow], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (by_mission, by_pixels) = plt.subplots(1, 2, figsize=(10, 4))
-    missions = [r.mission_index or i for i, r in enumerate(rows, start=1)]
+    missions = mission_axis(rows)
     miou = [100 * r.miou for r in rows]
     by_mission.plot(missions, miou, marker="o")
-    by_mission.set_xlabel("mission")
+    by_mission.set_xlabel("mission (0 = pretrained)")
+    by_mission.set_xticks(sorted(set(missions)))
     by_mission.set_ylabel("mIoU [%]")
     by_mission.grid(alpha=0.3)
     by_pixels.plot([r.human_pixels for r in rows], miou, marker="o", label="human pixels")
