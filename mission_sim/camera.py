@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from mission_sim.world.synthetic import World
+from mission_sim.world.model import World
 
 U8 = npt.NDArray[np.uint8]
 

@@ -13,16 +13,9 @@ from mission_sim.world.classes import (
     TREE,
     VOID,
 )
+from mission_sim.world.model import StyleName, World, WorldError, colorize, load_world, save_world
 from mission_sim.world.potsdam import load_potsdam
-from mission_sim.world.synthetic import (
-    StyleName,
-    World,
-    WorldError,
-    colorize,
-    generate_world,
-    load_world,
-    save_world,
-)
+from mission_sim.world.synthetic import generate_world
 
 __all__ = [
     "BUILDING",

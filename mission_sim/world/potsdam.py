@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from mission_sim.world.classes import CLASS_COLORS, VOID
-from mission_sim.world.synthetic import World, WorldError
+from mission_sim.world.model import World, WorldError
 
 U8 = npt.NDArray[np.uint8]
 

@@ -10,37 +10,74 @@ stay exact. Everything is in metres and converted with ``resolution_m``.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
-from typing import Any, Final, Literal
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
 from mission_sim.world.classes import (
     BUILDING,
     CAR,
-    CLASS_COLORS,
-    CLASS_NAMES,
     CLUTTER,
     IMPERVIOUS,
     LOW_VEGETATION,
-    NUM_CLASSES,
     TREE,
     VOID,
 )
-
-U8 = npt.NDArray[np.uint8]
-F32 = npt.NDArray[np.float32]
-F64 = npt.NDArray[np.float64]
-BoolA = npt.NDArray[np.bool_]
-RGB = tuple[int, int, int]
-StyleName = Literal["target", "source"]
+from mission_sim.world.drawing import (
+    _Block,
+    _Canvas,
+    _Frame,
+    _Plan,
+    _rect,
+    _rot,
+    _scale,
+)
+from mission_sim.world.model import (
+    F32,
+    F64,
+    RGB,
+    U8,
+    StyleName,
+    World,
+    WorldError,
+    colorize,
+    load_world,
+    save_world,
+)
+from mission_sim.world.styles import (
+    _ASPHALT,
+    _BLOCK_TYPES,
+    _CAR_M,
+    _CONCRETE,
+    _CONTAINER,
+    _FLAT_ROOF,
+    _GLASS,
+    _GRASS,
+    _GRAVEL,
+    _GROUND,
+    _INDUSTRIAL,
+    _PAINT,
+    _PARK,
+    _PARKING,
+    _PAVERS,
+    _PERIMETER,
+    _PILE,
+    _RESIDENTIAL,
+    _ROOF,
+    _SOIL,
+    _STYLE_IDS,
+    _STYLES,
+    _TEX_COARSE,
+    _TEX_FINE,
+    _TEX_HUE,
+    _TEX_MED,
+    _TREE_M,
+    _WATER,
+    _Style,
+)
 
 __all__ = [
     "RGB",
@@ -52,417 +89,6 @@ __all__ = [
     "load_world",
     "save_world",
 ]
-
-
-class WorldError(ValueError):
-    """A world could not be built, read or written; the message names the culprit."""
-
-
-@dataclass(frozen=True, eq=False)
-class World:
-    """An orthomosaic and its labels on a grid of ``resolution_m`` metre cells.
-
-    Treat the arrays as read-only; they are shared, not copied.
-    """
-
-    rgb: U8
-    labels: U8
-    resolution_m: float
-    style: str
-    seed: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.rgb.dtype != np.uint8 or self.rgb.ndim != 3 or self.rgb.shape[2] != 3:
-            raise WorldError(f"rgb must be HxWx3 uint8, got {self.rgb.shape} {self.rgb.dtype}")
-        if self.labels.dtype != np.uint8 or self.labels.shape != self.rgb.shape[:2]:
-            raise WorldError(
-                f"labels must be uint8 of shape {self.rgb.shape[:2]}, "
-                f"got {self.labels.shape} {self.labels.dtype}"
-            )
-        if not (self.resolution_m > 0 and math.isfinite(self.resolution_m)):
-            raise WorldError(f"resolution_m must be a positive number, got {self.resolution_m}")
-
-    @property
-    def height(self) -> int:
-        """Rows of the grid."""
-        return int(self.labels.shape[0])
-
-    @property
-    def width(self) -> int:
-        """Columns of the grid."""
-        return int(self.labels.shape[1])
-
-    @property
-    def height_m(self) -> float:
-        """Extent along y (rows) in metres."""
-        return self.height * self.resolution_m
-
-    @property
-    def width_m(self) -> float:
-        """Extent along x (columns) in metres."""
-        return self.width * self.resolution_m
-
-    def class_mix(self) -> dict[int, float]:
-        """Fraction of cells per class id 0..6 (void included)."""
-        counts = np.bincount(self.labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
-        total = float(self.labels.size)
-        return {k: float(counts[k]) / total for k in range(NUM_CLASSES)}
-
-
-# --------------------------------------------------------------------------- materials
-# Appearance-only material ids; textures are looked up per material, not per class,
-# so two classes can share a material look (grey roof vs concrete) on purpose.
-_GROUND, _ASPHALT, _PAVERS, _CONCRETE, _PAINT, _ROOF, _FLAT_ROOF, _GRASS = range(8)
-_TREE_M, _CAR_M, _GLASS, _CONTAINER, _PILE, _WATER, _SOIL, _GRAVEL = range(8, 16)
-_N_MAT: Final = 16
-
-
-def _lut(values: dict[int, float]) -> F32:
-    out = np.zeros(_N_MAT, np.float32)
-    for k, v in values.items():
-        out[k] = v
-    return out
-
-
-# Relative amplitude of the fine (~grain), medium (~clumps) and coarse (~patches)
-# octaves, and of the coarse red/blue hue shift, per material.
-_TEX_FINE = _lut(
-    {_GROUND: 0.08, _ASPHALT: 0.10, _PAVERS: 0.12, _CONCRETE: 0.06, _PAINT: 0.04, _ROOF: 0.09,
-     _FLAT_ROOF: 0.07, _GRASS: 0.10, _TREE_M: 0.14, _CAR_M: 0.03, _GLASS: 0.05,
-     _CONTAINER: 0.05, _PILE: 0.14, _WATER: 0.03, _SOIL: 0.12, _GRAVEL: 0.16}
-)  # fmt: skip
-_TEX_MED = _lut(
-    {_GROUND: 0.08, _ASPHALT: 0.05, _PAVERS: 0.05, _CONCRETE: 0.06, _PAINT: 0.02, _ROOF: 0.05,
-     _FLAT_ROOF: 0.08, _GRASS: 0.10, _TREE_M: 0.22, _CAR_M: 0.02, _GLASS: 0.02,
-     _CONTAINER: 0.04, _PILE: 0.15, _WATER: 0.04, _SOIL: 0.12, _GRAVEL: 0.10}
-)  # fmt: skip
-_TEX_COARSE = _lut(
-    {_GROUND: 0.10, _ASPHALT: 0.08, _PAVERS: 0.06, _CONCRETE: 0.09, _PAINT: 0.02, _ROOF: 0.06,
-     _FLAT_ROOF: 0.10, _GRASS: 0.14, _TREE_M: 0.10, _CAR_M: 0.0, _GLASS: 0.0,
-     _CONTAINER: 0.03, _PILE: 0.10, _WATER: 0.05, _SOIL: 0.12, _GRAVEL: 0.10}
-)  # fmt: skip
-_TEX_HUE = _lut(
-    {_GROUND: 0.06, _ASPHALT: 0.02, _PAVERS: 0.04, _CONCRETE: 0.02, _ROOF: 0.04,
-     _FLAT_ROOF: 0.03, _GRASS: 0.10, _TREE_M: 0.08, _PILE: 0.05, _WATER: 0.04, _SOIL: 0.06,
-     _GRAVEL: 0.04}
-)  # fmt: skip
-
-_RESIDENTIAL, _PERIMETER, _PARK, _PARKING, _INDUSTRIAL = (
-    "residential",
-    "perimeter",
-    "park",
-    "parking",
-    "industrial",
-)
-_BLOCK_TYPES: Final = (_RESIDENTIAL, _PERIMETER, _PARK, _PARKING, _INDUSTRIAL)
-
-
-@dataclass(frozen=True)
-class _Style:
-    """Layout statistics, palettes and lighting of one style."""
-
-    block_m: tuple[float, float]
-    street_m: tuple[float, float]
-    sidewalk_m: tuple[float, float]
-    drop_edge: float
-    node_jitter_m: float
-    slant: float
-    arterials: int
-    arterial_m: tuple[float, float]
-    block_weights: tuple[float, float, float, float, float]
-    street_tree_p: float
-    street_parking_p: float
-    parking_gap_m: tuple[float, float]
-    lot_occupancy: tuple[float, float]
-    garden_trees: float
-    park_m2_per_tree: float
-    house_w_m: tuple[float, float]
-    gable_p: float
-    asphalt: tuple[RGB, ...]
-    pavers: tuple[RGB, ...]
-    concrete: tuple[RGB, ...]
-    roof: tuple[RGB, ...]
-    flat_roof: tuple[RGB, ...]
-    grass: tuple[RGB, ...]
-    tree: tuple[RGB, ...]
-    car: tuple[RGB, ...]
-    container: tuple[RGB, ...]
-    pile: tuple[RGB, ...]
-    water: tuple[RGB, ...]
-    soil: tuple[RGB, ...]
-    sports: tuple[RGB, ...]
-    pool: tuple[RGB, ...]
-    sun_az_deg: tuple[float, float]
-    sun_el_deg: tuple[float, float]
-    gains: tuple[float, float, float]
-    haze: tuple[float, float, float]
-    contrast: float
-    shadow_strength: tuple[float, float, float]
-    illum_amp: float
-    noise_sigma: float
-    blur_px: float
-
-
-# Palettes overlap across classes on purpose: grey roofs ~ concrete, light crowns ~
-# grass, containers ~ cars/roofs, sand piles ~ pavers, water ~ dark crowns/shadow.
-_TARGET = _Style(
-    block_m=(70.0, 115.0),
-    street_m=(6.0, 9.0),
-    sidewalk_m=(1.5, 2.6),
-    drop_edge=0.15,
-    node_jitter_m=3.0,
-    slant=0.06,
-    arterials=1,
-    arterial_m=(10.0, 13.0),
-    block_weights=(0.30, 0.32, 0.12, 0.06, 0.20),
-    street_tree_p=0.6,
-    street_parking_p=0.75,
-    parking_gap_m=(0.6, 3.5),
-    lot_occupancy=(0.6, 0.95),
-    garden_trees=1.1,
-    park_m2_per_tree=110.0,
-    house_w_m=(10.0, 17.0),
-    gable_p=0.7,
-    asphalt=((92, 94, 96), (110, 110, 108), (78, 80, 84), (125, 123, 118)),
-    pavers=((165, 160, 150), (185, 178, 166), (140, 136, 130), (168, 142, 128)),
-    concrete=((172, 172, 168), (196, 194, 186), (150, 150, 146)),
-    roof=(
-        (160, 86, 66), (138, 72, 58), (118, 92, 78), (86, 86, 92), (150, 150, 148),
-        (176, 172, 164), (96, 118, 72), (120, 64, 56),
-    ),
-    flat_roof=(
-        (150, 150, 148), (182, 182, 178), (112, 112, 114), (150, 140, 124), (205, 205, 200),
-        (98, 120, 74), (128, 126, 120),
-    ),
-    grass=((104, 134, 70), (120, 144, 80), (138, 148, 92), (94, 118, 64), (150, 150, 104)),
-    tree=(
-        (62, 86, 46), (76, 102, 56), (100, 128, 70), (50, 70, 42), (112, 126, 76),
-        (88, 62, 56), (70, 96, 60),
-    ),
-    car=(
-        (222, 222, 220), (172, 174, 176), (36, 36, 40), (82, 84, 88), (160, 34, 32),
-        (42, 62, 122), (142, 140, 132), (52, 82, 62), (120, 20, 24),
-    ),
-    container=(
-        (168, 62, 42), (52, 82, 140), (140, 140, 140), (88, 110, 78), (200, 200, 196),
-        (180, 140, 60),
-    ),
-    pile=((190, 176, 142), (122, 118, 112), (92, 78, 62), (44, 44, 46), (160, 150, 134)),
-    water=((56, 72, 66), (46, 62, 70), (70, 86, 72)),
-    soil=((132, 112, 84), (150, 128, 98), (112, 96, 76)),
-    sports=((170, 92, 62), (150, 72, 60), (86, 128, 72), (64, 92, 128), (120, 120, 116)),
-    pool=((92, 168, 178), (60, 120, 150), (70, 90, 96)),
-    sun_az_deg=(135.0, 165.0),
-    sun_el_deg=(42.0, 55.0),
-    gains=(1.0, 1.0, 1.0),
-    haze=(4.0, 5.0, 7.0),
-    contrast=1.0,
-    shadow_strength=(0.52, 0.50, 0.44),
-    illum_amp=0.07,
-    noise_sigma=3.0,
-    blur_px=0.7,
-)  # fmt: skip
-
-# Another town: smaller blocks, narrower streets, more houses and halls, fewer trees,
-# warmer roofs and dry grass, low western sun with long shadows, warm colour cast.
-_SOURCE = _Style(
-    block_m=(55.0, 95.0),
-    street_m=(5.0, 8.0),
-    sidewalk_m=(1.2, 2.2),
-    drop_edge=0.08,
-    node_jitter_m=1.5,
-    slant=0.03,
-    arterials=2,
-    arterial_m=(8.0, 11.0),
-    block_weights=(0.46, 0.14, 0.10, 0.08, 0.22),
-    street_tree_p=0.35,
-    street_parking_p=0.85,
-    parking_gap_m=(0.5, 2.5),
-    lot_occupancy=(0.7, 0.98),
-    garden_trees=0.6,
-    park_m2_per_tree=170.0,
-    house_w_m=(8.0, 12.0),
-    gable_p=0.9,
-    asphalt=((64, 66, 74), (80, 80, 88), (56, 58, 64)),
-    pavers=((196, 180, 150), (210, 196, 168), (176, 150, 118)),
-    concrete=((200, 196, 184), (220, 214, 200), (176, 172, 162)),
-    roof=(
-        (196, 92, 52), (176, 112, 72), (150, 66, 40), (110, 70, 52), (206, 126, 80),
-        (126, 126, 132),
-    ),
-    flat_roof=((196, 190, 176), (160, 154, 146), (222, 218, 206), (136, 118, 100)),
-    grass=((152, 156, 82), (172, 162, 92), (132, 146, 70), (186, 172, 110)),
-    tree=((42, 72, 52), (56, 88, 62), (36, 60, 48), (80, 104, 62)),
-    car=(
-        (230, 230, 226), (190, 190, 192), (30, 30, 34), (190, 40, 30), (30, 70, 150),
-        (210, 180, 60), (100, 100, 104),
-    ),
-    container=((200, 80, 40), (40, 100, 170), (210, 170, 50), (150, 150, 150)),
-    pile=((214, 190, 146), (150, 140, 126), (110, 86, 62)),
-    water=((40, 70, 90), (50, 84, 96)),
-    soil=((170, 134, 92), (186, 150, 104)),
-    sports=((196, 100, 56), (120, 150, 70), (70, 110, 160)),
-    pool=((80, 180, 200), (60, 140, 180)),
-    sun_az_deg=(230.0, 260.0),
-    sun_el_deg=(28.0, 36.0),
-    gains=(1.08, 1.0, 0.88),
-    haze=(10.0, 8.0, 4.0),
-    contrast=1.12,
-    shadow_strength=(0.62, 0.58, 0.48),
-    illum_amp=0.10,
-    noise_sigma=4.0,
-    blur_px=0.5,
-)  # fmt: skip
-
-_STYLES: Final[dict[str, _Style]] = {"target": _TARGET, "source": _SOURCE}
-_STYLE_IDS: Final[dict[str, int]] = {"target": 1, "source": 2}
-
-
-# --------------------------------------------------------------------------- drawing
-def _rect(c: F64, u: F64, half_l: float, half_w: float) -> F64:
-    """Corners of a rectangle centred at c with long axis u (unit)."""
-    v = np.array([-u[1], u[0]])
-    a, b = u * half_l, v * half_w
-    return np.stack([c - a - b, c + a - b, c + a + b, c - a + b])
-
-
-def _rot(u: F64, deg: float) -> F64:
-    t = math.radians(deg)
-    ct, s = math.cos(t), math.sin(t)
-    return np.array([ct * u[0] - s * u[1], s * u[0] + ct * u[1]])
-
-
-def _scale(col: RGB, f: float) -> RGB:
-    return (min(255, int(col[0] * f)), min(255, int(col[1] * f)), min(255, int(col[2] * f)))
-
-
-class _Canvas:
-    """Label, material, base-colour and height layers, drawn in metres.
-
-    ``x0, y0`` is the pixel offset of this canvas in the world (block-local canvases).
-    """
-
-    def __init__(self, h: int, w: int, res: float, x0: int = 0, y0: int = 0) -> None:
-        self.lab: U8 = np.zeros((h, w), np.uint8)
-        self.mat: U8 = np.zeros((h, w), np.uint8)
-        self.col: U8 = np.zeros((h, w, 3), np.uint8)
-        self.hgt: U8 = np.zeros((h, w), np.uint8)  # decimetres, only for shadows
-        self.res = res
-        self.x0, self.y0 = x0, y0
-
-    def _px(self, pts_m: F64) -> npt.NDArray[np.int32]:
-        # Cell centres sit at (i + 0.5) * res; cv2 pixel centres at integers; 4 fraction bits.
-        px = pts_m / self.res - 0.5 - np.array([self.x0, self.y0])
-        return np.asarray(np.round(px * 16.0), np.int32)
-
-    def fill(self, mask: BoolA, cls: int, mat: int, col: RGB, h_m: float = 0.0) -> None:
-        np.putmask(self.lab, mask, cls)
-        np.putmask(self.mat, mask, mat)
-        np.putmask(self.hgt, mask, int(min(25.5, h_m) * 10))
-        for k in range(3):
-            np.putmask(self.col[..., k], mask, col[k])
-
-    def poly(self, pts_m: F64, cls: int, mat: int, col: RGB, h_m: float = 0.0) -> None:
-        p = [self._px(pts_m)]
-        cv2.fillPoly(self.lab, p, (cls,), cv2.LINE_8, 4)
-        cv2.fillPoly(self.mat, p, (mat,), cv2.LINE_8, 4)
-        cv2.fillPoly(self.col, p, col, cv2.LINE_8, 4)
-        cv2.fillPoly(self.hgt, p, (int(min(25.5, h_m) * 10),), cv2.LINE_8, 4)
-
-    def circle(self, c_m: F64, r_m: float, cls: int, mat: int, col: RGB, h_m: float) -> None:
-        p = self._px(c_m)
-        c = (int(p[0]), int(p[1]))
-        r = max(1, round(r_m / self.res * 16.0))
-        cv2.circle(self.lab, c, r, (cls,), -1, cv2.LINE_8, 4)
-        cv2.circle(self.mat, c, r, (mat,), -1, cv2.LINE_8, 4)
-        cv2.circle(self.col, c, r, col, -1, cv2.LINE_8, 4)
-        cv2.circle(self.hgt, c, r, (int(min(25.5, h_m) * 10),), -1, cv2.LINE_8, 4)
-
-    def line(self, pts_m: F64, width_m: float, cls: int, mat: int, col: RGB) -> None:
-        p = [self._px(pts_m)]
-        t = max(1, round(width_m / self.res))
-        cv2.polylines(self.lab, p, False, (cls,), t, cv2.LINE_8, 4)
-        cv2.polylines(self.mat, p, False, (mat,), t, cv2.LINE_8, 4)
-        cv2.polylines(self.col, p, False, col, t, cv2.LINE_8, 4)
-        cv2.polylines(self.hgt, p, False, (0,), t, cv2.LINE_8, 4)
-
-
-@dataclass
-class _Frame:
-    """A block's oriented bounding rectangle: centre, long axis u, normal v, half sizes."""
-
-    c: F64
-    u: F64
-    v: F64
-    lu: float
-    lv: float
-
-    def pt(self, a: float, b: float) -> F64:
-        return self.c + a * self.u + b * self.v
-
-    def box(self, a0: float, a1: float, b0: float, b1: float) -> F64:
-        return np.stack([self.pt(a0, b0), self.pt(a1, b0), self.pt(a1, b1), self.pt(a0, b1)])
-
-
-@dataclass
-class _Block:
-    x0: int
-    y0: int
-    mask: BoolA
-    dt_m: F32
-    frame: _Frame
-    area_m2: float
-    canvas: _Canvas
-
-    def local(self, pts_m: F64) -> npt.NDArray[np.intp]:
-        """Local (col, row) indices of points in metres."""
-        res = self.canvas.res
-        px = np.floor(pts_m / res) - np.array([self.x0, self.y0])
-        return np.asarray(px, np.intp)
-
-    def fits(self, poly_m: F64, clear_m: float) -> bool:
-        """Corners, edge midpoints and centre at least ``clear_m`` inside the block."""
-        mids = (poly_m + np.roll(poly_m, -1, axis=0)) / 2.0
-        pts = np.vstack([poly_m, mids, poly_m.mean(axis=0, keepdims=True)])
-        ij = self.local(pts)
-        h, w = self.mask.shape
-        if (ij[:, 0] < 0).any() or (ij[:, 1] < 0).any():
-            return False
-        if (ij[:, 0] >= w).any() or (ij[:, 1] >= h).any():
-            return False
-        return bool((self.dt_m[ij[:, 1], ij[:, 0]] >= clear_m).all())
-
-    def sample(self, rng: np.random.Generator, where: BoolA, n: int) -> F64:
-        """Up to n random points (metres) among the local cells in ``where``."""
-        idx = np.flatnonzero(where)
-        if idx.size == 0 or n <= 0:
-            return np.zeros((0, 2))
-        pick = rng.choice(idx, size=min(n, idx.size), replace=False)
-        rows, cols = np.divmod(pick, where.shape[1])
-        res = self.canvas.res
-        jitter = rng.random((pick.size, 2))
-        return np.stack([(cols + self.x0 + jitter[:, 0]), (rows + self.y0 + jitter[:, 1])], 1) * res
-
-
-class _Plan:
-    """Deferred drawing of a residential block plus an occupancy mask of placed houses."""
-
-    def __init__(self, block: _Block, occ: U8) -> None:
-        self.block = block
-        self.occ = occ
-        self.ground: list[Callable[[], None]] = []
-        self.roofs: list[Callable[[], None]] = []
-
-    def free(self, poly_m: F64) -> bool:
-        """No corner, edge midpoint or centre of the polygon on a placed house."""
-        mids = (poly_m + np.roll(poly_m, -1, axis=0)) / 2.0
-        ij = self.block.local(np.vstack([poly_m, mids, poly_m.mean(axis=0, keepdims=True)]))
-        h, w = self.occ.shape
-        ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
-        return not bool(self.occ[ij[ok, 1], ij[ok, 0]].any())
-
-    def take(self, poly_m: F64) -> None:
-        cv2.fillPoly(self.occ, [self.block.canvas._px(poly_m)], (1,), cv2.LINE_8, 4)
 
 
 # --------------------------------------------------------------------------- generator
@@ -1300,66 +926,3 @@ def generate_world(
     rgb = gen.render()
     labels = gen.cv.lab
     return World(rgb=rgb, labels=labels, resolution_m=float(resolution_m), style=style, seed=seed)
-
-
-# --------------------------------------------------------------------------- files
-def colorize(labels: U8) -> U8:
-    """Label ids to Potsdam label colours (RGB)."""
-    lut = np.zeros((256, 3), np.uint8)
-    for k, c in CLASS_COLORS.items():
-        lut[k] = c
-    return lut[labels]
-
-
-def _write(path: Path, img: U8) -> None:
-    if not cv2.imwrite(str(path), img):
-        raise WorldError(f"could not write {path}")
-
-
-def save_world(world: World, out_dir: Path) -> dict[str, Any]:
-    """Write rgb.png, labels.png (ids as grey), preview.png and world.json; return the metadata."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _write(out_dir / "rgb.png", np.ascontiguousarray(world.rgb[..., ::-1]))
-    _write(out_dir / "labels.png", world.labels)
-    _write(out_dir / "preview.png", np.ascontiguousarray(colorize(world.labels)[..., ::-1]))
-    meta: dict[str, Any] = {
-        "height": world.height,
-        "width": world.width,
-        "resolution_m": world.resolution_m,
-        "style": world.style,
-        "seed": world.seed,
-        "class_mix": {str(k): v for k, v in world.class_mix().items()},
-        "classes": {
-            str(k): {"name": CLASS_NAMES[k], "color": list(CLASS_COLORS[k])} for k in CLASS_NAMES
-        },
-    }
-    (out_dir / "world.json").write_text(json.dumps(meta, indent=2))
-    return meta
-
-
-def load_world(directory: Path) -> World:
-    """Read a world written by :func:`save_world`."""
-    d = Path(directory)
-    meta_path = d / "world.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-        res = float(meta["resolution_m"])
-        style = str(meta["style"])
-        seed = None if meta.get("seed") is None else int(meta["seed"])
-        shape = (int(meta["height"]), int(meta["width"]))
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise WorldError(f"cannot read world metadata {meta_path}: {exc}") from exc
-    bgr = cv2.imread(str(d / "rgb.png"), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise WorldError(f"missing or unreadable image {d / 'rgb.png'}")
-    labels = cv2.imread(str(d / "labels.png"), cv2.IMREAD_UNCHANGED)
-    if labels is None or labels.ndim != 2 or labels.dtype != np.uint8:
-        raise WorldError(f"missing or unreadable 8-bit grey labels {d / 'labels.png'}")
-    if bgr.shape[:2] != shape or labels.shape != shape:
-        raise WorldError(f"{d}: image sizes {bgr.shape[:2]}/{labels.shape} != world.json {shape}")
-    if int(labels.max()) >= NUM_CLASSES:
-        raise WorldError(f"{d / 'labels.png'} holds class id {int(labels.max())} > 6")
-    rgb = np.ascontiguousarray(np.asarray(bgr, np.uint8)[..., ::-1])
-    lab = np.asarray(labels, np.uint8)
-    return World(rgb=rgb, labels=lab, resolution_m=res, style=style, seed=seed)
