@@ -52,7 +52,7 @@ def test_sqlite_runs_in_wal_with_foreign_keys(tmp_path: Path) -> None:
     engine.dispose()
 
 
-@pytest.mark.skipif("IPP_TEST_DATABASE_URL" not in os.environ, reason="no PostgreSQL given")
+@pytest.mark.skipif(not os.environ.get("IPP_TEST_DATABASE_URL"), reason="no PostgreSQL given")
 def test_postgres_is_really_used() -> None:
     assert "postgresql" in os.environ["IPP_TEST_DATABASE_URL"]
     assert "postgres" in BACKENDS
