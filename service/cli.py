@@ -14,6 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from service.errors import AppError
 from service.settings import Settings
 
 app = typer.Typer(
@@ -174,9 +175,14 @@ def history(
 
     settings = _settings()
     engine = engine_from_settings(settings)
-    with make_sessionmaker(engine)() as session:
-        history_rows = rows(session, get_environment(session, env))
-    engine.dispose()
+    try:
+        with make_sessionmaker(engine)() as session:
+            history_rows = rows(session, get_environment(session, env))
+    except AppError as exc:
+        console.print(f"[red]{exc.detail}[/red]")
+        raise typer.Exit(2) from None
+    finally:
+        engine.dispose()
     table = Table(title=f"Environment {env}: mIoU per mission")
     for column in (
         "mission",
