@@ -1,4 +1,4 @@
-"""Nadir, axis-aligned camera over a World (geometry exactly as in CONVENTIONS.md)."""
+"""Nadir, axis-aligned camera over a World (geometry exactly as in the README's Conventions)."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ def footprint_window(
 
     ``side = round(s / res)``, ``col0 = round(x / res - side / 2)``,
     ``row0 = round(y / res - side / 2)``; the window is rows [row0, row0 + side),
-    cols [col0, col0 + side). Python's ``round`` (half to even), as in CONVENTIONS.md.
+    cols [col0, col0 + side). Python's ``round`` (half to even), as in the README's Conventions.
     """
     if not (resolution_m > 0 and math.isfinite(resolution_m)):
         raise ValueError(f"resolution_m must be a positive number, got {resolution_m!r}")

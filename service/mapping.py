@@ -1,6 +1,6 @@
 """Semantic map of one area: per-class log-odds, mean uncertainty and hit counts (pure numpy/cv2).
 
-Geometry follows CONVENTIONS.md: cell (row, col), origin top-left, x along columns.
+Geometry follows the README's Conventions: cell (row, col), origin top-left, x along columns.
 
 Storage (per cell, K classes), chosen so that a 6000 x 6000 map with K = 7 stays under 1 GiB:
 
@@ -58,7 +58,7 @@ class Window:
 def footprint_window(
     x: float, y: float, z: float, half_fov_deg: float, resolution_m: float
 ) -> Window:
-    """Square nadir-camera footprint of a pose (x, y, z) in metres, exactly as CONVENTIONS.md."""
+    """Square nadir-camera footprint of a pose (x, y, z) in metres (README, Conventions)."""
     side_c = round(2.0 * z * math.tan(math.radians(half_fov_deg)) / resolution_m)
     col0 = round(x / resolution_m - side_c / 2)
     row0 = round(y / resolution_m - side_c / 2)
@@ -265,8 +265,8 @@ class SemanticMap:
     def argmax(self, *, real_classes_only: bool = False) -> npt.NDArray[np.uint8]:
         """Most likely class per cell [H, W] (0 = void where unobserved).
 
-        With ``real_classes_only`` channel 0 (void) never wins, as CONVENTIONS.md asks wherever
-        a real class is needed (e.g. pseudo labels).
+        With ``real_classes_only`` channel 0 (void) never wins, as the README's Conventions ask
+        wherever a real class is needed (e.g. pseudo labels).
         """
         first = 1 if real_classes_only else 0
         out = np.empty((self.height, self.width), np.uint8)
@@ -293,7 +293,7 @@ class SemanticMap:
             unc[local_sl] = self.uncertainty[rows, cols]
             seen[local_sl] = self.hits[rows, cols] > 0
         size = (out_px, out_px)
-        # Same nearest-neighbour rule as the simulator's label images (CONVENTIONS.md).
+        # Same nearest-neighbour rule as the simulator's label images (the README's Conventions).
         nearest = cv2.INTER_NEAREST
         out_labels = np.asarray(cv2.resize(labels, size, interpolation=nearest), np.uint8)
         out_unc = np.asarray(cv2.resize(unc, size, interpolation=nearest), np.float32)

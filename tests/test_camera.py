@@ -1,4 +1,4 @@
-"""Nadir camera geometry (CONVENTIONS.md) and in-between capture points."""
+"""Nadir camera geometry (the README's Conventions) and in-between capture points."""
 
 from __future__ import annotations
 

@@ -64,7 +64,7 @@ def flown(server: LiveServer, world: World, name: str, spec: MissionSpec = SPEC)
 
 
 def truth_under(world: World, frame: Frame) -> np.ndarray:
-    """Ground-truth labels of a frame by CONVENTIONS.md (not via mission_sim's camera)."""
+    """Ground-truth labels of a frame by the README's Conventions (not via mission_sim's camera)."""
     side = round(2 * frame.z * math.tan(math.radians(45)) / RES)
     col0, row0 = round(frame.x / RES - side / 2), round(frame.y / RES - side / 2)
     return world.labels[row0 : row0 + side, col0 : col0 + side]

@@ -134,7 +134,7 @@ def stored_frames(server: LiveServer, mission_id: int) -> list[Frame]:
 
 
 def window_rgb(world: World, pose: Pose) -> np.ndarray:
-    """The world's pixels under a pose, by CONVENTIONS.md (independent of mission_sim)."""
+    """The world's pixels under a pose, by the README's Conventions (independent of mission_sim)."""
     side = round(2 * pose.z * math.tan(math.radians(45)) / RES)
     col0 = round(pose.x / RES - side / 2)
     row0 = round(pose.y / RES - side / 2)

@@ -1,4 +1,4 @@
-"""ISPRS Potsdam class ids, names and label colours (CONVENTIONS.md)."""
+"""ISPRS Potsdam class ids, names and label colours (the README's Conventions)."""
 
 from __future__ import annotations
 
