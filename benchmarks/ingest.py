@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.live import live_server, token  # noqa: E402
-from service.images import encode_png  # noqa: E402
-from service.settings import Settings  # noqa: E402
+from benchmarks.live import live_server, token
+from service.images import encode_png
+from service.settings import Settings
 
 
 def main() -> None:
@@ -43,10 +43,8 @@ def main() -> None:
         noise = rng.integers(0, 8, img.shape, dtype=np.uint8)
         images.append(encode_png(cv2.add(img, noise)))
     with tempfile.TemporaryDirectory() as tmp:
-        settings = Settings(data_dir=Path(tmp), profile="paper" if args.fuse else "quick",
-                            fuse_on_ingest=args.fuse, embedded_worker=False)
-        if args.fuse:
-            settings = settings.model_copy(update={"profile": "quick"})
+        settings = Settings(data_dir=Path(tmp), profile="quick", fuse_on_ingest=args.fuse,
+                            embedded_worker=False)
         with live_server(settings) as url:
             op = {"Authorization": f"Bearer {token(settings, 'operator')}"}
             with httpx.Client(base_url=url, headers=op, timeout=60) as c:
@@ -69,8 +67,8 @@ def main() -> None:
 
             with httpx.Client(base_url=url, headers=op, timeout=60,
                               limits=httpx.Limits(max_connections=args.clients)) as client:
-                for seq in range(8):  # warm-up (first model load, connections)
-                    post(10_000_000 + seq) if False else None
+                for seq in range(args.frames, args.frames + 8):  # warm-up: connections, caches
+                    post(seq)
                 t0 = time.perf_counter()
                 with ThreadPoolExecutor(args.clients) as pool:
                     latencies = list(pool.map(post, range(args.frames)))

@@ -27,8 +27,7 @@ def free_port() -> int:
 @contextmanager
 def live_server(settings: Settings) -> Iterator[str]:
     port = free_port()
-    env = {**os.environ, **{f"IPP_{k.upper()}": str(v)
-                            for k, v in settings.model_dump(mode="json").items() if v is not None}}
+    env = {**os.environ, **settings.as_env()}
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
                              "--port", str(port)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)

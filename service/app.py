@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -52,8 +53,6 @@ class UploadLimit:
             await self._refuse(send, exc.seen)
 
     async def _refuse(self, send: Send, size: int) -> None:
-        import json
-
         body = json.dumps(
             error_body(
                 "PayloadTooLarge",

@@ -54,14 +54,6 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _env(settings: Settings) -> dict[str, str]:
-    values = settings.model_dump(mode="json")
-    return {
-        **os.environ,
-        **{f"IPP_{k.upper()}": str(v) for k, v in values.items() if v is not None},
-    }
-
-
 @contextmanager
 def running_service(settings: Settings, log: Path) -> Iterator[str]:
     """``ipp serve`` (with its embedded worker) as a child process; stopped cleanly."""
@@ -69,7 +61,7 @@ def running_service(settings: Settings, log: Path) -> Iterator[str]:
     with log.open("w") as out:
         proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve"],
-            env=_env(settings),
+            env={**os.environ, **settings.as_env()},
             stdout=out,
             stderr=subprocess.STDOUT,
         )

@@ -67,6 +67,11 @@ class Settings(BaseSettings):
     def _absolute(cls, value: Path) -> Path:
         return value.expanduser().resolve()
 
+    def as_env(self) -> dict[str, str]:
+        """These settings as IPP_* variables, for a child process (worker, job, server)."""
+        values = self.model_dump(mode="json")
+        return {f"IPP_{k.upper()}": str(v) for k, v in values.items() if v is not None}
+
     @property
     def effective_database_url(self) -> str:
         if self.database_url:

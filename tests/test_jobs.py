@@ -20,7 +20,7 @@ from service.history import rows as history_rows
 from service.jobs import queue
 from service.jobs.worker import Worker
 from service.migrate import upgrade
-from service.models import Environment, Evaluation, Job, Mission, ModelVersion, MapSnapshot
+from service.models import Environment, Evaluation, Job, MapSnapshot, Mission, ModelVersion
 from service.settings import Settings
 from tests.seed import seed_labelled_area
 
@@ -84,11 +84,6 @@ def file_sessions(file_settings: Settings) -> sessionmaker[Session]:
     engine = engine_from_settings(file_settings)
     yield make_sessionmaker(engine)
     engine.dispose()
-
-
-def _env(settings: Settings) -> dict[str, str]:
-    return {**os.environ, **{f"IPP_{k.upper()}": str(v) for k, v in
-                             settings.model_dump(mode="json").items() if v is not None}}
 
 
 def _wait(sessions: sessionmaker[Session], job_id: int, statuses: set[str],
@@ -162,12 +157,12 @@ def test_worker_killed_mid_run_is_retried_by_another(
         job = queue.enqueue_training(session, environment_id=seeded.env_id,
                                      mission_id=seeded.mission_id)
     command = [sys.executable, "-m", "service.cli", "worker", "--max-jobs", "1"]
-    first = subprocess.Popen(command, env=_env(file_settings))
+    first = subprocess.Popen(command, env={**os.environ, **file_settings.as_env()})
     running = _wait(file_sessions, job.id, {"running"}, stage="fitting")
     first_worker = running.worker
     os.kill(first.pid, signal.SIGKILL)
     first.wait()
-    second = subprocess.Popen(command, env=_env(file_settings))
+    second = subprocess.Popen(command, env={**os.environ, **file_settings.as_env()})
     try:
         done = _wait(file_sessions, job.id, {"succeeded", "failed"}, timeout=180)
     finally:

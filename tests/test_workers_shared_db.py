@@ -36,8 +36,7 @@ def test_two_workers_share_the_queue(backend: str, tmp_path: Path) -> None:
         seeded = seed_labelled_area(session, frames=2, queries=20)
         jobs = [queue.enqueue(session, kind="rebuild_maps", environment_id=seeded.env_id,
                               mission_id=seeded.mission_id).id for _ in range(8)]
-    env = {**os.environ, **{f"IPP_{k.upper()}": str(v) for k, v in
-                            settings.model_dump(mode="json").items() if v is not None}}
+    env = {**os.environ, **settings.as_env()}
     port = free_port()
     service = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
                                 "--port", str(port)], env=env, stderr=subprocess.DEVNULL)

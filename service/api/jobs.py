@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
+from sqlalchemy import select
 
 from service.deps import AnyRole, Operator, SessionDep
 from service.errors import ERROR_RESPONSES, NotFound
@@ -48,8 +49,6 @@ def queue_training_run(env_id: int, session: SessionDep, _who: Operator) -> JobO
 
 @router.get("/environments/{env_id}/training-runs")
 def list_training_runs(env_id: int, session: SessionDep, _who: AnyRole) -> list[JobOut]:
-    from sqlalchemy import select
-
     env = get_environment(session, env_id)
     jobs = session.scalars(
         select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)

@@ -9,7 +9,7 @@ from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict
-from service.models import Job, Mission, utcnow
+from service.models import Job, LabelTask, Mission, utcnow
 
 ACTIVE = ("queued", "running")
 
@@ -70,8 +70,6 @@ def mission_labels_done(session: Session, mission: Mission, *, max_attempts: int
     done and the mission is still 'labelling', it moves to 'training' and its training run
     is queued — exactly once, because the status change and the check happen under the
     mission row's lock (SQLite: the write transaction; PostgreSQL: FOR UPDATE)."""
-    from service.models import LabelTask
-
     session.refresh(mission, with_for_update=True)
     if mission.status != "labelling":
         return None
@@ -167,6 +165,16 @@ def finish(
         update(Job)
         .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
         .values(**values)
+    )
+    return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
+
+
+def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
+    """Put a job this worker ran back in the queue after a failed attempt (error kept)."""
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
+        .values(status="queued", worker=None, error=error)
     )
     return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
 

@@ -63,9 +63,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
                         if mission is not None and mission.status == "training":
                             mission.status, mission.error = "failed", detail[:2000]
                 else:
-                    queued = queue.finish(session, job_id, worker, status="queued", error=detail)
-                    if queued:
-                        session.get(Job, job_id).worker = None  # type: ignore[union-attr]
+                    queue.requeue(session, job_id, worker, error=detail)
         return 1
     if rank_zero:
         with unit_of_work(sessions) as session:

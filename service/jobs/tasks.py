@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.area_maps import fuse_stored_frames, new_area_map, snapshot
 from service.db import unit_of_work
 from service.jobs.pretraining import run_pretrain
+from service.jobs.queue import enqueue
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
 from service.jobs.versions import (
     Progress,
@@ -153,8 +154,6 @@ def run_train(
                     pseudo_images=len(pseudos),
                 )
             )
-        from service.jobs.queue import enqueue
-
         enqueue(
             session,
             kind="rebuild_maps",

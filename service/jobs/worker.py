@@ -85,7 +85,7 @@ class Worker:
         log.info("worker %s runs job %s", self.name, job_id)
         child = subprocess.Popen(
             [sys.executable, "-m", "service.jobs.run", str(job_id), self.name],
-            env={**os.environ, **self._settings_env()},
+            env={**os.environ, **self.settings.as_env()},
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
         while child.poll() is None:
@@ -121,7 +121,3 @@ class Worker:
                         status="failed",
                         error=f"job process exited with status {child.returncode}",
                     )
-
-    def _settings_env(self) -> dict[str, str]:
-        values = self.settings.model_dump(mode="json")
-        return {f"IPP_{k.upper()}": str(v) for k, v in values.items() if v is not None}
