@@ -22,8 +22,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.live import live_server, token
-from service.images import encode_png
-from service.settings import Settings
+from service.core.images import encode_png
+from service.core.settings import Settings
 
 
 def main() -> None:

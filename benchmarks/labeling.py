@@ -31,10 +31,10 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from labeling_api.seed import seed_labelling_mission, truth_class
-from service.auth import Role, create_token
-from service.db import make_engine
-from service.migrate import upgrade
-from service.models import Frame
+from service.core.auth import Role, create_token
+from service.core.db import make_engine
+from service.core.migrate import upgrade
+from service.core.models import Frame
 
 TARGET_ANSWERS_PER_S = 2000.0
 TARGET_P99_S = 0.200

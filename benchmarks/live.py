@@ -13,9 +13,9 @@ from contextlib import contextmanager
 
 import httpx
 
-from service.auth import Role, create_token
-from service.db import engine_from_settings, make_sessionmaker, unit_of_work
-from service.settings import Settings
+from service.core.auth import Role, create_token
+from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.settings import Settings
 
 
 def free_port() -> int:

@@ -15,8 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from service.mapping import SemanticMap, Window
-from service.planning import (
+from service.maps.semantic_map import SemanticMap, Window
+from service.missions.frontier import (
     _TILE,
     _active_tiles,
     _scores,

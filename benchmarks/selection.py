@@ -1,6 +1,6 @@
 """Milliseconds per 400² frame for region impurity (Eq. 4) + top-share sampling.
 
-Compares ``service.selection`` (OpenCV box filters, O(n) partition) with a naive numpy
+Compares ``service.labels.selection`` (OpenCV box filters, O(n) partition) with a naive numpy
 baseline in the same run: one-hot labels, np.pad + an explicit loop over the (2r+1)² window
 offsets, entropy over all K channels, and a full argsort for the top share.
 
@@ -17,7 +17,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from service.selection import region_impurity, sample_top_share
+from service.labels.selection import region_impurity, sample_top_share
 
 
 def naive_impurity(

@@ -20,10 +20,9 @@ from sqlalchemy import bindparam, case, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from labeling_api.queue import HeldTask, hold_lease
-from service.errors import Unprocessable
-from service.images import decode_label_png
-from service.jobs.queue import mission_labels_done
-from service.models import (
+from service.core.errors import Unprocessable
+from service.core.images import decode_label_png
+from service.core.models import (
     Base,
     Environment,
     Frame,
@@ -33,6 +32,7 @@ from service.models import (
     Principal,
     utcnow,
 )
+from service.jobs.queue import mission_labels_done
 
 _queries = Base.metadata.tables["pixel_query"]
 _SET_ANSWER = (

@@ -16,10 +16,10 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.deps import Operator, SessionDep
-from service.errors import ERROR_RESPONSES, NotFound, Unprocessable
-from service.images import decode_label_png, encode_png
-from service.models import Environment, Frame, LabelTask, Mission, PixelQuery, PseudoLabel
+from service.api.deps import Operator, SessionDep
+from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
+from service.core.images import decode_label_png, encode_png
+from service.core.models import Environment, Frame, LabelTask, Mission, PixelQuery, PseudoLabel
 
 export_router = APIRouter(tags=["labels"], responses=ERROR_RESPONSES)
 

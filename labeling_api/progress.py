@@ -6,7 +6,7 @@ from sqlalchemy import ColumnElement, and_, case, func, select, true
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from labeling_api.schemas import AnnotatorProgress, MissionProgress, Progress
-from service.models import LabelTask, Mission, PixelAnswer, PixelQuery, Principal, utcnow
+from service.core.models import LabelTask, Mission, PixelAnswer, PixelQuery, Principal, utcnow
 
 
 def _count_if(condition: ColumnElement[bool] | InstrumentedAttribute[bool]) -> ColumnElement[int]:

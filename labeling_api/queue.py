@@ -17,8 +17,16 @@ from sqlalchemy import ColumnElement, and_, case, false, func, or_, select, upda
 from sqlalchemy.orm import Session
 
 from labeling_api.schemas import ClassOut, LeasedTask, QueryOut
-from service.errors import Conflict, NotFound
-from service.models import Environment, Frame, LabelTask, Mission, PixelQuery, Principal, utcnow
+from service.core.errors import Conflict, NotFound
+from service.core.models import (
+    Environment,
+    Frame,
+    LabelTask,
+    Mission,
+    PixelQuery,
+    Principal,
+    utcnow,
+)
 
 # How often a caller tries another candidate after losing a race for one (PostgreSQL only;
 # each lost race means someone else got a task, so the queue is still moving).

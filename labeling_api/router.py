@@ -23,10 +23,10 @@ from labeling_api.schemas import (
     Progress,
     ReleaseResult,
 )
-from service.auth import Role
-from service.deps import Annotator, RuntimeDep, SessionDep, require
-from service.errors import ERROR_RESPONSES, NotFound
-from service.models import Principal
+from service.api.deps import Annotator, RuntimeDep, SessionDep, require
+from service.core.auth import Role
+from service.core.errors import ERROR_RESPONSES, NotFound
+from service.core.models import Principal
 
 labeling = APIRouter(prefix="/labeling", tags=["labeling"], responses=ERROR_RESPONSES)
 

@@ -18,9 +18,9 @@ import numpy.typing as npt
 from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
-from service.images import encode_png, sha256
-from service.models import Environment, Frame, LabelTask, Mission, PixelQuery
-from service.schemas import POTSDAM_CLASSES
+from service.core.images import encode_png, sha256
+from service.core.models import Environment, Frame, LabelTask, Mission, PixelQuery
+from service.core.schemas import POTSDAM_CLASSES
 
 # Class regions are blocks of this many pixels, shifted per frame.
 BLOCK_PX = 8
@@ -157,9 +157,9 @@ def oracle_answers(session: Session, task_id: int) -> dict[int, int]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from service.auth import Role, create_token
-    from service.db import make_engine, make_sessionmaker, unit_of_work
-    from service.migrate import upgrade
+    from service.core.auth import Role, create_token
+    from service.core.db import make_engine, make_sessionmaker, unit_of_work
+    from service.core.migrate import upgrade
 
     parser = argparse.ArgumentParser(description="Seed a mission waiting for labels.")
     parser.add_argument("--database-url", required=True)

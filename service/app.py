@@ -11,12 +11,12 @@ from fastapi import FastAPI
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.db import engine_from_settings, make_sessionmaker
-from service.errors import error_body, install_error_handlers
-from service.migrate import upgrade
+from service.core.db import engine_from_settings, make_sessionmaker
+from service.core.errors import error_body, install_error_handlers
+from service.core.migrate import upgrade
+from service.core.settings import Settings
 from service.profiles import settings_profile
 from service.runtime import Runtime
-from service.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -14,8 +14,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from service.errors import AppError
-from service.settings import Settings
+from service.core.errors import AppError
+from service.core.settings import Settings
 
 app = typer.Typer(
     help="IPP ground station: semi-supervised active learning for UAV missions.",
@@ -49,7 +49,7 @@ def serve(
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     child = None
     if worker and settings.embedded_worker:
-        from service.migrate import upgrade
+        from service.core.migrate import upgrade
 
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         upgrade(settings.effective_database_url)
@@ -87,7 +87,7 @@ def worker_command(
 @db_app.command("upgrade")
 def db_upgrade(revision: Annotated[str, typer.Argument()] = "head") -> None:
     """Apply the migrations up to REVISION (default: head)."""
-    from service.migrate import upgrade
+    from service.core.migrate import upgrade
 
     settings = _settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -101,9 +101,9 @@ def token_create(
     name: Annotated[str, typer.Option(help="Who holds it")],
 ) -> None:
     """Create a bearer token and print it once (only its hash is stored)."""
-    from service.auth import Role, create_token
-    from service.db import engine_from_settings, make_sessionmaker, unit_of_work
-    from service.migrate import upgrade
+    from service.core.auth import Role, create_token
+    from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+    from service.core.migrate import upgrade
 
     try:
         parsed = Role(role)
@@ -126,7 +126,7 @@ def pretrain(
     init: Annotated[str, typer.Option(help="source (synthetic source world) | random")] = "source",
 ) -> None:
     """Store model version 0 of an area: pretrained on a source-style world, or random init."""
-    from service.db import engine_from_settings, make_sessionmaker, unit_of_work
+    from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
     from service.jobs import queue
     from service.jobs.worker import Worker
 
@@ -150,8 +150,8 @@ def pretrain(
 
 
 def _print_job(settings: Settings, job_id: int) -> None:
-    from service.db import engine_from_settings, make_sessionmaker
-    from service.models import Job
+    from service.core.db import engine_from_settings, make_sessionmaker
+    from service.core.models import Job
 
     engine = engine_from_settings(settings)
     with make_sessionmaker(engine)() as session:
@@ -169,9 +169,9 @@ def history(
     plot: Annotated[Path | None, typer.Option(help="Write an mIoU plot (PNG) here")] = None,
 ) -> None:
     """The per-mission mIoU history of an area as a table (and a plot)."""
-    from service.db import engine_from_settings, make_sessionmaker
-    from service.history import rows
-    from service.missions import get_environment
+    from service.core.db import engine_from_settings, make_sessionmaker
+    from service.learning.history import rows
+    from service.missions.flights import get_environment
 
     settings = _settings()
     engine = engine_from_settings(settings)
@@ -206,7 +206,7 @@ def history(
         )
     console.print(table)
     if plot is not None:
-        from service.plots import plot_history
+        from service.learning.plots import plot_history
 
         plot_history(history_rows, plot)
         console.print(f"plot written to {plot}")

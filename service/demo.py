@@ -29,16 +29,16 @@ from mission_sim.client import GroundStation
 from mission_sim.evalset import upload_evaluation_set
 from mission_sim.vehicle import MissionSpec
 from mission_sim.world import World, generate_world, save_world
-from service.auth import Role, create_token
-from service.db import engine_from_settings, make_sessionmaker, unit_of_work
-from service.history import rows as history_rows
+from service.core.auth import Role, create_token
+from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.migrate import upgrade
+from service.core.models import Job
+from service.core.settings import Settings
 from service.jobs import queue
-from service.migrate import upgrade
-from service.missions import get_environment
-from service.models import Job
-from service.plots import plot_history
+from service.learning.history import rows as history_rows
+from service.learning.plots import plot_history
+from service.missions.flights import get_environment
 from service.profiles import Profile
-from service.settings import Settings
 
 
 @dataclass(frozen=True)

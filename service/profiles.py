@@ -15,7 +15,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.settings import ProfileName, Settings
+from service.core.settings import ProfileName, Settings
 
 
 class Profile(BaseModel):

@@ -10,15 +10,16 @@ from dataclasses import dataclass, field
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.area_maps import (
+from service.core.db import unit_of_work
+from service.core.models import Environment, ModelVersion
+from service.core.settings import Settings
+from service.maps.area import (
     AreaMap,
     area_from_snapshot,
     fuse_stored_frames,
     latest_snapshot,
     new_area_map,
 )
-from service.db import unit_of_work
-from service.models import Environment, ModelVersion
 from service.perception.registry import (
     CheckpointError,
     LoadedModel,
@@ -27,7 +28,6 @@ from service.perception.registry import (
     load_checkpoint,
 )
 from service.profiles import Profile
-from service.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -19,10 +19,10 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.app import create_app
-from service.auth import Role, create_token
-from service.db import make_engine
-from service.migrate import upgrade
-from service.settings import Settings
+from service.core.auth import Role, create_token
+from service.core.db import make_engine
+from service.core.migrate import upgrade
+from service.core.settings import Settings
 
 BACKENDS = ["sqlite"] + (["postgres"] if os.environ.get("IPP_TEST_DATABASE_URL") else [])
 

@@ -8,8 +8,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.images import encode_png
-from service.models import Base
+from service.core.images import encode_png
+from service.core.models import Base
 
 TINY_ENV = {"name": "field", "width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
 TINY_MISSION = {"budget_s": 150.0, "altitude_m": 14.4, "camera_px": 48,

@@ -20,9 +20,9 @@ from sqlalchemy.orm import Session
 from starlette.types import ASGIApp
 
 from service.app import create_app
-from service.auth import Role, create_token
-from service.db import make_engine
-from service.settings import Settings
+from service.core.auth import Role, create_token
+from service.core.db import make_engine
+from service.core.settings import Settings
 
 
 @dataclass

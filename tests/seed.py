@@ -9,8 +9,8 @@ from sqlalchemy import insert
 from sqlalchemy.orm import Session
 
 from mission_sim.world import generate_world
-from service.images import encode_png
-from service.models import (
+from service.core.images import encode_png
+from service.core.models import (
     Environment,
     EvaluationImage,
     Frame,
@@ -19,7 +19,7 @@ from service.models import (
     PixelQuery,
     Principal,
 )
-from service.schemas import POTSDAM_CLASSES
+from service.core.schemas import POTSDAM_CLASSES
 
 PX = 48
 RES = 0.6

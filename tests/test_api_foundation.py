@@ -191,8 +191,8 @@ def test_next_waypoint_charges_the_budget_once(
 def test_mission_strategies_are_the_selection_strategies() -> None:
     from typing import get_args
 
-    from service.schemas import MissionCreate
-    from service.selection import HUMAN_STRATEGIES, PSEUDO_STRATEGIES
+    from service.core.schemas import MissionCreate
+    from service.labels.selection import HUMAN_STRATEGIES, PSEUDO_STRATEGIES
 
     fields = MissionCreate.model_fields
     assert get_args(fields["human_strategy"].annotation) == HUMAN_STRATEGIES

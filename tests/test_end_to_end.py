@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from service.db import make_engine, make_sessionmaker
+from service.core.db import make_engine, make_sessionmaker
+from service.core.models import Evaluation, Job, Mission, ModelVersion, PixelQuery
 from service.demo import run_demo
-from service.models import Evaluation, Job, Mission, ModelVersion, PixelQuery
 from service.profiles import load_profile
 
 

@@ -15,13 +15,13 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import engine_from_settings, make_sessionmaker, unit_of_work
-from service.history import rows as history_rows
+from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.migrate import upgrade
+from service.core.models import Environment, Evaluation, Job, MapSnapshot, Mission, ModelVersion
+from service.core.settings import Settings
 from service.jobs import queue
 from service.jobs.worker import Worker
-from service.migrate import upgrade
-from service.models import Environment, Evaluation, Job, MapSnapshot, Mission, ModelVersion
-from service.settings import Settings
+from service.learning.history import rows as history_rows
 from tests.seed import seed_labelled_area
 
 
@@ -117,8 +117,8 @@ def test_train_evaluate_promote_rebuild(file_settings: Settings,
         evaluation = session.scalar(select(Evaluation))
         assert evaluation is not None and 0.0 <= evaluation.miou <= 1.0
         assert evaluation.human_pixels == session.scalar(select(func.count()).select_from(
-            __import__("service.models", fromlist=["PixelQuery"]).PixelQuery).where(
-            __import__("service.models", fromlist=["PixelQuery"]).PixelQuery.class_id.is_not(None)))
+            __import__("service.core.models", fromlist=["PixelQuery"]).PixelQuery).where(
+            __import__("service.core.models", fromlist=["PixelQuery"]).PixelQuery.class_id.is_not(None)))
         assert train.result["test_miou"] == pytest.approx(evaluation.miou)
         rebuild = session.scalar(select(Job).where(Job.kind == "rebuild_maps"))
         assert rebuild is not None and rebuild.status == "succeeded", rebuild.error

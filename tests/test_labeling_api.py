@@ -16,9 +16,9 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from labeling_api.seed import SeededMission, oracle_answers, seed_labelling_mission
-from service.auth import hash_token
-from service.images import decode_label_png, encode_png
-from service.models import (
+from service.core.auth import hash_token
+from service.core.images import decode_label_png, encode_png
+from service.core.models import (
     Frame,
     Job,
     LabelTask,

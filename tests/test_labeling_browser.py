@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy import func, select
 
 from labeling_api.seed import seed_labelling_mission
-from service.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery
+from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from tests.live_server import LiveServer, live_server
 
 pytestmark = pytest.mark.browser

@@ -26,10 +26,10 @@ from sqlalchemy.orm import Session
 
 from labeling_api.seed import SeededMission, seed_labelling_mission, truth_class
 from service.app import create_app
-from service.auth import Role, create_token
-from service.db import make_engine
-from service.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
-from service.settings import Settings
+from service.core.auth import Role, create_token
+from service.core.db import make_engine
+from service.core.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
+from service.core.settings import Settings
 
 pytestmark = pytest.mark.slow
 

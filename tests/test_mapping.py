@@ -1,4 +1,4 @@
-"""Tests for service.mapping (semantic map) and service.map_render (colour helpers)."""
+"""Tests for service.maps.semantic_map (semantic map) and service.maps.render (colour helpers)."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.map_render import (
+from service.maps.render import (
     colorize_coverage,
     colorize_semantics,
     colorize_uncertainty,
     draw_paths,
 )
-from service.mapping import (
+from service.maps.semantic_map import (
     EVIDENCE_SCALE,
     SemanticMap,
     Window,

@@ -10,9 +10,9 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import inspect, text
 
-from service.db import make_engine
-from service.migrate import downgrade, upgrade
-from service.models import Base
+from service.core.db import make_engine
+from service.core.migrate import downgrade, upgrade
+from service.core.models import Base
 from tests.conftest import BACKENDS, fresh_database_url
 
 

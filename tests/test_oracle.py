@@ -16,7 +16,7 @@ from mission_sim.client import GroundStation
 from mission_sim.oracle import answer_labels, run_oracle
 from mission_sim.vehicle import FlightLog, MissionSpec, fly_mission
 from mission_sim.world import REAL_CLASSES, VOID, World, generate_world
-from service.models import Frame, LabelTask, PixelAnswer, PixelQuery
+from service.core.models import Frame, LabelTask, PixelAnswer, PixelQuery
 
 RES = 0.6
 CAMERA_PX = 48

@@ -9,8 +9,8 @@ import numpy as np
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
-from service.area_maps import fuse_stored_frames, new_area_map
-from service.models import Environment, ModelVersion
+from service.core.models import Environment, ModelVersion
+from service.maps.area import fuse_stored_frames, new_area_map
 from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 
 Headers = dict[str, str]

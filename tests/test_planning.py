@@ -1,4 +1,4 @@
-"""Tests for service.planning: flight model, Eq. 2 scores, frontiers, planners."""
+"""Tests for service.missions.planning: flight model, Eq. 2 scores, frontiers, planners."""
 
 from __future__ import annotations
 

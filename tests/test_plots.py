@@ -5,8 +5,8 @@ from __future__ import annotations
 import datetime as dt
 from pathlib import Path
 
-from service.plots import mission_axis, plot_history
-from service.schemas import HistoryRow
+from service.core.schemas import HistoryRow
+from service.learning.plots import mission_axis, plot_history
 
 
 def _row(mission: int | None, miou: float) -> HistoryRow:

@@ -8,9 +8,9 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.labels import PseudoSpec, render_pseudo_labels
-from service.mapping import footprint_window
-from service.models import Environment, Frame
+from service.core.models import Environment, Frame
+from service.labels.after_flight import PseudoSpec, render_pseudo_labels
+from service.maps.semantic_map import footprint_window
 from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 
 Headers = dict[str, str]

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.selection import (
+from service.labels.selection import (
     HUMAN_STRATEGIES,
     PSEUDO_STRATEGIES,
     region_impurity,

@@ -18,7 +18,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from mission_sim.client import GroundStation, Pose, ServiceError
 from mission_sim.vehicle import FlightEvent, FlightLog, MissionSpec, fly_mission
 from mission_sim.world import World, generate_world
-from service.models import Frame
+from service.core.models import Frame
 
 # One image pixel is one world cell: 48 px over 2 * 14.4 m * tan(45°) = 28.8 m = 48 cells.
 RES = 0.6

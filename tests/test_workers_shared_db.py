@@ -13,11 +13,11 @@ import httpx
 import pytest
 from sqlalchemy import select
 
-from service.db import make_engine, make_sessionmaker, unit_of_work
+from service.core.db import make_engine, make_sessionmaker, unit_of_work
+from service.core.migrate import upgrade
+from service.core.models import Job
+from service.core.settings import Settings
 from service.jobs import queue
-from service.migrate import upgrade
-from service.models import Job
-from service.settings import Settings
 from tests.conftest import BACKENDS, fresh_database_url
 from tests.live_server import free_port
 from tests.seed import seed_labelled_area

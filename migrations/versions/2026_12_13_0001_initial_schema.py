@@ -10,7 +10,7 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-import service.models
+import service.core.models
 
 
 revision: str = "0001"
@@ -31,7 +31,7 @@ def upgrade() -> None:
         sa.Column("void_id", sa.Integer(), nullable=False),
         sa.Column("current_model_id", sa.Integer(), nullable=True),
         sa.Column("pretrained_model_id", sa.Integer(), nullable=True),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_environment")),
         sa.UniqueConstraint("name", name=op.f("uq_environment_name")),
     )
@@ -41,7 +41,7 @@ def upgrade() -> None:
         sa.Column("name", sa.String(length=200), nullable=False),
         sa.Column("role", sa.String(length=20), nullable=False),
         sa.Column("token_hash", sa.String(length=64), nullable=False),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_principal")),
         sa.UniqueConstraint("token_hash", name=op.f("uq_principal_token_hash")),
     )
@@ -55,7 +55,7 @@ def upgrade() -> None:
         sa.Column("image_png", sa.LargeBinary(), nullable=False),
         sa.Column("labels_png", sa.LargeBinary(), nullable=False),
         sa.Column("sha256", sa.String(length=64), nullable=False),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["environment_id"],
             ["environment.id"],
@@ -99,8 +99,8 @@ def upgrade() -> None:
         sa.Column("pose_y", sa.Float(), nullable=False),
         sa.Column("waypoints", sa.JSON(), nullable=False),
         sa.Column("error", sa.Text(), nullable=True),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("completed_at", service.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("completed_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["environment_id"],
             ["environment.id"],
@@ -127,7 +127,7 @@ def upgrade() -> None:
         sa.Column("height_px", sa.Integer(), nullable=False),
         sa.Column("image_png", sa.LargeBinary(), nullable=False),
         sa.Column("sha256", sa.String(length=64), nullable=False),
-        sa.Column("captured_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("captured_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["mission_id"], ["mission.id"], name=op.f("fk_frame_mission_id_mission")
         ),
@@ -147,15 +147,15 @@ def upgrade() -> None:
         sa.Column("attempts", sa.Integer(), nullable=False),
         sa.Column("max_attempts", sa.Integer(), nullable=False),
         sa.Column("worker", sa.String(length=200), nullable=True),
-        sa.Column("heartbeat_at", service.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("heartbeat_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
         sa.Column("cancel_requested", sa.Boolean(), nullable=False),
         sa.Column("payload", sa.JSON(), nullable=False),
         sa.Column("progress", sa.JSON(), nullable=False),
         sa.Column("result", sa.JSON(), nullable=False),
         sa.Column("error", sa.Text(), nullable=True),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("started_at", service.models.UTCDateTime(timezone=True), nullable=True),
-        sa.Column("finished_at", service.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("started_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("finished_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["environment_id"], ["environment.id"], name=op.f("fk_job_environment_id_environment")
         ),
@@ -176,11 +176,11 @@ def upgrade() -> None:
         sa.Column("kind", sa.String(length=10), nullable=False),
         sa.Column("status", sa.String(length=10), nullable=False),
         sa.Column("lease_holder_id", sa.Integer(), nullable=True),
-        sa.Column("lease_expires_at", service.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("lease_expires_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
         sa.Column("mask_png", sa.LargeBinary(), nullable=True),
         sa.Column("mask_by_id", sa.Integer(), nullable=True),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("completed_at", service.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("completed_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["frame_id"], ["frame.id"], name=op.f("fk_label_task_frame_id_frame")
         ),
@@ -211,7 +211,7 @@ def upgrade() -> None:
         sa.Column("width", sa.String(length=20), nullable=False),
         sa.Column("job_id", sa.Integer(), nullable=True),
         sa.Column("val_miou", sa.Float(), nullable=True),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["environment_id"],
             ["environment.id"],
@@ -264,7 +264,7 @@ def upgrade() -> None:
         sa.Column("pseudo_pixels", sa.Integer(), nullable=False),
         sa.Column("human_images", sa.Integer(), nullable=False),
         sa.Column("pseudo_images", sa.Integer(), nullable=False),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["environment_id"],
             ["environment.id"],
@@ -295,7 +295,7 @@ def upgrade() -> None:
         sa.Column("kind", sa.String(length=20), nullable=False),
         sa.Column("last_frame_id", sa.Integer(), nullable=False),
         sa.Column("data_npz", sa.LargeBinary(), nullable=False),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["environment_id"],
             ["environment.id"],
@@ -325,7 +325,7 @@ def upgrade() -> None:
         sa.Column("answered", sa.Boolean(), nullable=False),
         sa.Column("class_id", sa.Integer(), nullable=True),
         sa.Column("answered_by_id", sa.Integer(), nullable=True),
-        sa.Column("answered_at", service.models.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("answered_at", service.core.models.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["answered_by_id"],
             ["principal.id"],
@@ -349,7 +349,7 @@ def upgrade() -> None:
         sa.Column("strategy", sa.String(length=40), nullable=False),
         sa.Column("pixels", sa.JSON(), nullable=False),
         sa.Column("count", sa.Integer(), nullable=False),
-        sa.Column("created_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["after_mission_id"],
             ["mission.id"],
@@ -374,7 +374,7 @@ def upgrade() -> None:
         sa.Column("query_id", sa.Integer(), nullable=False),
         sa.Column("class_id", sa.Integer(), nullable=True),
         sa.Column("principal_id", sa.Integer(), nullable=False),
-        sa.Column("answered_at", service.models.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("answered_at", service.core.models.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
             ["principal_id"], ["principal.id"], name=op.f("fk_pixel_answer_principal_id_principal")
         ),

@@ -9,20 +9,21 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from service import history, maps_view
-from service.area_maps import area_shape
-from service.deps import AnyRole, Operator, OperatorOrVehicle, RuntimeDep, SessionDep
-from service.errors import ERROR_RESPONSES, Conflict, Unprocessable
-from service.images import decode_label_png, decode_rgb_png, sha256
-from service.missions import get_environment
-from service.models import Environment, EvaluationImage, ModelVersion
-from service.schemas import (
+from service.api.deps import AnyRole, Operator, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
+from service.core.images import decode_label_png, decode_rgb_png, sha256
+from service.core.models import Environment, EvaluationImage, ModelVersion
+from service.core.schemas import (
     ClassSpec,
     EnvironmentCreate,
     EnvironmentOut,
     EvaluationImageOut,
     HistoryRow,
 )
+from service.learning import history
+from service.maps import view as maps_view
+from service.maps.area import area_shape
+from service.missions.flights import get_environment
 
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 from fastapi import APIRouter
 from sqlalchemy import select
 
-from service.deps import AnyRole, Operator, SessionDep
-from service.errors import ERROR_RESPONSES, NotFound
+from service.api.deps import AnyRole, Operator, SessionDep
+from service.core.errors import ERROR_RESPONSES, NotFound
+from service.core.models import Job
+from service.core.schemas import JobOut
 from service.jobs import queue
-from service.missions import get_environment
-from service.models import Job
-from service.schemas import JobOut
+from service.missions.flights import get_environment
 
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 

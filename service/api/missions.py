@@ -8,12 +8,13 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Response, UploadFile
 from pydantic import ValidationError
 
-from service import labels, missions
-from service.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
-from service.errors import ERROR_RESPONSES, NotFound, Unprocessable
-from service.images import inspect_png, sha256
-from service.models import Frame
-from service.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
+from service.api.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
+from service.core.images import inspect_png, sha256
+from service.core.models import Frame
+from service.core.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
+from service.labels import after_flight as labels
+from service.missions import flights as missions
 
 router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
 

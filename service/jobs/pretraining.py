@@ -12,14 +12,14 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import unit_of_work
+from service.core.db import unit_of_work
+from service.core.models import Environment, Job
+from service.core.settings import Settings
 from service.jobs.training_data import evaluation_images
 from service.jobs.versions import Progress, evaluation_row, store_model_version
 from service.learning.train import TrainConfig, evaluate, fit
-from service.models import Environment, Job
 from service.perception.registry import initial_model, save_checkpoint
 from service.profiles import Profile
-from service.settings import Settings
 
 
 def pretrain_cache_key(profile: Profile, num_classes: int, init: str) -> str:

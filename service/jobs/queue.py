@@ -8,8 +8,8 @@ from typing import Any
 from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
-from service.errors import Conflict
-from service.models import Job, LabelTask, Mission, utcnow
+from service.core.errors import Conflict
+from service.core.models import Job, LabelTask, Mission, utcnow
 
 ACTIVE = ("queued", "running")
 

@@ -9,12 +9,12 @@ import threading
 import traceback
 from typing import Any
 
-from service.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.models import Job, Mission
+from service.core.settings import Settings
 from service.jobs import queue
 from service.jobs.tasks import HANDLERS, JobCancelled
-from service.models import Job, Mission
 from service.profiles import settings_profile
-from service.settings import Settings
 
 log = logging.getLogger("service.jobs.run")
 

@@ -14,8 +14,9 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.area_maps import fuse_stored_frames, new_area_map, snapshot
-from service.db import unit_of_work
+from service.core.db import unit_of_work
+from service.core.models import Environment, Job, Mission, ModelVersion
+from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
 from service.jobs.queue import enqueue
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
@@ -25,12 +26,11 @@ from service.jobs.versions import (
     init_checkpoint,
     store_model_version,
 )
-from service.labels import pseudo_spec, render_pseudo_labels, store_pseudo_labels
+from service.labels.after_flight import pseudo_spec, render_pseudo_labels, store_pseudo_labels
 from service.learning.train import EvalResult, TrainConfig, evaluate, fit
-from service.models import Environment, Job, Mission, ModelVersion
+from service.maps.area import fuse_stored_frames, new_area_map, snapshot
 from service.perception.registry import initial_model, load_checkpoint
 from service.profiles import Profile
-from service.settings import Settings
 
 log = logging.getLogger(__name__)
 

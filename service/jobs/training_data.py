@@ -7,9 +7,8 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.images import decode_label_png, decode_rgb_png
-from service.learning.data import LabelledImage
-from service.models import (
+from service.core.images import decode_label_png, decode_rgb_png
+from service.core.models import (
     Environment,
     EvaluationImage,
     Frame,
@@ -18,6 +17,7 @@ from service.models import (
     PixelQuery,
     PseudoLabel,
 )
+from service.learning.data import LabelledImage
 
 
 def human_images(session: Session, env: Environment) -> tuple[list[LabelledImage], int]:

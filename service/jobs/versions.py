@@ -10,9 +10,9 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from service.core.models import Environment, Evaluation, ModelVersion
+from service.core.settings import Settings
 from service.learning.train import EvalResult
-from service.models import Environment, Evaluation, ModelVersion
-from service.settings import Settings
 
 Progress = Callable[[dict[str, Any]], None]
 

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.models import Job
+from service.core.settings import Settings
 from service.jobs import queue
-from service.models import Job
-from service.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from service.schemas import HistoryRow
+from service.core.schemas import HistoryRow
 
 
 def mission_axis(rows: Sequence[HistoryRow]) -> list[int]:

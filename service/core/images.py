@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from service.errors import Unprocessable
+from service.core.errors import Unprocessable
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Every PNG ends with an IEND chunk; a truncated upload lacks it, which libpng may not notice.

@@ -9,14 +9,14 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service import planning
-from service.area_maps import AreaMap, area_shape
-from service.errors import Conflict, NotFound, Unprocessable
-from service.images import PngInfo
-from service.mapping import footprint_center_xy, footprint_window
-from service.models import Environment, Frame, LabelTask, Mission, utcnow
-from service.schemas import FrameMeta, MissionCreate, MissionOut, Pose
-from service.selection import scale_alpha
+from service.core.errors import Conflict, NotFound, Unprocessable
+from service.core.images import PngInfo
+from service.core.models import Environment, Frame, LabelTask, Mission, utcnow
+from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose
+from service.labels.selection import scale_alpha
+from service.maps.area import AreaMap, area_shape
+from service.maps.semantic_map import footprint_center_xy, footprint_window
+from service.missions import baselines, flight, frontier
 
 
 def get_environment(session: Session, env_id: int, *, for_update: bool = False) -> Environment:
@@ -64,7 +64,7 @@ def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -
             f"At altitude_m={spec.altitude_m} the footprint is {side} cells wide, larger than "
             f"the {rows}x{cols}-cell area."
         )
-    start_row, start_col = planning.start_pose_rc(rows, cols, side)
+    start_row, start_col = baselines.start_pose_rc(rows, cols, side)
     x, y = rc_to_xy(env, start_row, start_col, side)
     index = (
         session.scalar(select(func.max(Mission.index)).where(Mission.environment_id == env.id)) or 0
@@ -260,10 +260,10 @@ def next_waypoint(
     side = footprint_cells(env, mission.altitude_m, mission.half_fov_deg)
     current = pose_rc(env, mission.pose_x, mission.pose_y)
     rng = np.random.default_rng([mission.seed, mission.id, len(mission.waypoints)])
-    result: planning.PlanResult | None
+    result: flight.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
-            result = planning.plan_next_waypoint(
+            result = frontier.plan_next_waypoint(
                 known=area.map.observed,
                 uncertainty=area.map.uncertainty,
                 train_count=area.map.train_hits,
@@ -280,7 +280,7 @@ def next_waypoint(
         elif mission.planner == "coverage":
             result = _next_coverage(env, mission, rows, cols, side, current, budget_left)
         else:
-            result = planning.random_waypoint(
+            result = baselines.random_waypoint(
                 rows,
                 cols,
                 side,
@@ -308,11 +308,11 @@ def _next_coverage(
     side: int,
     current: tuple[int, int],
     budget_left: float,
-) -> planning.PlanResult | None:
+) -> flight.PlanResult | None:
     lane = mission.lane_spacing_m or 0.8 * side * env.resolution_m
     lane_cells = max(1, round(lane / env.resolution_m))
     start = pose_rc(env, mission.start_x, mission.start_y)
-    path = planning.coverage_waypoints(rows, cols, side, lane_cells, start)
+    path = baselines.coverage_waypoints(rows, cols, side, lane_cells, start)
     index = len(mission.waypoints)
     while index < len(path) and tuple(path[index]) == current:
         index += 1
@@ -320,7 +320,7 @@ def _next_coverage(
         return None
     row, col = path[index]
     distance = math.hypot(row - current[0], col - current[1]) * env.resolution_m
-    eta = planning.flight_time(distance, mission.v_max, mission.a_max)
+    eta = flight.flight_time(distance, mission.v_max, mission.a_max)
     if eta > budget_left:
         return None
-    return planning.PlanResult(row=int(row), col=int(col), score=0.0, eta_s=eta)
+    return flight.PlanResult(row=int(row), col=int(col), score=0.0, eta_s=eta)

@@ -5,8 +5,8 @@ from __future__ import annotations
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.models import Environment, Evaluation, Frame, Mission, ModelVersion
-from service.schemas import HistoryRow
+from service.core.models import Environment, Evaluation, Frame, Mission, ModelVersion
+from service.core.schemas import HistoryRow
 
 
 def rows(session: Session, env: Environment) -> list[HistoryRow]:

@@ -1,5 +1,5 @@
 """After a flight: human pixel queries per waypoint frame (Eq. 4) and pseudo labels from the
-map for in-between frames (§III-D). The algorithms live in :mod:`service.selection`; this
+map for in-between frames (§III-D). The algorithms live in :mod:`service.labels.selection`; this
 module reads frames, runs them, and stores tasks and labels."""
 
 from __future__ import annotations
@@ -12,13 +12,9 @@ from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.area_maps import AreaMap, snapshot
-from service.errors import Conflict
-from service.images import decode_rgb_png
-from service.jobs.queue import mission_labels_done
-from service.mapping import footprint_window
-from service.missions import get_environment, get_mission
-from service.models import (
+from service.core.errors import Conflict
+from service.core.images import decode_rgb_png
+from service.core.models import (
     Environment,
     Frame,
     LabelTask,
@@ -27,9 +23,13 @@ from service.models import (
     PseudoLabel,
     utcnow,
 )
+from service.jobs.queue import mission_labels_done
+from service.labels.selection import select_human_pixels, select_pseudo_pixels
+from service.maps.area import AreaMap, snapshot
+from service.maps.semantic_map import footprint_window
+from service.missions.flights import get_environment, get_mission
 from service.perception.mc_dropout import predict_image
 from service.runtime import Runtime
-from service.selection import select_human_pixels, select_pseudo_pixels
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,10 @@ from typing import Annotated
 from fastapi import Depends, Header, Request
 from sqlalchemy.orm import Session
 
-from service.auth import Role, authenticate
-from service.db import unit_of_work
-from service.errors import Forbidden
-from service.models import Principal
+from service.core.auth import Role, authenticate
+from service.core.db import unit_of_work
+from service.core.errors import Forbidden
+from service.core.models import Principal
 from service.runtime import Runtime
 
 

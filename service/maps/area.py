@@ -18,9 +18,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.images import decode_rgb_png
-from service.mapping import SemanticMap, Window, footprint_window
-from service.models import Environment, Frame, MapSnapshot, Mission
+from service.core.images import decode_rgb_png
+from service.core.models import Environment, Frame, MapSnapshot, Mission
+from service.maps.semantic_map import SemanticMap, Window, footprint_window
 from service.perception.mc_dropout import predict_image
 
 

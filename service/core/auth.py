@@ -10,8 +10,8 @@ from enum import StrEnum
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.errors import Unauthorized
-from service.models import Principal
+from service.core.errors import Unauthorized
+from service.core.models import Principal
 
 
 class Role(StrEnum):

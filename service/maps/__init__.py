@@ -1,0 +1,1 @@
+"""Maps: semantic map and fusion, live maps, snapshots, pictures; imports core and perception."""

@@ -1,0 +1,282 @@
+"""The fast MC-dropout path for ERFNet: a compiled inference plan (see mc_dropout's docstring).
+
+BN folded into the convolutions, channels-last, the deterministic prefix run once, dropout
+masks drawn with nn.Dropout2d's RNG calls, statistics accumulated in place.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from service.perception.erfnet import (
+    DownsamplerBlock,
+    ERFNet,
+    NonBottleneck1D,
+    UpsamplerBlock,
+)
+from service.perception.hardware import model_device
+from service.perception.mc_stats import Accumulator, MCResult
+
+__all__ = ["fast_predict"]
+
+
+@dataclass(frozen=True)
+class _Conv:
+    """A convolution (or transposed convolution) with any following BN folded in."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    dilation: tuple[int, int]
+    transposed: bool
+    output_padding: tuple[int, int]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if self.transposed:
+            return F.conv_transpose2d(
+                x,
+                self.weight,
+                self.bias,
+                self.stride,
+                self.padding,
+                self.output_padding,
+                1,
+                self.dilation,
+            )
+        return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation)
+
+
+def _pair(v: object) -> tuple[int, int]:
+    if isinstance(v, tuple):
+        return (int(v[0]), int(v[1]))
+    if isinstance(v, int):
+        return (v, v)
+    raise TypeError(f"unexpected conv parameter {v!r}")
+
+
+def _bn_affine(bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    if bn.running_mean is None or bn.running_var is None:
+        raise ValueError("batch norm without running statistics cannot be folded")
+    weight = bn.weight if bn.weight is not None else torch.ones_like(bn.running_var)
+    bias = bn.bias if bn.bias is not None else torch.zeros_like(bn.running_mean)
+    scale = weight / torch.sqrt(bn.running_var + bn.eps)
+    return scale, bias - bn.running_mean * scale
+
+
+def _fold(
+    conv: nn.Conv2d | nn.ConvTranspose2d,
+    bn: nn.BatchNorm2d | None,
+    dtype: torch.dtype,
+    out_slice: slice = slice(None),
+) -> _Conv:
+    if conv.groups != 1:
+        raise ValueError("grouped convolutions are not used by ERFNet")
+    transposed = isinstance(conv, nn.ConvTranspose2d)
+    weight = conv.weight.detach().float()
+    bias = (
+        conv.bias.detach().float()
+        if conv.bias is not None
+        else torch.zeros(weight.shape[1 if transposed else 0], device=weight.device)
+    )
+    if bn is not None:
+        scale, shift = (t.detach().float()[out_slice] for t in _bn_affine(bn))
+        # Output channels are dim 0 of a Conv2d weight but dim 1 of a ConvTranspose2d.
+        shape = (1, -1, 1, 1) if transposed else (-1, 1, 1, 1)
+        weight = weight * scale.reshape(shape)
+        bias = bias * scale + shift
+    output_padding = _pair(conv.output_padding) if transposed else (0, 0)
+    padding = conv.padding
+    if isinstance(padding, str):
+        raise ValueError("string padding is not used by ERFNet")
+    return _Conv(
+        weight=weight.to(dtype).contiguous(memory_format=torch.channels_last),
+        bias=bias.to(dtype),
+        stride=_pair(conv.stride),
+        padding=_pair(padding),
+        dilation=_pair(conv.dilation),
+        transposed=transposed,
+        output_padding=output_padding,
+    )
+
+
+@dataclass(frozen=True)
+class _Down:
+    conv: _Conv
+    pool_scale: torch.Tensor
+    pool_shift: torch.Tensor
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        pooled = F.max_pool2d(x, 2, 2)
+        # BN of the pooled channels is a per-channel affine map applied after the pool.
+        pooled = torch.addcmul(self.pool_shift, pooled, self.pool_scale)
+        return torch.cat([self.conv(x), pooled], 1).relu_()
+
+
+@dataclass(frozen=True)
+class _NonBottleneck:
+    c1: _Conv
+    c2: _Conv
+    c3: _Conv
+    c4: _Conv
+    p: float
+    channels: int
+
+    def branch(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.c1(x).relu_()
+        out = self.c2(out).relu_()
+        out = self.c3(out).relu_()
+        return self.c4(out)
+
+
+def _merge(branch: torch.Tensor, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    # Out of place: the first block's branch is cached and reused across samples.
+    if mask is None:
+        return torch.add(branch, x).relu_()
+    return torch.addcmul(x, branch, mask).relu_()
+
+
+@dataclass(frozen=True)
+class _Up:
+    conv: _Conv
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(x).relu_()
+
+
+_Step = _Down | _NonBottleneck | _Up
+
+
+@dataclass(frozen=True)
+class _Plan:
+    steps: tuple[_Step, ...]
+    head: _Conv
+    dtype: torch.dtype
+    first_dropout: int | None  # index into steps of the first stochastic block
+
+
+def _compile_plan(model: ERFNet, dtype: torch.dtype) -> _Plan:
+    steps: list[_Step] = []
+    first_dropout: int | None = None
+    for block in model.blocks:
+        if isinstance(block, DownsamplerBlock):
+            n_conv = block.conv.out_channels
+            scale, shift = _bn_affine(block.bn)
+            steps.append(
+                _Down(
+                    conv=_fold(block.conv, block.bn, dtype, slice(0, n_conv)),
+                    pool_scale=scale.detach()[n_conv:].reshape(1, -1, 1, 1).to(dtype),
+                    pool_shift=shift.detach()[n_conv:].reshape(1, -1, 1, 1).to(dtype),
+                )
+            )
+        elif isinstance(block, NonBottleneck1D):
+            p = float(block.dropout.p)
+            if p > 0 and first_dropout is None:
+                first_dropout = len(steps)
+            steps.append(
+                _NonBottleneck(
+                    c1=_fold(block.conv3x1_1, None, dtype),
+                    c2=_fold(block.conv1x3_1, block.bn1, dtype),
+                    c3=_fold(block.conv3x1_2, None, dtype),
+                    c4=_fold(block.conv1x3_2, block.bn2, dtype),
+                    p=p,
+                    channels=block.conv1x3_2.out_channels,
+                )
+            )
+        elif isinstance(block, UpsamplerBlock):
+            steps.append(_Up(_fold(block.conv, block.bn, dtype)))
+        else:
+            raise TypeError(f"unexpected ERFNet block {type(block).__name__}")
+    return _Plan(tuple(steps), _fold(model.output_conv, None, dtype), dtype, first_dropout)
+
+
+def _state_key(model: nn.Module) -> tuple[tuple[int, int, int], ...]:
+    # Tensor version counters change on every in-place update (optimizer steps,
+    # load_state_dict), data pointers on reassignment: together they detect staleness.
+    tensors = [*model.parameters(), *model.buffers()]
+    return tuple((id(t), t.data_ptr(), t._version) for t in tensors)
+
+
+_plan_lock = threading.Lock()
+_plan_cache: weakref.WeakKeyDictionary[nn.Module, dict[torch.dtype, tuple[object, _Plan]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _get_plan(model: ERFNet, dtype: torch.dtype) -> _Plan:
+    """The model's inference plan, rebuilt only when its weights have changed."""
+    key = (_state_key(model), model_device(model))
+    with _plan_lock:
+        cached = _plan_cache.get(model, {}).get(dtype)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+    with torch.no_grad():
+        plan = _compile_plan(model, dtype)
+    with _plan_lock:
+        _plan_cache.setdefault(model, {})[dtype] = (key, plan)
+    return plan
+
+
+def _dropout_mask(
+    n: int, channels: int, p: float, device: torch.device, generator: torch.Generator | None
+) -> torch.Tensor:
+    # Same shape, dtype and RNG calls as ATen's feature dropout (empty -> bernoulli_ ->
+    # div_), so that seeded runs reproduce nn.Dropout2d's masks exactly.
+    mask = torch.empty((n, channels, 1, 1), dtype=torch.float32, device=device)
+    return mask.bernoulli_(1.0 - p, generator=generator).div_(1.0 - p)
+
+
+def fast_predict(
+    model: ERFNet,
+    x: torch.Tensor,
+    samples: int,
+    bf16: bool,
+    generator: torch.Generator | None,
+) -> MCResult:
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    plan = _get_plan(model, dtype)
+    out_hw = (int(x.shape[-2]), int(x.shape[-1]))
+    n = int(x.shape[0])
+    acc = Accumulator()
+    with torch.inference_mode():
+        h = ERFNet.pad_input(x).to(dtype=dtype, memory_format=torch.channels_last)
+        first = plan.first_dropout if samples > 1 else None
+        if first is None:
+            # Deterministic network (p = 0 or a single sample): one pass, MI = 0.
+            for step in plan.steps:
+                h = _run_step(step, h, None, stochastic=False)
+            acc.add(plan.head(h)[..., : out_hw[0], : out_hw[1]])
+            return acc.result()
+
+        for step in plan.steps[:first]:
+            h = _run_step(step, h, None, stochastic=False)
+        split = plan.steps[first]
+        assert isinstance(split, _NonBottleneck)
+        skip = h
+        cached_branch = split.branch(skip)
+        for _ in range(samples):
+            mask = _dropout_mask(n, split.channels, split.p, x.device, generator).to(dtype)
+            h = _merge(cached_branch, skip, mask)
+            for step in plan.steps[first + 1 :]:
+                h = _run_step(step, h, generator, stochastic=True)
+            acc.add(plan.head(h)[..., : out_hw[0], : out_hw[1]])
+    return acc.result()
+
+
+def _run_step(
+    step: _Step, h: torch.Tensor, generator: torch.Generator | None, stochastic: bool
+) -> torch.Tensor:
+    if isinstance(step, _NonBottleneck):
+        branch = step.branch(h)
+        if step.p == 0 or not stochastic:
+            return branch.add_(h).relu_()
+        mask = _dropout_mask(h.shape[0], step.channels, step.p, h.device, generator)
+        # The branch is a fresh tensor here, so it can be overwritten in place.
+        return branch.mul_(mask.to(branch.dtype)).add_(h).relu_()
+    return step(h)
