@@ -27,6 +27,7 @@ from service.maps.semantic_map import (
 K = 3
 # One fixed-point unit (rounding) per fusion, plus float32 slack.
 TOL = 1.0 / EVIDENCE_SCALE
+FLOOR = -32768 / EVIDENCE_SCALE  # int16 evidence: at most 20.48 nat below the cell's leader
 
 
 def logit(p: np.ndarray) -> np.ndarray:
@@ -63,7 +64,9 @@ def test_footprint_center_xy_round_trips(row: int, col: int, side: int, res: flo
 def test_log_odds_two_fusions_by_hand() -> None:
     m = SemanticMap(4, 5, K)
     l0 = math.log(1 / (K - 1))
-    np.testing.assert_allclose(m.log_odds(Window(0, 0, 4, 5)), l0)
+    assert m.prior_log_odds == l0
+    # Log-odds are kept relative to the cell's leader: all classes tie (0) at the prior.
+    assert np.all(m.log_odds(Window(0, 0, 4, 5)) == 0)
     win = Window(1, 1, 2, 3)
     # First measurement: no clipping needed.
     p1 = [0.6, 0.3, 0.1]
@@ -73,7 +76,8 @@ def test_log_odds_two_fusions_by_hand() -> None:
     m.fuse(win, uniform_probs(K, 2, 3, p2), np.full((2, 3), 0.1, np.float32), training=True)
     c2 = np.array([0.99, 0.01, 0.01])
     c2 /= c2.sum()
-    expected = l0 + (logit(np.array(p1)) - l0) + (logit(c2) - l0)
+    absolute = l0 + (logit(np.array(p1)) - l0) + (logit(c2) - l0)
+    expected = absolute - absolute.max()
     got = m.log_odds(win)
     for k in range(K):
         np.testing.assert_allclose(got[k], expected[k], atol=2 * TOL)
@@ -81,16 +85,16 @@ def test_log_odds_two_fusions_by_hand() -> None:
     full = m.log_odds(Window(0, 0, 4, 5))
     outside = np.ones((4, 5), bool)
     outside[1:3, 1:4] = False
-    assert np.all(full[:, outside] == np.float32(l0))
+    assert np.all(full[:, outside] == 0)
     # Running mean of the uncertainty, hit and training counts.
     np.testing.assert_allclose(m.uncertainty[1:3, 1:4], 0.3, rtol=1e-6)
     assert np.all(m.hits[1:3, 1:4] == 2) and m.hits.sum() == 12
     assert np.all(m.train_hits[1:3, 1:4] == 1) and m.train_hits.sum() == 6
     assert np.array_equal(m.observed, m.hits > 0)
-    # probabilities are normalised sigmoids of the log-odds.
+    # probabilities: normalised exp of the log-odds (odds ratios between classes kept).
     p = m.probabilities(win)
-    sig = 1 / (1 + np.exp(-expected))
-    np.testing.assert_allclose(p[:, 0, 0], sig / sig.sum(), rtol=1e-3)
+    odds = np.exp(absolute)
+    np.testing.assert_allclose(p[:, 0, 0], odds / odds.sum(), rtol=1e-3)
     np.testing.assert_allclose(m.probabilities(Window(0, 0, 1, 1))[:, 0, 0], 1 / K, rtol=1e-6)
 
 
@@ -115,8 +119,7 @@ def test_log_odds_saturate_instead_of_overflowing() -> None:
     for _ in range(20):  # 20 * 5.3 nat would overflow int16 fixed point without saturation
         m.fuse(Window(0, 0, 2, 2), probs, np.zeros((2, 2), np.float32), training=False)
     lo = m.log_odds(Window(0, 0, 2, 2))
-    l0 = math.log(1 / (K - 1))
-    assert np.all(lo[0] > l0 + 20) and np.all(lo[1:] < l0 - 20)
+    assert np.all(lo[0] == 0) and np.all(lo[1:] == np.float32(FLOOR))
     assert np.all(m.argmax() == 0)
     # A bounded number of contrary measurements flips a saturated cell.
     flip = uniform_probs(K, 2, 2, [0.0, 1.0, 0.0])
@@ -263,3 +266,90 @@ def test_colour_helpers() -> None:
     assert canvas.sum() == 0  # input untouched
     assert tuple(drawn[5, 20]) == (255, 0, 0) and tuple(drawn[20, 40]) == (255, 0, 0)
     assert drawn[30, 10].sum() == 0
+
+
+# -- regression: evidence saturation (issue 10, 1.1) and one-cell windows (issue 10, 1.2) -----
+
+
+def _reference_log_odds(measurements: list[np.ndarray], k: int) -> np.ndarray:
+    """Float64 per-class binary log-odds (Elfes) of a cell, l += logit(p) - l0, as offsets from
+    the cell's leader, each class held at most FLOOR below it (the customary clamp)."""
+    l0 = math.log(1 / (k - 1))
+    out = np.zeros(k)
+    for p in measurements:
+        c = np.clip(p.astype(np.float64), 0.01, 0.99)
+        c /= c.sum()
+        out += logit(c) - l0
+        out = np.maximum(out - out.max(), FLOOR)
+    return out
+
+
+@pytest.mark.parametrize("views", [20, 10_000])
+def test_two_confident_classes_never_tie_at_a_cap(views: int) -> None:
+    # The issue's reproduction: class 3 at 0.6 and class 2 at 0.35 both gain evidence on every
+    # view; class 3 gains more and must stay the argmax however often the cell is seen.
+    m = SemanticMap(2, 2, 7, preallocate=False)
+    p = np.full((7, 2, 2), 0.01, np.float32)
+    p[3], p[2] = 0.6, 0.35
+    for _ in range(views):
+        m.fuse(Window(0, 0, 2, 2), p, np.zeros((2, 2), np.float32), training=False)
+    assert np.all(m.argmax(real_classes_only=True) == 3)
+    assert np.all(m.argmax() == 3)
+    probs = m.probabilities(Window(0, 0, 2, 2))
+    assert np.all(probs[3] > probs[2]) and np.all(probs[2] >= probs[1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    views=st.integers(1, 300),
+    k=st.integers(2, 7),
+    concentration=st.sampled_from([0.2, 1.0, 5.0]),
+)
+def test_argmax_and_probability_order_follow_the_exact_log_odds(
+    seed: int, views: int, k: int, concentration: float
+) -> None:
+    # A cell seen `views` times with biased random class distributions: the stored map must rank
+    # the classes like float64 log-odds do, except for near-ties (within the fixed-point rounding
+    # of the fusions) and classes at the floor, hopelessly far below the leader.
+    rng = np.random.default_rng(seed)
+    bias = rng.dirichlet(np.ones(k))
+    ms = [rng.dirichlet(concentration * (1 + 5 * bias)).astype(np.float32) for _ in range(views)]
+    m = SemanticMap(1, 1, k, preallocate=False)
+    for p in ms:
+        m.fuse(Window(0, 0, 1, 1), p[:, None, None], np.zeros((1, 1), np.float32), training=False)
+    ref = _reference_log_odds(ms, k)
+    slack = views * 0.5 / EVIDENCE_SCALE + 1e-3
+    order = np.argsort(-ref)
+    if ref[order[0]] - ref[order[1]] > slack:
+        assert m.argmax()[0, 0] == order[0]
+    got = m.log_odds(Window(0, 0, 1, 1))[:, 0, 0]
+    probs = m.probabilities(Window(0, 0, 1, 1))[:, 0, 0]
+    np.testing.assert_allclose(probs.sum(), 1.0, rtol=1e-5)
+    for a in range(k):
+        for b in range(k):
+            if got[a] > got[b]:  # two different stored posteriors never give equal probabilities
+                assert probs[a] > probs[b]
+            gap = ref[a] - ref[b]
+            if gap > slack:
+                assert got[a] > got[b]
+
+
+def test_version_1_snapshot_is_read_relative_to_the_leader() -> None:
+    # Version 1 stored the offset from the prior; loading re-expresses it relative to the leader.
+    import io
+
+    ev = np.array([[[3200]], [[-800]], [[-32768]]], np.int16)
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        version=np.int64(1),
+        evidence_scale=np.float64(EVIDENCE_SCALE),
+        evidence=ev,
+        uncertainty=np.zeros((1, 1), np.float32),
+        hits=np.ones((1, 1), np.uint16),
+        train_hits=np.zeros((1, 1), np.uint16),
+    )
+    back = SemanticMap.from_npz_bytes(buf.getvalue())
+    assert back.evidence[:, 0, 0].tolist() == [0, -4000, -32768]
+    assert back.argmax()[0, 0] == 0

@@ -4,12 +4,17 @@ Geometry follows the README's Conventions: cell (row, col), origin top-left, x a
 
 Storage (per cell, K classes), chosen so that a 6000 x 6000 map with K = 7 stays under 1 GiB:
 
-* semantics: int16 fixed-point *evidence* e = (l - l0) * 1600 in a [K, H, W] array, where l is the
-  per-class binary log-odds and l0 = logit(1/K) the prior. Storing the offset from the prior makes
-  a fresh map all zeros (np.zeros), and fixed point gives a uniform resolution
-  of 1/1600 nat (float16 would give only 1/64 nat near |l| = 16). int16 saturation at +-32767
-  doubles as the customary log-odds clamp (+-20.5 nat relative to the prior), which keeps a
+* semantics: int16 fixed-point *evidence* e_k = (l_k - max_j l_j) * 1600 in a [K, H, W] array,
+  where l_k is the per-class binary log-odds of the paper's occupancy-grid update (prior
+  l0 = logit(1/K), l_k += logit(p_k) - l0). Every fusion adds the same -l0 to all classes of a
+  cell, so only the offsets from the cell's leader carry information about which class it is:
+  we keep those. The leader sits at exactly 0 and the others are negative, so two classes that
+  both keep gaining evidence (both predicted above 1/K) never meet at a cap: their gap grows
+  instead. int16 saturation at -32768 (20.48 nat below the leader) is the customary log-odds
+  clamp, at the bottom only, where ties among hopeless classes do not matter; it keeps a
   confident cell able to change its mind after a bounded number of contrary measurements.
+  A fresh map (every class at the prior) is all zeros (np.zeros), and fixed point gives a
+  uniform resolution of 1/1600 nat.
 * uncertainty: float32 running mean of the per-pixel measurements (maximum likelihood).
 * hits (M_hits) and training hits (M_T): uint16, saturating.
 
@@ -28,9 +33,10 @@ import numpy as np
 import numpy.typing as npt
 
 EVIDENCE_SCALE = 1600.0  # fixed-point units per nat of log-odds
+_EVIDENCE_FLOOR = -32768.0  # int16 minimum: 20.48 nat below the cell's leader
 _P_MIN, _P_MAX = 0.01, 0.99  # measurement clipping before renormalisation (DESIGN.md section 6)
 _CHUNK_ROWS = 512  # row block for whole-map reductions: bounds temporaries to a few tens of MB
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2  # 1: evidence as the offset from the prior (converted on load)
 
 _F32 = npt.NDArray[np.float32]
 _Buffers = tuple[_F32, _F32, _F32]  # clipped probabilities, logits, per-cell sums
@@ -193,12 +199,19 @@ class SemanticMap:
         np.subtract(s, p, out=logit)
         np.divide(p, logit, out=logit)
         np.log(logit, out=logit)
-        # Eq. 1 (per-class binary log-odds, Elfes): l += logit(p) - l0. In fixed point this is
-        # e += S * logit(p) - S * l0, rounded and saturated by OpenCV in a single in-place pass.
-        bias = -EVIDENCE_SCALE * self.prior_log_odds
-        for i in range(k):
-            ev = self.evidence[(i, *map_sl)]
-            cv2.addWeighted(ev, 1.0, logit[i], EVIDENCE_SCALE, bias, dst=ev, dtype=cv2.CV_16S)
+        # Per-class binary log-odds (Elfes; the paper's Sec. III-A): l_k += logit(p_k) - l0. The
+        # common -l0 cancels in the offsets from the leader, e_k = S * (l_k - max_j l_j).
+        ev = self.evidence[(slice(None), *map_sl)]
+        for i in range(k):  # logit_i <- e_i + S * logit_i, and s <- the running max
+            cv2.addWeighted(
+                ev[i], 1.0, logit[i], EVIDENCE_SCALE, 0.0, dst=logit[i], dtype=cv2.CV_32F
+            )
+            if i == 0:
+                np.copyto(s, logit[0])
+            else:
+                np.maximum(s, logit[i], out=s)
+        for i in range(k):  # e_i <- logit_i - max: the leader at exactly 0, rounded, saturated
+            cv2.addWeighted(logit[i], 1.0, s, -1.0, 0.0, dst=ev[i], dtype=cv2.CV_16S)
 
         hits = self.hits[map_sl]
         cv2.add(hits, 1, dst=hits)  # saturating at 65535
@@ -228,23 +241,28 @@ class SemanticMap:
     # -- queries -------------------------------------------------------------------------------
 
     def log_odds(self, window: Window) -> npt.NDArray[np.float32]:
-        """Per-class log-odds l [K, rows, cols] over ``window`` (the prior outside the map)."""
+        """Per-class log-odds relative to the cell's leader, l_k - max_j l_j [K, rows, cols].
+
+        0 for the leader (for every class where unobserved or outside the map), negative for the
+        others, at least -20.48 nat.
+        """
         out = np.zeros((self.num_classes, window.rows, window.cols), np.float32)
         clipped = _clip_window(window, self.height, self.width)
         if clipped is not None:
             map_sl, local_sl = clipped
             out[(slice(None), *local_sl)] = self.evidence[(slice(None), *map_sl)]
         out *= 1.0 / EVIDENCE_SCALE
-        out += self.prior_log_odds
         return out
 
     def probabilities(self, window: Window) -> npt.NDArray[np.float32]:
-        """Class distribution [K, rows, cols]: per-class sigmoid(l), normalised to sum 1."""
-        p = self.log_odds(window)
-        np.negative(p, out=p)
+        """Class distribution [K, rows, cols]: exp(l_k - max_j l_j), normalised to sum 1.
+
+        The ratio of two classes is the odds ratio exp(l_a - l_b) of their binary posteriors, so
+        the order of the log-odds is kept strictly: normalised sigmoids would tend to equal
+        shares for every class that keeps gaining evidence. Uniform where unobserved.
+        """
+        p = self.log_odds(window)  # in [-20.48, 0]: exp never underflows
         np.exp(p, out=p)
-        p += 1.0
-        np.reciprocal(p, out=p)
         p /= p.sum(axis=0, keepdims=True)
         return p
 
@@ -330,11 +348,14 @@ class SemanticMap:
     @classmethod
     def from_npz_bytes(cls, data: bytes) -> SemanticMap:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            if int(z["version"]) != _FORMAT_VERSION or float(z["evidence_scale"]) != (
+            if int(z["version"]) not in (1, _FORMAT_VERSION) or float(z["evidence_scale"]) != (
                 EVIDENCE_SCALE
             ):
                 raise ValueError("unsupported semantic map snapshot format")
-            evidence = z["evidence"]
+            version = int(z["version"])
+            evidence = np.asarray(z["evidence"], np.int32)
+            if version == 1:  # offsets from the prior: re-express relative to the leader
+                evidence = np.maximum(evidence - evidence.max(axis=0), int(_EVIDENCE_FLOOR))
             k, h, w = evidence.shape
             new = cls.__new__(cls)
             new.height, new.width, new.num_classes = int(h), int(w), int(k)
