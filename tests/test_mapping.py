@@ -335,6 +335,48 @@ def test_argmax_and_probability_order_follow_the_exact_log_odds(
                 assert got[a] > got[b]
 
 
+@settings(max_examples=80, deadline=None)
+@given(
+    rows=st.integers(1, 12),
+    cols=st.integers(1, 12),
+    image=st.tuples(st.integers(1, 16), st.integers(1, 16)),
+    row0=st.integers(-3, 8),
+    col0=st.integers(-3, 8),
+    u=st.floats(0.0, 2.0, width=32),
+    label=st.integers(1, K - 1),
+    training=st.booleans(),
+)
+def test_every_window_size_fuses(
+    rows: int,
+    cols: int,
+    image: tuple[int, int],
+    row0: int,
+    col0: int,
+    u: float,
+    label: int,
+    training: bool,
+) -> None:
+    # Windows from 1 x 1 cell up, fused from images of any size, partly outside the map or not.
+    m = SemanticMap(8, 8, K, preallocate=False)
+    h, w = image
+    probs = np.full((K, h, w), 0.1, np.float32)
+    probs[label] = 0.8
+    for _ in range(2):
+        m.fuse(
+            Window(row0, col0, rows, cols), probs, np.full((h, w), u, np.float32), training=training
+        )
+    inside = np.zeros((8, 8), bool)
+    inside[max(row0, 0) : max(row0 + rows, 0), max(col0, 0) : max(col0 + cols, 0)] = True
+    assert np.all(m.hits[inside] == 2) and np.all(m.hits[~inside] == 0)
+    assert (
+        np.all(m.train_hits[inside] == (2 if training else 0)) and m.train_hits[~inside].sum() == 0
+    )
+    assert np.all(np.isfinite(m.uncertainty))
+    np.testing.assert_allclose(m.uncertainty[inside], u, rtol=1e-5, atol=1e-6)
+    assert np.all(m.uncertainty[~inside] == 0)
+    assert np.all(m.argmax()[inside] == label) and np.all(m.argmax()[~inside] == 0)
+
+
 def test_version_1_snapshot_is_read_relative_to_the_leader() -> None:
     # Version 1 stored the offset from the prior; loading re-expresses it relative to the leader.
     import io

@@ -213,11 +213,12 @@ class SemanticMap:
         for i in range(k):  # e_i <- logit_i - max: the leader at exactly 0, rounded, saturated
             cv2.addWeighted(logit[i], 1.0, s, -1.0, 0.0, dst=ev[i], dtype=cv2.CV_16S)
 
+        # Counts saturate at 65535 (numpy, not cv2.add: a 1 x 1 array would be taken as a scalar).
         hits = self.hits[map_sl]
-        cv2.add(hits, 1, dst=hits)  # saturating at 65535
+        np.add(hits, 1, out=hits, where=hits < np.iinfo(np.uint16).max)
         if training:
             train = self.train_hits[map_sl]
-            cv2.add(train, 1, dst=train)
+            np.add(train, 1, out=train, where=train < np.iinfo(np.uint16).max)
         # Running mean (maximum likelihood estimate of the per-cell uncertainty).
         mean = self.uncertainty[map_sl]
         delta = u - mean
