@@ -70,23 +70,24 @@ class Runtime:
         except KeyError:
             loaded = None
         if loaded is not None and loaded.version == env.current_model_id:
+            self.model_errors.pop(env.id, None)  # the current version is the one held
             return loaded.version, loaded.model
         try:
             version, model = load_area_model(session, env, self.profile)
         except CheckpointError as exc:
+            # Reported until a model loads (the stand-in below is no loaded version).
             self.model_errors[env.id] = str(exc)
             log.error("area %s keeps its previous model: %s", env.id, exc)
-            if loaded is not None:
-                return loaded.version, loaded.model
-            version, model = (
-                None,
-                initial_model(
+            if loaded is None:
+                model = initial_model(
                     self.profile.model_width,
                     len(env.classes),
                     self.profile.dropout_p,
                     seed=INITIAL_MODEL_SEED,
-                ),
-            )
+                )
+                self.models.set(str(env.id), None, model)
+                return None, model
+            return loaded.version, loaded.model
         self.models.set(str(env.id), version, model)
         self.model_errors.pop(env.id, None)
         return version, model

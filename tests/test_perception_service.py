@@ -84,3 +84,34 @@ def test_corrupted_checkpoint_keeps_the_previous_model(
     got = client.get(f"/environments/{env_id}", headers=operator).json()
     assert "broken.ckpt" in got["model_error"]
     assert client.get(f"/missions/{mission_id}/next-waypoint", headers=operator).status_code == 200
+
+
+def test_checkpoint_error_stays_visible_when_no_model_was_held(
+    client: TestClient, operator: Headers, db_session: Session, tmp_path: Any
+) -> None:
+    # Regression (issue 10, 1.6): one model() call with no previous model held recorded the error
+    # and erased it on the way out; the error must stay until a model loads.
+    env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
+    broken = tmp_path / "broken.ckpt"
+    broken.write_bytes(b"this is not a checkpoint")
+    version = ModelVersion(environment_id=env_id, version=1, checkpoint_path=str(broken),
+                           width="tiny")
+    db_session.add(version)
+    db_session.flush()
+    env = db_session.get(Environment, env_id)
+    assert env is not None
+    env.current_model_id = version.id
+    db_session.commit()
+    runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    assert env_id not in runtime.model_errors
+    got_version, model = runtime.model(db_session, env)  # exactly once
+    assert got_version is None and model is not None  # the fixed-seed stand-in serves meanwhile
+    assert "broken.ckpt" in runtime.model_errors[env_id]
+    shown = client.get(f"/environments/{env_id}", headers=operator).json()
+    assert "broken.ckpt" in shown["model_error"]
+    # Once a model loads (here: the version is withdrawn), the error goes.
+    env.current_model_id = None
+    db_session.commit()
+    assert runtime.model(db_session, env)[0] is None
+    assert env_id not in runtime.model_errors
+    assert client.get(f"/environments/{env_id}", headers=operator).json()["model_error"] is None
