@@ -37,6 +37,9 @@ class Profile(BaseModel):
     budget_s: float = Field(gt=0)
     capture_spacing_m: float = Field(default=20.0, gt=0)
     planner: Literal["frontier", "coverage", "random"] = "frontier"
+    # Coverage baseline: lane spacings cycled over missions, orientation alternating (the
+    # authors' 30 / 50 / 70 m under a 60 m footprint); None: those fractions of the footprint.
+    coverage_lane_spacings_m: tuple[float, ...] | None = None
     step_px: int = Field(default=100, gt=0)
     c_u: float = Field(default=0.2, ge=0)
     missions: int = Field(gt=0)
@@ -81,6 +84,7 @@ PROFILES: dict[str, Profile] = {
         camera_px=48,
         budget_s=150.0,
         capture_spacing_m=12.0,
+        coverage_lane_spacings_m=(14.4, 24.0, 33.6),  # the paper's, scaled to 28.8 m
         step_px=24,
         missions=2,
         model_width="tiny",
@@ -100,6 +104,7 @@ PROFILES: dict[str, Profile] = {
         resolution_m=0.3,
         camera_px=160,
         budget_s=700.0,
+        coverage_lane_spacings_m=(24.0, 40.0, 56.0),  # the paper's, scaled to 48 m
         step_px=60,
         missions=3,
         model_width="lite",
@@ -120,6 +125,7 @@ PROFILES: dict[str, Profile] = {
         resolution_m=0.15,
         camera_px=400,
         budget_s=1800.0,
+        coverage_lane_spacings_m=(30.0, 50.0, 70.0),
         step_px=100,
         missions=10,
         model_width="full",

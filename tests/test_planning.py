@@ -305,7 +305,7 @@ def test_coverage_starts_in_the_nearest_corner() -> None:
     path = coverage_waypoints(100, 100, 20, 20, start_rc=(95, 95))
     assert path[0] == (90, 90)
     with pytest.raises(ValueError):
-        coverage_waypoints(100, 100, 20, 21, start_rc=(0, 0))
+        coverage_waypoints(100, 100, 20, 0, start_rc=(0, 0))
 
 
 def test_start_pose_is_the_top_left_footprint_centre() -> None:

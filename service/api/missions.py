@@ -109,7 +109,11 @@ def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id, for_update=True)
         target, eta, reason = missions.next_waypoint(
-            session=session, env=env, mission=mission, area=area
+            session=session,
+            env=env,
+            mission=mission,
+            area=area,
+            coverage_lane_spacings_m=runtime.profile.coverage_lane_spacings_m,
         )
         left = max(0.0, mission.budget_s - mission.budget_used_s)
         if target is None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -37,23 +38,52 @@ def _lane_positions(size: int, footprint_cells: int, spacing: int) -> list[int]:
     return [*positions, hi]  # the last lane touches the far edge, so nothing is left out
 
 
+# The authors' coverage baseline flies 30, 50 and 70 m lanes under a 60 m footprint: as fractions
+# of the footprint side, the default where no spacings are configured.
+PAPER_LANE_FRACTIONS = (0.5, 5 / 6, 7 / 6)
+
+
+def coverage_pattern(
+    mission_index: int, seed: int, lane_spacings: Sequence[float]
+) -> tuple[float, bool]:
+    """Lane spacing and orientation (True: lanes along columns) of mission ``mission_index``.
+
+    As in the authors' coverage baseline, the spacing cycles through ``lane_spacings`` from one
+    mission to the next and the orientation alternates, so the baseline does not fly the same
+    lawnmower every mission; ``seed`` picks where both cycles start.
+    """
+    if not lane_spacings or min(lane_spacings) <= 0:
+        raise ValueError(f"need positive lane spacings, got {list(lane_spacings)}")
+    rng = np.random.default_rng([seed, 0x636F76])
+    phase, flip = int(rng.integers(len(lane_spacings))), int(rng.integers(2))
+    i = mission_index - 1
+    return float(lane_spacings[(phase + i) % len(lane_spacings)]), (flip + i) % 2 == 1
+
+
 def coverage_waypoints(
     height: int,
     width: int,
     footprint_cells: int,
     lane_spacing_cells: int,
     start_rc: tuple[int, int],
+    *,
+    along_columns: bool = False,
 ) -> list[tuple[int, int]]:
-    """Lawnmower (boustrophedon) baseline: lanes along rows, ``lane_spacing_cells`` apart.
+    """Lawnmower (boustrophedon) baseline: lanes along rows (or columns), ``lane_spacing_cells``
+    apart.
 
     Waypoints are also ``lane_spacing_cells`` apart along each lane and the outermost lanes touch
-    the area's edges, so with spacing <= footprint the footprints cover the whole area. The
-    pattern starts in the corner closest to ``start_rc``; every footprint is inside.
+    the area's edges, so with spacing <= footprint the footprints cover the whole area (wider
+    spacings leave gaps, as the authors' 70 m lanes do). The pattern starts in the corner
+    closest to ``start_rc``; every footprint is inside.
     """
-    if not 0 < lane_spacing_cells <= footprint_cells:
-        raise ValueError(
-            f"lane spacing must be in (0, footprint={footprint_cells}], got {lane_spacing_cells}"
+    if lane_spacing_cells <= 0:
+        raise ValueError(f"lane spacing must be positive, got {lane_spacing_cells}")
+    if along_columns:
+        transposed = coverage_waypoints(
+            width, height, footprint_cells, lane_spacing_cells, (start_rc[1], start_rc[0])
         )
+        return [(r, c) for c, r in transposed]
     lanes = _lane_positions(height, footprint_cells, lane_spacing_cells)
     along = _lane_positions(width, footprint_cells, lane_spacing_cells)
     if abs(start_rc[0] - lanes[-1]) < abs(start_rc[0] - lanes[0]):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from sqlalchemy import func, select
@@ -231,9 +232,17 @@ def _same_or_conflict(existing: Frame, digest: str, meta: FrameMeta) -> Frame:
 
 
 def next_waypoint(
-    *, session: Session, env: Environment, mission: Mission, area: AreaMap
+    *,
+    session: Session,
+    env: Environment,
+    mission: Mission,
+    area: AreaMap,
+    coverage_lane_spacings_m: Sequence[float] | None = None,
 ) -> tuple[tuple[float, float] | None, float, str | None]:
     """Grant the next waypoint and charge its flight time to the mission budget.
+
+    ``coverage_lane_spacings_m`` are the coverage planner's lane spacings, cycled over missions
+    (the profile's; the paper's fractions of the footprint where None).
 
     Asking again before the granted waypoint's frame has arrived returns the same waypoint
     (a vehicle retrying after a dropped connection is not charged twice)."""
@@ -278,7 +287,9 @@ def next_waypoint(
                 rng=rng,
             )
         elif mission.planner == "coverage":
-            result = _next_coverage(env, mission, rows, cols, side, current, budget_left)
+            result = _next_coverage(
+                env, mission, rows, cols, side, current, budget_left, coverage_lane_spacings_m
+            )
         else:
             result = baselines.random_waypoint(
                 rows,
@@ -308,11 +319,21 @@ def _next_coverage(
     side: int,
     current: tuple[int, int],
     budget_left: float,
+    lane_spacings_m: Sequence[float] | None,
 ) -> flight.PlanResult | None:
-    lane = mission.lane_spacing_m or 0.8 * side * env.resolution_m
+    # A mission's own lane spacing wins; otherwise spacing and orientation vary per mission.
+    if mission.lane_spacing_m:
+        spacings: Sequence[float] = (mission.lane_spacing_m,)
+    elif lane_spacings_m:
+        spacings = lane_spacings_m
+    else:
+        spacings = [f * side * env.resolution_m for f in baselines.PAPER_LANE_FRACTIONS]
+    lane, along_columns = baselines.coverage_pattern(mission.index, mission.seed, spacings)
     lane_cells = max(1, round(lane / env.resolution_m))
     start = pose_rc(env, mission.start_x, mission.start_y)
-    path = baselines.coverage_waypoints(rows, cols, side, lane_cells, start)
+    path = baselines.coverage_waypoints(
+        rows, cols, side, lane_cells, start, along_columns=along_columns
+    )
     index = len(mission.waypoints)
     while index < len(path) and tuple(path[index]) == current:
         index += 1
