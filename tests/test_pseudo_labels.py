@@ -67,3 +67,44 @@ def test_no_pseudo_labels_for_strategy_none(
     assert env is not None
     assert render_pseudo_labels(runtime.sessions, env, runtime.areas[env_id],
                                 PseudoSpec("none", 30, 0.1, 0)) == []
+
+
+def test_dist_align_matches_the_validation_class_frequencies_with_global_thresholds(
+    client: TestClient, operator: Headers, db_session: Session
+) -> None:
+    # Regression (issue 10, 1.5): Dist-Align's target is the class distribution of the dense
+    # validation labels, reached with global per-class thresholds over all pseudo-label images.
+    from service.core.images import encode_png
+
+    env_id = _area_with_frames(client, operator)
+    runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    env = db_session.get(Environment, env_id)
+    assert env is not None
+    area = runtime.areas[env_id]
+    spec = PseudoSpec("dist_align", alpha=30, beta=0.1, seed=0)
+    # No validation labels yet: the β lowest-uncertainty draw, α per image.
+    assert [len(p.pixels) for p in render_pseudo_labels(runtime.sessions, env, area, spec)] == [
+        30, 30]
+    in_between = db_session.scalars(
+        select(Frame).where(Frame.kind == "in_between").order_by(Frame.id)).all()
+    rendered = [area.map.render(footprint_window(f.x, f.y, f.z, 45.0, env.resolution_m),
+                                f.width_px, real_classes_only=True)[:2] for f in in_between]
+    classes, counts = np.unique(np.concatenate([lab.ravel() for lab, _ in rendered]),
+                                return_counts=True)
+    c = int(classes[np.argmax(counts)])  # the class the map shows most in these footprints
+    # Validation labels: three quarters class c, one quarter void (void never counts).
+    val = np.full((48, 48), c, np.uint8)
+    val[:12] = env.void_id
+    r = client.post(f"/environments/{env_id}/evaluation-images", headers=operator,
+                    files={"image": ("i.png", png(seed=99), "image/png"),
+                           "labels": ("l.png", encode_png(val, rgb=False), "image/png")},
+                    data={"split": "val"})
+    assert r.status_code == 201, r.text
+    got = render_pseudo_labels(runtime.sessions, env, area, spec)
+    assert all(len(p.pixels) <= 30 for p in got)  # α per image is the cap
+    assert all((p.pixels[:, 2] == c).all() for p in got)  # no class the val labels lack
+    # Global threshold: the 2 * 30 least uncertain class-c pixels over both images.
+    u_c = np.sort(np.concatenate([u[lab == c] for lab, u in rendered]))
+    threshold = u_c[min(59, u_c.size - 1)]
+    expected = [min(30, int(((lab == c) & (u <= threshold)).sum())) for lab, u in rendered]
+    assert np.abs(np.array([len(p.pixels) for p in got]) - expected).max() <= 2

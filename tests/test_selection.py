@@ -248,8 +248,8 @@ def make_pseudo(
 def test_pseudo_strategies_pick_only_non_void_pixels(strategy: str) -> None:
     rng = np.random.default_rng(7)
     labels, uncertainty = make_pseudo(rng)
-    counts = np.array([0, 10, 10, 10, 10, 10, 10])
-    px = select_pseudo_pixels(strategy, labels, uncertainty, 150, 0.1, rng, counts)
+    thresholds = np.full(7, np.inf)  # Dist-Align: every observed pixel below its threshold
+    px = select_pseudo_pixels(strategy, labels, uncertainty, 150, 0.1, rng, thresholds)
     assert_distinct_in_bounds(px, labels.shape)
     if strategy == "none":
         assert px.shape == (0, 2)
@@ -266,35 +266,7 @@ def test_pseudo_uncertainty_random_takes_the_most_certain_share() -> None:
     assert uncertainty[tuple(px.T)].max() <= observed[math.ceil(0.1 * observed.size) - 1]
 
 
-def test_dist_align_matches_the_human_class_distribution() -> None:
-    rng = np.random.default_rng(9)
-    labels, uncertainty = make_pseudo(rng)
-    human = np.array([500, 600, 300, 100, 0, 0, 0])  # void count must be ignored
-    px = select_pseudo_pixels("dist_align", labels, uncertainty, 200, 0.5, rng, human)
-    got = np.bincount(labels[tuple(px.T)], minlength=7)
-    assert len(px) == 200 and got[0] == 0
-    np.testing.assert_allclose(got[1:] / 200, human[1:] / human[1:].sum(), atol=0.02)
-    # Per-class thresholds: within each class only its lowest-uncertainty half is used.
-    for k in (1, 2, 3):
-        in_k = np.sort(uncertainty[labels == k])
-        chosen = uncertainty[tuple(px[labels[tuple(px.T)] == k].T)]
-        assert chosen.max() <= in_k[math.ceil(0.5 * in_k.size) - 1]
-
-
-def test_dist_align_redistributes_when_a_class_is_short() -> None:
-    rng = np.random.default_rng(10)
-    labels, uncertainty = make_pseudo(rng)
-    labels[labels == 2] = 0
-    labels[11, 30] = 2  # a single class-2 pixel
-    human = np.array([0, 100, 100, 0, 0, 0, 0])
-    px = select_pseudo_pixels("dist_align", labels, uncertainty, 100, 0.1, rng, human)
-    got = np.bincount(labels[tuple(px.T)], minlength=7)
-    assert len(px) == 100 and got[2] == 1 and got[1] == 99
-    # No human label yet: falls back to the uncertainty strategy, still α pixels.
-    fallback = select_pseudo_pixels("dist_align", labels, uncertainty, 30, 0.1, rng, np.zeros(7))
-    assert len(fallback) == 30
-    with pytest.raises(ValueError, match="human_class_counts"):
-        select_pseudo_pixels("dist_align", labels, uncertainty, 30, 0.1, rng)
+# Dist-Align: tests/test_dist_align.py
 
 
 def test_selection_is_deterministic_given_the_generator() -> None:

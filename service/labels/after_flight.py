@@ -4,18 +4,22 @@ module reads frames, runs them, and stores tasks and labels."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import func, insert, select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
 from service.core.errors import Conflict
-from service.core.images import decode_rgb_png
+from service.core.images import decode_label_png, decode_rgb_png
 from service.core.models import (
     Environment,
+    EvaluationImage,
     Frame,
     LabelTask,
     Mission,
@@ -24,7 +28,14 @@ from service.core.models import (
     utcnow,
 )
 from service.jobs.queue import mission_labels_done
-from service.labels.selection import select_human_pixels, select_pseudo_pixels
+from service.labels.selection import (
+    DIST_ALIGN_BINS,
+    class_frequencies,
+    dist_align_thresholds,
+    select_human_pixels,
+    select_pseudo_pixels,
+    uncertainty_histograms,
+)
 from service.maps.area import AreaMap, snapshot
 from service.maps.semantic_map import footprint_window
 from service.missions.flights import get_environment, get_mission
@@ -65,29 +76,42 @@ def human_queries(
     return select_human_pixels(strategy, probs, uncertainty, alpha, beta, rng, void_id=void_id)
 
 
-def human_class_counts(session: Session, env: Environment) -> npt.NDArray[np.int64] | None:
-    """Class histogram of every human answer so far in the area (Dist-Align's target)."""
-    rows = session.execute(
-        select(PixelQuery.class_id, func.count())
-        .join(LabelTask, PixelQuery.task_id == LabelTask.id)
-        .join(Mission, LabelTask.mission_id == Mission.id)
-        .where(Mission.environment_id == env.id, PixelQuery.class_id.is_not(None))
-        .group_by(PixelQuery.class_id)
+def validation_class_frequencies(session: Session, env: Environment) -> npt.NDArray[np.float64]:
+    """Class frequencies of the area's dense validation labels (Dist-Align's target), void 0."""
+    masks = session.scalars(
+        select(EvaluationImage.labels_png).where(
+            EvaluationImage.environment_id == env.id, EvaluationImage.split == "val"
+        )
     ).all()
-    if not rows:
-        return None
-    counts = np.zeros(len(env.classes), np.int64)
-    for class_id, count in rows:
-        if class_id is not None:
-            counts[class_id] = int(count)
-    return counts
+    return class_frequencies(
+        [decode_label_png(m) for m in masks], len(env.classes), void_id=env.void_id
+    )
+
+
+def _dist_align_thresholds(
+    env: Environment, area: AreaMap, frames: Sequence[Any], alpha: int, freq: npt.NDArray[Any]
+) -> npt.NDArray[np.float64]:
+    """Global per-class thresholds over every pseudo-label image (a first rendering pass)."""
+    k = len(env.classes)
+    u_max = math.log(k)  # mutual information in nats is at most log K
+    hist = np.zeros((k, DIST_ALIGN_BINS), np.int64)
+    for _frame_id, x, y, z, width_px, half_fov in frames:
+        window = footprint_window(x, y, z, half_fov, env.resolution_m)
+        with area.lock:
+            labels, uncertainty, _observed = area.map.render(
+                window, width_px, real_classes_only=True
+            )
+        hist += uncertainty_histograms(labels, uncertainty, k, u_max, void_id=env.void_id)
+    return dist_align_thresholds(hist, u_max, freq, n_images=len(frames), alpha=alpha)
 
 
 def render_pseudo_labels(
     sessions: sessionmaker[Session], env: Environment, area: AreaMap, spec: PseudoSpec
 ) -> list[FramePseudo]:
     """For every in-between frame of the area: render the map's argmax and uncertainty over
-    its footprint at image resolution, then pick α pixels from the β lowest uncertainty."""
+    its footprint at image resolution, then pick α pixels from the β lowest uncertainty (or,
+    for Dist-Align, those below global per-class thresholds; without validation labels it
+    falls back to the β lowest uncertainty)."""
     if spec.strategy == "none":
         return []
     with sessions() as session:
@@ -97,7 +121,13 @@ def render_pseudo_labels(
             .where(Mission.environment_id == env.id, Frame.kind == "in_between")
             .order_by(Frame.id)
         ).all()
-        counts = human_class_counts(session, env) if spec.strategy == "dist_align" else None
+        freq = validation_class_frequencies(session, env) if spec.strategy == "dist_align" else None
+    strategy, thresholds = spec.strategy, None
+    if freq is not None:
+        if freq.any():
+            thresholds = _dist_align_thresholds(env, area, frames, spec.alpha, freq)
+        else:
+            strategy = "uncertainty_random"
     rng = np.random.default_rng(spec.seed)
     out = []
     for frame_id, x, y, z, width_px, half_fov in frames:
@@ -107,13 +137,13 @@ def render_pseudo_labels(
                 window, width_px, real_classes_only=True
             )
         pixels = select_pseudo_pixels(
-            spec.strategy,
+            strategy,
             labels,
             uncertainty,
             spec.alpha,
             spec.beta,
             rng,
-            counts,
+            thresholds,
             void_id=env.void_id,
         )
         classes = labels[pixels[:, 0], pixels[:, 1]].astype(np.int64)

@@ -18,14 +18,18 @@ Pseudo label strategies (``PSEUDO_STRATEGIES``) only ever pick non-void pixels:
 
 * ``uncertainty_random`` (ours): α uniformly from the β lowest-uncertainty pixels.
 * ``random``: α uniformly.
-* ``dist_align`` (Dist-Align): α split across classes in proportion to the human labels' class
-  counts, each class drawn from its own lowest-uncertainty β share (per-class thresholds).
+* ``dist_align`` (Dist-Align, He et al. 2021 as the authors' reference computes it): global
+  per-class uncertainty thresholds over all pseudo-label images (:func:`dist_align_thresholds`)
+  such that the pseudo labels' class distribution matches the class frequencies of the dense
+  validation labels at α pixels per image on average; every pixel below its class's threshold
+  is kept, at most α per image (a uniform draw where more are below).
 * ``none``: nothing.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, Final
 
 import cv2
@@ -33,13 +37,17 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "DIST_ALIGN_BINS",
     "HUMAN_STRATEGIES",
     "PSEUDO_STRATEGIES",
+    "class_frequencies",
+    "dist_align_thresholds",
     "region_impurity",
     "sample_top_share",
     "scale_alpha",
     "select_human_pixels",
     "select_pseudo_pixels",
+    "uncertainty_histograms",
 ]
 
 HUMAN_STRATEGIES: Final[tuple[str, ...]] = (
@@ -57,6 +65,9 @@ Pixels = npt.NDArray[np.int64]
 _U8_MAX: Final[int] = 255
 # Strided sample size for the sample-select threshold search in sample_top_share.
 _SAMPLE: Final[int] = 2048
+# Dist-Align's per-class uncertainty histograms: bins over [0, u_max] (u_max = log K for mutual
+# information), so thresholds over thousands of images need no more than K x 65536 counts.
+DIST_ALIGN_BINS: Final[int] = 1 << 16
 
 
 def _empty_pixels() -> Pixels:
@@ -276,30 +287,73 @@ def select_human_pixels(
     return _random_pixels(shape, alpha, rng, np.ones(shape, dtype=bool))
 
 
-def _allocate(
-    total: int, weights: npt.NDArray[np.float64], capacity: npt.NDArray[np.int64]
-) -> npt.NDArray[np.int64]:
-    """Split ``total`` proportionally to ``weights`` (largest remainder), capped by ``capacity``.
+def class_frequencies(
+    label_images: Sequence[npt.NDArray[np.integer]], num_classes: int, *, void_id: int = 0
+) -> npt.NDArray[np.float64]:
+    """Class frequencies [K] of dense label images, void excluded (all zero without real pixels)."""
+    counts = np.zeros(num_classes, np.float64)
+    for labels in label_images:
+        counts += np.bincount(labels.ravel().astype(np.intp), minlength=num_classes)[:num_classes]
+    if 0 <= void_id < num_classes:
+        counts[void_id] = 0.0
+    total = counts.sum()
+    return counts / total if total > 0 else counts
 
-    A capped class's excess is redistributed over the others in proportion to their weights.
+
+def uncertainty_histograms(
+    labels: npt.NDArray[np.integer],
+    uncertainty: npt.NDArray[np.floating],
+    num_classes: int,
+    u_max: float,
+    *,
+    void_id: int = 0,
+    bins: int = DIST_ALIGN_BINS,
+) -> npt.NDArray[np.int64]:
+    """Per-class uncertainty histograms [K, bins] of one image's observed (non-void, finite)
+    pixels, over [0, u_max] (larger values in the last bin); sum them over images."""
+    if labels.shape != uncertainty.shape:
+        raise ValueError(f"labels has shape {labels.shape}, uncertainty {uncertainty.shape}")
+    ok = (labels != void_id) & np.isfinite(uncertainty)
+    cls = labels[ok].astype(np.intp)
+    if cls.size and int(cls.max()) >= num_classes:
+        raise ValueError(f"labels hold class {int(cls.max())} >= K = {num_classes}")
+    b = np.clip((uncertainty[ok] * (bins / u_max)).astype(np.intp), 0, bins - 1)
+    flat = np.bincount(cls * bins + b, minlength=num_classes * bins)
+    return flat.reshape(num_classes, bins).astype(np.int64)
+
+
+def dist_align_thresholds(
+    histograms: npt.NDArray[np.integer],
+    u_max: float,
+    frequencies: npt.NDArray[np.floating],
+    *,
+    n_images: int,
+    alpha: int,
+) -> npt.NDArray[np.float64]:
+    """Dist-Align's global per-class uncertainty thresholds [K] (keep pixels with u < thr[k]).
+
+    Class k gets n_k = floor(n_images * α * f_k) pseudo-labelled pixels over all images, the n_k
+    least uncertain of the pixels labelled k: its threshold is the upper edge of the histogram
+    bin holding the n_k-th; -inf where n_k = 0 (f_k = 0, e.g. void), +inf where fewer than n_k
+    pixels are labelled k (all of them are kept), as in the authors' reference.
     """
-    alloc = np.zeros(weights.shape, dtype=np.int64)
-    active = (weights > 0) & (capacity > 0)
-    remaining = min(total, int(capacity[active].sum()))
-    while remaining > 0 and active.any():
-        w = np.where(active, weights, 0.0)
-        exact = remaining * w / w.sum()
-        base = np.floor(exact).astype(np.int64)
-        leftover = remaining - int(base.sum())
-        if leftover > 0:
-            base[np.argsort(-(exact - base), kind="stable")[:leftover]] += 1
-        take = np.minimum(base, capacity - alloc)
-        if take.sum() == 0:
-            break
-        alloc += take
-        remaining -= int(take.sum())
-        active &= alloc < capacity
-    return alloc
+    hist = np.asarray(histograms, np.int64)
+    freq = np.asarray(frequencies, np.float64)
+    if hist.ndim != 2 or freq.shape != (hist.shape[0],):
+        raise ValueError(f"histograms {hist.shape} and frequencies {freq.shape} do not match")
+    bins = hist.shape[1]
+    cum = np.cumsum(hist, axis=1)
+    out = np.full(hist.shape[0], -np.inf)
+    for k in range(hist.shape[0]):
+        n_k = math.floor(n_images * alpha * freq[k])
+        if n_k <= 0:
+            continue
+        if n_k > cum[k, -1]:
+            out[k] = np.inf
+            continue
+        b = int(np.searchsorted(cum[k], n_k))  # first bin where the count reaches n_k
+        out[k] = np.inf if b == bins - 1 else (b + 1) * u_max / bins
+    return out
 
 
 def select_pseudo_pixels(
@@ -309,15 +363,14 @@ def select_pseudo_pixels(
     alpha: int,
     beta: float,
     rng: np.random.Generator,
-    human_class_counts: npt.NDArray[np.integer] | npt.NDArray[np.floating] | None = None,
+    class_thresholds: npt.NDArray[np.floating] | None = None,
     *,
     void_id: int = 0,
 ) -> Pixels:
     """Pick the pseudo-labelled pixels of one rendered map image (only non-void pixels).
 
-    ``dist_align`` needs ``human_class_counts`` ([K], index = class id); when no real-class human
-    label exists it falls back to ``uncertainty_random``. It returns fewer than α pixels only
-    when the classes the humans labelled have fewer non-void pixels in this image.
+    ``dist_align`` needs ``class_thresholds`` ([K], from :func:`dist_align_thresholds` over all
+    the pseudo-label images); it keeps every pixel below its class's threshold, α at most.
     """
     if strategy not in PSEUDO_STRATEGIES:
         raise ValueError(
@@ -336,27 +389,16 @@ def select_pseudo_pixels(
     if strategy == "random":
         return _random_pixels(shape, alpha, rng, observed)
     if strategy == "dist_align":
-        if human_class_counts is None:
-            raise ValueError("pseudo label strategy 'dist_align' needs human_class_counts")
-        weights = np.asarray(human_class_counts, dtype=np.float64).copy()
-        if weights.ndim != 1:
-            raise ValueError(f"human_class_counts has shape {weights.shape}; expected [K]")
-        if 0 <= void_id < weights.size:
-            weights[void_id] = 0.0  # void is never a label: only real classes are matched
-        if labels.size and int(labels.max()) >= weights.size:
-            raise ValueError(f"labels hold class {int(labels.max())} >= K = {weights.size}")
-        if weights.sum() > 0:
-            per_class = np.bincount(labels[observed].astype(np.intp), minlength=weights.size)
-            alloc = _allocate(alpha, weights, per_class.astype(np.int64))
-            # Per-class thresholds: each class draws from its own lowest-uncertainty β share.
-            parts = [
-                sample_top_share(
-                    uncertainty, int(n), beta, rng, valid=observed & (labels == k), highest=False
-                )
-                for k, n in enumerate(alloc)
-                if n > 0
-            ]
-            return np.concatenate(parts) if parts else _empty_pixels()
+        if class_thresholds is None:
+            raise ValueError("pseudo label strategy 'dist_align' needs class_thresholds")
+        thr = np.asarray(class_thresholds, np.float64)
+        if thr.ndim != 1 or (labels.size and int(labels.max()) >= thr.size):
+            raise ValueError(
+                f"class_thresholds has shape {thr.shape}; expected [K] with K > every label "
+                f"(max {int(labels.max()) if labels.size else None})"
+            )
+        below = observed & (uncertainty < thr[labels.astype(np.intp)])
+        return _random_pixels(shape, alpha, rng, below)  # all of them, or α uniformly
     return sample_top_share(uncertainty, alpha, beta, rng, valid=observed, highest=False)
 
 
