@@ -3,7 +3,7 @@
 Run: .venv/bin/python benchmarks/planning.py
 Prints: fusing one 400 x 400 frame (K = 7), map memory, one planning step with all frontier
 candidates (vs. a dense cv2.integral baseline), and the per-candidate scoring cost for several
-footprint sizes (vs. direct window sums).
+footprint sides (vs. direct window sums).
 """
 
 from __future__ import annotations
@@ -52,25 +52,25 @@ def dense_scores(
     unc: np.ndarray,
     tc: np.ndarray,
     centers: np.ndarray,
-    half: int,
+    side: int,
     c_u: float,
 ) -> np.ndarray:
     """Baseline: per-cell value over the whole map and one dense float64 summed-area table."""
     value = unc / np.maximum(tc, 1).astype(np.float32)
     value[unknown] = c_u
     sat = cv2.integral(value, sdepth=cv2.CV_64F)
-    r0 = np.clip(centers[:, 0] - half, 0, H)
-    r1 = np.clip(centers[:, 0] + half + 1, 0, H)
-    c0 = np.clip(centers[:, 1] - half, 0, W)
-    c1 = np.clip(centers[:, 1] + half + 1, 0, W)
+    top, left = centers[:, 0] - side // 2, centers[:, 1] - side // 2
+    r0, r1 = np.clip(top, 0, H), np.clip(top + side, 0, H)
+    c0, c1 = np.clip(left, 0, W), np.clip(left + side, 0, W)
     return np.asarray(sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0])
 
 
-def naive_scores(value: np.ndarray, centers: np.ndarray, half: int) -> np.ndarray:
-    """Baseline: sum each window directly (cost grows with the footprint area)."""
+def naive_scores(value: np.ndarray, centers: np.ndarray, side: int) -> np.ndarray:
+    """Baseline: sum each footprint directly (cost grows with the footprint area)."""
     out = np.empty(len(centers))
     for i, (r, c) in enumerate(centers):
-        out[i] = value[max(r - half, 0) : r + half + 1, max(c - half, 0) : c + half + 1].sum()
+        r0, c0 = max(r - side // 2, 0), max(c - side // 2, 0)
+        out[i] = value[r0 : r - side // 2 + side, c0 : c - side // 2 + side].sum()
     return out
 
 
@@ -130,7 +130,7 @@ def main() -> None:
         f"best {result[-1]}"
     )
     unknown = ~known
-    dense_ms = median_ms(lambda: dense_scores(unknown, uncertainty, train, cands, 200, 0.2), 3)
+    dense_ms = median_ms(lambda: dense_scores(unknown, uncertainty, train, cands, FRAME, 0.2), 3)
     contour_ms = median_ms(
         lambda: cv2.findContours(known.view(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE), 3
     )
@@ -138,11 +138,11 @@ def main() -> None:
         f"  baseline: dense value map + cv2.integral scoring {dense_ms:.1f} ms "
         f"+ whole-map findContours {contour_ms:.1f} ms"
     )
-    ours = information_scores(unknown, uncertainty, train, cands, 200, 0.2)
-    base = dense_scores(unknown, uncertainty, train, cands, 200, 0.2)
+    ours = information_scores(unknown, uncertainty, train, cands, FRAME, 0.2)
+    base = dense_scores(unknown, uncertainty, train, cands, FRAME, 0.2)
     print(f"  max |ours - dense| = {np.abs(ours - base).max():.2e} (score scale {base.max():.0f})")
 
-    # Per-candidate scoring cost vs the footprint half size, after the (footprint-independent)
+    # Per-candidate scoring cost vs the footprint side, after the (footprint-independent)
     # prefix tables are built once: 20000 random centres per size.
     value = np.where(unknown, np.float32(0.2), uncertainty / np.maximum(train, 1))
     many = np.stack([rng.integers(0, H, 20000), rng.integers(0, W, 20000)], axis=1)
@@ -151,11 +151,11 @@ def main() -> None:
     )
     prefix = _SparsePrefix(known, uncertainty, train, 0.2, _active_tiles(known, _TILE))
     print(f"per-candidate scoring cost (prefix tables built once in {build_ms:.1f} ms):")
-    for half in (50, 200, 800):
-        ours = median_ms(lambda h=half: _scores(prefix, (H, W), many, h, 0.2), 5)
-        naive = median_ms(lambda h=half: naive_scores(value, many[:50], h), 1)
+    for side in (100, 400, 1600):
+        ours = median_ms(lambda s=side: _scores(prefix, (H, W), many, s, 0.2), 5)
+        naive = median_ms(lambda s=side: naive_scores(value, many[:50], s), 1)
         print(
-            f"  half size {half:4d}: ours {ours / len(many) * 1e3:6.2f} us/candidate, "
+            f"  footprint side {side:4d}: ours {ours / len(many) * 1e3:6.2f} us/candidate, "
             f"direct window sums {naive / 50 * 1e3:9.1f} us/candidate"
         )
 

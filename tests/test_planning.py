@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from service.maps.semantic_map import footprint_center_xy, footprint_window
 from service.planning import (
     PlanResult,
     coverage_waypoints,
@@ -61,15 +62,16 @@ def brute_scores(
     unc: np.ndarray,
     tc: np.ndarray,
     centers: np.ndarray,
-    half: int,
+    side: int,
     c_u: float,
 ) -> np.ndarray:
     h, w = unknown.shape
     value = np.where(unknown, c_u, unc / np.maximum(tc, 1))
     out = []
     for r, c in centers:
-        rows = slice(max(r - half, 0), max(min(r + half + 1, h), 0))
-        cols = slice(max(c - half, 0), max(min(c + half + 1, w), 0))
+        r0, c0 = r - side // 2, c - side // 2  # the F x F footprint: [r - F // 2, r - F // 2 + F)
+        rows = slice(min(max(r0, 0), h), max(min(r0 + side, h), 0))
+        cols = slice(min(max(c0, 0), w), max(min(c0 + side, w), 0))
         out.append(value[rows, cols].sum())
     return np.asarray(out)
 
@@ -94,19 +96,19 @@ def small_maps(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 @settings(max_examples=60, deadline=None)
 @given(
     maps=small_maps(),
-    half=st.integers(0, 160),
+    side=st.integers(1, 320),
     c_u=st.floats(0, 2),
     seed=st.integers(0, 1000),
 )
 def test_information_scores_equal_brute_force(
-    maps: tuple[np.ndarray, np.ndarray, np.ndarray], half: int, c_u: float, seed: int
+    maps: tuple[np.ndarray, np.ndarray, np.ndarray], side: int, c_u: float, seed: int
 ) -> None:
     known, unc, tc = maps
     h, w = known.shape
     rng = np.random.default_rng(seed)
     centers = np.stack([rng.integers(-3, h + 3, 40), rng.integers(-3, w + 3, 40)], axis=1)
-    got = information_scores(~known, unc, tc, centers, half, c_u)
-    want = brute_scores(~known, unc, tc, centers, half, c_u)
+    got = information_scores(~known, unc, tc, centers, side, c_u)
+    want = brute_scores(~known, unc, tc, centers, side, c_u)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
 
 
@@ -117,10 +119,13 @@ def test_information_scores_by_hand() -> None:
     unc[1:3, 1:3] = [[0.4, 0.6], [0.8, 1.0]]
     tc = np.zeros((5, 5), np.uint16)
     tc[1, 1] = 2  # M_U / M_T = 0.2; the others have M_T = 0 -> M_U
-    got = information_scores(unknown, unc, tc, np.array([[1, 1], [0, 0], [4, 4]]), 1, 0.5)
+    got = information_scores(unknown, unc, tc, np.array([[1, 1], [0, 0], [4, 4]]), 3, 0.5)
     # (1,1): 3x3 window, 5 unknown cells, observed 0.2 + 0.6 + 0.8 + 1.0.
     # (0,0): clipped 2x2 window: 3 unknown + 0.2; (4,4): 2x2 unknown.
     np.testing.assert_allclose(got, [5 * 0.5 + 2.6, 3 * 0.5 + 0.2, 4 * 0.5], rtol=1e-6)
+    # An even side F = 2 covers rows [r - 1, r + 1): at (2, 2) the four observed cells.
+    even = information_scores(unknown, unc, tc, np.array([[2, 2], [1, 1]]), 2, 0.5)
+    np.testing.assert_allclose(even, [2.6, 3 * 0.5 + 0.2], rtol=1e-6)
 
 
 # -- frontiers --------------------------------------------------------------------------------
@@ -182,7 +187,7 @@ def test_planner_picks_the_most_uncertain_frontier() -> None:
     assert res is not None
     assert res.row >= 60 and res.col >= 60
     cands = frontier_candidates(known, 5)
-    scores = information_scores(~known, unc, tc, cands, 10, 0.2)
+    scores = information_scores(~known, unc, tc, cands, 20, 0.2)
     assert res.score == pytest.approx(scores.max())
     assert res.eta_s == pytest.approx(flight_time(np.hypot(res.row - 50, res.col - 50), 2, 2))
     # Labelled data (M_T) discounts that corner: another frontier wins.
@@ -205,15 +210,17 @@ def test_planner_respects_budget_and_ends_the_mission() -> None:
 
 
 def test_planner_ties_are_random_but_seeded() -> None:
-    # A symmetric map: the four side midpoints score the same.
+    # A symmetric map: the four side midpoints score the same (an odd footprint is centred on
+    # its cell; an even one reaches one cell further up and left).
     known = np.zeros((101, 101), bool)
     known[30:71, 30:71] = True
     unc = np.zeros((101, 101), np.float32)
     tc = np.zeros((101, 101), np.uint16)
     picks = set()
     for seed in range(30):
-        r1 = plan(known, unc, tc, current_rc=(50, 50), step_px=1, rng=np.random.default_rng(seed))
-        r2 = plan(known, unc, tc, current_rc=(50, 50), step_px=1, rng=np.random.default_rng(seed))
+        kw = {"current_rc": (50, 50), "step_px": 1, "footprint_cells": 21}
+        r1 = plan(known, unc, tc, rng=np.random.default_rng(seed), **kw)
+        r2 = plan(known, unc, tc, rng=np.random.default_rng(seed), **kw)
         assert r1 == r2
         assert r1 is not None
         picks.add((r1.row, r1.col))
@@ -266,7 +273,7 @@ def test_planner_is_feasible_and_optimal(
     assert out.eta_s <= budget and (out.row, out.col) != cur
     assert out.row - half >= 0 and out.row - half + footprint <= h
     assert out.col - half >= 0 and out.col - half + footprint <= w
-    best = brute_scores(~known, unc, tc, cands[ok], half, 0.2).max()
+    best = brute_scores(~known, unc, tc, cands[ok], footprint, 0.2).max()
     assert out.score == pytest.approx(best, rel=1e-5, abs=1e-3)
 
 
@@ -379,3 +386,79 @@ def test_planner_reachability_is_in_metres() -> None:
     )
     assert res is not None
     assert np.hypot(res.row - 25, res.col - 25) <= 5 + 1e-9
+
+
+# -- Eq. 2 over exactly the camera's footprint (issue 10, defect 3) ---------------------------
+
+
+def camera_window_sum(
+    value: np.ndarray, row: int, col: int, side: int, res: float, half_fov_deg: float
+) -> float:
+    """Brute force: the pose the service flies for candidate (row, col) (footprint_center_xy),
+    then the window that pose's camera sees (footprint_window), summed cell by cell."""
+    z = side * res / (2 * np.tan(np.radians(half_fov_deg)))
+    x, y = footprint_center_xy(row, col, side, res)
+    win = footprint_window(x, y, z, half_fov_deg, res)
+    assert (win.rows, win.cols) == (side, side)
+    total = 0.0
+    for r in range(win.row0, win.row0 + win.rows):
+        for c in range(win.col0, win.col0 + win.cols):
+            total += float(value[r, c])
+    return total
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    h=st.integers(8, 60),
+    w=st.integers(8, 60),
+    side=st.integers(1, 16),
+    res=st.sampled_from([0.15, 0.5, 1.0]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_chosen_candidate_scores_exactly_the_camera_footprint(
+    h: int, w: int, side: int, res: float, seed: int
+) -> None:
+    rng = np.random.default_rng(seed)
+    side = min(side, h, w)
+    known = np.zeros((h, w), bool)
+    for _ in range(3):
+        r, c, s = rng.integers(0, h), rng.integers(0, w), rng.integers(2, 20)
+        known[r : r + s, c : c + s] = True
+    unc = rng.random((h, w)).astype(np.float32)
+    tc = rng.integers(0, 3, (h, w))
+    cur = (int(rng.integers(0, h)), int(rng.integers(0, w)))
+    out = plan(
+        known,
+        unc,
+        tc,
+        current_rc=cur,
+        footprint_cells=side,
+        step_px=3,
+        resolution_m=res,
+        rng=np.random.default_rng(seed),
+    )
+    value = np.where(known, unc / np.maximum(tc, 1), 0.2)
+    cands = frontier_candidates(known, 3)
+    half = side // 2
+    inside = (
+        (cands[:, 0] - half >= 0)
+        & (cands[:, 1] - half >= 0)
+        & (cands[:, 0] - half + side <= h)
+        & (cands[:, 1] - half + side <= w)
+        & ((cands[:, 0] != cur[0]) | (cands[:, 1] != cur[1]))
+    )
+    if not inside.any():
+        assert out is None
+        return
+    assert out is not None
+    brute = np.array([camera_window_sum(value, r, c, side, res, 45.0) for r, c in cands[inside]])
+    assert out.score == pytest.approx(
+        camera_window_sum(value, out.row, out.col, side, res, 45.0), rel=1e-5, abs=1e-4
+    )
+    best = brute.max()
+    assert out.score == pytest.approx(best, rel=1e-5, abs=1e-4)
+    tied = {tuple(p) for p in cands[inside][brute >= best - 1e-4 * max(1.0, best)]}
+    assert (out.row, out.col) in tied
+    # information_scores takes the footprint side and scores the same windows.
+    got = information_scores(~known, unc, tc, cands[inside], side, 0.2)
+    np.testing.assert_allclose(got, brute, rtol=1e-5, atol=1e-4)

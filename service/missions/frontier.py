@@ -170,17 +170,20 @@ def _scores(
     prefix: _SparsePrefix,
     shape: tuple[int, int],
     centers: IntArray,
-    half_size: int,
+    footprint_cells: int,
     c_u: float,
 ) -> FloatArray:
     height, width = shape
-    rows, cols = centers[:, 0], centers[:, 1]
-    r0 = np.clip(rows - half_size, 0, height)
-    r1 = np.clip(rows + half_size + 1, 0, height)
-    c0 = np.clip(cols - half_size, 0, width)
-    c1 = np.clip(cols + half_size + 1, 0, width)
+    # The camera's footprint at candidate (row, col): rows [row - F // 2, row - F // 2 + F), the
+    # window footprint_window sees from the pose footprint_center_xy flies (README, Conventions).
+    top = centers[:, 0] - footprint_cells // 2
+    left = centers[:, 1] - footprint_cells // 2
+    r0 = np.clip(top, 0, height)
+    r1 = np.clip(top + footprint_cells, 0, height)
+    c0 = np.clip(left, 0, width)
+    c1 = np.clip(left + footprint_cells, 0, width)
     area = (r1 - r0) * (c1 - c0)
-    # Eq. 2: sum over the window of c_u (unknown) or M_U / M_T (observed) = c_u * area + sum w.
+    # Eq. 2: sum over the footprint of c_u (unknown) or M_U / M_T (observed) = c_u * area + sum w.
     return c_u * area + prefix.box_sums(r0, r1, c0, c1)
 
 
@@ -189,10 +192,11 @@ def information_scores(
     uncertainty: npt.NDArray[np.floating[Any]],
     train_count: npt.NDArray[np.integer[Any]],
     centers: npt.NDArray[np.integer[Any]],
-    half_size: int,
+    footprint_cells: int,
     c_u: float,
 ) -> FloatArray:
-    """Eq. 2 summed over the (2 half_size + 1)^2 window around each centre (clipped at the border).
+    """Eq. 2 summed over the F x F footprint of each centre (F = ``footprint_cells``): rows
+    [row - F // 2, row - F // 2 + F), the cells the camera sees from there (clipped at the border).
 
     Per cell: c_u if unknown, else M_U / M_T (M_U where M_T = 0). Exact float64 sums of
     float32 per-cell values; O(1) per centre after one pass over the observed tiles.
@@ -200,7 +204,7 @@ def information_scores(
     known = np.logical_not(unknown)
     pts = np.asarray(centers, np.int64).reshape(-1, 2)
     prefix = _SparsePrefix(known, uncertainty, train_count, c_u, _active_tiles(known, _TILE))
-    return _scores(prefix, (known.shape[0], known.shape[1]), pts, half_size, c_u)
+    return _scores(prefix, (known.shape[0], known.shape[1]), pts, footprint_cells, c_u)
 
 
 # -- frontiers --------------------------------------------------------------------------------
@@ -281,7 +285,7 @@ def plan_next_waypoint(
 
     Candidates every step_px along the frontiers; dropped when their footprint leaves the area,
     when they equal the current cell or when the hop does not fit the remaining budget; scored
-    by Eq. 2 over the (2 (F // 2) + 1)^2 window; ties broken uniformly with ``rng``.
+    by Eq. 2 over the F x F footprint the camera sees from there; ties broken uniformly (``rng``).
     """
     check_dynamics(v_max, a_max)
     known = np.asarray(known, np.bool_)
@@ -299,7 +303,7 @@ def plan_next_waypoint(
     cands, eta = cands[keep], eta[keep]
 
     prefix = _SparsePrefix(known, uncertainty, train_count, c_u, active)
-    scores = _scores(prefix, (height, width), cands, footprint_cells // 2, c_u)
+    scores = _scores(prefix, (height, width), cands, footprint_cells, c_u)
     best = float(scores.max())
     # Equal scores from different windows can differ by float rounding in the prefix sums.
     tol = _TIE_RTOL * max(1.0, abs(best), prefix.magnitude())
