@@ -249,10 +249,28 @@ class GroundStation:
             data={"meta": meta},
         )
 
-    def next_waypoint(self, mission_id: int) -> NextWaypoint:
-        # The service hands out the same waypoint until its frame arrives, so a repeat after
-        # a lost answer is not charged twice.
-        return NextWaypoint.from_json(self._json("GET", f"/missions/{mission_id}/next-waypoint"))
+    def next_waypoint(self, mission_id: int, *, max_wait_s: float = 900.0) -> NextWaypoint:
+        """The next waypoint. The service hands out the same waypoint until its frame arrives,
+        so a repeat after a lost answer is not charged twice; while the mission's frames are
+        still being fused it answers 202 with ``retry_after_s``, and this asks again then
+        (for up to ``max_wait_s``)."""
+        deadline = time.monotonic() + max_wait_s
+        path = f"/missions/{mission_id}/next-waypoint"
+        while True:
+            response = self._request("GET", path)
+            if response.status_code != 202:
+                return NextWaypoint.from_json(_object(response))
+            body = _object(response)
+            retry = float(body.get("retry_after_s", 1.0))
+            if time.monotonic() + retry > deadline:
+                raise ServiceError(
+                    202,
+                    "FusionPending",
+                    f"frames still not fused after {max_wait_s} s: {body.get('detail')}",
+                    method="GET",
+                    url=path,
+                )
+            time.sleep(retry)
 
     def complete_mission(self, mission_id: int) -> JSONObject:
         return self._json("POST", f"/missions/{mission_id}/complete", idempotent=False)

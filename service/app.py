@@ -95,10 +95,13 @@ def create_app(
             upgrade(settings.effective_database_url)
             engine = engine_from_settings(settings)
             factory = make_sessionmaker(engine)
-        app.state.runtime = Runtime(settings=settings, profile=profile, sessions=factory)
+        runtime = Runtime(settings=settings, profile=profile, sessions=factory)
+        app.state.runtime = runtime
+        runtime.start_pipeline()
         try:
             yield
         finally:
+            runtime.stop_pipeline()  # joins the perception threads before the engine goes
             if engine is not None:
                 engine.dispose()
 

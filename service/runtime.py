@@ -20,6 +20,7 @@ from service.maps.area import (
     latest_snapshot,
     new_area_map,
 )
+from service.maps.pipeline import PerceptionPipeline
 from service.perception.registry import (
     CheckpointError,
     LoadedModel,
@@ -57,7 +58,32 @@ class Runtime:
     models: ModelRegistry = field(default_factory=ModelRegistry)
     areas: dict[int, AreaMap] = field(default_factory=dict)
     model_errors: dict[int, str] = field(default_factory=dict)
+    pipeline: PerceptionPipeline | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def start_pipeline(self) -> None:
+        """Start the perception pipeline (``settings.perception == 'pipeline'``)."""
+        if self.settings.perception != "pipeline" or self.pipeline is not None:
+            return
+        self.pipeline = PerceptionPipeline(
+            self.sessions,
+            self.area,
+            self.model,
+            self.profile.mc_samples,
+            batch=self.settings.perception_batch,
+        )
+        self.pipeline.start()
+
+    def stop_pipeline(self) -> None:
+        if self.pipeline is not None:
+            self.pipeline.stop()
+
+    def frame_stored(self, env: Environment) -> None:
+        """A frame of ``env`` was committed: fuse it now (inline) or behind the answer."""
+        if self.pipeline is not None:
+            self.pipeline.submit(env.id)
+        elif self.settings.perception == "inline":
+            self.refresh_area(env)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)
@@ -109,7 +135,8 @@ class Runtime:
         return area
 
     def refresh_area(self, env: Environment) -> AreaMap:
-        """The live maps of ``env`` with every stored frame fused (reads in short sessions)."""
+        """The live maps of ``env`` with every stored frame fused (reads in short sessions):
+        what the pipeline has not fused yet is fused here, taking turns with it."""
         with self.sessions() as session:
             area = self.area(session, env)
             _version, model = self.model(session, env)

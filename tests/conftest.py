@@ -77,7 +77,11 @@ def db_session(db_sessions: sessionmaker[Session]) -> Iterator[Session]:
 
 @pytest.fixture
 def settings(tmp_path: Path) -> Settings:
-    return Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False)
+    # One shared connection per test can't serve the perception threads beside the requests:
+    # these tests fuse inline; the pipeline's tests run on their own SQLite files.
+    return Settings(
+        data_dir=tmp_path / "data", profile="tiny", embedded_worker=False, perception="inline"
+    )
 
 
 @pytest.fixture

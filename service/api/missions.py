@@ -3,18 +3,29 @@
 from __future__ import annotations
 
 import json
+import math
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from service.api.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import inspect_png, sha256
 from service.core.models import Frame
-from service.core.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
+from service.core.schemas import (
+    FrameMeta,
+    FrameOut,
+    FusionPending,
+    MissionCreate,
+    MissionOut,
+    NextWaypoint,
+    Pose,
+)
 from service.labels import after_flight as labels
 from service.missions import flights as missions
+from service.runtime import Runtime
 
 router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
 
@@ -73,15 +84,18 @@ def upload_frame(
     runtime: RuntimeDep,
     _who: OperatorOrVehicle,
 ) -> FrameOut:
-    """Store a frame, then fuse it into the area's maps before answering (so the next
-    planning step sees it). Same seq and bytes again: 200 with the stored frame."""
+    """Store a frame and answer once it is committed; perception and fusion run behind the
+    answer, in frame order (``next-waypoint`` waits for them). Same seq and bytes again: 200
+    with the stored frame."""
     frame_meta = _parse_meta(meta)
     png = image.file.read()
     # The expensive checks run before the write transaction, which stays short.
     info, digest = inspect_png(png), sha256(png)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id)
-        env = missions.get_environment(session, mission.environment_id)
+        # The area's row lock makes an area's frames commit in id order, so the perception
+        # pipeline's high-water mark never passes a frame that is still being committed.
+        env = missions.get_environment(session, mission.environment_id, for_update=True)
         frame, created = missions.store_frame(
             session=session,
             env=env,
@@ -93,19 +107,40 @@ def upload_frame(
         )
     if not created:
         response.status_code = 200
-    if runtime.settings.fuse_on_ingest:
-        runtime.refresh_area(env)
+    runtime.frame_stored(env)
     return frame_out(frame)
 
 
-@router.get("/missions/{mission_id}/next-waypoint")
-def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> NextWaypoint:
+@router.get(
+    "/missions/{mission_id}/next-waypoint",
+    response_model=NextWaypoint,
+    responses={
+        202: {
+            "model": FusionPending,
+            "description": "The mission's frames are still "
+            "being fused; ask again after `retry_after_s` (also in Retry-After).",
+        }
+    },
+)
+def next_waypoint(
+    mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle
+) -> NextWaypoint | JSONResponse:
     """Where to fly next, from the planner over the live maps; the flight time is charged to
-    the mission's budget here, so a vehicle can't overspend it."""
+    the mission's budget here, so a vehicle can't overspend it. Waits up to
+    ``waypoint_wait_s`` for the mission's frames to be fused (the planner must see them); if
+    they are not by then, answers 202 with `{"pending": true, "frames_pending", "retry_after_s"}`
+    and charges nothing."""
     with runtime.sessions() as session:
         mission = missions.get_mission(session, mission_id)
         env = missions.get_environment(session, mission.environment_id)
-    area = runtime.refresh_area(env)
+        newest = missions.newest_frame_id(session, mission)
+    if runtime.pipeline is None:
+        area = runtime.refresh_area(env)
+    else:
+        waited = runtime.pipeline.wait_fused(env, newest, runtime.settings.waypoint_wait_s)
+        if waited is None:
+            return _fusion_pending(runtime, mission_id)
+        area = waited
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id, for_update=True)
         target, eta, reason = missions.next_waypoint(
@@ -119,6 +154,27 @@ def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle)
             eta_s=eta,
             budget_left_s=left,
         )
+
+
+def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
+    with runtime.sessions() as session:
+        mission = missions.get_mission(session, mission_id)
+        env = missions.get_environment(session, mission.environment_id)
+        area = runtime.area(session, env)
+        pending = missions.frames_after(session, mission, area.last_frame_id)
+    assert runtime.pipeline is not None
+    stats = runtime.pipeline.stats
+    per_frame = stats.busy_s / stats.frames if stats.frames else 1.0
+    retry = round(min(30.0, max(0.5, pending * per_frame)), 1)
+    body = FusionPending(
+        frames_pending=pending,
+        retry_after_s=retry,
+        detail=f"{pending} frame(s) of mission {mission_id} are not fused into the map yet; "
+        f"ask again in {retry} s.",
+    )
+    return JSONResponse(
+        body.model_dump(), status_code=202, headers={"Retry-After": str(math.ceil(retry))}
+    )
 
 
 @router.post("/missions/{mission_id}/complete")

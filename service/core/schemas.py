@@ -168,6 +168,15 @@ class NextWaypoint(BaseModel):
     reason: str | None = None
 
 
+class FusionPending(BaseModel):
+    """202 from next-waypoint: the mission's frames are still being fused; nothing was charged."""
+
+    pending: bool = True
+    frames_pending: int
+    retry_after_s: float
+    detail: str
+
+
 class EvaluationImageOut(BaseModel):
     id: int
     environment_id: int

@@ -34,10 +34,22 @@ class Settings(BaseSettings):
     lease_ttl_s: float = Field(default=600.0, gt=0)
     sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
 
-    fuse_on_ingest: bool = Field(
-        default=True,
-        description="Run MC-dropout perception and fuse each frame into the map "
-        "before answering its upload (the planner needs it).",
+    perception: Literal["pipeline", "inline", "off"] = Field(
+        default="pipeline",
+        description="How stored frames reach the maps. 'pipeline': an upload answers once the "
+        "frame is committed and a thread per area fuses frames behind it (MC dropout, in frame "
+        "order, in batches); 'inline': the upload fuses before answering (one request at a time "
+        "per connection, e.g. tests on one shared connection); 'off': frames are fused only "
+        "when the maps are needed (next-waypoint, completion, pictures).",
+    )
+    perception_batch: int = Field(
+        default=4, ge=1, description="Frames per MC-dropout call in the perception pipeline."
+    )
+    waypoint_wait_s: float = Field(
+        default=20.0,
+        ge=0,
+        description="How long next-waypoint waits for the mission's frames to be fused "
+        "before answering 202 with retry_after_s.",
     )
     embedded_worker: bool = Field(
         default=True, description="`ipp serve` starts one job worker process beside the server."

@@ -21,7 +21,7 @@ from torch import nn
 from service.core.images import decode_rgb_png
 from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.maps.semantic_map import SemanticMap, Window, footprint_window
-from service.perception.mc_dropout import predict_image
+from service.perception.mc_dropout import predict_images
 
 
 def area_shape(env: Environment) -> tuple[int, int]:
@@ -67,8 +67,9 @@ def new_area_map(env: Environment, model_id: int | None) -> AreaMap:
     return AreaMap(env.id, model_id, SemanticMap(rows, cols, len(env.classes)))
 
 
-# Frames are read in chunks in short transactions, so inference never holds a database lock.
-_CHUNK = 16
+# Frames are read in batches in short transactions, so inference never holds a database lock;
+# a batch is also one MC-dropout call (frames that arrived together share the forward passes).
+BATCH = 4
 
 
 def fuse_stored_frames(
@@ -79,23 +80,35 @@ def fuse_stored_frames(
     samples: int,
     *,
     progress: Callable[[int], None] | None = None,
+    batch: int = BATCH,
 ) -> int:
     """Fuse every stored frame of the area newer than ``area.last_frame_id``, in arrival
     order (the paper's informed prior after re-training). Returns how many were fused."""
-    with area.ingest:
-        return _fuse_newer_frames(sessions, env, area, model, samples, progress)
+    fused = 0
+    while True:
+        n = fuse_next_batch(sessions, env, area, model, samples, batch=batch)
+        if n == 0:
+            return fused
+        fused += n
+        if progress is not None:
+            progress(fused)
 
 
-def _fuse_newer_frames(
+def fuse_next_batch(
     sessions: sessionmaker[Session],
     env: Environment,
     area: AreaMap,
     model: nn.Module,
     samples: int,
-    progress: Callable[[int], None] | None,
+    *,
+    batch: int = BATCH,
 ) -> int:
-    fused = 0
-    while True:
+    """Fuse the next (up to) ``batch`` stored frames after ``area.last_frame_id`` with one
+    MC-dropout call, in frame id order; returns how many (0: the area is up to date).
+
+    Holds ``area.ingest`` throughout, so concurrent fusers (the perception pipeline, a request
+    that fuses what is left itself) take turns and none skips a frame."""
+    with area.ingest:
         with sessions() as session:
             rows = session.execute(
                 select(
@@ -110,18 +123,21 @@ def _fuse_newer_frames(
                 .join(Mission, Frame.mission_id == Mission.id)
                 .where(Mission.environment_id == env.id, Frame.id > area.last_frame_id)
                 .order_by(Frame.id)
-                .limit(_CHUNK)
+                .limit(batch)
             ).all()
         if not rows:
-            return fused
-        for frame_id, kind, x, y, z, png, half_fov in rows:
-            # Seeded by frame id: a rebuild with the same model reproduces the live map exactly.
-            probs, uncertainty = predict_image(model, decode_rgb_png(png), samples, seed=frame_id)
+            return 0
+        # Seeded by frame id: a rebuild with the same model reproduces the live map exactly,
+        # batched or not (each image draws its own masks).
+        predictions = predict_images(
+            model, [decode_rgb_png(row.image_png) for row in rows], samples, [r.id for r in rows]
+        )
+        for (frame_id, kind, x, y, z, _png, half_fov), (probs, unc) in zip(
+            rows, predictions, strict=True
+        ):
             window = footprint_window(x, y, z, half_fov, env.resolution_m)
-            area.fuse(window, probs, uncertainty, training=kind == "waypoint", frame_id=frame_id)
-            fused += 1
-            if progress is not None:
-                progress(fused)
+            area.fuse(window, probs, unc, training=kind == "waypoint", frame_id=frame_id)
+        return len(rows)
 
 
 def snapshot(area: AreaMap, *, mission_id: int, kind: str) -> MapSnapshot:

@@ -49,6 +49,7 @@ __all__ = [
     "mc_predict",
     "mutual_information",
     "predict_image",
+    "predict_images",
 ]
 
 ImageInput = torch.Tensor | npt.NDArray[np.uint8]
@@ -208,3 +209,31 @@ def predict_image(
     probs: npt.NDArray[np.float32] = result.probs[0].cpu().numpy()
     uncertainty: npt.NDArray[np.float32] = result.uncertainty[0].cpu().numpy()
     return probs, uncertainty
+
+
+def predict_images(
+    model: nn.Module,
+    rgbs: list[npt.NDArray[np.uint8]],
+    samples: int,
+    seeds: list[int],
+    *,
+    bf16: bool | None = None,
+) -> list[tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]]:
+    """Several same-sized uint8 RGB images in one batched MC-dropout call, image i seeded by
+    ``seeds[i]``: each image gets the dropout masks :func:`predict_image` with that seed
+    draws (the fast path's per-image generators), so batching does not change what is drawn."""
+    if len(rgbs) != len(seeds):
+        raise ValueError(f"{len(rgbs)} images but {len(seeds)} seeds")
+    if not rgbs:
+        return []
+    if not isinstance(model, ERFNet) or len({im.shape for im in rgbs}) > 1:
+        pairs = zip(rgbs, seeds, strict=True)
+        return [predict_image(model, im, samples, bf16=bf16, seed=s) for im, s in pairs]
+    device = model_device(model)
+    x = images_to_tensor(np.stack(rgbs), device)
+    use_bf16 = bf16_supported(device) if bf16 is None else bf16
+    generators = [torch.Generator(device=device).manual_seed(s) for s in seeds]
+    result = fast_predict(model, x, samples, use_bf16, generators)
+    probs = result.probs.cpu().numpy()
+    uncertainty = result.uncertainty.cpu().numpy()
+    return [(probs[i], uncertainty[i]) for i in range(len(rgbs))]

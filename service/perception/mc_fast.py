@@ -223,12 +223,20 @@ def _get_plan(model: ERFNet, dtype: torch.dtype) -> _Plan:
     return plan
 
 
+Generators = torch.Generator | list[torch.Generator] | None
+
+
 def _dropout_mask(
-    n: int, channels: int, p: float, device: torch.device, generator: torch.Generator | None
+    n: int, channels: int, p: float, device: torch.device, generator: Generators
 ) -> torch.Tensor:
     # Same shape, dtype and RNG calls as ATen's feature dropout (empty -> bernoulli_ ->
-    # div_), so that seeded runs reproduce nn.Dropout2d's masks exactly.
+    # div_), so that seeded runs reproduce nn.Dropout2d's masks exactly. A list holds one
+    # generator per image: image i of a batch gets the masks it would get alone.
     mask = torch.empty((n, channels, 1, 1), dtype=torch.float32, device=device)
+    if isinstance(generator, list):
+        for i, gen in enumerate(generator):
+            mask[i : i + 1].bernoulli_(1.0 - p, generator=gen)
+        return mask.div_(1.0 - p)
     return mask.bernoulli_(1.0 - p, generator=generator).div_(1.0 - p)
 
 
@@ -237,7 +245,7 @@ def fast_predict(
     x: torch.Tensor,
     samples: int,
     bf16: bool,
-    generator: torch.Generator | None,
+    generator: Generators,
 ) -> MCResult:
     dtype = torch.bfloat16 if bf16 else torch.float32
     plan = _get_plan(model, dtype)
@@ -270,7 +278,7 @@ def fast_predict(
 
 
 def _run_step(
-    step: _Step, h: torch.Tensor, generator: torch.Generator | None, stochastic: bool
+    step: _Step, h: torch.Tensor, generator: Generators, stochastic: bool
 ) -> torch.Tensor:
     if isinstance(step, _NonBottleneck):
         branch = step.branch(h)
