@@ -462,3 +462,49 @@ def test_chosen_candidate_scores_exactly_the_camera_footprint(
     # information_scores takes the footprint side and scores the same windows.
     got = information_scores(~known, unc, tc, cands[inside], side, 0.2)
     np.testing.assert_allclose(got, brute, rtol=1e-5, atol=1e-4)
+
+
+@settings(max_examples=40, deadline=None)
+@given(maps=small_maps(), seed=st.integers(0, 2**32 - 1), side=st.integers(1, 60))
+def test_score_tables_updated_in_place_equal_a_fresh_build(
+    maps: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int, side: int
+) -> None:
+    from service.missions.frontier import ScoreTables
+
+    known, unc, tc = (a.copy() for a in maps)
+    h, w = known.shape
+    rng = np.random.default_rng(seed)
+    tables = ScoreTables.build(known, unc, tc, 0.2)
+    for _ in range(int(rng.integers(1, 4))):
+        # A frame lands: its window becomes observed with new values (as SemanticMap.fuse does).
+        r0, c0 = int(rng.integers(-10, h)), int(rng.integers(-10, w))
+        r1, c1 = r0 + int(rng.integers(1, 150)), c0 + int(rng.integers(1, 150))
+        rows, cols = slice(max(r0, 0), max(r1, 0)), slice(max(c0, 0), max(c1, 0))
+        known[rows, cols] = True
+        unc[rows, cols] = rng.random(unc[rows, cols].shape)
+        tc[rows, cols] += 1
+        tables.update(known, unc, tc, set(tables.tile_rows(r0, r1)))
+    fresh = ScoreTables.build(known, unc, tc, 0.2)
+    np.testing.assert_array_equal(tables.active, fresh.active)
+    centers = np.stack([rng.integers(0, h, 50), rng.integers(0, w, 50)], axis=1)
+    box = [centers[:, 0] - side // 2, centers[:, 0] - side // 2 + side]
+    r = [np.clip(b, 0, h) for b in box]
+    c = [np.clip(centers[:, 1] - side // 2, 0, w), np.clip(centers[:, 1] - side // 2 + side, 0, w)]
+    np.testing.assert_array_equal(
+        tables.box_sums(r[0], r[1], c[0], c[1]), fresh.box_sums(r[0], r[1], c[0], c[1])
+    )
+    want = brute_scores(~known, unc, tc, centers, side, 0.2)
+    got = plan_next_waypoint(
+        known=known, uncertainty=unc, train_count=tc, current_rc=(0, 0), budget_left_s=1e9,
+        resolution_m=1.0, footprint_cells=side, step_px=5, rng=np.random.default_rng(0),
+        tables=tables,
+    )
+    alone = plan_next_waypoint(
+        known=known, uncertainty=unc, train_count=tc, current_rc=(0, 0), budget_left_s=1e9,
+        resolution_m=1.0, footprint_cells=side, step_px=5, rng=np.random.default_rng(0),
+    )
+    assert got == alone
+    np.testing.assert_allclose(
+        tables.box_sums(r[0], r[1], c[0], c[1]) + 0.2 * (r[1] - r[0]) * (c[1] - c[0]),
+        want, rtol=1e-5, atol=1e-3,
+    )

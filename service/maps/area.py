@@ -21,6 +21,7 @@ from torch import nn
 from service.core.images import decode_rgb_png
 from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.maps.semantic_map import SemanticMap, Window, footprint_window
+from service.missions.frontier import ScoreTables
 from service.perception.mc_dropout import predict_images
 
 
@@ -45,6 +46,8 @@ class AreaMap:
     # Held while frames are fetched and fused, so concurrent uploads fuse in id order and
     # none is skipped (a later frame fused first would move last_frame_id past an earlier one).
     ingest: threading.Lock = field(default_factory=threading.Lock)
+    # The planner's Eq. 2 tables per c_u, and the tile rows each one has yet to catch up on.
+    _tables: dict[float, tuple[ScoreTables, set[int]]] = field(default_factory=dict)
 
     def fuse(
         self,
@@ -60,6 +63,23 @@ class AreaMap:
                 return  # already in (a retried upload, or a rebuild that got there first)
             self.map.fuse(window, probs, uncertainty, training=training)
             self.last_frame_id = frame_id
+            for tables, dirty in self._tables.values():
+                dirty.update(tables.tile_rows(window.row0, window.row0 + window.rows))
+
+    def score_tables(self, c_u: float, known: npt.NDArray[np.bool_]) -> ScoreTables:
+        """The planner's Eq. 2 tables of this map for ``c_u``, brought up to date with the
+        frames fused since they were last asked for (only the tile rows those touched are
+        rebuilt). ``known`` is ``map.observed``; call with ``lock`` held."""
+        held = self._tables.get(c_u)
+        m = self.map
+        if held is None:
+            tables = ScoreTables.build(known, m.uncertainty, m.train_hits, c_u)
+            self._tables[c_u] = (tables, set())
+            return tables
+        tables, dirty = held
+        tables.update(known, m.uncertainty, m.train_hits, dirty)
+        dirty.clear()
+        return tables
 
 
 def new_area_map(env: Environment, model_id: int | None) -> AreaMap:

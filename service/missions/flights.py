@@ -277,8 +277,9 @@ def next_waypoint(
     result: flight.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
+            known = area.map.observed
             result = frontier.plan_next_waypoint(
-                known=area.map.observed,
+                known=known,
                 uncertainty=area.map.uncertainty,
                 train_count=area.map.train_hits,
                 current_rc=current,
@@ -290,6 +291,8 @@ def next_waypoint(
                 v_max=mission.v_max,
                 a_max=mission.a_max,
                 rng=rng,
+                # Eq. 2 tables kept per map version: only rows fused since the last step change.
+                tables=area.score_tables(mission.c_u, known),
             )
         elif mission.planner == "coverage":
             result = _next_coverage(env, mission, rows, cols, side, current, budget_left)

@@ -8,7 +8,7 @@ Scoring uses exact prefix sums so a candidate costs O(1) whatever its footprint 
 float64 summed-area table of a 6000 x 6000 map alone costs ~80 ms (plus ~70 ms for the per-cell
 values), so the table is built only where the map has been observed: the per-cell value is
 c_u + w with w = 0 on unknown cells, and w is non-zero only inside tiles that hold observed cells
-(see ``_SparsePrefix``). Frontier contours are traced per connected group of such tiles.
+(see ``ScoreTables``). Frontier contours are traced per connected group of such tiles.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def _active_tiles(known: BoolArray, tile: int) -> BoolArray:
     return np.asarray(bands.reshape(n_rows, n_cols, tile).any(axis=2), np.bool_)
 
 
-class _SparsePrefix:
+class ScoreTables:
     """Exact prefix sums S(r, c) = sum_{y<r, x<c} w[y, x] of w = known * (M_U / max(M_T, 1) - c_u).
 
     w vanishes outside active tiles (those with a known cell), so only they are read. With
@@ -78,47 +78,102 @@ class _SparsePrefix:
     ) -> None:
         height, width = known.shape
         n_rows, n_cols = active.shape
-        self.tile = tile
-        row_sums = np.zeros((height, n_cols), np.float64)  # sum of w over a row inside a tile
-        col_sums = np.zeros((n_rows, width), np.float64)  # sum of w over a column inside a tile
+        self.tile, self.c_u, self.shape = tile, c_u, (height, width)
+        self.active = active
+        self.row_sums = np.zeros((height, n_cols), np.float64)  # w summed along a row in a tile
+        self.col_sums = np.zeros((n_rows, width), np.float64)  # w summed along a column in a tile
         self.packed_start = np.full((n_rows, n_cols), -1, np.int64)
         self.local: list[FloatArray] = [np.zeros((0, 0))] * n_rows  # inactive rows stay empty
         for big_r in range(n_rows):
-            tiles = np.flatnonzero(active[big_r])
-            if tiles.size == 0:
-                continue
+            self._build_row(big_r, known, uncertainty, train_count)
+        self._finish()
+
+    @classmethod
+    def build(
+        cls,
+        known: BoolArray,
+        uncertainty: npt.NDArray[Any],
+        train_count: npt.NDArray[Any],
+        c_u: float,
+    ) -> ScoreTables:
+        """The tables of a whole map (one pass over its observed tiles)."""
+        return cls(known, uncertainty, train_count, c_u, _active_tiles(known, _TILE))
+
+    def tile_rows(self, row0: int, row1: int) -> range:
+        """The tile rows that map rows [row0, row1) fall in (clipped to the map)."""
+        first, last = max(row0, 0), min(row1, self.shape[0])
+        return range(first // self.tile, (last - 1) // self.tile + 1) if last > first else range(0)
+
+    def update(
+        self,
+        known: BoolArray,
+        uncertainty: npt.NDArray[Any],
+        train_count: npt.NDArray[Any],
+        tile_rows: set[int],
+    ) -> None:
+        """Rebuild the tables after the cells of ``tile_rows`` changed (the rest must not have):
+        the same tables a fresh build gives, at the cost of those tile rows."""
+        tile = self.tile
+        height = self.shape[0]
+        for big_r in sorted(tile_rows):
             y0, y1 = big_r * tile, min(height, (big_r + 1) * tile)
-            starts = tiles * tile
-            widths = np.minimum(starts + tile, width) - starts
-            packed = np.concatenate(([0], np.cumsum(widths)))
-            # Columns of the active tiles, packed: repeat each tile start, add 0..width-1.
-            cols = np.repeat(starts - packed[:-1], widths) + np.arange(packed[-1])
-            w = np.empty((y1 - y0, int(packed[-1])), np.float32)
-            # Runs of adjacent active tiles are read through slices (fancy-index gathers of three
-            # layers cost more than computing the values).
-            breaks = np.flatnonzero(np.diff(tiles) != 1) + 1
-            for first, last in zip(
-                np.concatenate(([0], breaks)), np.concatenate((breaks, [tiles.size])), strict=True
-            ):
-                x0, x1 = int(starts[first]), int(starts[last - 1] + widths[last - 1])
-                p0 = int(packed[first])
-                self._values(
-                    known[y0:y1, x0:x1],
-                    uncertainty[y0:y1, x0:x1],
-                    train_count[y0:y1, x0:x1],
-                    c_u,
-                    out=w[:, p0 : p0 + x1 - x0],
-                )
-            sat = np.asarray(cv2.integral(w, sdepth=cv2.CV_64F), np.float64)
-            self.local[big_r] = sat
-            self.packed_start[big_r, tiles] = packed[:-1]
-            at_tile_edges = sat[:, packed]  # (rows + 1, tiles + 1): prefix over whole tiles
-            row_sums[y0:y1, tiles] = np.diff(np.diff(at_tile_edges, axis=1), axis=0)
-            col_sums[big_r, cols] = np.diff(sat[-1])
+            self.active[big_r] = _active_tiles(known[y0:y1], tile)[0]
+            self._build_row(big_r, known, uncertainty, train_count)
+        if tile_rows:
+            self._finish()
+
+    def _build_row(
+        self,
+        big_r: int,
+        known: BoolArray,
+        uncertainty: npt.NDArray[Any],
+        train_count: npt.NDArray[Any],
+    ) -> None:
+        tile, c_u = self.tile, self.c_u
+        height, width = self.shape
+        y0, y1 = big_r * tile, min(height, (big_r + 1) * tile)
+        self.row_sums[y0:y1] = 0.0
+        self.col_sums[big_r] = 0.0
+        self.packed_start[big_r] = -1
+        self.local[big_r] = np.zeros((0, 0))
+        tiles = np.flatnonzero(self.active[big_r])
+        if tiles.size == 0:
+            return
+        starts = tiles * tile
+        widths = np.minimum(starts + tile, width) - starts
+        packed = np.concatenate(([0], np.cumsum(widths)))
+        # Columns of the active tiles, packed: repeat each tile start, add 0..width-1.
+        cols = np.repeat(starts - packed[:-1], widths) + np.arange(packed[-1])
+        w = np.empty((y1 - y0, int(packed[-1])), np.float32)
+        # Runs of adjacent active tiles are read through slices (fancy-index gathers of three
+        # layers cost more than computing the values).
+        breaks = np.flatnonzero(np.diff(tiles) != 1) + 1
+        for first, last in zip(
+            np.concatenate(([0], breaks)), np.concatenate((breaks, [tiles.size])), strict=True
+        ):
+            x0, x1 = int(starts[first]), int(starts[last - 1] + widths[last - 1])
+            p0 = int(packed[first])
+            self._values(
+                known[y0:y1, x0:x1],
+                uncertainty[y0:y1, x0:x1],
+                train_count[y0:y1, x0:x1],
+                c_u,
+                out=w[:, p0 : p0 + x1 - x0],
+            )
+        sat = np.asarray(cv2.integral(w, sdepth=cv2.CV_64F), np.float64)
+        self.local[big_r] = sat
+        self.packed_start[big_r, tiles] = packed[:-1]
+        at_tile_edges = sat[:, packed]  # (rows + 1, tiles + 1): prefix over whole tiles
+        self.row_sums[y0:y1, tiles] = np.diff(np.diff(at_tile_edges, axis=1), axis=0)
+        self.col_sums[big_r, cols] = np.diff(sat[-1])
+
+    def _finish(self) -> None:
+        height, width = self.shape
+        n_rows, n_cols = self.active.shape
         band = np.zeros((height + 1, n_cols + 1), np.float64)
-        np.cumsum(np.cumsum(row_sums, axis=1), axis=0, out=band[1:, 1:])
+        np.cumsum(np.cumsum(self.row_sums, axis=1), axis=0, out=band[1:, 1:])
         col = np.zeros((n_rows + 1, width + 1), np.float64)
-        np.cumsum(np.cumsum(col_sums, axis=0), axis=1, out=col[1:, 1:])
+        np.cumsum(np.cumsum(self.col_sums, axis=0), axis=1, out=col[1:, 1:])
         self.band = band
         self.col = col
 
@@ -167,7 +222,7 @@ class _SparsePrefix:
 
 
 def _scores(
-    prefix: _SparsePrefix,
+    prefix: ScoreTables,
     shape: tuple[int, int],
     centers: IntArray,
     footprint_cells: int,
@@ -203,7 +258,7 @@ def information_scores(
     """
     known = np.logical_not(unknown)
     pts = np.asarray(centers, np.int64).reshape(-1, 2)
-    prefix = _SparsePrefix(known, uncertainty, train_count, c_u, _active_tiles(known, _TILE))
+    prefix = ScoreTables(known, uncertainty, train_count, c_u, _active_tiles(known, _TILE))
     return _scores(prefix, (known.shape[0], known.shape[1]), pts, footprint_cells, c_u)
 
 
@@ -280,18 +335,25 @@ def plan_next_waypoint(
     v_max: float = 2.0,
     a_max: float = 2.0,
     rng: np.random.Generator,
+    tables: ScoreTables | None = None,
 ) -> PlanResult | None:
     """Frontier planner: the most informative reachable frontier pose, or None (mission ends).
 
     Candidates every step_px along the frontiers; dropped when their footprint leaves the area,
     when they equal the current cell or when the hop does not fit the remaining budget; scored
     by Eq. 2 over the F x F footprint the camera sees from there; ties broken uniformly (``rng``).
+    ``tables``: the map's Eq. 2 tables for this ``c_u``, kept up to date by the caller
+    (:meth:`ScoreTables.update`); built here when not given.
     """
     check_dynamics(v_max, a_max)
     known = np.asarray(known, np.bool_)
     height, width = known.shape
-    active = _active_tiles(known, _TILE)
-    cands = _frontier_points(known, active, step_px, _TILE)
+    if tables is not None and (tables.shape != known.shape or tables.c_u != c_u):
+        raise ValueError(
+            f"tables are for a {tables.shape} map with c_u={tables.c_u}, not {known.shape}, {c_u}"
+        )
+    active = _active_tiles(known, _TILE) if tables is None else tables.active
+    cands = _frontier_points(known, active, step_px, tables.tile if tables else _TILE)
     rows, cols = cands[:, 0], cands[:, 1]
     keep = _footprint_inside(rows, cols, height, width, footprint_cells)
     keep &= (rows != current_rc[0]) | (cols != current_rc[1])
@@ -302,7 +364,7 @@ def plan_next_waypoint(
         return None
     cands, eta = cands[keep], eta[keep]
 
-    prefix = _SparsePrefix(known, uncertainty, train_count, c_u, active)
+    prefix = tables or ScoreTables(known, uncertainty, train_count, c_u, active)
     scores = _scores(prefix, (height, width), cands, footprint_cells, c_u)
     best = float(scores.max())
     # Equal scores from different windows can differ by float rounding in the prefix sums.
