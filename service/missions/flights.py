@@ -222,6 +222,20 @@ def store_frame(
     return frame, True
 
 
+def newest_frame_id(session: Session, mission: Mission) -> int:
+    """The id of the mission's newest stored frame (0 before its first)."""
+    newest = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission.id))
+    return int(newest or 0)
+
+
+def frames_after(session: Session, mission: Mission, frame_id: int) -> int:
+    """How many of the mission's frames have an id above ``frame_id`` (not fused yet)."""
+    count = session.scalar(
+        select(func.count(Frame.id)).where(Frame.mission_id == mission.id, Frame.id > frame_id)
+    )
+    return int(count or 0)
+
+
 def _same_or_conflict(existing: Frame, digest: str, meta: FrameMeta) -> Frame:
     if existing.sha256 != digest:
         raise Conflict(
@@ -272,8 +286,9 @@ def next_waypoint(
     result: flight.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
+            known = area.map.observed
             result = frontier.plan_next_waypoint(
-                known=area.map.observed,
+                known=known,
                 uncertainty=area.map.uncertainty,
                 train_count=area.map.train_hits,
                 current_rc=current,
@@ -285,6 +300,8 @@ def next_waypoint(
                 v_max=mission.v_max,
                 a_max=mission.a_max,
                 rng=rng,
+                # Eq. 2 tables kept per map version: only rows fused since the last step change.
+                tables=area.score_tables(mission.c_u, known),
             )
         elif mission.planner == "coverage":
             result = _next_coverage(
