@@ -209,7 +209,9 @@ def submit_mask(
     width_px, height_px = session.execute(
         select(Frame.width_px, Frame.height_px).where(Frame.id == task.frame_id)
     ).one()
-    mask = decode_label_png(png, "mask")
+    mask = decode_label_png(
+        png, "mask", max_pixels=width_px * height_px, size=(width_px, height_px)
+    )
     height, width = mask.shape
     if (height, width) != (height_px, width_px):
         raise Unprocessable(

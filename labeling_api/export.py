@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.api.deps import Operator, SessionDep
+from service.api.deps import MAX_ID, IdPath, Operator, SessionDep
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import decode_label_png, encode_png
 from service.core.models import Environment, Frame, LabelTask, Mission, PixelQuery, PseudoLabel
@@ -201,11 +201,13 @@ def frame_mask_png(*, session: Session, mission_id: int, frame_id: int) -> bytes
     responses={200: {"content": {"image/png": {}}}},
 )
 def export_labels(
-    mission_id: int,
+    mission_id: IdPath,
     session: SessionDep,
     _operator: Operator,
     format: Annotated[Literal["json", "png"], Query()] = "json",
-    frame_id: Annotated[int | None, Query(description="required with format=png")] = None,
+    frame_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ID, description="required with format=png")
+    ] = None,
 ) -> MissionLabels | Response:
     """The mission's human labels (current answers, unsure left out), dense masks and
     pseudo labels as pixel lists per frame; with `format=png&frame_id=N` one frame's labels

@@ -23,7 +23,7 @@ from labeling_api.schemas import (
     Progress,
     ReleaseResult,
 )
-from service.api.deps import Annotator, RuntimeDep, SessionDep, require
+from service.api.deps import MAX_ID, Annotator, IdPath, RuntimeDep, SessionDep, require
 from service.core.auth import Role
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.models import Principal
@@ -53,7 +53,7 @@ def lease(session: SessionDep, runtime: RuntimeDep, annotator: Annotator) -> Lea
 
 @labeling.post("/tasks/{task_id}/answers")
 def answer(
-    task_id: int,
+    task_id: IdPath,
     answers: Annotated[list[AnswerIn], Body(max_length=MAX_ANSWERS_PER_REQUEST)],
     session: SessionDep,
     runtime: RuntimeDep,
@@ -82,7 +82,7 @@ def answer(
 
 @labeling.put("/tasks/{task_id}/mask")
 def put_mask(
-    task_id: int,
+    task_id: IdPath,
     png: Annotated[
         bytes,
         Body(
@@ -109,7 +109,7 @@ def put_mask(
 
 
 @labeling.post("/tasks/{task_id}/release")
-def release(task_id: int, session: SessionDep, annotator: Annotator) -> ReleaseResult:
+def release(task_id: IdPath, session: SessionDep, annotator: Annotator) -> ReleaseResult:
     """Hand a leased task back to the queue; its answers stay."""
     released = release_task(session=session, task_id=task_id, annotator=annotator)
     return ReleaseResult(task_id=task_id, released=released)
@@ -120,7 +120,7 @@ def release(task_id: int, session: SessionDep, annotator: Annotator) -> ReleaseR
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-def image(task_id: int, session: SessionDep, _who: AnnotatorOrOperator) -> Response:
+def image(task_id: IdPath, session: SessionDep, _who: AnnotatorOrOperator) -> Response:
     """The task's frame as PNG."""
     # Frames never change once stored, so the browser may keep the image.
     return Response(
@@ -134,7 +134,9 @@ def image(task_id: int, session: SessionDep, _who: AnnotatorOrOperator) -> Respo
 def get_progress(
     session: SessionDep,
     _who: AnnotatorOrOperator,
-    mission_id: Annotated[int | None, Query(description="only this mission")] = None,
+    mission_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ID, description="only this mission")
+    ] = None,
 ) -> Progress:
     """Tasks and queries per mission, and each annotator's share."""
     return progress(session=session, mission_id=mission_id)

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictInt
 # One request may carry a whole task's answers; the cap keeps the IN (...) list of the
 # lookup under SQLite's parameter limit and a single request's work bounded.
 MAX_ANSWERS_PER_REQUEST = 5000
+INT32_MAX = 2**31 - 1  # the id columns' range (32-bit on PostgreSQL)
 
 
 class ClassOut(BaseModel):
@@ -44,7 +45,7 @@ class LeasedTask(BaseModel):
 class AnswerIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    query_id: StrictInt
+    query_id: StrictInt = Field(ge=1, le=INT32_MAX)
     class_id: StrictInt | None = Field(description="a class id, or null for unsure")
 
 

@@ -20,6 +20,7 @@ from service.maps.area import (
     latest_snapshot,
     new_area_map,
 )
+from service.maps.cache import LruBytes, map_bytes
 from service.perception.registry import (
     CheckpointError,
     LoadedModel,
@@ -33,6 +34,10 @@ log = logging.getLogger(__name__)
 
 # A fresh model from a fixed seed stands in until an area has a model version.
 INITIAL_MODEL_SEED = 0
+
+
+def area_bytes(area: AreaMap) -> int:
+    return map_bytes(area.map.height, area.map.width, area.map.num_classes)
 
 
 def load_area_model(
@@ -55,9 +60,12 @@ class Runtime:
     profile: Profile
     sessions: sessionmaker[Session]
     models: ModelRegistry = field(default_factory=ModelRegistry)
-    areas: dict[int, AreaMap] = field(default_factory=dict)
+    areas: LruBytes[int, AreaMap] = field(init=False)
     model_errors: dict[int, str] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self.areas = LruBytes(self.settings.map_cache_bytes, area_bytes)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)

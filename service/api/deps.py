@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from typing import Annotated
 
-from fastapi import Depends, Header, Request
+from fastapi import Depends, Header, Path, Request
 from sqlalchemy.orm import Session
 
 from service.core.auth import Role, authenticate
@@ -26,6 +26,11 @@ def get_session(request: Request) -> Iterator[Session]:
     with unit_of_work(get_runtime(request).sessions) as session:
         yield session
 
+
+# Every id in a path or query is checked here, at the edge: the id columns are 32-bit
+# integers on PostgreSQL, and SQLite can't bind an integer of 2^63 or more (a 500 before).
+MAX_ID = 2**31 - 1
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description=f"an id, 1..{MAX_ID}")]
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]

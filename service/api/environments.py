@@ -9,7 +9,7 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from service.api.deps import AnyRole, Operator, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
 from service.core.images import decode_label_png, decode_rgb_png, sha256
 from service.core.models import Environment, EvaluationImage, ModelVersion
@@ -23,6 +23,7 @@ from service.core.schemas import (
 from service.learning import history
 from service.maps import view as maps_view
 from service.maps.area import area_shape
+from service.maps.cache import map_bytes
 from service.missions.flights import get_environment
 
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
@@ -55,6 +56,14 @@ def environment_out(session: SessionDep, env: Environment, runtime: RuntimeDep) 
 def create_environment(
     spec: EnvironmentCreate, session: SessionDep, runtime: RuntimeDep, _who: Operator
 ) -> EnvironmentOut:
+    """An area; its maps (cells x classes) must fit in `IPP_MAX_MAP_BYTES`."""
+    rows, cols = spec.shape
+    size, limit = map_bytes(rows, cols, len(spec.classes)), runtime.settings.max_map_bytes
+    if size > limit:
+        raise Unprocessable(
+            f"the maps of a {rows}x{cols}-cell area with {len(spec.classes)} classes would "
+            f"take {size} bytes; at most {limit} (IPP_MAX_MAP_BYTES) are allowed."
+        )
     env = Environment(
         name=spec.name,
         width_m=spec.width_m,
@@ -81,25 +90,33 @@ def list_environments(
 
 @router.get("/environments/{env_id}")
 def get_environment_endpoint(
-    env_id: int, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    env_id: IdPath, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> EnvironmentOut:
     return environment_out(session, get_environment(session, env_id), runtime)
 
 
 @router.post("/environments/{env_id}/evaluation-images", status_code=201)
 def upload_evaluation_image(
-    env_id: int,
+    env_id: IdPath,
     image: Annotated[UploadFile, File(description="RGB PNG")],
     labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
     split: Annotated[Literal["test", "val"], Form()],
     session: SessionDep,
-    _who: OperatorOrVehicle,
+    runtime: RuntimeDep,
+    _who: Operator,
 ) -> EvaluationImageOut:
-    """A dense image and its label mask for evaluation (`test`) or model selection (`val`)."""
+    """A dense image and its label mask for evaluation (`test`) or model selection (`val`).
+    Operator only: these images decide which model is kept and what the history says."""
     env = get_environment(session, env_id)
     image_png, labels_png = image.file.read(), labels.file.read()
-    rgb = decode_rgb_png(image_png, "image")
-    mask = decode_label_png(labels_png, "labels")
+    # Both refused from their headers (too many pixels, other sizes) before any decoding.
+    rgb = decode_rgb_png(image_png, "image", max_pixels=runtime.settings.max_image_pixels)
+    mask = decode_label_png(
+        labels_png,
+        "labels",
+        max_pixels=rgb.shape[0] * rgb.shape[1],
+        size=(rgb.shape[1], rgb.shape[0]),
+    )
     if mask.shape != rgb.shape[:2]:
         raise Unprocessable(
             f"labels are {mask.shape[1]}x{mask.shape[0]} px but the image is "
@@ -136,13 +153,17 @@ def upload_evaluation_image(
     responses={200: {"content": {"image/png": {}}}},
 )
 def map_picture(
-    env_id: int,
+    env_id: IdPath,
     layer: Literal["semantics", "uncertainty", "coverage"],
     runtime: RuntimeDep,
     _who: AnyRole,
     mission_id: Annotated[
         int | None,
-        Query(description="The map as it stood at the end of this mission (its snapshot)"),
+        Query(
+            ge=1,
+            le=MAX_ID,
+            description="The map as it stood at the end of this mission (its snapshot)",
+        ),
     ] = None,
     paths: Annotated[bool, Query(description="Draw the mission paths on top")] = True,
 ) -> Response:
@@ -154,7 +175,7 @@ def map_picture(
 
 
 @router.get("/environments/{env_id}/history")
-def get_history(env_id: int, session: SessionDep, _who: AnyRole) -> list[HistoryRow]:
+def get_history(env_id: IdPath, session: SessionDep, _who: AnyRole) -> list[HistoryRow]:
     """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
     per-class IoU, human and pseudo pixels used, model version."""
     env = get_environment(session, env_id)

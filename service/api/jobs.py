@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from sqlalchemy import select
 
-from service.api.deps import AnyRole, Operator, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, SessionDep
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.models import Job
 from service.core.schemas import JobOut
@@ -41,14 +41,14 @@ def _training_run(session: SessionDep, run_id: int) -> Job:
 
 
 @router.post("/environments/{env_id}/training-runs", status_code=201)
-def queue_training_run(env_id: int, session: SessionDep, _who: Operator) -> JobOut:
+def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Re-train the area's model on every label so far (409 if a run is queued or running)."""
     env = get_environment(session, env_id)
     return job_out(queue.enqueue_training(session, environment_id=env.id, mission_id=None))
 
 
 @router.get("/environments/{env_id}/training-runs")
-def list_training_runs(env_id: int, session: SessionDep, _who: AnyRole) -> list[JobOut]:
+def list_training_runs(env_id: IdPath, session: SessionDep, _who: AnyRole) -> list[JobOut]:
     env = get_environment(session, env_id)
     jobs = session.scalars(
         select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)
@@ -57,13 +57,13 @@ def list_training_runs(env_id: int, session: SessionDep, _who: AnyRole) -> list[
 
 
 @router.get("/training-runs/{run_id}")
-def get_training_run(run_id: int, session: SessionDep, _who: AnyRole) -> JobOut:
+def get_training_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
     """Status (queued/running/succeeded/failed/cancelled), attempts, progress (epoch, val
     mIoU), result and error."""
     return job_out(_training_run(session, run_id))
 
 
 @router.post("/training-runs/{run_id}/cancel")
-def cancel_training_run(run_id: int, session: SessionDep, _who: Operator) -> JobOut:
+def cancel_training_run(run_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Cancel a queued run at once, or ask a running one to stop; the previous model stays."""
     return job_out(queue.cancel(session, _training_run(session, run_id)))

@@ -8,11 +8,19 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Response, UploadFile
 from pydantic import ValidationError
 
-from service.api.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import inspect_png, sha256
 from service.core.models import Frame
-from service.core.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
+from service.core.schemas import (
+    MAX_CAMERA_PX,
+    FrameMeta,
+    FrameOut,
+    MissionCreate,
+    MissionOut,
+    NextWaypoint,
+    Pose,
+)
 from service.labels import after_flight as labels
 from service.missions import flights as missions
 
@@ -36,7 +44,7 @@ def frame_out(frame: Frame) -> FrameOut:
 
 @router.post("/environments/{env_id}/missions", status_code=201)
 def create_mission(
-    env_id: int, spec: MissionCreate, session: SessionDep, _who: OperatorOrVehicle
+    env_id: IdPath, spec: MissionCreate, session: SessionDep, _who: OperatorOrVehicle
 ) -> MissionOut:
     """Start a mission; the response's `start_pose` is where the vehicle takes its first
     (waypoint) frame before it asks for the next waypoint."""
@@ -47,7 +55,7 @@ def create_mission(
 
 
 @router.get("/missions/{mission_id}")
-def get_mission(mission_id: int, session: SessionDep, _who: AnyRole) -> MissionOut:
+def get_mission(mission_id: IdPath, session: SessionDep, _who: AnyRole) -> MissionOut:
     return missions.mission_out(session, missions.get_mission(session, mission_id))
 
 
@@ -66,7 +74,7 @@ def _parse_meta(meta: str) -> FrameMeta:
 
 @router.post("/missions/{mission_id}/frames", status_code=201)
 def upload_frame(
-    mission_id: int,
+    mission_id: IdPath,
     image: Annotated[UploadFile, File(description="The frame as an RGB PNG.")],
     meta: Annotated[str, Form(description='JSON {"seq", "kind", "pose": {"x","y","z"}}')],
     response: Response,
@@ -78,7 +86,8 @@ def upload_frame(
     frame_meta = _parse_meta(meta)
     png = image.file.read()
     # The expensive checks run before the write transaction, which stays short.
-    info, digest = inspect_png(png), sha256(png)
+    # Refused from the header beyond the largest camera; inflated in bounded pieces.
+    info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id)
         env = missions.get_environment(session, mission.environment_id)
@@ -99,7 +108,7 @@ def upload_frame(
 
 
 @router.get("/missions/{mission_id}/next-waypoint")
-def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> NextWaypoint:
+def next_waypoint(mission_id: IdPath, runtime: RuntimeDep, _who: OperatorOrVehicle) -> NextWaypoint:
     """Where to fly next, from the planner over the live maps; the flight time is charged to
     the mission's budget here, so a vehicle can't overspend it."""
     with runtime.sessions() as session:
@@ -122,7 +131,9 @@ def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle)
 
 
 @router.post("/missions/{mission_id}/complete")
-def complete_mission(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> MissionOut:
+def complete_mission(
+    mission_id: IdPath, runtime: RuntimeDep, _who: OperatorOrVehicle
+) -> MissionOut:
     """End the flight: pick the human pixels per waypoint frame (Eq. 4) and queue them as
     labelling tasks, render pseudo labels from the map, and snapshot the maps."""
     labels.complete_mission(runtime=runtime, mission_id=mission_id)
@@ -131,7 +142,7 @@ def complete_mission(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehic
 
 
 @router.get("/frames/{frame_id}")
-def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
+def get_frame(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> FrameOut:
     """A frame's metadata: seq, kind, pose (annotators and tools use the pose)."""
     frame = session.get(Frame, frame_id)
     if frame is None:
@@ -144,7 +155,7 @@ def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-def frame_image(frame_id: int, session: SessionDep, _who: AnyRole) -> Response:
+def frame_image(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> Response:
     frame = session.get(Frame, frame_id)
     if frame is None:
         raise NotFound(f"Frame {frame_id} does not exist.")

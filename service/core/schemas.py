@@ -18,6 +18,9 @@ POTSDAM_CLASSES: list[dict[str, Any]] = [
 ]
 
 
+INT32_MAX = 2**31 - 1  # integer columns are 32-bit on PostgreSQL
+
+
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -35,11 +38,15 @@ class ClassSpec(Strict):
         return value
 
 
+# A map cell is at least a millimetre: finer ones overflow the footprint arithmetic.
+MIN_RESOLUTION_M = 1e-3
+
+
 class EnvironmentCreate(Strict):
     name: str = Field(min_length=1, max_length=200)
     width_m: float = Field(gt=0, le=100_000)
     height_m: float = Field(gt=0, le=100_000)
-    resolution_m: float = Field(gt=0, le=100)
+    resolution_m: float = Field(ge=MIN_RESOLUTION_M, le=100)
     classes: list[ClassSpec] = Field(
         default_factory=lambda: [ClassSpec.model_validate(c) for c in POTSDAM_CLASSES],
         min_length=2,
@@ -54,10 +61,18 @@ class EnvironmentCreate(Strict):
             raise ValueError(f"class ids must be 0..{len(ids) - 1} without gaps; got {ids}")
         if self.void_id not in ids:
             raise ValueError(f"void_id {self.void_id} is not one of the class ids {ids}")
-        cells = (self.width_m / self.resolution_m) * (self.height_m / self.resolution_m)
-        if cells > 100_000_000:
-            raise ValueError(f"the map would have {cells:.0f} cells; at most 1e8 are supported")
+        rows, cols = self.shape
+        if rows < 1 or cols < 1:
+            raise ValueError(
+                f"the map would be {rows}x{cols} cells ({self.width_m} m x {self.height_m} m at "
+                f"{self.resolution_m} m); it needs at least 1 cell per side"
+            )
         return self
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Map size in cells (rows, cols), as ``service.maps.area.area_shape`` rounds it."""
+        return round(self.height_m / self.resolution_m), round(self.width_m / self.resolution_m)
 
 
 class EnvironmentOut(BaseModel):
@@ -81,18 +96,22 @@ class Pose(Strict):
     z: float
 
 
+# The largest camera a mission may have (its frames are camera_px² px).
+MAX_CAMERA_PX = 4096
+
+
 class MissionCreate(Strict):
     planner: Literal["frontier", "coverage", "random"] = "frontier"
     budget_s: float = Field(gt=0, le=100_000)
     altitude_m: float = Field(gt=0, le=10_000)
-    camera_px: int = Field(gt=0, le=4096)
+    camera_px: int = Field(gt=0, le=MAX_CAMERA_PX)
     half_fov_deg: float = Field(default=45.0, gt=0, lt=90)
-    v_max: float = Field(default=2.0, gt=0)
-    a_max: float = Field(default=2.0, gt=0)
-    capture_spacing_m: float = Field(default=20.0, gt=0)
-    lane_spacing_m: float | None = Field(default=None, gt=0)
-    step_px: int = Field(default=100, gt=0)
-    c_u: float = Field(default=0.2, ge=0)
+    v_max: float = Field(default=2.0, gt=0, le=1000)
+    a_max: float = Field(default=2.0, gt=0, le=1000)
+    capture_spacing_m: float = Field(default=20.0, gt=0, le=100_000)
+    lane_spacing_m: float | None = Field(default=None, gt=0, le=100_000)
+    step_px: int = Field(default=100, gt=0, le=MAX_CAMERA_PX)
+    c_u: float = Field(default=0.2, ge=0, le=1e6)
     human_strategy: Literal[
         "impurity_random",
         "impurity_top",
@@ -108,7 +127,20 @@ class MissionCreate(Strict):
     )
     pseudo_alpha: int | None = Field(default=None, gt=0)
     pseudo_beta: float = Field(default=0.05, gt=0, le=1)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=INT32_MAX)
+
+    @model_validator(mode="after")
+    def _alpha_within_image(self) -> MissionCreate:
+        # α pixels are picked per image (Eq. 4): never more than an image has.
+        pixels = self.camera_px**2
+        for name in ("human_alpha", "pseudo_alpha"):
+            alpha = getattr(self, name)
+            if alpha is not None and alpha > pixels:
+                raise ValueError(
+                    f"{name}={alpha} is more than the {pixels} pixels of a "
+                    f"{self.camera_px}x{self.camera_px} frame"
+                )
+        return self
 
 
 class MissionOut(BaseModel):
@@ -142,7 +174,7 @@ class MissionOut(BaseModel):
 
 
 class FrameMeta(Strict):
-    seq: int = Field(ge=0)
+    seq: int = Field(ge=0, le=INT32_MAX)
     kind: Literal["waypoint", "in_between"]
     pose: Pose
 

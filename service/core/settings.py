@@ -31,6 +31,25 @@ class Settings(BaseSettings):
     )
 
     max_upload_bytes: int = Field(default=20 * 1024 * 1024, gt=0)
+    max_image_pixels: int = Field(
+        default=4096 * 4096,
+        gt=0,
+        description="The most pixels of an uploaded evaluation image, refused from its PNG "
+        "header before decoding; frames are held to their mission's camera, masks to their "
+        "frame.",
+    )
+    max_map_bytes: int = Field(
+        default=1 << 30,
+        gt=0,
+        description="The most bytes one area's maps may take (cells x (2 x classes + 8)); "
+        "the paper's 6000² cells of 7 classes take 0.8 GB.",
+    )
+    map_cache_bytes: int = Field(
+        default=2 << 30,
+        gt=0,
+        description="The live maps kept in memory, least recently used dropped first "
+        "(a dropped area is rebuilt from its snapshot and frames when asked for).",
+    )
     lease_ttl_s: float = Field(default=600.0, gt=0)
     sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
 

@@ -59,6 +59,11 @@ def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -
         )
     rows, cols = area_shape(env)
     side = footprint_cells(env, spec.altitude_m, spec.half_fov_deg)
+    if side < 1:
+        raise Unprocessable(
+            f"At altitude_m={spec.altitude_m} the footprint is under one "
+            f"{env.resolution_m} m cell; fly higher."
+        )
     if side > min(rows, cols):
         raise Unprocessable(
             f"At altitude_m={spec.altitude_m} the footprint is {side} cells wide, larger than "

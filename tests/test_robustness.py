@@ -1,0 +1,301 @@
+"""Issue 11: the 500s found by fuzzing (ids out of range, degenerate areas and footprints),
+bounds on one request's work (map bytes, α, the live-map cache), and PNG bombs refused from
+their header before anything is inflated."""
+
+from __future__ import annotations
+
+import re
+import time
+import tracemalloc
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from sqlalchemy.orm import Session
+
+from service.api.deps import MAX_ID
+from service.core.errors import Unprocessable
+from service.core.images import decode_label_png, decode_rgb_png, inspect_png, png_header
+from service.maps.cache import LruBytes, map_bytes
+from tests.helpers import TINY_ENV, TINY_MISSION, db_state, meta, png
+from tests.pngs import bomb, header_only_bomb, random_png
+
+Headers = dict[str, str]
+
+
+def assert_error(response: Any, status: int | tuple[int, ...], *needles: str) -> None:
+    statuses = (status,) if isinstance(status, int) else status
+    assert response.status_code in statuses, response.text
+    body = response.json()
+    assert set(body) == {"error", "detail"}
+    for needle in needles:
+        assert needle in body["detail"], body["detail"]
+
+
+@pytest.fixture
+def env_id(client: TestClient, operator: Headers) -> int:
+    r = client.post("/environments", json=TINY_ENV, headers=operator)
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"])
+
+
+# --- ids out of the database's range: 404/422, never 500 -----------------------------------
+
+
+def _id_routes(client: TestClient) -> list[tuple[str, str]]:
+    schema = client.get("/openapi.json").json()
+    return [
+        (method.upper(), path)
+        for path, item in schema["paths"].items()
+        for method in item
+        if re.search(r"\{\w+_id\}", path)
+    ]
+
+
+def test_every_route_with_an_id_says_it_in_its_schema(client: TestClient) -> None:
+    """One constrained type at the edge: every id parameter has the same documented range."""
+    schema = client.get("/openapi.json").json()
+    seen = 0
+    for item in schema["paths"].values():
+        for op in item.values():
+            for param in op.get("parameters", []):
+                if param["name"].endswith("_id"):
+                    seen += 1
+                    body = param["schema"]
+                    body = next((s for s in body.get("anyOf", [body]) if "maximum" in s), body)
+                    assert body.get("maximum") == MAX_ID, (op["operationId"], param)
+    assert seen >= 20
+
+
+@pytest.mark.parametrize("big", [2**63, 2**64 + 1, MAX_ID + 1, 0, -1])
+def test_ids_out_of_range_are_422_on_every_route(
+    client: TestClient, operator: Headers, annotator: Headers, big: int
+) -> None:
+    routes = _id_routes(client)
+    assert len(routes) >= 20
+    for method, path in routes:
+        url = re.sub(r"\{\w+_id\}", str(big), path).replace("{layer}", "semantics")
+        for headers in (operator, annotator):
+            r = client.request(method, url, headers=headers)
+            assert r.status_code in (403, 404, 422), (method, url, r.status_code, r.text)
+            assert set(r.json()) == {"error", "detail"}
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "/environments/{env}/maps/semantics.png?mission_id=9223372036854775808",
+        "/labeling/progress?mission_id=9223372036854775808",
+        "/missions/1/labels?format=png&frame_id=9223372036854775808",
+    ],
+)
+def test_ids_out_of_range_in_a_query_are_422(
+    client: TestClient, operator: Headers, env_id: int, url: str
+) -> None:
+    assert_error(client.get(url.format(env=env_id), headers=operator), 422, "9223372036854775808")
+
+
+def test_an_answer_naming_a_huge_query_id_is_422(client: TestClient, annotator: Headers) -> None:
+    r = client.post(
+        "/labeling/tasks/1/answers", json=[{"query_id": 2**63, "class_id": 1}], headers=annotator
+    )
+    assert_error(r, 422, "query_id")
+
+
+def test_a_frame_seq_beyond_the_column_is_422(
+    client: TestClient, operator: Headers, env_id: int
+) -> None:
+    mission = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION, headers=operator)
+    r = client.post(
+        f"/missions/{mission.json()['id']}/frames",
+        headers=operator,
+        files={"image": ("f.png", png(), "image/png")},
+        data={"meta": meta(2**63)},
+    )
+    assert_error(r, 422, "seq")
+
+
+# --- degenerate areas and footprints ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("spec", "needle"),
+    [
+        ({"width_m": 1e-310, "height_m": 1e-310, "resolution_m": 1e-310}, "resolution_m"),
+        ({"width_m": 0.1, "height_m": 50.0, "resolution_m": 1.0}, "1 cell per side"),
+        ({"width_m": 50.0, "height_m": 0.4, "resolution_m": 1.0}, "0x50"),
+    ],
+)
+def test_degenerate_areas_are_refused(
+    client: TestClient, operator: Headers, db_session: Session, spec: dict[str, float], needle: str
+) -> None:
+    before = db_state(db_session)
+    assert_error(client.post("/environments", json={"name": "a", **spec}, headers=operator), 422,
+                 needle)
+    assert db_state(db_session) == before
+
+
+def test_a_footprint_under_one_cell_is_refused(
+    client: TestClient, operator: Headers, env_id: int, db_session: Session
+) -> None:
+    before = db_state(db_session)
+    spec = {**TINY_MISSION, "altitude_m": 0.001}
+    r = client.post(f"/environments/{env_id}/missions", json=spec, headers=operator)
+    assert_error(r, 422, "altitude_m=0.001")
+    assert db_state(db_session) == before
+
+
+# --- bounded work ----------------------------------------------------------------------------
+
+
+def test_map_bytes_count_the_classes_and_cannot_be_bypassed(
+    client: TestClient, operator: Headers, settings: Any
+) -> None:
+    # 199 990 000 cells of 2 classes: under the old 1e8-cells cap per class count... refused.
+    two = [{"id": 0, "name": "void", "color": [0, 0, 0]}, {"id": 1, "name": "x", "color": [1, 1, 1]}]
+    spec = {"name": "huge", "width_m": 19_999.0, "height_m": 100.0, "resolution_m": 0.1,
+            "classes": two}
+    size = map_bytes(1000, 199_990, 2)
+    assert size > settings.max_map_bytes
+    assert_error(client.post("/environments", json=spec, headers=operator), 422, str(size),
+                 "IPP_MAX_MAP_BYTES")
+    # The same cells with 64 classes is refused by bytes where the cell count alone passes.
+    many = [{"id": i, "name": f"c{i}", "color": [i, i, i]} for i in range(64)]
+    rows = cols = int((settings.max_map_bytes / (2 * 64 + 8)) ** 0.5) + 2
+    spec = {"name": "many", "width_m": cols * 1.0, "height_m": rows * 1.0, "resolution_m": 1.0,
+            "classes": many}
+    assert_error(client.post("/environments", json=spec, headers=operator), 422, "bytes")
+    spec["classes"] = two
+    assert client.post("/environments", json=spec, headers=operator).status_code == 201
+
+
+@pytest.mark.parametrize("name", ["human_alpha", "pseudo_alpha"])
+def test_alpha_is_bounded_by_the_image(
+    client: TestClient, operator: Headers, env_id: int, name: str
+) -> None:
+    pixels = TINY_MISSION["camera_px"] ** 2
+    spec = {**TINY_MISSION, name: pixels + 1}
+    r = client.post(f"/environments/{env_id}/missions", json=spec, headers=operator)
+    assert_error(r, 422, name, str(pixels))
+    spec[name] = pixels
+    assert client.post(f"/environments/{env_id}/missions", json=spec,
+                       headers=operator).status_code == 201
+
+
+def test_the_lru_cache_drops_the_least_recently_used_by_bytes() -> None:
+    cache: LruBytes[str, int] = LruBytes(100, size=lambda v: v)
+    cache["a"], cache["b"] = 40, 40
+    assert cache.get("a") == 40  # a is now the most recently used
+    cache["c"] = 40  # 120 > 100: b goes
+    assert cache.keys() == ["a", "c"] and cache.bytes == 80
+    cache["d"] = 500  # alone over the budget: kept (in use), everything else dropped
+    assert cache.keys() == ["d"] and cache.bytes == 500
+    assert cache.pop("d") == 500 and cache.bytes == 0 and len(cache) == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from("abcdef"), st.integers(1, 60),
+                          st.booleans()), max_size=40))
+def test_the_lru_cache_never_holds_more_than_its_budget(
+    ops: list[tuple[str, int, bool]],
+) -> None:
+    cache: LruBytes[str, int] = LruBytes(100, size=lambda v: v)
+    order: list[str] = []  # a model of the recency order
+    for key, value, read in ops:
+        if read:
+            if cache.get(key) is not None:
+                order.remove(key)
+                order.append(key)
+            continue
+        cache[key] = value
+        if key in order:
+            order.remove(key)
+        order.append(key)
+        order = [k for k in order if k in cache]
+        assert cache.bytes == sum(cache[k] for k in list(cache.keys()))
+        assert cache.bytes <= 100 or len(cache) == 1
+        assert cache.keys() == order
+
+
+def test_the_runtime_caches_live_maps_by_bytes(settings: Any) -> None:
+    from service.runtime import Runtime
+
+    runtime = Runtime(settings=settings.model_copy(update={"map_cache_bytes": 1234}),
+                      profile=None, sessions=None)  # type: ignore[arg-type]
+    assert isinstance(runtime.areas, LruBytes) and runtime.areas.budget == 1234
+
+
+# --- PNG bombs and broken PNGs ---------------------------------------------------------------
+
+
+def _peak_bytes(fn: Callable[[], object]) -> tuple[int, float, BaseException | None]:
+    tracemalloc.start()
+    start = time.perf_counter()
+    error: BaseException | None = None
+    try:
+        fn()
+    except Unprocessable as exc:
+        error = exc
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    return peak, time.perf_counter() - start, error
+
+
+@pytest.mark.parametrize(
+    "data",
+    [header_only_bomb(20_000, 20_000), bomb(20_000, 20_000), bomb(12_000, 12_000, interlaced=True),
+     bomb(4097, 4096)],
+    ids=["zero-idat-20000", "bomb-20000", "interlaced-12000", "just-over"],
+)
+@pytest.mark.parametrize("check", ["inspect", "rgb", "label"])
+def test_bombs_are_refused_from_the_header(data: bytes, check: str) -> None:
+    fn = {
+        "inspect": lambda: inspect_png(data, max_pixels=4096 * 4096),
+        "rgb": lambda: decode_rgb_png(data, max_pixels=4096 * 4096),
+        "label": lambda: decode_label_png(data, max_pixels=4096 * 4096),
+    }[check]
+    peak, _seconds, error = _peak_bytes(fn)
+    assert error is not None and ("px" in str(error) or "bomb" in str(error)), error
+    assert peak < 4 << 20, peak  # a few MiB: the file itself, never its pixels
+
+
+def test_a_bomb_within_the_pixel_bound_is_inflated_in_bounded_pieces() -> None:
+    data = bomb(4096, 4096)  # 50 MB of pixel data in a 50 kB file: allowed, streamed
+    peak, _seconds, error = _peak_bytes(lambda: inspect_png(data, max_pixels=4096 * 4096))
+    assert error is None
+    assert peak < 8 << 20, peak
+
+
+def test_inspect_reads_the_header_and_depth() -> None:
+    assert png_header(random_png(40, 30), max_pixels=1200).width == 40
+    info = inspect_png(random_png(33, 20, depth=16), max_pixels=10_000)
+    assert (info.width, info.height, info.channels, info.bit_depth) == (33, 20, 3, 16)
+    info = inspect_png(random_png(33, 21, channels=4), max_pixels=10_000)
+    assert info.channels == 4
+    info = inspect_png(bomb(29, 31, interlaced=True), max_pixels=10_000)
+    assert info.interlaced and (info.width, info.height) == (29, 31)
+    with pytest.raises(Unprocessable, match="1200"):
+        png_header(random_png(40, 31), max_pixels=1200)
+
+
+def test_inspect_refuses_pixel_data_of_the_wrong_size_or_filter() -> None:
+    import struct
+    import zlib
+
+    from tests.pngs import chunk
+
+    ihdr = chunk(b"IHDR", struct.pack(">IIBBBBB", 4, 4, 8, 2, 0, 0, 0))
+    end = chunk(b"IEND", b"")
+    sig = b"\x89PNG\r\n\x1a\n"
+    short = sig + ihdr + chunk(b"IDAT", zlib.compress(bytes(13 * 3))) + end
+    long = sig + ihdr + chunk(b"IDAT", zlib.compress(bytes(13 * 5))) + end
+    bad_filter = sig + ihdr + chunk(b"IDAT", zlib.compress(b"\x07" + bytes(51))) + end
+    cut = sig + ihdr + chunk(b"IDAT", zlib.compress(bytes(52))[:-6]) + end
+    for data, needle in [(short, "needs 52"), (long, "more than the 52"),
+                         (bad_filter, "row filter"), (cut, "52")]:
+        with pytest.raises(Unprocessable, match=needle):
+            inspect_png(data, max_pixels=100)
