@@ -299,3 +299,81 @@ def test_inspect_refuses_pixel_data_of_the_wrong_size_or_filter() -> None:
                          (bad_filter, "row filter"), (cut, "52")]:
         with pytest.raises(Unprocessable, match=needle):
             inspect_png(data, max_pixels=100)
+
+
+# --- roles: evaluation images are the operator's; a mission is its vehicle's -----------------
+
+
+def _post_frame(client: TestClient, headers: Headers, mission_id: int, seq: int) -> Any:
+    return client.post(f"/missions/{mission_id}/frames", headers=headers,
+                       files={"image": ("f.png", png(seed=seq), "image/png")},
+                       data={"meta": meta(seq)})
+
+
+def test_evaluation_images_are_operator_only(
+    client: TestClient, operator: Headers, vehicle: Headers, env_id: int, db_session: Session
+) -> None:
+    files = {"image": ("i.png", png(), "image/png"),
+             "labels": ("l.png", _labels(), "image/png")}
+    before = db_state(db_session)
+    r = client.post(f"/environments/{env_id}/evaluation-images", files=files,
+                    data={"split": "val"}, headers=vehicle)
+    assert_error(r, 403, "vehicle")
+    assert db_state(db_session) == before
+    r = client.post(f"/environments/{env_id}/evaluation-images", files=files,
+                    data={"split": "val"}, headers=operator)
+    assert r.status_code == 201, r.text
+
+
+def _labels() -> bytes:
+    import numpy as np
+
+    from service.core.images import encode_png
+
+    return encode_png(np.ones((48, 48), np.uint8), rgb=False)
+
+
+def test_evaluation_labels_of_another_size_are_refused_from_the_header(
+    client: TestClient, operator: Headers, env_id: int
+) -> None:
+    files = {"image": ("i.png", png(), "image/png"),
+             "labels": ("l.png", bomb(20_000, 20_000, channels=1), "image/png")}
+    r = client.post(f"/environments/{env_id}/evaluation-images", files=files,
+                    data={"split": "test"}, headers=operator)
+    assert_error(r, 422, "labels", "20000x20000")
+
+
+def test_a_mission_is_flown_by_the_vehicle_that_created_it(
+    client: TestClient, make_token: Callable[[str], str], operator: Headers, env_id: int
+) -> None:
+    mine = {"Authorization": f"Bearer {make_token('vehicle')}"}
+    other = {"Authorization": f"Bearer {make_token('vehicle')}"}
+    mission = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION, headers=mine)
+    assert mission.status_code == 201, mission.text
+    mid = mission.json()["id"]
+    assert mission.json()["vehicle_id"] is not None
+    assert_error(_post_frame(client, other, mid, 0), 403, f"Mission {mid}")
+    assert_error(client.get(f"/missions/{mid}/next-waypoint", headers=other), 403)
+    assert_error(client.post(f"/missions/{mid}/complete", headers=other), 403)
+    assert client.get(f"/missions/{mid}", headers=mine).json()["status"] == "flying"
+    assert _post_frame(client, mine, mid, 0).status_code == 201
+    assert client.get(f"/missions/{mid}/next-waypoint", headers=mine).status_code == 200
+    done = client.post(f"/missions/{mid}/complete", headers=operator)  # the operator may
+    assert done.status_code == 200, done.text
+
+
+def test_an_operators_mission_is_bound_to_the_first_vehicle_that_flies_it(
+    client: TestClient, make_token: Callable[[str], str], operator: Headers, env_id: int
+) -> None:
+    first = {"Authorization": f"Bearer {make_token('vehicle')}"}
+    second = {"Authorization": f"Bearer {make_token('vehicle')}"}
+    mission = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION, headers=operator)
+    mid = mission.json()["id"]
+    assert mission.json()["vehicle_id"] is None
+    assert _post_frame(client, first, mid, 0).status_code == 201
+    bound = client.get(f"/missions/{mid}", headers=operator).json()["vehicle_id"]
+    assert bound is not None
+    assert_error(_post_frame(client, second, mid, 1), 403, str(bound))
+    assert_error(client.post(f"/missions/{mid}/complete", headers=second), 403)
+    assert _post_frame(client, operator, mid, 1).status_code == 201  # the operator may
+    assert client.post(f"/missions/{mid}/complete", headers=first).status_code == 200

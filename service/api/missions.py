@@ -44,13 +44,15 @@ def frame_out(frame: Frame) -> FrameOut:
 
 @router.post("/environments/{env_id}/missions", status_code=201)
 def create_mission(
-    env_id: IdPath, spec: MissionCreate, session: SessionDep, _who: OperatorOrVehicle
+    env_id: IdPath, spec: MissionCreate, session: SessionDep, who: OperatorOrVehicle
 ) -> MissionOut:
     """Start a mission; the response's `start_pose` is where the vehicle takes its first
-    (waypoint) frame before it asks for the next waypoint."""
+    (waypoint) frame before it asks for the next waypoint. A vehicle that creates a mission
+    flies it; one an operator creates is bound to the first vehicle that flies it."""
     # The area's row lock orders concurrent creations (index numbering, one flying mission).
     env = missions.get_environment(session, env_id, for_update=True)
-    mission = missions.create_mission(session=session, env=env, spec=spec)
+    vehicle_id = who.id if who.role == "vehicle" else None
+    mission = missions.create_mission(session=session, env=env, spec=spec, vehicle_id=vehicle_id)
     return missions.mission_out(session, mission)
 
 
@@ -79,7 +81,7 @@ def upload_frame(
     meta: Annotated[str, Form(description='JSON {"seq", "kind", "pose": {"x","y","z"}}')],
     response: Response,
     runtime: RuntimeDep,
-    _who: OperatorOrVehicle,
+    who: OperatorOrVehicle,
 ) -> FrameOut:
     """Store a frame, then fuse it into the area's maps before answering (so the next
     planning step sees it). Same seq and bytes again: 200 with the stored frame."""
@@ -90,6 +92,7 @@ def upload_frame(
     info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id)
+        missions.fly_as(session, mission, who)
         env = missions.get_environment(session, mission.environment_id)
         frame, created = missions.store_frame(
             session=session,
@@ -108,7 +111,7 @@ def upload_frame(
 
 
 @router.get("/missions/{mission_id}/next-waypoint")
-def next_waypoint(mission_id: IdPath, runtime: RuntimeDep, _who: OperatorOrVehicle) -> NextWaypoint:
+def next_waypoint(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle) -> NextWaypoint:
     """Where to fly next, from the planner over the live maps; the flight time is charged to
     the mission's budget here, so a vehicle can't overspend it."""
     with runtime.sessions() as session:
@@ -117,6 +120,7 @@ def next_waypoint(mission_id: IdPath, runtime: RuntimeDep, _who: OperatorOrVehic
     area = runtime.refresh_area(env)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id, for_update=True)
+        missions.fly_as(session, mission, who)
         target, eta, reason = missions.next_waypoint(
             session=session, env=env, mission=mission, area=area
         )
@@ -131,11 +135,12 @@ def next_waypoint(mission_id: IdPath, runtime: RuntimeDep, _who: OperatorOrVehic
 
 
 @router.post("/missions/{mission_id}/complete")
-def complete_mission(
-    mission_id: IdPath, runtime: RuntimeDep, _who: OperatorOrVehicle
-) -> MissionOut:
+def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle) -> MissionOut:
     """End the flight: pick the human pixels per waypoint frame (Eq. 4) and queue them as
-    labelling tasks, render pseudo labels from the map, and snapshot the maps."""
+    labelling tasks, render pseudo labels from the map, and snapshot the maps. Its vehicle
+    or an operator only."""
+    with runtime.unit_of_work() as session:
+        missions.fly_as(session, missions.get_mission(session, mission_id), who)
     labels.complete_mission(runtime=runtime, mission_id=mission_id)
     with runtime.sessions() as session:
         return missions.mission_out(session, missions.get_mission(session, mission_id))

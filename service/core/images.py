@@ -64,19 +64,22 @@ def png_header(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo:
     its decompression-bomb guard); 422 for a non-PNG, a corrupt header or more than
     ``max_pixels`` pixels. Call it before anything that decodes."""
     _check_png(data, what)
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise Unprocessable(f"{what} is a PNG whose first chunk is not IHDR.")
+    width, height, depth, colour, _compression, _filter, interlace = struct.unpack_from(
+        ">IIBBBBB", data, 16
+    )
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             with Image.open(io.BytesIO(data), formats=["PNG"]) as image:
-                width, height = image.size
+                # Pillow checked the IHDR (CRC included); its mode hides the bit depth.
+                if image.size != (width, height):
+                    raise ValueError(f"IHDR says {width}x{height}, Pillow {image.size}")
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
-        raise Unprocessable(f"{what} is refused: {exc}") from exc
+        raise Unprocessable(f"{what} is refused: {width}x{height} px ({exc})") from exc
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error) as exc:
         raise Unprocessable(f"{what} has a corrupt PNG header ({exc}).") from exc
-    # Pillow checked the IHDR (first chunk, CRC included); its mode hides the bit depth.
-    _w, _h, depth, colour, _compression, _filter, interlace = struct.unpack_from(
-        ">IIBBBBB", data, 16
-    )
     if colour not in _CHANNELS:
         raise Unprocessable(f"{what} has an unknown PNG colour type {colour}.")
     if width * height > max_pixels:

@@ -128,6 +128,8 @@ class Mission(Base):
     pose_x: Mapped[float] = mapped_column(Float)
     pose_y: Mapped[float] = mapped_column(Float)
     waypoints: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    # The vehicle that flies it: the one that created it, else the first to fly it.
+    vehicle_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     completed_at: Mapped[dt.datetime | None] = mapped_column()
@@ -179,6 +181,11 @@ class LabelTask(Base):
     mask_by_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     completed_at: Mapped[dt.datetime | None] = mapped_column()
+    # Counters kept with the answers (labeling_api.counters), so progress reads no queries.
+    # query_count is set when the task is made (NULL: counted from pixel_query on read).
+    query_count: Mapped[int | None] = mapped_column(Integer)
+    answered_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    unsure_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
 
 class PixelQuery(Base):
@@ -194,6 +201,18 @@ class PixelQuery(Base):
     class_id: Mapped[int | None] = mapped_column(Integer)  # None with answered = unsure
     answered_by_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     answered_at: Mapped[dt.datetime | None] = mapped_column()
+
+
+class LabelCount(Base):
+    """Per task and annotator: current answers that are theirs (unsure of those), and every
+    answer they gave; kept in the answers' transaction (labeling_api.counters)."""
+
+    __tablename__ = "label_count"
+    task_id: Mapped[int] = mapped_column(ForeignKey("label_task.id"), primary_key=True)
+    principal_id: Mapped[int] = mapped_column(ForeignKey("principal.id"), primary_key=True)
+    answered: Mapped[int] = mapped_column(Integer, default=0)
+    unsure: Mapped[int] = mapped_column(Integer, default=0)
+    given: Mapped[int] = mapped_column(Integer, default=0)
 
 
 class PixelAnswer(Base):

@@ -170,6 +170,9 @@ class MissionOut(BaseModel):
     tasks_done: int
     created_at: dt.datetime
     completed_at: dt.datetime | None
+    vehicle_id: int | None = Field(
+        default=None, description="the vehicle that flies it (null until one does)"
+    )
     error: str | None
 
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.core.errors import Conflict, NotFound, Unprocessable
+from service.core.errors import Conflict, Forbidden, NotFound, Unprocessable
 from service.core.images import PngInfo
-from service.core.models import Environment, Frame, LabelTask, Mission, utcnow
+from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose
 from service.labels.selection import scale_alpha
 from service.maps.area import AreaMap, area_shape
@@ -33,6 +33,27 @@ def get_mission(session: Session, mission_id: int, *, for_update: bool = False) 
     return mission
 
 
+def fly_as(session: Session, mission: Mission, who: Principal) -> None:
+    """A vehicle flies only its own mission: the one it created, or the first it flew (a
+    conditional UPDATE binds an unbound mission, so of two racing vehicles one wins). The
+    operator may fly, complete or abort any mission. 403 for another vehicle."""
+    if who.role != "vehicle":
+        return
+    if mission.vehicle_id is None:
+        session.execute(
+            update(Mission)
+            .where(Mission.id == mission.id, Mission.vehicle_id.is_(None))
+            .values(vehicle_id=who.id)
+            .execution_options(synchronize_session=False)
+        )
+        session.refresh(mission, ["vehicle_id"])
+    if mission.vehicle_id != who.id:
+        raise Forbidden(
+            f"Mission {mission.id} is flown by vehicle {mission.vehicle_id}, not by "
+            f"{who.name!r} ({who.id}); only that vehicle or an operator may fly or complete it."
+        )
+
+
 def footprint_cells(env: Environment, altitude_m: float, half_fov_deg: float) -> int:
     return footprint_window(0.0, 0.0, altitude_m, half_fov_deg, env.resolution_m).rows
 
@@ -48,7 +69,9 @@ def pose_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
     return math.floor(y / env.resolution_m + 1e-6), math.floor(x / env.resolution_m + 1e-6)
 
 
-def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -> Mission:
+def create_mission(
+    *, session: Session, env: Environment, spec: MissionCreate, vehicle_id: int | None = None
+) -> Mission:
     flying = session.scalar(
         select(Mission.id).where(Mission.environment_id == env.id, Mission.status == "flying")
     )
@@ -103,6 +126,7 @@ def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -
         pose_x=x,
         pose_y=y,
         waypoints=[],
+        vehicle_id=vehicle_id,
     )
     session.add(mission)
     session.flush()
@@ -147,6 +171,7 @@ def mission_out(session: Session, mission: Mission) -> MissionOut:
         tasks_done=task_counts[1],
         created_at=mission.created_at,
         completed_at=mission.completed_at,
+        vehicle_id=mission.vehicle_id,
         error=mission.error,
     )
 
