@@ -10,11 +10,12 @@ from fastapi import APIRouter, File, Form, Response, UploadFile
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from service.api.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import inspect_png, sha256
 from service.core.models import Frame
 from service.core.schemas import (
+    MAX_CAMERA_PX,
     FrameMeta,
     FrameOut,
     FusionPending,
@@ -47,18 +48,20 @@ def frame_out(frame: Frame) -> FrameOut:
 
 @router.post("/environments/{env_id}/missions", status_code=201)
 def create_mission(
-    env_id: int, spec: MissionCreate, session: SessionDep, _who: OperatorOrVehicle
+    env_id: IdPath, spec: MissionCreate, session: SessionDep, who: OperatorOrVehicle
 ) -> MissionOut:
     """Start a mission; the response's `start_pose` is where the vehicle takes its first
-    (waypoint) frame before it asks for the next waypoint."""
+    (waypoint) frame before it asks for the next waypoint. A vehicle that creates a mission
+    flies it; one an operator creates is bound to the first vehicle that flies it."""
     # The area's row lock orders concurrent creations (index numbering, one flying mission).
     env = missions.get_environment(session, env_id, for_update=True)
-    mission = missions.create_mission(session=session, env=env, spec=spec)
+    vehicle_id = who.id if who.role == "vehicle" else None
+    mission = missions.create_mission(session=session, env=env, spec=spec, vehicle_id=vehicle_id)
     return missions.mission_out(session, mission)
 
 
 @router.get("/missions/{mission_id}")
-def get_mission(mission_id: int, session: SessionDep, _who: AnyRole) -> MissionOut:
+def get_mission(mission_id: IdPath, session: SessionDep, _who: AnyRole) -> MissionOut:
     return missions.mission_out(session, missions.get_mission(session, mission_id))
 
 
@@ -77,12 +80,12 @@ def _parse_meta(meta: str) -> FrameMeta:
 
 @router.post("/missions/{mission_id}/frames", status_code=201)
 def upload_frame(
-    mission_id: int,
+    mission_id: IdPath,
     image: Annotated[UploadFile, File(description="The frame as an RGB PNG.")],
     meta: Annotated[str, Form(description='JSON {"seq", "kind", "pose": {"x","y","z"}}')],
     response: Response,
     runtime: RuntimeDep,
-    _who: OperatorOrVehicle,
+    who: OperatorOrVehicle,
 ) -> FrameOut:
     """Store a frame and answer once it is committed; perception and fusion run behind the
     answer, in frame order (``next-waypoint`` waits for them). Same seq and bytes again: 200
@@ -90,9 +93,11 @@ def upload_frame(
     frame_meta = _parse_meta(meta)
     png = image.file.read()
     # The expensive checks run before the write transaction, which stays short.
-    info, digest = inspect_png(png), sha256(png)
+    # Refused from the header beyond the largest camera; inflated in bounded pieces.
+    info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id)
+        missions.fly_as(session, mission, who)
         # The area's row lock makes an area's frames commit in id order, so the perception
         # pipeline's high-water mark never passes a frame that is still being committed.
         env = missions.get_environment(session, mission.environment_id, for_update=True)
@@ -123,7 +128,7 @@ def upload_frame(
     },
 )
 def next_waypoint(
-    mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle
+    mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle
 ) -> NextWaypoint | JSONResponse:
     """Where to fly next, from the planner over the live maps; the flight time is charged to
     the mission's budget here, so a vehicle can't overspend it. Waits up to
@@ -143,6 +148,7 @@ def next_waypoint(
         area = waited
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id, for_update=True)
+        missions.fly_as(session, mission, who)
         target, eta, reason = missions.next_waypoint(
             session=session,
             env=env,
@@ -182,16 +188,19 @@ def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
 
 
 @router.post("/missions/{mission_id}/complete")
-def complete_mission(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> MissionOut:
+def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle) -> MissionOut:
     """End the flight: pick the human pixels per waypoint frame (Eq. 4) and queue them as
-    labelling tasks, render pseudo labels from the map, and snapshot the maps."""
+    labelling tasks, render pseudo labels from the map, and snapshot the maps. Its vehicle
+    or an operator only."""
+    with runtime.unit_of_work() as session:
+        missions.fly_as(session, missions.get_mission(session, mission_id), who)
     labels.complete_mission(runtime=runtime, mission_id=mission_id)
     with runtime.sessions() as session:
         return missions.mission_out(session, missions.get_mission(session, mission_id))
 
 
 @router.get("/frames/{frame_id}")
-def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
+def get_frame(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> FrameOut:
     """A frame's metadata: seq, kind, pose (annotators and tools use the pose)."""
     frame = session.get(Frame, frame_id)
     if frame is None:
@@ -204,7 +213,7 @@ def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-def frame_image(frame_id: int, session: SessionDep, _who: AnyRole) -> Response:
+def frame_image(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> Response:
     frame = session.get(Frame, frame_id)
     if frame is None:
         raise NotFound(f"Frame {frame_id} does not exist.")
