@@ -6,8 +6,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import subprocess
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -42,32 +40,47 @@ def serve(
     port: Annotated[int | None, typer.Option(help="Port (IPP_PORT)")] = None,
     worker: Annotated[bool, typer.Option(help="Start one job worker process beside it")] = True,
 ) -> None:
-    """Run the service (migrating the database first) and, by default, one worker."""
+    """Run the service (migrating the database first) and, by default, one supervised worker
+    (restarted when it dies). SIGTERM, SIGINT or the death of the process that started it
+    shut the server down and stop the worker and its jobs."""
     import uvicorn
 
     from service.app import create_app
+    from service.core.processes import watch_parent
+    from service.jobs.supervisor import WorkerSupervisor
 
     settings = _settings()
     updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
     settings = settings.model_copy(update=updates)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    child = None
-    if worker and settings.embedded_worker:
-        from service.core.migrate import upgrade
+    server = uvicorn.Server(
+        uvicorn.Config(
+            create_app(settings), host=settings.host, port=settings.port, log_level="info"
+        )
+    )
 
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        upgrade(settings.effective_database_url)
-        env = {**os.environ, "IPP_DATA_DIR": str(settings.data_dir)}
-        child = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], env=env)
+    def shut_down(*_args: object) -> None:
+        server.should_exit = True
+
+    # uvicorn captures SIGTERM/SIGINT while it runs, then restores these handlers and
+    # re-raises the signal: with Python's default SIGTERM action the process would die there
+    # and the worker below would be orphaned. These handlers let the `finally` run.
+    signal.signal(signal.SIGTERM, shut_down)
+    signal.signal(signal.SIGINT, shut_down)
+    watch_parent(shut_down)
+    supervisor = None
     try:
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+        if worker and settings.embedded_worker:
+            from service.core.migrate import upgrade
+
+            settings.data_dir.mkdir(parents=True, exist_ok=True)
+            upgrade(settings.effective_database_url)
+            supervisor = WorkerSupervisor({**os.environ, **settings.as_env()})
+            supervisor.start()
+        server.run()
     finally:
-        if child is not None:
-            child.send_signal(signal.SIGTERM)
-            try:
-                child.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                child.kill()
+        if supervisor is not None:
+            supervisor.stop()
 
 
 @app.command("worker")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -33,6 +34,7 @@ from service.core.auth import Role, create_token
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Job
+from service.core.processes import child_env, die_with_parent, stop_process
 from service.core.settings import Settings
 from service.jobs import queue
 from service.learning.history import rows as history_rows
@@ -61,7 +63,8 @@ def running_service(settings: Settings, log: Path) -> Iterator[str]:
     with log.open("w") as out:
         proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve"],
-            env={**os.environ, **settings.as_env()},
+            env=child_env({**os.environ, **settings.as_env()}),
+            preexec_fn=die_with_parent(signal.SIGTERM),  # no server outlives the demo
             stdout=out,
             stderr=subprocess.STDOUT,
         )
@@ -80,11 +83,8 @@ def running_service(settings: Settings, log: Path) -> Iterator[str]:
                 time.sleep(0.2)
             yield url
         finally:
-            proc.terminate()  # uvicorn shuts down, then `ipp serve` stops its worker
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            # uvicorn shuts down, then `ipp serve` stops its worker and the worker its job
+            stop_process(proc, timeout_s=60)
 
 
 def _tokens(settings: Settings) -> dict[str, str]:

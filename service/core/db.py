@@ -4,16 +4,23 @@ failing on a lock upgrade); PostgreSQL is used as it comes."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import logging
+import random
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.settings import Settings
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 def is_sqlite(url: str) -> bool:
@@ -74,3 +81,37 @@ def unit_of_work(factory: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+def retry_transaction(
+    factory: sessionmaker[Session],
+    work: Callable[[Session], T],
+    *,
+    what: str,
+    attempts: int = 6,
+    first_delay_s: float = 0.5,
+    max_delay_s: float = 8.0,
+) -> T:
+    """Run ``work`` in one unit of work; when the database is busy or unreachable
+    (``OperationalError``: SQLite's "database is locked" after its busy timeout, a dropped
+    PostgreSQL connection) roll back and try again with exponential backoff and jitter.
+    ``work`` must be safe to repeat: a failed attempt stored nothing."""
+    delay = first_delay_s
+    for attempt in range(1, attempts + 1):
+        try:
+            with unit_of_work(factory) as session:
+                return work(session)
+        except OperationalError as exc:
+            if attempt == attempts:
+                raise
+            log.warning(
+                "%s met a busy database (%s); retry %d of %d in %.1f s",
+                what,
+                exc.orig,
+                attempt,
+                attempts - 1,
+                delay,
+            )
+            time.sleep(delay * (1.0 + 0.25 * random.random()))
+            delay = min(2 * delay, max_delay_s)
+    raise AssertionError("unreachable")  # pragma: no cover

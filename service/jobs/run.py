@@ -9,8 +9,16 @@ import threading
 import traceback
 from typing import Any
 
-from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from sqlalchemy.exc import OperationalError
+
+from service.core.db import (
+    engine_from_settings,
+    make_sessionmaker,
+    retry_transaction,
+    unit_of_work,
+)
 from service.core.models import Job, Mission
+from service.core.processes import watch_parent
 from service.core.settings import Settings
 from service.jobs import queue
 from service.jobs.tasks import HANDLERS, JobCancelled
@@ -38,9 +46,12 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
     def progress(values: dict[str, Any]) -> None:
         if not rank_zero:
             return
-        with unit_of_work(sessions) as session:
-            if not queue.heartbeat(session, job_id, worker, progress=values):
-                cancelled.set()
+        try:
+            with unit_of_work(sessions) as session:
+                if not queue.heartbeat(session, job_id, worker, progress=values):
+                    cancelled.set()
+        except OperationalError as exc:  # a busy database is no reason to stop a fit
+            log.warning("progress of job %s not stored, the database is busy (%s)", job_id, exc)
         if cancelled.is_set():
             raise JobCancelled(f"job {job_id} was cancelled")
 
@@ -66,8 +77,11 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
                     queue.requeue(session, job_id, worker, error=detail)
         return 1
     if rank_zero:
-        with unit_of_work(sessions) as session:
-            queue.finish(session, job_id, worker, status="succeeded", result=result)
+        retry_transaction(
+            sessions,
+            lambda s: queue.finish(s, job_id, worker, status="succeeded", result=result),
+            what=f"finishing job {job_id}",
+        )
     engine.dispose()
     return 0
 
@@ -75,6 +89,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     job_id, worker = int(sys.argv[1]), sys.argv[2]
+    watch_parent(lambda: os._exit(1))  # the worker is gone: so is this job's claim
     sys.exit(run_job(Settings(), job_id, worker))
 
 

@@ -14,7 +14,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.db import unit_of_work
+from service.core.db import retry_transaction, unit_of_work
 from service.core.models import Environment, Job, Mission, ModelVersion
 from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
@@ -126,7 +126,8 @@ def run_train(
             void_id=env.void_id,
             batch_size=profile.batch_size,
         )
-    with unit_of_work(sessions) as session:
+
+    def promote(session: Session) -> ModelVersion:
         env = session.get(Environment, job.environment_id, with_for_update=True)
         assert env is not None
         row = store_model_version(
@@ -162,6 +163,10 @@ def run_train(
             payload={"model_version_id": row.id},
             max_attempts=settings.job_max_attempts,
         )
+        return row
+
+    # Retried on a busy database: a failed attempt stored nothing (one transaction).
+    row = retry_transaction(sessions, promote, what=f"promoting the model of job {job.id}")
     return {
         "model_version": row.version,
         "model_version_id": row.id,

@@ -4,6 +4,10 @@ The worker process only claims, heartbeats and watches; the job itself (a Lightn
 possibly multi-device with DDP, which re-executes its own script) runs in a child
 ``python -m service.jobs.run JOB_ID`` that dies with the worker. A job whose heartbeat
 stops (its worker was killed) is put back in the queue by any worker, up to its attempts.
+
+A busy or unreachable database never kills the worker: a claim, heartbeat or finish that
+fails is retried (a heartbeat on the next tick, the rest with backoff). A stopped worker
+(SIGTERM, SIGINT, its parent gone) ends its job's process and puts the job back.
 """
 
 from __future__ import annotations
@@ -18,10 +22,17 @@ import time
 import uuid
 from dataclasses import dataclass
 
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.db import (
+    engine_from_settings,
+    make_sessionmaker,
+    retry_transaction,
+    unit_of_work,
+)
 from service.core.models import Job
+from service.core.processes import child_env, die_with_parent, stop_process, watch_parent
 from service.core.settings import Settings
 from service.jobs import queue
 
@@ -30,17 +41,6 @@ log = logging.getLogger(__name__)
 
 def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
-    except OSError:
-        pass
 
 
 @dataclass
@@ -59,65 +59,114 @@ class Worker:
 
     def run(self, *, max_jobs: int | None = None, idle_exit_s: float | None = None) -> int:
         """Claim and run jobs until stopped; returns how many ran."""
+        watch_parent(self.stop)
         ran, idle_since = 0, time.monotonic()
+        backoff = self.settings.job_poll_s
         while not self._stop and (max_jobs is None or ran < max_jobs):
-            with unit_of_work(self.sessions) as session:
-                requeued = queue.requeue_stale(
-                    session, stale_after_s=self.settings.job_stale_after_s
+            try:
+                job_id = self._claim_next()
+            except OperationalError as exc:
+                log.warning(
+                    "worker %s: database busy (%s); retrying in %.1f s",
+                    self.name,
+                    exc.orig,
+                    backoff,
                 )
-                if requeued:
-                    log.warning("requeued stale jobs %s", requeued)
-            with unit_of_work(self.sessions) as session:
-                job = queue.claim(session, worker=self.name)
-                job_id = job.id if job else None
+                self._sleep(backoff)
+                backoff = min(2 * backoff, 30.0)
+                continue
+            backoff = self.settings.job_poll_s
             if job_id is None:
                 if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
                     break
-                time.sleep(self.settings.job_poll_s)
+                self._sleep(self.settings.job_poll_s)
                 continue
             self.run_claimed(job_id)
             ran, idle_since = ran + 1, time.monotonic()
         self.engine.dispose()
         return ran
 
+    def _sleep(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while not self._stop and time.monotonic() < deadline:
+            time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
+
+    def _claim_next(self) -> int | None:
+        with unit_of_work(self.sessions) as session:
+            requeued = queue.requeue_stale(session, stale_after_s=self.settings.job_stale_after_s)
+            if requeued:
+                log.warning("requeued stale jobs %s", requeued)
+        with unit_of_work(self.sessions) as session:
+            job = queue.claim(session, worker=self.name)
+            return job.id if job else None
+
     def run_claimed(self, job_id: int) -> None:
         """Run one claimed job in a child process, heartbeating until it exits."""
         log.info("worker %s runs job %s", self.name, job_id)
         child = subprocess.Popen(
             [sys.executable, "-m", "service.jobs.run", str(job_id), self.name],
-            env={**os.environ, **self.settings.as_env()},
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            env=child_env({**os.environ, **self.settings.as_env()}),
+            preexec_fn=die_with_parent(signal.SIGKILL),
         )
         while child.poll() is None:
-            time.sleep(min(self.settings.job_heartbeat_s, 1.0))
-            with unit_of_work(self.sessions) as session:
-                mine = queue.heartbeat(session, job_id, self.name)
-            if mine or child.poll() is not None:
-                continue
-            with self.sessions() as session:
-                job = session.get(Job, job_id)
-                cancelled = job is not None and job.status == "running" and job.cancel_requested
-            if not cancelled:
-                continue  # the job process finished the job itself and is exiting
-            log.warning("job %s was cancelled; stopping its process", job_id)
-            child.terminate()
+            time.sleep(min(self.settings.job_heartbeat_s, 0.5))
+            if self._stop:
+                self._give_back(job_id, child)
+                return
             try:
-                child.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                child.kill()
-            with unit_of_work(self.sessions) as session:
-                queue.finish(
-                    session, job_id, self.name, status="cancelled", error="cancelled by request"
-                )
+                with unit_of_work(self.sessions) as session:
+                    mine = queue.heartbeat(session, job_id, self.name)
+                    cancelled = False
+                    if not mine:
+                        job = session.get(Job, job_id)
+                        cancelled = (
+                            job is not None and job.status == "running" and job.cancel_requested
+                        )
+            except OperationalError as exc:  # busy: the next tick tries again
+                log.warning("heartbeat of job %s met a busy database (%s)", job_id, exc.orig)
+                continue
+            if mine or not cancelled or child.poll() is not None:
+                continue  # not cancelled: the job process finished the job and is exiting
+            log.warning("job %s was cancelled; stopping its process", job_id)
+            stop_process(child, timeout_s=30)
+            retry_transaction(
+                self.sessions,
+                lambda s: queue.finish(
+                    s, job_id, self.name, status="cancelled", error="cancelled by request"
+                ),
+                what=f"cancelling job {job_id}",
+            )
             return
         if child.returncode != 0:
-            with unit_of_work(self.sessions) as session:
-                job = session.get(Job, job_id)
-                if job is not None and job.status == "running" and job.worker == self.name:
-                    queue.finish(
-                        session,
-                        job_id,
-                        self.name,
-                        status="failed",
-                        error=f"job process exited with status {child.returncode}",
-                    )
+            retry_transaction(
+                self.sessions,
+                lambda s: _fail_if_mine(s, job_id, self.name, child.returncode),
+                what=f"recording the failure of job {job_id}",
+            )
+
+    def _give_back(self, job_id: int, child: subprocess.Popen[bytes]) -> None:
+        """The worker is stopping: end the job's process and put the job back in the queue
+        (the attempt it used stays counted)."""
+        log.warning("worker %s stops; job %s goes back to the queue", self.name, job_id)
+        stop_process(child, timeout_s=10)
+        try:
+            retry_transaction(
+                self.sessions,
+                lambda s: queue.requeue(s, job_id, self.name, error="its worker was stopped"),
+                what=f"requeueing job {job_id}",
+                attempts=3,
+            )
+        except OperationalError:
+            log.exception("job %s stays 'running' until its heartbeat goes stale", job_id)
+
+
+def _fail_if_mine(session: Session, job_id: int, worker: str, returncode: int) -> None:
+    job = session.get(Job, job_id)
+    if job is not None and job.status == "running" and job.worker == worker:
+        queue.finish(
+            session,
+            job_id,
+            worker,
+            status="failed",
+            error=f"job process exited with status {returncode}",
+        )
