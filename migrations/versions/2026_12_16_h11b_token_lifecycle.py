@@ -1,7 +1,7 @@
 """token lifecycle: expiry and revocation of principals
 
 Revision ID: h11b_token_lifecycle
-Revises: 0001
+Revises: h11_label_counters
 Create Date: 2026-12-16 15:30:00
 """
 
@@ -13,7 +13,7 @@ from alembic import op
 import service.core.models
 
 revision: str = "h11b_token_lifecycle"
-down_revision: str | None = "0001"
+down_revision: str | None = "h11_label_counters"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
