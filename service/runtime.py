@@ -20,6 +20,8 @@ from service.maps.area import (
     latest_snapshot,
     new_area_map,
 )
+from service.maps.cache import LruBytes, map_bytes
+from service.maps.pipeline import PerceptionPipeline
 from service.perception.registry import (
     CheckpointError,
     LoadedModel,
@@ -33,6 +35,10 @@ log = logging.getLogger(__name__)
 
 # A fresh model from a fixed seed stands in until an area has a model version.
 INITIAL_MODEL_SEED = 0
+
+
+def area_bytes(area: AreaMap) -> int:
+    return map_bytes(area.map.height, area.map.width, area.map.num_classes)
 
 
 def load_area_model(
@@ -55,9 +61,37 @@ class Runtime:
     profile: Profile
     sessions: sessionmaker[Session]
     models: ModelRegistry = field(default_factory=ModelRegistry)
-    areas: dict[int, AreaMap] = field(default_factory=dict)
+    areas: LruBytes[int, AreaMap] = field(init=False)
     model_errors: dict[int, str] = field(default_factory=dict)
+    pipeline: PerceptionPipeline | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def start_pipeline(self) -> None:
+        """Start the perception pipeline (``settings.perception == 'pipeline'``)."""
+        if self.settings.perception != "pipeline" or self.pipeline is not None:
+            return
+        self.pipeline = PerceptionPipeline(
+            self.sessions,
+            self.area,
+            self.model,
+            self.profile.mc_samples,
+            batch=self.settings.perception_batch,
+        )
+        self.pipeline.start()
+
+    def stop_pipeline(self) -> None:
+        if self.pipeline is not None:
+            self.pipeline.stop()
+
+    def frame_stored(self, env: Environment) -> None:
+        """A frame of ``env`` was committed: fuse it now (inline) or behind the answer."""
+        if self.pipeline is not None:
+            self.pipeline.submit(env.id)
+        elif self.settings.perception == "inline":
+            self.refresh_area(env)
+
+    def __post_init__(self) -> None:
+        self.areas = LruBytes(self.settings.map_cache_bytes, area_bytes)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)
@@ -110,7 +144,8 @@ class Runtime:
         return area
 
     def refresh_area(self, env: Environment) -> AreaMap:
-        """The live maps of ``env`` with every stored frame fused (reads in short sessions)."""
+        """The live maps of ``env`` with every stored frame fused (reads in short sessions):
+        what the pipeline has not fused yet is fused here, taking turns with it."""
         with self.sessions() as session:
             area = self.area(session, env)
             _version, model = self.model(session, env)
