@@ -57,7 +57,17 @@ class Profile(BaseModel):
     max_epochs: int = Field(gt=0)
     min_epochs: int = Field(default=1, ge=0)
     patience: int = Field(default=5, ge=0)
-    lr: float = Field(default=1e-3, gt=0)
+    lr: float = Field(default=1e-3, gt=0)  # the one-cycle maximum
+    # One-cycle start and end (None: torch's lr / 25 and that / 1e4) and rising epochs (None:
+    # 30 % of max_epochs); early stopping never counts or fires before the rise ends.
+    lr_initial: float | None = Field(default=None, gt=0)
+    lr_final: float | None = Field(default=None, gt=0)
+    warmup_epochs: int | None = Field(default=None, gt=0)
+    epoch_over: Literal["human", "longer"] = "human"  # "longer": of the human / pseudo loaders
+    loss: Literal["eq3", "joint"] = "eq3"  # Eq. 3 as written, or the reference's joint mean
+    image_width_px: int | None = Field(default=None, gt=0)  # resize images for training/eval
+    test_mc_samples: int = Field(default=0, ge=0)  # test predictions: 0 deterministic, else MC
+    val_smoothing: int = Field(default=1, gt=0)  # select on the mean of the last k val mIoUs
     pretrain_steps: int = Field(gt=0)
     pretrain_lr: float = Field(default=2e-3, gt=0)
     # Evaluation set, sampled at mission altitude
@@ -130,8 +140,16 @@ PROFILES: dict[str, Profile] = {
         missions=10,
         model_width="full",
         mc_samples=50,
-        max_epochs=150,
-        patience=15,
+        # The authors' Bayesian-ERFNet Potsdam configuration.
+        max_epochs=100,
+        patience=100,
+        lr=0.05,
+        lr_initial=1e-5,
+        lr_final=1e-4,
+        warmup_epochs=20,
+        epoch_over="longer",
+        image_width_px=344,
+        test_mc_samples=50,
         pretrain_steps=20_000,
         eval_test_images=100,
         eval_val_images=30,

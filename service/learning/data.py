@@ -30,6 +30,7 @@ __all__ = [
 ]
 
 Source = Literal["human", "pseudo"]
+EpochMode = Literal["human", "longer"]
 Sample = dict[str, torch.Tensor]
 
 
@@ -113,7 +114,9 @@ class MixedBatchSampler(Sampler[list[int]]):
 
     One epoch shows every human image once (reshuffled each epoch); pseudo images are drawn
     without replacement from a running permutation that is reshuffled when exhausted, so over
-    epochs all of them are seen evenly. The last batch may hold fewer human images. With only
+    epochs all of them are seen evenly. The last batch may hold fewer human images. With
+    ``epoch="longer"`` (the authors' reference) an epoch runs over the longer of the two
+    sources instead, both drawn from running permutations, every batch full. With only
     one source present it is plain shuffled batching. Under data parallelism each rank takes
     every ``num_replicas``-th batch of the same (seeded) sequence, truncated to equal length.
     """
@@ -127,7 +130,10 @@ class MixedBatchSampler(Sampler[list[int]]):
         seed: int = 0,
         num_replicas: int = 1,
         rank: int = 0,
+        epoch: EpochMode = "human",
     ) -> None:
+        if epoch not in ("human", "longer"):
+            raise ValueError(f"epoch has value {epoch!r}; expected 'human' or 'longer'")
         if batch_size < 1:
             raise ValueError(f"batch_size has value {batch_size}; must be >= 1")
         if not 0 <= rank < num_replicas:
@@ -146,10 +152,17 @@ class MixedBatchSampler(Sampler[list[int]]):
             raise ValueError(f"n_pseudo has value {n_pseudo}; must lie in [1, {batch_size})")
         self.n_human = batch_size - self.n_pseudo
         self.num_replicas, self.rank = num_replicas, rank
+        self.epoch = epoch
         self.generator = torch.Generator().manual_seed(seed)
         self._pseudo_queue: list[int] = []
+        self._human_queue: list[int] = []
 
     def _total_batches(self) -> int:
+        if self.mixed and self.epoch == "longer":
+            return max(
+                math.ceil(self.human.size / self.n_human),
+                math.ceil(self.pseudo.size / self.n_pseudo),
+            )
         n = self.human.size if self.mixed else self.human.size + self.pseudo.size
         return math.ceil(n / (self.n_human if self.mixed else self.batch_size))
 
@@ -160,18 +173,27 @@ class MixedBatchSampler(Sampler[list[int]]):
         order = torch.randperm(indices.size, generator=self.generator).numpy()
         return [int(i) for i in indices[order]]
 
-    def _next_pseudo(self, count: int) -> list[int]:
+    def _next_from(self, queue: list[int], indices: npt.NDArray[np.intp], count: int) -> list[int]:
         out: list[int] = []
         while len(out) < count:
-            if not self._pseudo_queue:
-                self._pseudo_queue = self._permutation(self.pseudo)
-            take = min(count - len(out), len(self._pseudo_queue))
-            out += self._pseudo_queue[:take]
-            del self._pseudo_queue[:take]
+            if not queue:
+                queue.extend(self._permutation(indices))
+            take = min(count - len(out), len(queue))
+            out += queue[:take]
+            del queue[:take]
         return out
 
+    def _next_pseudo(self, count: int) -> list[int]:
+        return self._next_from(self._pseudo_queue, self.pseudo, count)
+
     def __iter__(self) -> Iterator[list[int]]:
-        if self.mixed:
+        if self.mixed and self.epoch == "longer":
+            batches = [
+                self._next_from(self._human_queue, self.human, self.n_human)
+                + self._next_pseudo(self.n_pseudo)
+                for _ in range(self._total_batches())
+            ]
+        elif self.mixed:
             human = self._permutation(self.human)
             batches = [
                 human[i : i + self.n_human] + self._next_pseudo(self.n_pseudo)
@@ -203,6 +225,7 @@ class SegmentationDataModule(L.LightningDataModule):
         num_workers: int = 0,
         n_pseudo: int | None = None,
         seed: int = 0,
+        epoch: EpochMode = "human",
     ) -> None:
         super().__init__()
         for split, images in (("train", train), ("val", val), ("test", test)):
@@ -214,6 +237,7 @@ class SegmentationDataModule(L.LightningDataModule):
         self.num_workers = num_workers
         self.n_pseudo = n_pseudo
         self.seed = seed
+        self.epoch: EpochMode = epoch
 
     def train_dataloader(self) -> DataLoader[Sample]:
         trainer = self.trainer
@@ -224,6 +248,7 @@ class SegmentationDataModule(L.LightningDataModule):
             seed=self.seed,
             num_replicas=trainer.world_size if trainer is not None else 1,
             rank=trainer.global_rank if trainer is not None else 0,
+            epoch=self.epoch,
         )
         return DataLoader(
             SegmentationDataset(self.train_images, augment=True),

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import math
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -26,8 +27,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 from torchmetrics.classification import MulticlassConfusionMatrix
 
-from service.learning.data import LabelledImage, SegmentationDataModule, SegmentationDataset
-from service.learning.module import SegmentationModule, real_class_argmax
+from service.learning.data import (
+    EpochMode,
+    LabelledImage,
+    SegmentationDataModule,
+    SegmentationDataset,
+)
+from service.learning.module import LossMode, SegmentationModule, real_class_argmax
 
 __all__ = [
     "EvalResult",
@@ -58,8 +64,20 @@ class TrainConfig(BaseModel):
     n_pseudo: int | None = Field(None, ge=1, description="pseudo images per mixed batch")
     max_epochs: int = Field(50, ge=1)
     min_epochs: int = Field(1, ge=0)
-    patience: int = Field(10, ge=1, description="validation epochs without mIoU gain")
+    patience: int = Field(
+        10, ge=1, description="validation epochs without mIoU gain, counted after the warm-up"
+    )
     lr: float = Field(1e-3, gt=0.0, description="maximum of the one-cycle schedule")
+    lr_initial: float | None = Field(None, gt=0.0, description="one-cycle start (None: lr/25)")
+    lr_final: float | None = Field(None, gt=0.0, description="one-cycle end (None: start/1e4)")
+    warmup_epochs: int | None = Field(
+        None, ge=1, description="one-cycle rise; None: 30 % of max_epochs (torch's default)"
+    )
+    epoch: EpochMode = Field("human", description="an epoch over the human or the longer loader")
+    loss: LossMode = Field("eq3", description="Eq. 3 (human mean + pseudo mean) or one joint mean")
+    val_smoothing: int = Field(
+        1, ge=1, description="select and stop on the mean val mIoU of the last k validations"
+    )
     weight_decay: float | None = Field(
         None, ge=0.0, description="None: the MC-dropout prior (1 - p) / (2N)"
     )
@@ -110,6 +128,27 @@ class _ProgressCallback(Callback):
         self.progress(trainer.current_epoch, None if value is None else float(value))
 
 
+def warmup_epochs(config: TrainConfig) -> int:
+    """Epochs of the one-cycle rise: the configured ones, else torch's 30 % of max_epochs."""
+    if config.warmup_epochs is not None:
+        return min(config.warmup_epochs, config.max_epochs)
+    return math.ceil(0.3 * config.max_epochs)
+
+
+class EarlyStoppingAfterWarmup(EarlyStopping):
+    """Early stopping that neither counts nor fires before the learning-rate warm-up ends: a
+    rising one-cycle rate makes validation worse before it makes it better."""
+
+    def __init__(self, *, warmup_epochs: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.warmup_epochs = warmup_epochs
+
+    def _run_early_stopping_check(self, trainer: L.Trainer) -> None:
+        if trainer.current_epoch + 1 <= self.warmup_epochs:  # epochs 0 .. warmup - 1
+            return
+        super()._run_early_stopping_check(trainer)
+
+
 def _load_net_weights(module: SegmentationModule, checkpoint: Path) -> None:
     """Copy the network weights of a SegmentationModule checkpoint (optimizer state dropped)."""
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
@@ -153,6 +192,7 @@ def fit(
     weight_decay = config.weight_decay
     if weight_decay is None:
         weight_decay = mc_dropout_weight_decay(config.dropout_p, len(train))
+    warmup = warmup_epochs(config)
     module = SegmentationModule(
         width=config.width,
         num_classes=config.num_classes,
@@ -160,6 +200,11 @@ def fit(
         void_id=config.void_id,
         lr=config.lr,
         weight_decay=weight_decay,
+        lr_initial=config.lr_initial,
+        lr_final=config.lr_final,
+        warmup_share=min(warmup / config.max_epochs, 0.99),
+        loss=config.loss,
+        val_smoothing=config.val_smoothing,
     )
     if init_checkpoint is not None:
         _load_net_weights(module, Path(init_checkpoint))
@@ -170,20 +215,26 @@ def fit(
         num_workers=config.num_workers,
         n_pseudo=config.n_pseudo,
         seed=config.seed,
+        epoch=config.epoch,
     )
     has_val = len(val) > 0
+    monitor = "val/miou" if config.val_smoothing == 1 else "val/miou_smooth"
     checkpoint = ModelCheckpoint(
         dirpath=out_dir / "checkpoints",
         filename="best-epoch{epoch:03d}" if has_val else "last-epoch{epoch:03d}",
         auto_insert_metric_name=False,
-        monitor="val/miou" if has_val else None,
+        monitor=monitor if has_val else None,
         mode="max",
         save_top_k=1,
         save_weights_only=False,
     )
     callbacks: list[Callback] = [checkpoint]
     if has_val:
-        callbacks.append(EarlyStopping(monitor="val/miou", mode="max", patience=config.patience))
+        callbacks.append(
+            EarlyStoppingAfterWarmup(
+                warmup_epochs=warmup, monitor=monitor, mode="max", patience=config.patience
+            )
+        )
     if progress is not None:
         callbacks.append(_ProgressCallback(progress))
     n_batches = len(data.train_dataloader())
