@@ -267,7 +267,7 @@ def history(
         "waypoint frames",
         "human px",
         "pseudo px",
-        "mIoU",
+        "mIoU [95 % CI]",
         "accuracy",
     ):
         table.add_column(column, justify="right")
@@ -278,7 +278,10 @@ def history(
             str(r.waypoint_frames),
             str(r.human_pixels),
             str(r.pseudo_pixels),
-            f"{r.miou:.3f}",
+            f"{r.miou:.3f}"
+            + (
+                f" [{r.miou_ci_low:.3f}, {r.miou_ci_high:.3f}]" if r.miou_ci_low is not None else ""
+            ),
             f"{r.accuracy:.3f}",
         )
     console.print(table)

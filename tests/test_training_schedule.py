@@ -117,3 +117,32 @@ def test_the_paper_profile_trains_as_the_reference() -> None:
     assert p.epoch_over == "longer" and p.image_width_px == 344 and p.test_mc_samples == 50
     assert p.loss == "eq3"  # Eq. 3 as written stays the default; "joint" is the option
     assert PROFILES["quick"].test_mc_samples == 0  # a CPU budget
+
+
+def test_images_resize_to_the_reference_width_with_nearest_labels() -> None:
+    from service.learning.data import LabelledImage, resize_labelled
+
+    rng = np.random.default_rng(4)
+    classes = rng.integers(1, 6, (25, 25)).repeat(16, 0).repeat(16, 1).astype(np.uint8)  # 400²
+    rgb = np.stack([classes * 40] * 3, axis=-1).astype(np.uint8)
+    sparse = np.where(rng.random((400, 400)) < 0.01, classes, 0).astype(np.uint8)
+    out = resize_labelled(LabelledImage(rgb=rgb, mask=classes, source="pseudo"), 344)
+    assert out.rgb.shape == (344, 344, 3) and out.mask.shape == (344, 344)
+    assert out.source == "pseudo" and set(np.unique(out.mask)) <= set(np.unique(classes))
+    # Labels never blend (nearest), and they stay aligned with the image's blocks.
+    agree = (out.rgb[..., 0].astype(int) == out.mask.astype(int) * 40).mean()
+    assert agree > 0.85  # only the blended block edges (about 1 px of each 13.8) differ
+    sparse_out = resize_labelled(LabelledImage(rgb=rgb, mask=sparse), 344).mask
+    kept = np.count_nonzero(sparse_out) / np.count_nonzero(sparse)
+    assert 0.6 < kept < 0.9  # nearest sampling keeps about (344 / 400)² of sparse labels
+
+
+def test_an_evaluation_row_stores_the_interval() -> None:
+    from service.jobs.versions import evaluation_row
+    from service.learning.train import EvalResult
+
+    conf = np.zeros((3, 3, 3), np.int64)
+    conf[:, 1, 1], conf[:, 2, 2], conf[:, 2, 1] = 5, 4, 1
+    scores = EvalResult(0.5, 0.9, {1: 0.8, 2: 0.2}, conf.sum(0), conf, (0.4, 0.6))
+    row = evaluation_row(scores, environment_id=1, mission_id=None, model_version_id=1, job_id=1)
+    assert (row.miou_ci_low, row.miou_ci_high, row.test_images) == (0.4, 0.6, 3)

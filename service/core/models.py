@@ -279,6 +279,10 @@ class Evaluation(Base):
     pseudo_pixels: Mapped[int] = mapped_column(Integer)
     human_images: Mapped[int] = mapped_column(Integer, default=0)
     pseudo_images: Mapped[int] = mapped_column(Integer, default=0)
+    # Bootstrap 95 % interval of the mIoU over the test images (None for older rows).
+    miou_ci_low: Mapped[float | None] = mapped_column(Float)
+    miou_ci_high: Mapped[float | None] = mapped_column(Float)
+    test_images: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

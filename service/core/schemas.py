@@ -242,6 +242,9 @@ class HistoryRow(BaseModel):
     mission_index: int | None
     model_version: int
     miou: float
+    miou_ci_low: float | None = None  # bootstrap 95 % interval over the test images
+    miou_ci_high: float | None = None
+    test_images: int | None = None
     accuracy: float
     per_class_iou: dict[str, float]
     human_pixels: int

@@ -27,6 +27,7 @@ from service.jobs.versions import (
     store_model_version,
 )
 from service.labels.after_flight import pseudo_spec, render_pseudo_labels, store_pseudo_labels
+from service.learning.data import resize_labelled
 from service.learning.train import EvalResult, TrainConfig, evaluate, fit
 from service.maps.area import fuse_stored_frames, new_area_map, snapshot
 from service.perception.registry import initial_model, load_checkpoint
@@ -100,6 +101,12 @@ def run_train(
         parent_id = env.current_model_id
     if not humans and not pseudos:
         raise ValueError(f"environment {env.id} has no labelled pixels to train on yet")
+    if profile.image_width_px is not None:  # the reference trains and tests at 344 px wide
+        width = profile.image_width_px
+        humans, pseudos, val, test = (
+            [resize_labelled(image, width) for image in images]
+            for images in (humans, pseudos, val, test)
+        )
     out_dir = settings.runs_dir / f"job-{job.id}-attempt-{job.attempts}"
     config = train_config(settings, profile, env, seed=job.id, log_dir=out_dir / "logs")
     progress({"stage": "fitting", "human_images": len(humans), "pseudo_images": len(pseudos)})
@@ -131,6 +138,7 @@ def run_train(
             num_classes=len(env.classes),
             void_id=env.void_id,
             batch_size=profile.batch_size,
+            mc_samples=profile.test_mc_samples,
         )
 
     def promote(session: Session) -> ModelVersion:

@@ -89,4 +89,9 @@ def evaluation_row(
         pseudo_pixels=pseudo_pixels,
         human_images=human_images,
         pseudo_images=pseudo_images,
+        miou_ci_low=scores.miou_ci[0] if scores.miou_ci else None,
+        miou_ci_high=scores.miou_ci[1] if scores.miou_ci else None,
+        test_images=(
+            len(scores.per_image_confusion) if scores.per_image_confusion is not None else None
+        ),
     )

@@ -11,6 +11,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import lightning as L
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +28,7 @@ __all__ = [
     "check_same_size",
     "dihedral",
     "pseudo_share",
+    "resize_labelled",
 ]
 
 Source = Literal["human", "pseudo"]
@@ -58,6 +60,22 @@ class LabelledImage:
     @property
     def size(self) -> tuple[int, int]:
         return int(self.mask.shape[0]), int(self.mask.shape[1])
+
+
+def resize_labelled(image: LabelledImage, width_px: int) -> LabelledImage:
+    """``image`` scaled to ``width_px`` wide (aspect kept): RGB by area averaging when shrinking
+    (bilinear when enlarging), labels by nearest neighbour, as the reference resizes its inputs
+    (344 px wide). A sparse label keeps the labelled pixels nearest sampling picks."""
+    h, w = image.size
+    if width_px < 1:
+        raise ValueError(f"width_px has value {width_px}; must be >= 1")
+    if w == width_px:
+        return image
+    height = max(1, round(h * width_px / w))
+    interp = cv2.INTER_AREA if width_px < w else cv2.INTER_LINEAR
+    rgb = np.asarray(cv2.resize(image.rgb, (width_px, height), interpolation=interp), np.uint8)
+    mask = cv2.resize(image.mask, (width_px, height), interpolation=cv2.INTER_NEAREST)
+    return LabelledImage(rgb=rgb, mask=np.asarray(mask, np.uint8), source=image.source)
 
 
 def dihedral(array: npt.NDArray[np.uint8], rotations: int, flip: bool) -> npt.NDArray[np.uint8]:
