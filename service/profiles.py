@@ -126,8 +126,11 @@ PROFILES: dict[str, Profile] = {
         patience=6,
         pretrain_steps=1200,
         pretrain_lr=5e-3,
-        eval_test_images=16,
-        eval_val_images=8,
+        # A ±1 point bootstrap interval of the test mIoU takes about 80-90 test images
+        # (benchmarks/eval_ci.py); selecting on one epoch of 8 val images picks lucky spikes.
+        eval_test_images=96,
+        eval_val_images=16,
+        val_smoothing=3,
     ),
     "paper": Profile(
         name="paper",
