@@ -20,6 +20,7 @@ from rich.table import Table
 from mission_sim.camera import Camera
 from mission_sim.campaign import create_environment_for, progress_bars, run_campaign
 from mission_sim.client import GroundStation, ServiceError
+from mission_sim.dataset import world_crops, write_dataset
 from mission_sim.evalset import EvaluationPose, upload_evaluation_set
 from mission_sim.oracle import OracleStats, run_oracle
 from mission_sim.vehicle import (
@@ -185,6 +186,36 @@ def world(
         f"{meta['height']}x{meta['width']} cells at {meta['resolution_m']} m = "
         f"{made.height_m:.0f} m x {made.width_m:.0f} m."
     )
+
+
+@app.command()
+@_reports_errors
+def dataset(
+    out: Annotated[Path, typer.Option("--out", help="Directory to write the dataset to.")],
+    style: Annotated[Style, typer.Option("--style", help="Look of the world.")] = "source",
+    seed: Annotated[int, typer.Option("--seed", help="World seed.")] = 1007,
+    size: Annotated[int, typer.Option("--size", help="World side in cells.")] = 1200,
+    resolution: Annotated[float, typer.Option("--resolution", help="Metres per cell.")] = 0.3,
+    crop_px: Annotated[int, typer.Option("--crop-px", help="Image side in pixels.")] = 160,
+    train: Annotated[int, typer.Option("--train", min=1, help="Training images.")] = 256,
+    val: Annotated[int, typer.Option("--val", min=1, help="Validation images.")] = 16,
+) -> None:
+    """Write a labelled pretraining dataset of random crops of a synthetic world
+    (train|val/images|labels/NAME.png), for `ipp pretrain --dataset`."""
+    if crop_px > size:
+        raise typer.BadParameter(f"--crop-px {crop_px} is larger than the world (--size {size})")
+    with console.status(f"Cutting {train}+{val} crops of a {size}x{size} {style} world..."):
+        crops = world_crops(
+            style=style,
+            size=size,
+            seed=seed,
+            resolution_m=resolution,
+            crop_px=crop_px,
+            train=train,
+            val=val,
+        )
+        written = write_dataset(crops, out)
+    console.print(f"{written} labelled images of {crop_px}x{crop_px} px written to {out}.")
 
 
 @app.command()

@@ -217,6 +217,47 @@ class GroundStation:
             data={"split": split},
         )
 
+    def upload_pretraining_image(
+        self,
+        env_id: int,
+        *,
+        name: str,
+        image_png: bytes,
+        labels_png: bytes,
+        split: Literal["train", "val"],
+    ) -> JSONObject:
+        files = {
+            "image": ("image.png", image_png, "image/png"),
+            "labels": ("labels.png", labels_png, "image/png"),
+        }
+        return self._json(
+            "POST",
+            f"/environments/{env_id}/pretraining-images",
+            idempotent=False,
+            files=files,
+            data={"split": split, "name": name},
+        )
+
+    def queue_pretraining(
+        self, env_id: int, init: Literal["dataset", "random"] = "dataset"
+    ) -> JSONObject:
+        return self._json(
+            "POST",
+            f"/environments/{env_id}/pretraining-runs",
+            idempotent=False,
+            json={"init": init},
+        )
+
+    def get_pretraining_run(self, run_id: int) -> JSONObject:
+        return self._json("GET", f"/pretraining-runs/{run_id}")
+
+    def map_png(self, env_id: int, layer: str, *, mission_id: int | None = None) -> bytes:
+        """A picture of one map layer (as it stood after ``mission_id``), as PNG bytes."""
+        params = {} if mission_id is None else {"mission_id": mission_id}
+        return self._request(
+            "GET", f"/environments/{env_id}/maps/{layer}.png", params=params
+        ).content
+
     def history(self, env_id: int) -> list[JSONObject]:
         return self._json_list("GET", f"/environments/{env_id}/history")
 

@@ -112,11 +112,12 @@ def create_app(
     )
     install_error_handlers(app)
     from labeling_api.router import router as labeling_router
-    from service.api import environments, jobs, missions
+    from service.api import environments, jobs, missions, pretraining
 
     app.include_router(environments.router)
     app.include_router(missions.router)
     app.include_router(jobs.router)
+    app.include_router(pretraining.router)
     app.include_router(labeling_router)
 
     @app.get("/health", tags=["meta"])

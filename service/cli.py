@@ -1,12 +1,15 @@
-"""The operator CLI: ``ipp serve | worker | db upgrade | token create | pretrain | history``."""
+"""The operator CLI: ``ipp serve | worker | db upgrade | token create | pretrain | history |
+profile show``, plus the commands of installed plugins (``ipp.commands`` entry points)."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
 import subprocess
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Annotated
 
@@ -24,7 +27,9 @@ app = typer.Typer(
 db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
 token_app = typer.Typer(help="Bearer tokens.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
+profile_app = typer.Typer(help="Run configurations (presets and overrides).", no_args_is_help=True)
 app.add_typer(token_app, name="token")
+app.add_typer(profile_app, name="profile")
 console = Console()
 
 
@@ -123,20 +128,38 @@ def token_create(
 @app.command()
 def pretrain(
     env: Annotated[int, typer.Option(help="Environment id")],
-    init: Annotated[str, typer.Option(help="source (synthetic source world) | random")] = "source",
+    dataset: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder of images/ and labels/ PNGs (see the README); default: "
+            "the dataset uploaded over REST"
+        ),
+    ] = None,
+    init: Annotated[str, typer.Option(help="dataset | random")] = "dataset",
 ) -> None:
-    """Store model version 0 of an area: pretrained on a source-style world, or random init."""
+    """Store model version 0 of an area: pretrained on a labelled dataset, or random init."""
     from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
     from service.jobs import queue
+    from service.jobs.pretraining import INITS, uploaded_dataset_dir
     from service.jobs.worker import Worker
+    from service.learning.datasets import DatasetError, dataset_files
 
-    if init not in ("source", "random"):
-        console.print(f"[red]--init {init!r} is not 'source' or 'random'[/red]")
+    if init not in INITS:
+        console.print(f"[red]--init {init!r} is not one of {list(INITS)}[/red]")
         raise typer.Exit(2)
     settings = _settings()
+    payload: dict[str, str] = {"init": init}
+    if init == "dataset":
+        folder = dataset.resolve() if dataset else uploaded_dataset_dir(settings, env)
+        try:
+            dataset_files(folder)
+        except DatasetError as exc:
+            console.print(f"[red]{exc}[/red]")
+            raise typer.Exit(2) from None
+        payload["dataset"] = str(folder)
     engine = engine_from_settings(settings)
     with unit_of_work(make_sessionmaker(engine)) as session:
-        job = queue.enqueue(session, kind="pretrain", environment_id=env, payload={"init": init})
+        job = queue.enqueue(session, kind="pretrain", environment_id=env, payload=payload)
         job_id = job.id
     engine.dispose()
     worker = Worker(settings)
@@ -212,34 +235,35 @@ def history(
         console.print(f"plot written to {plot}")
 
 
-@app.command()
-def demo(
+@profile_app.command("show")
+def profile_show(
     profile: Annotated[str, typer.Option(help="tiny | quick | paper")] = "quick",
-    missions: Annotated[int | None, typer.Option(help="Missions to fly")] = None,
-    out: Annotated[Path, typer.Option(help="Report folder")] = Path("demo-out"),
     config: Annotated[Path | None, typer.Option(help="YAML/TOML file of profile fields")] = None,
+    missions: Annotated[int | None, typer.Option(help="Override: missions to fly")] = None,
 ) -> None:
-    """The whole loop on the embedded default (SQLite, synthetic world, simulated annotator):
-    pretrain, fly, label, re-train; prints the per-mission table and writes a report."""
-    from service.demo import run_demo
+    """Print a profile as JSON: ``profile`` (the fields, loadable as IPP_PROFILE_FILE) and
+    the figures derived from them (``altitude_m``, ``alpha``)."""
     from service.profiles import load_profile
 
-    logging.basicConfig(level=logging.WARNING)
     try:
         chosen = load_profile(profile, file=config, overrides={"missions": missions})
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None
-    result = run_demo(chosen, out, console=console)
-    failed = [r for r in result.rows if r.status != "done"]
-    if failed:
-        console.print(
-            f"[red]{len(failed)} mission(s) did not finish: {[r.error for r in failed]}[/red]"
-        )
-        raise typer.Exit(1)
+    derived = {"altitude_m": chosen.altitude_m, "alpha": chosen.alpha}
+    print(json.dumps({"profile": chosen.model_dump(mode="json"), **derived}, indent=2))
+
+
+def _add_plugin_commands() -> None:
+    """Commands other packages contribute through the ``ipp.commands`` entry-point group
+    (the simulator's ``ipp demo``): the service names none of them. A plugin that is
+    installed but fails to import is an error, not a missing command."""
+    for entry in entry_points(group="ipp.commands"):
+        app.command(entry.name)(entry.load())
 
 
 def main() -> None:
+    _add_plugin_commands()
     app()
 
 

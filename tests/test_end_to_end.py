@@ -9,28 +9,34 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
+from mission_sim.demo import run_demo, resolve_profile
 from service.core.db import make_engine, make_sessionmaker
 from service.core.models import Evaluation, Job, Mission, ModelVersion, PixelQuery
-from service.demo import run_demo
-from service.profiles import load_profile
 
 
 @pytest.mark.slow
 def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("IPP_CACHE_DIR", str(tmp_path / "cache"))
-    result = run_demo(load_profile("tiny", overrides={"missions": 2}), tmp_path / "out")
+    result = run_demo(resolve_profile("tiny", missions=2), tmp_path / "out")
     assert [r.status for r in result.rows] == ["done", "done"]
     engine = make_engine(f"sqlite:///{tmp_path / 'out' / 'data' / 'ipp.sqlite3'}")
     with make_sessionmaker(engine)() as session:
         evaluations = session.scalars(select(Evaluation).order_by(Evaluation.id)).all()
         missions = session.scalars(select(Mission).order_by(Mission.id)).all()
-        trains = session.scalars(select(Job).where(Job.kind == "train")).all()
+        jobs = session.scalars(select(Job)).all()
+        trains = [j for j in jobs if j.kind == "train"]
         versions = session.scalars(select(ModelVersion).order_by(ModelVersion.version)).all()
         answered = session.scalars(select(PixelQuery).where(PixelQuery.answered)).all()
     engine.dispose()
     assert [m.status for m in missions] == ["done", "done"]
     assert len(trains) == 2 and all(t.status == "succeeded" for t in trains)
     assert [v.version for v in versions] == [0, 1, 2]  # pretrained, then one per mission
+    # version 0 was pretrained on the dataset the simulator uploaded over REST
+    pretrain = [j for j in jobs if j.kind == "pretrain"]
+    assert len(pretrain) == 1 and pretrain[0].status == "succeeded"
+    assert pretrain[0].result["init"] == "dataset"
+    uploaded = tmp_path / "out" / "data" / "pretraining" / "env-1" / "train" / "images"
+    assert len(list(uploaded.glob("*.png"))) == 256
     mission_evals = [e for e in evaluations if e.mission_id is not None]
     assert [e.mission_id for e in mission_evals] == [m.id for m in missions]
     for row, evaluation in zip(result.rows, mission_evals, strict=True):

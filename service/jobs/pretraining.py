@@ -1,5 +1,6 @@
-"""Model version 0 of an area: pretrained on a synthetic source-style world (standing in
-for the paper's Cityscapes weights), or a random initialisation; cached by configuration."""
+"""Model version 0 of an area: pretrained on a labelled dataset (the paper's Cityscapes
+weights; any folder of RGB and label PNGs, see service.learning.datasets), or a random
+initialisation; cached by the dataset's content and the training configuration."""
 
 from __future__ import annotations
 
@@ -13,23 +14,32 @@ from typing import Any
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import unit_of_work
+from service.core.errors import Unprocessable
 from service.core.models import Environment, Job
 from service.core.settings import Settings
 from service.jobs.training_data import evaluation_images
 from service.jobs.versions import Progress, evaluation_row, store_model_version
+from service.learning.datasets import DatasetError, LabelledDataset, read_dataset
 from service.learning.train import TrainConfig, evaluate, fit
 from service.perception.registry import initial_model, save_checkpoint
 from service.profiles import Profile
 
+INITS = ("dataset", "random")
 
-def pretrain_cache_key(profile: Profile, num_classes: int, init: str) -> str:
-    fields = {
+
+def uploaded_dataset_dir(settings: Settings, env_id: int) -> Path:
+    """Where ``POST /environments/{id}/pretraining-images`` stores an area's dataset, in the
+    layout :func:`read_dataset` reads (``train|val/images|labels/NAME.png``)."""
+    return settings.data_dir / "pretraining" / f"env-{env_id}"
+
+
+def pretrain_cache_key(
+    profile: Profile, num_classes: int, init: str, dataset_hash: str | None
+) -> str:
+    fields: dict[str, Any] = {
         k: getattr(profile, k)
         for k in (
-            "world_size_px",
-            "resolution_m",
             "source_seed",
-            "camera_px",
             "model_width",
             "dropout_p",
             "pretrain_steps",
@@ -37,60 +47,79 @@ def pretrain_cache_key(profile: Profile, num_classes: int, init: str) -> str:
             "batch_size",
         )
     }
-    fields.update(num_classes=num_classes, init=init, v=1)
+    fields.update(num_classes=num_classes, init=init, dataset=dataset_hash, v=2)
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def pretrained_checkpoint(
-    settings: Settings, profile: Profile, num_classes: int, init: str, progress: Progress
+def _fit_dataset(
+    settings: Settings,
+    profile: Profile,
+    num_classes: int,
+    data: LabelledDataset,
+    out_dir: Path,
+    progress: Progress,
 ) -> Path:
-    """A checkpoint trained densely on a synthetic source-style world (or a random init),
-    cached by its configuration so a demo pretrains once."""
-    cached = (
-        settings.cache_dir.expanduser() / f"pretrained-{profile.name}-{init}-"
-        f"{pretrain_cache_key(profile, num_classes, init)}.ckpt"
+    batches_per_epoch = math.ceil(len(data.train) / profile.batch_size)
+    config = TrainConfig(
+        width=profile.model_width,
+        num_classes=num_classes,
+        dropout_p=profile.dropout_p,
+        batch_size=profile.batch_size,
+        # Whole epochs (so each ends with a validation) adding up to pretrain_steps.
+        max_epochs=max(1, math.ceil(profile.pretrain_steps / batches_per_epoch)),
+        patience=10_000,
+        lr=profile.pretrain_lr,
+        seed=profile.source_seed,
+        accelerator=settings.train_accelerator,
+        precision=settings.train_precision,
+        log_dir=out_dir / "logs",
     )
+    result = fit(
+        config=config,
+        train=data.train,
+        val=data.val,
+        init_checkpoint=None,
+        out_dir=out_dir,
+        progress=lambda e, m: progress({"stage": "pretraining", "epoch": e, "val_miou": m}),
+    )
+    return result.checkpoint_path
+
+
+def pretrained_checkpoint(
+    settings: Settings,
+    profile: Profile,
+    env: Environment,
+    init: str,
+    dataset: Path | None,
+    progress: Progress,
+) -> Path:
+    """A checkpoint trained densely on ``dataset`` (or a random init), cached by the
+    dataset's content and the configuration so the same data pretrains once."""
+    num_classes = len(env.classes)
+    data = None
+    if init == "dataset":
+        if dataset is None:
+            raise Unprocessable("pretraining with init 'dataset' needs a dataset folder")
+        try:
+            data = read_dataset(dataset, {int(c["id"]) for c in env.classes})
+        except DatasetError as exc:
+            raise Unprocessable(str(exc)) from exc
+    key = pretrain_cache_key(profile, num_classes, init, data.content_hash if data else None)
+    cached = settings.cache_dir.expanduser() / f"pretrained-{profile.name}-{init}-{key}.ckpt"
     if cached.exists():
         return cached
     cached.parent.mkdir(parents=True, exist_ok=True)
     partial = cached.with_suffix(".partial")
-    if init == "random":
-        save_checkpoint(
-            initial_model(
-                profile.model_width, num_classes, profile.dropout_p, seed=profile.source_seed
-            ),
-            partial,
+    if data is None:
+        model = initial_model(
+            profile.model_width, num_classes, profile.dropout_p, seed=profile.source_seed
         )
+        save_checkpoint(model, partial)
     else:
-        from service.learning.source import source_training_set
-
-        train, val = source_training_set(profile)
-        out_dir = settings.runs_dir / f"pretrain-{profile.name}"
-        config = TrainConfig(
-            width=profile.model_width,
-            num_classes=num_classes,
-            dropout_p=profile.dropout_p,
-            batch_size=profile.batch_size,
-            # Whole epochs (so each ends with a validation) adding up to pretrain_steps.
-            max_epochs=max(
-                1, math.ceil(profile.pretrain_steps / math.ceil(len(train) / profile.batch_size))
-            ),
-            patience=10_000,
-            lr=profile.pretrain_lr,
-            seed=profile.source_seed,
-            accelerator=settings.train_accelerator,
-            precision=settings.train_precision,
-            log_dir=out_dir / "logs",
-        )
-        result = fit(
-            config=config,
-            train=train,
-            val=val,
-            init_checkpoint=None,
-            out_dir=out_dir,
-            progress=lambda e, m: progress({"stage": "pretraining", "epoch": e, "val_miou": m}),
-        )
-        shutil.copyfile(result.checkpoint_path, partial)
+        # One run folder per cache entry: another dataset never finds this one's checkpoints.
+        out_dir = settings.runs_dir / f"pretrain-{profile.name}-{key}"
+        trained = _fit_dataset(settings, profile, num_classes, data, out_dir, progress)
+        shutil.copyfile(trained, partial)
     partial.replace(cached)  # atomic: a crash never leaves a half-written cache entry
     return cached
 
@@ -102,14 +131,20 @@ def run_pretrain(
     job: Job,
     progress: Progress,
 ) -> dict[str, Any]:
-    """Model version 0 of an area: pretrained on the source world (or random init)."""
-    init = str(job.payload.get("init", "source"))
+    """Model version 0 of an area: pretrained on a dataset (or random init). The payload
+    names ``init`` and, for a dataset, its folder (default: the area's uploaded one)."""
+    init = str(job.payload.get("init", "dataset"))
+    if init not in INITS:
+        raise Unprocessable(f"pretraining init {init!r} is not one of {list(INITS)}")
+    folder = job.payload.get("dataset")
+    dataset = Path(folder) if folder else uploaded_dataset_dir(settings, job.environment_id)
     with sessions() as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
         num_classes = len(env.classes)
         test = evaluation_images(session, env.id, "test")
-    checkpoint = pretrained_checkpoint(settings, profile, num_classes, init, progress)
+        session.expunge(env)
+    checkpoint = pretrained_checkpoint(settings, profile, env, init, dataset, progress)
     # The starting point of the history: what the model scores before any mission.
     scores = None
     if test:
@@ -150,6 +185,7 @@ def run_pretrain(
         "model_version": row.version,
         "model_version_id": row.id,
         "init": init,
+        "dataset": str(dataset) if init == "dataset" else None,
         "checkpoint": str(checkpoint),
         "test_miou": scores.miou if scores else None,
     }

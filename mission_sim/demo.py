@@ -1,0 +1,340 @@
+"""``ipp demo``: the whole loop on the embedded default, from nothing to a report.
+
+Driven from the vehicle side, as an operator and a vehicle would drive a real ground
+station: ``ipp`` commands (profile, migrations, tokens, the history plot) and ``ipp serve``
+as a child process, everything else over REST. Target world → a source-style pretraining
+dataset uploaded and pretrained on (cached by its content) → evaluation set → N missions
+flown with the frontier planner → oracle annotation → re-training after each mission → the
+per-mission table and a report folder with the mIoU plot and the maps of every mission.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from mission_sim.camera import Camera
+from mission_sim.campaign import CampaignRow, run_campaign
+from mission_sim.client import GroundStation, JSONObject, ServiceError
+from mission_sim.dataset import upload_dataset, world_crops, write_dataset
+from mission_sim.evalset import upload_evaluation_set
+from mission_sim.station import StationError, ipp, running_service
+from mission_sim.vehicle import MissionSpec, Planner
+from mission_sim.world import World, generate_world, save_world
+
+ROLES = ("operator", "vehicle", "annotator")
+
+
+@dataclass(frozen=True)
+class DemoProfile:
+    """The profile fields the vehicle side needs, as ``ipp profile show`` prints them."""
+
+    name: str
+    world_size_px: int
+    resolution_m: float
+    world_seed: int
+    source_seed: int
+    camera_px: int
+    half_fov_deg: float
+    v_max: float
+    a_max: float
+    budget_s: float
+    capture_spacing_m: float
+    planner: Planner
+    step_px: int
+    c_u: float
+    missions: int
+    model_width: str
+    mc_samples: int
+    human_strategy: str
+    pseudo_strategy: str
+    beta: float
+    eval_test_images: int
+    eval_val_images: int
+    altitude_m: float
+    alpha: int
+    fields: dict[str, Any]
+
+    @classmethod
+    def from_show(cls, shown: dict[str, Any]) -> DemoProfile:
+        fields = shown["profile"]
+        values = {**fields, "altitude_m": shown["altitude_m"], "alpha": shown["alpha"]}
+        names = {f.name for f in dataclasses.fields(cls)} - {"fields"}
+        return cls(**{k: values[k] for k in names}, fields=fields)
+
+    def mission_spec(self) -> MissionSpec:
+        return MissionSpec(
+            planner=self.planner,
+            budget_s=self.budget_s,
+            altitude_m=self.altitude_m,
+            camera_px=self.camera_px,
+            half_fov_deg=self.half_fov_deg,
+            v_max=self.v_max,
+            a_max=self.a_max,
+            capture_spacing_m=self.capture_spacing_m,
+            human_strategy=self.human_strategy,  # type: ignore[arg-type]
+            pseudo_strategy=self.pseudo_strategy,  # type: ignore[arg-type]
+            human_alpha=self.alpha,
+            human_beta=self.beta,
+            pseudo_alpha=self.alpha,
+            pseudo_beta=self.beta,
+            step_px=self.step_px,
+            c_u=self.c_u,
+        )
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    rows: list[CampaignRow]
+    report: Path
+    seconds: float
+
+
+def resolve_profile(
+    name: str, *, config: Path | None = None, missions: int | None = None
+) -> DemoProfile:
+    """The service's own reading of a preset and its overrides (``ipp profile show``)."""
+    args = ["profile", "show", "--profile", name]
+    if config is not None:
+        args += ["--config", str(config)]
+    if missions is not None:
+        args += ["--missions", str(missions)]
+    return DemoProfile.from_show(json.loads(ipp(args, {})))
+
+
+def _pretrain(client: GroundStation, env_id: int, dataset: Path, console: Console) -> None:
+    """Upload the pretraining dataset, queue version 0 and follow it; the service's worker
+    runs it, from its cache when this dataset was pretrained on before."""
+    with console.status("uploading the pretraining dataset"):
+        upload_dataset(client, env_id, dataset)
+    run_id = int(client.queue_pretraining(env_id)["id"])
+    with Progress(
+        TextColumn("[bold]pretraining[/bold] {task.description}"),
+        BarColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bars:
+        bar = bars.add_task("queued", total=None)
+        while True:
+            run = client.get_pretraining_run(run_id)
+            status, epoch = run["status"], run["progress"].get("epoch")
+            if status in ("succeeded", "failed", "cancelled"):
+                break
+            bars.update(bar, description=f"{status} epoch {epoch}" if epoch is not None else status)
+            time.sleep(0.5)
+    if status != "succeeded":
+        raise StationError(f"pretraining {status}: {run['error']}")
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.1f} %"
+
+
+def _report_table(history: list[JSONObject], rows: list[CampaignRow]) -> list[str]:
+    lines = [
+        "| mission | waypoint frames | in-between frames | human pixels | pseudo pixels | "
+        "mIoU | accuracy | model |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for h in history:
+        if h["mission_id"] is None:
+            lines.append(
+                f"| pretrained | - | - | 0 | 0 | {_pct(h['miou'])} | "
+                f"{_pct(h['accuracy'])} | v{h['model_version']} |"
+            )
+    for r in rows:
+        lines.append(
+            f"| {r.mission_index} | {r.waypoint_frames} | {r.in_between_frames} | "
+            f"{r.human_pixels if r.human_pixels is not None else '-'} | "
+            f"{r.pseudo_pixels if r.pseudo_pixels is not None else '-'} | "
+            f"{_pct(r.miou)} | {_pct(r.accuracy)} | "
+            f"{'-' if r.model_version is None else f'v{r.model_version}'} |"
+        )
+    return lines
+
+
+def _mission_maps(client: GroundStation, env_id: int, r: CampaignRow, pictures: Path) -> list[str]:
+    lines = [f"## Mission {r.mission_index}", ""]
+    for layer in ("semantics", "uncertainty", "coverage"):
+        try:
+            picture = client.map_png(env_id, layer, mission_id=r.mission_id)
+        except ServiceError as exc:
+            lines.append(f"({layer}: {exc.detail})")
+            continue
+        name = f"mission{r.mission_index}-{layer}.png"
+        (pictures / name).write_bytes(picture)
+        lines.append(f"![{layer} map after mission {r.mission_index}](maps/{name})")
+    return [*lines, ""]
+
+
+def _write_report(
+    out: Path,
+    client: GroundStation,
+    env_id: int,
+    rows: list[CampaignRow],
+    station_env: dict[str, str],
+    profile: DemoProfile,
+    seconds: float,
+) -> Path:
+    pictures = out / "maps"
+    pictures.mkdir(parents=True, exist_ok=True)
+    ipp(["history", str(env_id), "--plot", str(out / "miou.png")], station_env)
+    lines = [
+        f"# Demo report: profile `{profile.name}`, {len(rows)} missions",
+        "",
+        f"World: synthetic target style, {profile.world_size_px}² cells at "
+        f"{profile.resolution_m} m; camera {profile.camera_px}² px at {profile.altitude_m:.1f} m; "
+        f"budget {profile.budget_s:.0f} s per mission; ERFNet `{profile.model_width}`, "
+        f"T = {profile.mc_samples}; α = {profile.alpha}, β = {profile.beta:.0%}. "
+        f"Wall time {seconds / 60:.1f} min. Every number below comes from this run.",
+        "",
+        *_report_table(client.history(env_id), rows),
+        "",
+        "![mIoU over missions and labelled pixels](miou.png)",
+        "",
+    ]
+    for r in rows:
+        lines += _mission_maps(client, env_id, r, pictures)
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    return report
+
+
+def _prepare(profile: DemoProfile, out: Path, console: Console) -> tuple[World, Path]:
+    """The target world the missions fly over and the source-style pretraining dataset."""
+    with console.status("generating the target world and the pretraining dataset"):
+        world = generate_world(
+            size=profile.world_size_px,
+            seed=profile.world_seed,
+            style="target",
+            resolution_m=profile.resolution_m,
+        )
+        save_world(world, out / "world")
+        dataset = out / "pretraining-dataset"
+        shutil.rmtree(dataset, ignore_errors=True)
+        crops = world_crops(
+            style="source",
+            size=profile.world_size_px,
+            seed=profile.source_seed,
+            resolution_m=profile.resolution_m,
+            crop_px=profile.camera_px,
+        )
+        write_dataset(crops, dataset)
+    return world, dataset
+
+
+def _station_env(profile: DemoProfile, out: Path, keep_data: bool) -> dict[str, str]:
+    """A fresh SQLite data dir, and the service running exactly this profile."""
+    data_dir = out / "data"
+    if data_dir.exists() and not keep_data:
+        shutil.rmtree(data_dir)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    (out / "profile.json").write_text(json.dumps(profile.fields, indent=2))
+    return {
+        "IPP_DATA_DIR": str(data_dir),
+        "IPP_PROFILE": profile.name,
+        "IPP_PROFILE_FILE": str(out / "profile.json"),
+        "IPP_EMBEDDED_WORKER": "true",
+    }
+
+
+def _tokens(station_env: dict[str, str]) -> dict[str, str]:
+    ipp(["db", "upgrade"], station_env)
+    return {
+        role: ipp(["token", "create", "--role", role, "--name", f"demo-{role}"], station_env)
+        .strip()
+        .splitlines()[-1]
+        for role in ROLES
+    }
+
+
+def run_demo(
+    profile: DemoProfile | str,
+    out: Path,
+    *,
+    console: Console | None = None,
+    keep_data: bool = False,
+) -> DemoResult:
+    console = console or Console()
+    started = time.monotonic()
+    profile = resolve_profile(profile) if isinstance(profile, str) else profile
+    out = out.resolve()
+    station_env = _station_env(profile, out, keep_data)
+    world, dataset = _prepare(profile, out, console)
+    tokens = _tokens(station_env)
+    console.print(
+        f"service data in {station_env['IPP_DATA_DIR']}; operator token {tokens['operator']}"
+    )
+    with running_service(station_env, out / "service.log") as url:
+        console.print(f"service running at {url} (docs at {url}/docs)")
+        with GroundStation(url, tokens["operator"]) as operator:
+            env = operator.create_environment(
+                name="demo",
+                width_m=world.width_m,
+                height_m=world.height_m,
+                resolution_m=world.resolution_m,
+            )
+            env_id = int(env["id"])
+            with console.status("uploading the evaluation set"):
+                upload_evaluation_set(
+                    operator,
+                    env_id,
+                    world,
+                    Camera(profile.camera_px, profile.half_fov_deg),
+                    profile.altitude_m,
+                    profile.eval_test_images,
+                    profile.eval_val_images,
+                    seed=profile.world_seed,
+                )
+            _pretrain(operator, env_id, dataset, console)
+            rows = run_campaign(
+                base_url=url,
+                operator_token=tokens["operator"],
+                vehicle_token=tokens["vehicle"],
+                annotator_tokens=tokens["annotator"],
+                world=world,
+                mission_spec=profile.mission_spec(),
+                missions=profile.missions,
+                env_id=env_id,
+                console=console,
+                training_timeout_s=3600.0,
+                poll_s=1.0,
+            )
+            seconds = time.monotonic() - started
+            report = _write_report(out, operator, env_id, rows, station_env, profile, seconds)
+    console.print(f"report: {report}  ({seconds / 60:.1f} min)")
+    return DemoResult(rows, report, seconds)
+
+
+def demo_command(
+    profile: Annotated[str, typer.Option(help="tiny | quick | paper")] = "quick",
+    missions: Annotated[int | None, typer.Option(help="Missions to fly")] = None,
+    out: Annotated[Path, typer.Option(help="Report folder")] = Path("demo-out"),
+    config: Annotated[Path | None, typer.Option(help="YAML/TOML file of profile fields")] = None,
+) -> None:
+    """The whole loop on the embedded default (SQLite, synthetic world, simulated annotator):
+    pretrain, fly, label, re-train; prints the per-mission table and writes a report."""
+    console = Console()
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        chosen = resolve_profile(profile, config=config, missions=missions)
+    except StationError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    result = run_demo(chosen, out, console=console)
+    failed = [r for r in result.rows if r.status != "done"]
+    if failed:
+        console.print(
+            f"[red]{len(failed)} mission(s) did not finish: {[r.error for r in failed]}[/red]"
+        )
+        raise typer.Exit(1)
