@@ -1,4 +1,8 @@
-"""The application factory: ``create_app(settings)``; the engine is made in the lifespan."""
+"""The application factory: ``create_app(settings)``; the engine is made in the lifespan.
+
+The service's own routers plus those of installed plugins (``ipp.routers`` entry points,
+e.g. the annotators' ``/labeling`` API), so the packages above the service compose into it
+without the service importing them."""
 
 from __future__ import annotations
 
@@ -6,8 +10,9 @@ import json
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from importlib.metadata import entry_points
 
-from fastapi import FastAPI
+from fastapi import APIRouter, FastAPI
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -78,6 +83,22 @@ class _TooLarge(Exception):
         self.seen = seen
 
 
+def plugin_routers() -> list[APIRouter]:
+    """Routers other packages contribute through the ``ipp.routers`` entry-point group (the
+    annotators' ``/labeling`` API): they import the service, the service names none of them.
+    A plugin that is installed but does not load is an error, never a missing route."""
+    routers = []
+    for entry in entry_points(group="ipp.routers"):
+        router = entry.load()
+        if not isinstance(router, APIRouter):
+            raise TypeError(
+                f"entry point {entry.name!r} ({entry.value}) of group ipp.routers is a "
+                f"{type(router).__name__}, not a fastapi.APIRouter"
+            )
+        routers.append(router)
+    return routers
+
+
 def create_app(
     settings: Settings | None = None, *, sessions: sessionmaker[Session] | None = None
 ) -> FastAPI:
@@ -111,14 +132,14 @@ def create_app(
         lifespan=lifespan,
     )
     install_error_handlers(app)
-    from labeling_api.router import router as labeling_router
     from service.api import environments, jobs, missions, pretraining
 
     app.include_router(environments.router)
     app.include_router(missions.router)
     app.include_router(jobs.router)
     app.include_router(pretraining.router)
-    app.include_router(labeling_router)
+    for router in plugin_routers():
+        app.include_router(router)
 
     @app.get("/health", tags=["meta"])
     def health() -> dict[str, str]:
