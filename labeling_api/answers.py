@@ -19,6 +19,7 @@ import numpy as np
 from sqlalchemy import bindparam, case, func, insert, select, update
 from sqlalchemy.orm import Session
 
+from labeling_api.counters import Change, count_answers
 from labeling_api.queue import HeldTask, hold_lease
 from service.core.errors import Unprocessable
 from service.core.images import decode_label_png
@@ -151,16 +152,17 @@ def submit_answers(
         )
 
     current = session.execute(
-        select(_queries.c.id, _queries.c.answered, _queries.c.class_id).where(
-            _queries.c.task_id == task_id, _queries.c.id.in_(latest)
-        )
+        select(
+            _queries.c.id, _queries.c.answered, _queries.c.class_id, _queries.c.answered_by_id
+        ).where(_queries.c.task_id == task_id, _queries.c.id.in_(latest))
     ).all()
     unknown = sorted(set(latest) - {row.id for row in current})
     if unknown:
         shown = ", ".join(str(q) for q in unknown[:10]) + (" ..." if len(unknown) > 10 else "")
         raise Unprocessable(f"query_id {shown} is not a query of label task {task_id}.")
 
-    changed = [row.id for row in current if not row.answered or row.class_id != latest[row.id]]
+    changed_rows = [r for r in current if not r.answered or r.class_id != latest[r.id]]
+    changed = [row.id for row in changed_rows]
     if changed:
         now = utcnow()
         session.execute(
@@ -177,6 +179,15 @@ def submit_answers(
                     "answered_at": now,
                 }
                 for q in changed
+            ],
+        )
+        # The progress counters, in the same transaction (labeling_api.counters).
+        count_answers(
+            session,
+            task_id=task_id,
+            annotator_id=annotator.id,
+            changes=[
+                Change(r.answered, r.class_id, r.answered_by_id, latest[r.id]) for r in changed_rows
             ],
         )
     total, answered = _counts(session, task_id)

@@ -1,4 +1,5 @@
-"""How far labelling has come, per mission and per annotator (aggregates only, no rows)."""
+"""How far labelling has come, per mission and per annotator: sums of the counters kept
+with the answers (``labeling_api.counters``), so the cost grows with tasks, not queries."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from sqlalchemy import ColumnElement, and_, case, func, select, true
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from labeling_api.schemas import AnnotatorProgress, MissionProgress, Progress
-from service.core.models import LabelTask, Mission, PixelAnswer, PixelQuery, Principal, utcnow
+from service.core.models import LabelCount, LabelTask, Mission, PixelQuery, Principal, utcnow
 
 
 def _count_if(condition: ColumnElement[bool] | InstrumentedAttribute[bool]) -> ColumnElement[int]:
@@ -24,6 +25,7 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
         LabelTask.lease_holder_id.is_not(None),
         LabelTask.lease_expires_at > now,
     )
+    # label_task's counters: one row per task (a frame), never the queries themselves.
     tasks = session.execute(
         select(
             LabelTask.mission_id,
@@ -31,94 +33,73 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
             func.count(LabelTask.id),
             _count_if(LabelTask.status == "done"),
             _count_if(leased),
+            func.coalesce(func.sum(LabelTask.query_count), 0),
+            func.coalesce(func.sum(LabelTask.answered_count), 0),
+            func.coalesce(func.sum(LabelTask.unsure_count), 0),
         )
         .join(Mission, Mission.id == LabelTask.mission_id)
         .where(_in_mission(mission_id))
         .group_by(LabelTask.mission_id, Mission.status)
         .order_by(LabelTask.mission_id)
-    )
-    queries: dict[int, tuple[int, int, int]] = {
-        mid: (n, answered, unsure)
-        for mid, n, answered, unsure in session.execute(
-            select(
-                LabelTask.mission_id,
-                func.count(PixelQuery.id),
-                _count_if(PixelQuery.answered),
-                _count_if(and_(PixelQuery.answered, PixelQuery.class_id.is_(None))),
-            )
-            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-            .where(_in_mission(mission_id))
+    ).all()
+    # Tasks made without a query count (by older code) are counted from their queries.
+    uncounted: dict[int, int] = {
+        mid: n
+        for mid, n in session.execute(
+            select(LabelTask.mission_id, func.count(PixelQuery.id))
+            .join(PixelQuery, PixelQuery.task_id == LabelTask.id)
+            .where(LabelTask.query_count.is_(None), _in_mission(mission_id))
             .group_by(LabelTask.mission_id)
         )
     }
-    out = []
-    for mid, status, n_tasks, n_done, n_leased in tasks:
-        n_queries, n_answered, n_unsure = queries.get(mid, (0, 0, 0))
-        out.append(
-            MissionProgress(
-                mission_id=mid,
-                status=status,
-                tasks=n_tasks,
-                tasks_done=n_done,
-                tasks_leased=n_leased,
-                queries=n_queries,
-                answered=n_answered,
-                unsure=n_unsure,
-            )
+    return [
+        MissionProgress(
+            mission_id=mid,
+            status=status,
+            tasks=n_tasks,
+            tasks_done=n_done,
+            tasks_leased=n_leased,
+            queries=int(n_queries) + uncounted.get(mid, 0),
+            answered=int(n_answered),
+            unsure=int(n_unsure),
         )
-    return out
+        for mid, status, n_tasks, n_done, n_leased, n_queries, n_answered, n_unsure in tasks
+    ]
 
 
 def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgress]:
-    answered_by = PixelQuery.answered_by_id
-    current: dict[int, tuple[int, int]] = {
-        who: (n, unsure)
-        for who, n, unsure in session.execute(
-            select(answered_by, func.count(PixelQuery.id), _count_if(PixelQuery.class_id.is_(None)))
-            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-            .where(PixelQuery.answered, answered_by.is_not(None), _in_mission(mission_id))
-            .group_by(answered_by)
-        )
-        if who is not None
-    }
-    given: dict[int, int] = {
-        who: n
-        for who, n in session.execute(
-            select(PixelAnswer.principal_id, func.count(PixelAnswer.id))
-            .join(PixelQuery, PixelQuery.id == PixelAnswer.query_id)
-            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-            .where(_in_mission(mission_id))
-            .group_by(PixelAnswer.principal_id)
-        )
-    }
-    # A task counts for everyone with a current answer in it, and for its mask's author;
-    # UNION (not UNION ALL) leaves one row per (annotator, task).
-    contributions = (
-        select(answered_by.label("who"), LabelTask.id.label("task_id"))
-        .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-        .where(PixelQuery.answered, answered_by.is_not(None), _in_mission(mission_id))
-        .union(
-            select(LabelTask.mask_by_id.label("who"), LabelTask.id.label("task_id")).where(
-                LabelTask.mask_by_id.is_not(None), _in_mission(mission_id)
-            )
-        )
-        .subquery()
-    )
-    tasks: dict[int, tuple[int, int, int]] = {
-        who: (n, n_done, n_masks)
-        for who, n, n_done, n_masks in session.execute(
+    counts = LabelCount
+    answers: dict[int, tuple[int, int, int, int, int]] = {
+        who: (int(n_tasks), int(n_done), int(given), int(answered), int(unsure))
+        for who, n_tasks, n_done, given, answered, unsure in session.execute(
             select(
-                contributions.c.who,
-                func.count(contributions.c.task_id),
-                _count_if(LabelTask.status == "done"),
-                _count_if(LabelTask.mask_by_id == contributions.c.who),
+                counts.principal_id,
+                _count_if(counts.answered > 0),
+                _count_if(and_(counts.answered > 0, LabelTask.status == "done")),
+                func.sum(counts.given),
+                func.sum(counts.answered),
+                func.sum(counts.unsure),
             )
-            .join(LabelTask, LabelTask.id == contributions.c.task_id)
-            .group_by(contributions.c.who)
+            .join(LabelTask, LabelTask.id == counts.task_id)
+            .where(_in_mission(mission_id))
+            .group_by(counts.principal_id)
+        )
+    }
+    # Dense tasks take no answers, so a task counts either through answers or a mask.
+    masks: dict[int, tuple[int, int]] = {
+        who: (int(n), int(n_done))
+        for who, n, n_done in session.execute(
+            select(
+                LabelTask.mask_by_id,
+                func.count(LabelTask.id),
+                _count_if(LabelTask.status == "done"),
+            )
+            .where(LabelTask.mask_by_id.is_not(None), _in_mission(mission_id))
+            .group_by(LabelTask.mask_by_id)
         )
         if who is not None
     }
-    ids = set(current) | set(given) | set(tasks)
+    ids = set(answers) | set(masks)
     names: dict[int, str] = {
         pid: name
         for pid, name in session.execute(
@@ -127,15 +108,17 @@ def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgr
     }
     out = []
     for who in sorted(ids):
-        n_answered, n_unsure = current.get(who, (0, 0))
-        n_tasks, n_done, n_masks = tasks.get(who, (0, 0, 0))
+        n_tasks, n_done, given, n_answered, n_unsure = answers.get(who, (0, 0, 0, 0, 0))
+        n_masks, n_masks_done = masks.get(who, (0, 0))
+        if not (n_tasks or given or n_masks):
+            continue
         out.append(
             AnnotatorProgress(
                 principal_id=who,
                 name=names.get(who, ""),
-                tasks=n_tasks,
-                tasks_done=n_done,
-                answers_given=given.get(who, 0),
+                tasks=n_tasks + n_masks,
+                tasks_done=n_done + n_masks_done,
+                answers_given=given,
                 answered=n_answered,
                 unsure=n_unsure,
                 masks=n_masks,

@@ -124,7 +124,13 @@ def seed_labelling_mission(
         )
         session.add(frame)
         session.flush()
-        task = LabelTask(mission_id=mission.id, frame_id=frame.id, kind=kind, status="open")
+        task = LabelTask(
+            mission_id=mission.id,
+            frame_id=frame.id,
+            kind=kind,
+            status="open",
+            query_count=queries_per_task if kind == "sparse" else 0,
+        )
         session.add(task)
         session.flush()
         frame_ids.append(frame.id)

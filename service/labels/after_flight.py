@@ -202,6 +202,7 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
                 frame_id=frame_id,
                 status="open",
                 kind="dense" if pixels is None else "sparse",
+                query_count=0 if pixels is None else len(pixels),  # progress counter (h11)
             )
             session.add(task)
             session.flush()
