@@ -46,6 +46,12 @@ class Settings(BaseSettings):
     job_stale_after_s: float = Field(default=60.0, gt=0)
     job_max_attempts: int = Field(default=3, ge=1)
     job_poll_s: float = Field(default=1.0, gt=0)
+    complete_stale_after_s: float = Field(
+        default=300.0,
+        gt=0,
+        description="A mission 'completing' this long without progress (its service "
+        "died mid-way) may be completed again.",
+    )
 
     train_accelerator: str = "auto"
     train_devices: str = "auto"

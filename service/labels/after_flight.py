@@ -4,11 +4,14 @@ module reads frames, runs them, and stores tasks and labels."""
 
 from __future__ import annotations
 
+import datetime as dt
+import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import func, insert, select
+from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
@@ -18,6 +21,7 @@ from service.core.models import (
     Environment,
     Frame,
     LabelTask,
+    MapSnapshot,
     Mission,
     PixelQuery,
     PseudoLabel,
@@ -30,6 +34,8 @@ from service.maps.semantic_map import footprint_window
 from service.missions.flights import get_environment, get_mission
 from service.perception.mc_dropout import predict_image
 from service.runtime import Runtime
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -158,74 +164,231 @@ def pseudo_spec(mission: Mission) -> PseudoSpec:
     )
 
 
-def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
-    """End a flight. Heavy work (inference, rendering) runs before the one write transaction,
-    which re-checks the mission is still flying, so a refused or failed call stores nothing."""
-    with runtime.sessions() as session:
-        mission = get_mission(session, mission_id)
-        env = get_environment(session, mission.environment_id)
-        _check_flying(mission)
-    area = runtime.refresh_area(env)
-    with runtime.sessions() as session:
-        version, model = runtime.model(session, env)
-        waypoint_frames = session.execute(
-            select(Frame.id, Frame.image_png)
-            .where(Frame.mission_id == mission.id, Frame.kind == "waypoint")
-            .order_by(Frame.seq)
-        ).all()
-    rng = np.random.default_rng([mission.seed, mission.id])
-    queries = [
-        (
-            frame_id,
-            human_queries(
-                model,
-                png,
-                strategy=mission.human_strategy,
-                alpha=mission.human_alpha,
-                beta=mission.human_beta,
-                samples=runtime.profile.mc_samples,
-                rng=rng,
-                void_id=env.void_id,
-                seed=frame_id,
-            ),
+# Rows per write transaction while a flight is completed: bounded, so no transaction holds
+# SQLite's single write lock for long (about 20-50 ms each) and other writers interleave.
+WRITE_CHUNK_ROWS = 20_000
+# A completing claim is renewed at least this often while its selection runs.
+_RENEW_S = 5.0
+
+
+@dataclass
+class _Claim:
+    """This call's hold on a mission being completed: the mission's ``completed_at`` stamp,
+    renewed as the work goes on; a stale stamp (its process died) may be taken over."""
+
+    mission_id: int
+    stamp: dt.datetime
+    renewed: float
+
+    def renew(self, session: Session) -> None:
+        """Check the claim is still this call's and renew it (in the caller's transaction)."""
+        now = utcnow()
+        done = session.execute(
+            update(Mission)
+            .where(
+                Mission.id == self.mission_id,
+                Mission.status == "completing",
+                Mission.completed_at == self.stamp,
+            )
+            .values(completed_at=now)
         )
-        for frame_id, png in waypoint_frames
-    ]
-    pseudo = render_pseudo_labels(runtime.sessions, env, area, pseudo_spec(mission))
-    snap = snapshot(area, mission_id=mission.id, kind="mission_end")
+        if done.rowcount != 1:  # type: ignore[attr-defined]
+            raise Conflict(
+                f"Mission {self.mission_id} was taken over by another completion; this one stops."
+            )
+        self.stamp, self.renewed = now, time.monotonic()
+
+
+def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
+    """End a flight: the mission is claimed (``flying`` → ``completing``) in one short
+    transaction, the selection (MC inference, region impurity, pseudo-label rendering) runs
+    outside any transaction, the tasks, queries and pseudo labels are inserted in bounded
+    chunks, and one short transaction opens the tasks and moves the mission to
+    ``labelling``. A failure puts the mission back to ``flying`` with nothing stored; a
+    process that died mid-way leaves a ``completing`` claim that a later call takes over
+    once it is ``complete_stale_after_s`` old."""
+    claim = _claim(runtime, mission_id)
+    try:
+        with runtime.sessions() as session:
+            mission = get_mission(session, mission_id)
+            env = get_environment(session, mission.environment_id)
+        _discard_partial(runtime, claim)
+        queries, pseudo, snap, version = _select(runtime, env, mission, claim)
+        _insert_tasks(runtime, claim, queries)
+        for chunk in _pseudo_chunks(pseudo):
+            with runtime.unit_of_work() as session:
+                claim.renew(session)
+                store_pseudo_labels(
+                    session,
+                    chunk,
+                    model_version_id=version,
+                    after_mission_id=mission_id,
+                    strategy=mission.pseudo_strategy,
+                )
+    except BaseException:
+        _release(runtime, claim)
+        raise
     with runtime.unit_of_work() as session:
         mission = get_mission(session, mission_id, for_update=True)
-        _check_flying(mission)
-        for frame_id, pixels in queries:
-            task = LabelTask(
-                mission_id=mission.id,
-                frame_id=frame_id,
-                status="open",
-                kind="dense" if pixels is None else "sparse",
-            )
-            session.add(task)
-            session.flush()
-            if pixels is not None and len(pixels):
-                session.execute(
-                    insert(PixelQuery),
-                    [
-                        {"task_id": task.id, "row": int(r), "col": int(c), "answered": False}
-                        for r, c in pixels
-                    ],
-                )
-            elif pixels is not None:
-                task.status, task.completed_at = "done", utcnow()
-        store_pseudo_labels(
-            session,
-            pseudo,
-            model_version_id=version,
-            after_mission_id=mission.id,
-            strategy=mission.pseudo_strategy,
+        claim.renew(session)
+        session.execute(
+            update(LabelTask)
+            .where(LabelTask.mission_id == mission_id, LabelTask.status == "pending")
+            .values(status="open")
         )
         session.add(snap)
         mission.status, mission.completed_at = "labelling", utcnow()
         session.flush()
         mission_labels_done(session, mission, max_attempts=runtime.settings.job_max_attempts)
+
+
+def _claim(runtime: Runtime, mission_id: int) -> _Claim:
+    with runtime.unit_of_work() as session:
+        mission = get_mission(session, mission_id, for_update=True)
+        now = utcnow()
+        stale = now - dt.timedelta(seconds=runtime.settings.complete_stale_after_s)
+        if mission.status == "completing" and (
+            mission.completed_at is None or mission.completed_at < stale
+        ):
+            log.warning("mission %s: taking over a stale completion", mission_id)
+        elif mission.status == "completing":
+            raise Conflict(
+                f"Mission {mission_id} is being completed already (since "
+                f"{mission.completed_at.isoformat() if mission.completed_at else '?'})."
+            )
+        else:
+            _check_flying(mission)
+        mission.status, mission.completed_at = "completing", now
+    return _Claim(mission_id, now, time.monotonic())
+
+
+def _select(
+    runtime: Runtime, env: Environment, mission: Mission, claim: _Claim
+) -> tuple[
+    list[tuple[int, npt.NDArray[np.int64] | None]], list[FramePseudo], MapSnapshot, int | None
+]:
+    """The selection work, outside any write transaction (frames read one at a time)."""
+    area = runtime.refresh_area(env)
+    with runtime.sessions() as session:
+        version, model = runtime.model(session, env)
+    with runtime.sessions() as session:
+        frame_ids = session.scalars(
+            select(Frame.id)
+            .where(Frame.mission_id == mission.id, Frame.kind == "waypoint")
+            .order_by(Frame.seq)
+        ).all()
+    rng = np.random.default_rng([mission.seed, mission.id])
+    queries: list[tuple[int, npt.NDArray[np.int64] | None]] = []
+    for frame_id in frame_ids:
+        with runtime.sessions() as session:
+            png = session.scalar(select(Frame.image_png).where(Frame.id == frame_id))
+        assert png is not None
+        queries.append(
+            (
+                frame_id,
+                human_queries(
+                    model,
+                    png,
+                    strategy=mission.human_strategy,
+                    alpha=mission.human_alpha,
+                    beta=mission.human_beta,
+                    samples=runtime.profile.mc_samples,
+                    rng=rng,
+                    void_id=env.void_id,
+                    seed=frame_id,
+                ),
+            )
+        )
+        if time.monotonic() - claim.renewed > _RENEW_S:
+            with runtime.unit_of_work() as session:
+                claim.renew(session)
+    pseudo = render_pseudo_labels(runtime.sessions, env, area, pseudo_spec(mission))
+    snap = snapshot(area, mission_id=mission.id, kind="mission_end")
+    return queries, pseudo, snap, version
+
+
+def _insert_tasks(
+    runtime: Runtime, claim: _Claim, queries: list[tuple[int, npt.NDArray[np.int64] | None]]
+) -> None:
+    """One ``pending`` task per waypoint frame (not leasable until the mission opens them),
+    its queries inserted ``WRITE_CHUNK_ROWS`` at a time, one executemany per chunk."""
+    for frame_id, pixels in queries:
+        with runtime.unit_of_work() as session:
+            claim.renew(session)
+            empty = pixels is not None and len(pixels) == 0
+            task = LabelTask(
+                mission_id=claim.mission_id,
+                frame_id=frame_id,
+                status="done" if empty else "pending",
+                kind="dense" if pixels is None else "sparse",
+                completed_at=utcnow() if empty else None,
+            )
+            session.add(task)
+            session.flush()
+            task_id = task.id
+        if pixels is None or empty:
+            continue
+        for start in range(0, len(pixels), WRITE_CHUNK_ROWS):
+            rows = pixels[start : start + WRITE_CHUNK_ROWS]
+            with runtime.unit_of_work() as session:
+                claim.renew(session)
+                session.execute(
+                    insert(PixelQuery),
+                    [
+                        {"task_id": task_id, "row": int(r), "col": int(c), "answered": False}
+                        for r, c in rows.tolist()
+                    ],
+                )
+
+
+def _pseudo_chunks(pseudo: list[FramePseudo]) -> list[list[FramePseudo]]:
+    chunks: list[list[FramePseudo]] = [[]]
+    size = 0
+    for label in pseudo:
+        if chunks[-1] and size + len(label.pixels) > WRITE_CHUNK_ROWS:
+            chunks.append([])
+            size = 0
+        chunks[-1].append(label)
+        size += len(label.pixels)
+    return [c for c in chunks if c]
+
+
+def _discard_partial(runtime: Runtime, claim: _Claim) -> None:
+    """Remove what an interrupted completion of the mission stored (a completing mission has
+    no rows of its own yet): queries in bounded chunks, then tasks and pseudo labels."""
+    mission_id = claim.mission_id
+    tasks = select(LabelTask.id).where(LabelTask.mission_id == mission_id)
+    while True:
+        with runtime.unit_of_work() as session:
+            claim.renew(session)
+            chunk = (
+                select(PixelQuery.id)
+                .where(PixelQuery.task_id.in_(tasks))
+                .limit(WRITE_CHUNK_ROWS)
+                .scalar_subquery()
+            )
+            deleted = session.execute(delete(PixelQuery).where(PixelQuery.id.in_(chunk)))
+            if deleted.rowcount == 0:  # type: ignore[attr-defined]
+                session.execute(delete(LabelTask).where(LabelTask.mission_id == mission_id))
+                session.execute(
+                    delete(PseudoLabel).where(PseudoLabel.after_mission_id == mission_id)
+                )
+                return
+
+
+def _release(runtime: Runtime, claim: _Claim) -> None:
+    """A completion that failed: what it stored goes, and the mission is flying again."""
+    try:
+        _discard_partial(runtime, claim)
+        with runtime.unit_of_work() as session:
+            claim.renew(session)
+            session.execute(
+                update(Mission)
+                .where(Mission.id == claim.mission_id)
+                .values(status="flying", completed_at=None)
+            )
+    except Exception:  # taken over, or the database is gone: the claim goes stale instead
+        log.exception("mission %s: could not undo a failed completion", claim.mission_id)
 
 
 def _check_flying(mission: Mission) -> None:

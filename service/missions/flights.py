@@ -50,7 +50,9 @@ def pose_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
 
 def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -> Mission:
     flying = session.scalar(
-        select(Mission.id).where(Mission.environment_id == env.id, Mission.status == "flying")
+        select(Mission.id).where(
+            Mission.environment_id == env.id, Mission.status.in_(("flying", "completing"))
+        )
     )
     if flying is not None:
         raise Conflict(

@@ -1,0 +1,173 @@
+"""Completing a flight never holds the write lock for long: the selection runs outside any
+transaction and the rows go in bounded chunks; a failed completion stores nothing and the
+mission flies again; a completion whose process died is taken over once stale. On a real
+SQLite file (one transaction is one write lock there), counting rows per transaction."""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import Engine, delete, event, func, insert, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.errors import Conflict
+from service.core.migrate import upgrade
+from service.core.models import Frame, Job, LabelTask, Mission, PixelQuery, utcnow
+from service.core.settings import Settings
+from service.labels import after_flight
+from service.profiles import settings_profile
+from service.runtime import Runtime
+from tests.seed import seed_labelled_area
+
+ALPHA = 1500
+FRAMES = 3
+
+
+@pytest.fixture
+def file_settings(tmp_path: Path) -> Settings:
+    settings = Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False,
+                        cache_dir=tmp_path / "cache")
+    settings.data_dir.mkdir(parents=True)
+    upgrade(settings.effective_database_url)
+    return settings
+
+
+@pytest.fixture
+def engine(file_settings: Settings) -> Iterator[Engine]:
+    engine = engine_from_settings(file_settings)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture
+def runtime(engine: Engine, file_settings: Settings) -> Runtime:
+    settings = file_settings
+    return Runtime(settings=settings, profile=settings_profile(settings),
+                   sessions=make_sessionmaker(engine))
+
+
+@pytest.fixture
+def mission_id(runtime: Runtime) -> int:
+    """A flying mission with FRAMES waypoint frames (48² px) and no tasks yet."""
+    with unit_of_work(runtime.sessions) as session:
+        seeded = seed_labelled_area(session, frames=FRAMES, queries=0, status="flying")
+        session.execute(delete(LabelTask).where(LabelTask.mission_id == seeded.mission_id))
+        session.execute(
+            update(Mission)
+            .where(Mission.id == seeded.mission_id)
+            .values(human_strategy="random", human_alpha=ALPHA, pseudo_strategy="none")
+        )
+        return seeded.mission_id
+
+
+class RowsPerTransaction:
+    """Rows written by each transaction (executemany counts its parameter sets)."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.current = 0
+        self.done: list[int] = []
+        event.listen(engine, "before_cursor_execute", self._execute)
+        event.listen(engine, "commit", self._end)
+        event.listen(engine, "rollback", self._end)
+
+    def _execute(self, _conn: Any, _cursor: Any, statement: str, parameters: Any,
+                 _context: Any, executemany: bool) -> None:
+        if statement.lstrip().upper().startswith(("INSERT", "UPDATE", "DELETE")):
+            self.current += len(parameters) if executemany else 1
+
+    def _end(self, _conn: Any) -> None:
+        if self.current:
+            self.done.append(self.current)
+        self.current = 0
+
+
+def counts(sessions: sessionmaker[Session], mission_id: int) -> tuple[str, int, int]:
+    with sessions() as session:
+        status = session.scalar(select(Mission.status).where(Mission.id == mission_id))
+        tasks = session.scalar(
+            select(func.count()).select_from(LabelTask).where(LabelTask.mission_id == mission_id)
+        )
+        queries = session.scalar(
+            select(func.count())
+            .select_from(PixelQuery)
+            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
+            .where(LabelTask.mission_id == mission_id)
+        )
+    assert status is not None and tasks is not None and queries is not None
+    return status, tasks, queries
+
+
+def test_completion_writes_in_bounded_transactions(
+    engine: Engine, runtime: Runtime, mission_id: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(after_flight, "WRITE_CHUNK_ROWS", 400)
+    rows = RowsPerTransaction(engine)
+    after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
+    assert sum(rows.done) >= FRAMES * ALPHA
+    # Every transaction stayed small: a chunk of queries plus the claim's renewal.
+    assert max(rows.done) <= 400 + 2, sorted(rows.done)[-5:]
+    with runtime.sessions() as session:
+        statuses = set(session.scalars(
+            select(LabelTask.status).where(LabelTask.mission_id == mission_id)).all())
+    assert statuses == {"open"}
+
+
+def test_a_failed_completion_stores_nothing_and_the_mission_flies_again(
+    runtime: Runtime, mission_id: int
+) -> None:
+    with unit_of_work(runtime.sessions) as session:  # the last frame's image is unreadable
+        last = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission_id))
+        session.execute(update(Frame).where(Frame.id == last).values(image_png=b"not a png"))
+    with pytest.raises(Exception):  # noqa: B017 - whatever the decoder raises
+        after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    assert counts(runtime.sessions, mission_id) == ("flying", 0, 0)
+
+
+def test_a_completing_mission_is_refused_until_its_claim_is_stale(
+    runtime: Runtime, mission_id: int
+) -> None:
+    """A completion that died after inserting part of its rows: a second call is refused
+    while the claim is fresh, then takes over, discards the leftovers and completes."""
+    with unit_of_work(runtime.sessions) as session:
+        frame_id = session.scalar(select(Frame.id).where(Frame.mission_id == mission_id))
+        task = LabelTask(mission_id=mission_id, frame_id=frame_id, kind="sparse",
+                         status="pending")
+        session.add(task)
+        session.flush()
+        session.execute(insert(PixelQuery), [
+            {"task_id": task.id, "row": r, "col": 0, "answered": False} for r in range(40)])
+        session.execute(update(Mission).where(Mission.id == mission_id)
+                        .values(status="completing", completed_at=utcnow()))
+    with pytest.raises(Conflict, match="being completed"):
+        after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    assert counts(runtime.sessions, mission_id) == ("completing", 1, 40)
+    stale = utcnow() - dt.timedelta(seconds=runtime.settings.complete_stale_after_s + 1)
+    with unit_of_work(runtime.sessions) as session:
+        session.execute(update(Mission).where(Mission.id == mission_id)
+                        .values(completed_at=stale))
+    after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
+    with runtime.sessions() as session:
+        assert session.scalar(select(func.count()).select_from(Job)) == 0  # nothing answered
+
+
+def test_a_new_mission_waits_for_the_completion(runtime: Runtime, mission_id: int) -> None:
+    from service.core.schemas import MissionCreate
+    from service.missions.flights import create_mission, get_environment
+
+    with unit_of_work(runtime.sessions) as session:
+        session.execute(update(Mission).where(Mission.id == mission_id)
+                        .values(status="completing", completed_at=utcnow()))
+    with unit_of_work(runtime.sessions) as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        env = get_environment(session, mission.environment_id)
+        with pytest.raises(Conflict, match="still flying"):
+            create_mission(session=session, env=env,
+                           spec=MissionCreate(budget_s=100, altitude_m=14.4, camera_px=48))
