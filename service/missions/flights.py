@@ -74,7 +74,9 @@ def create_mission(
     *, session: Session, env: Environment, spec: MissionCreate, vehicle_id: int | None = None
 ) -> Mission:
     flying = session.scalar(
-        select(Mission.id).where(Mission.environment_id == env.id, Mission.status == "flying")
+        select(Mission.id).where(
+            Mission.environment_id == env.id, Mission.status.in_(("flying", "completing"))
+        )
     )
     if flying is not None:
         raise Conflict(
