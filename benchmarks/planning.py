@@ -2,7 +2,9 @@
 
 Run: .venv/bin/python benchmarks/planning.py
 Prints: fusing one 400 x 400 frame (K = 7), map memory, one planning step with all frontier
-candidates (vs. a dense cv2.integral baseline), and the per-candidate scoring cost for several
+candidates with the tables rebuilt and as the service runs it (tables kept up to date by the
+perception pipeline, vs. the rebuilt step measured in the same run; and vs. a dense cv2.integral
+baseline), and the per-candidate scoring cost for several
 footprint sides (vs. direct window sums).
 """
 
@@ -15,12 +17,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from benchmarks.machine import print_machine
+from service.maps.area import AreaMap
 from service.maps.semantic_map import SemanticMap, Window
 from service.missions.frontier import (
     _TILE,
+    ScoreTables,
     _active_tiles,
     _scores,
-    _SparsePrefix,
     frontier_candidates,
     information_scores,
     plan_next_waypoint,
@@ -76,6 +80,7 @@ def naive_scores(value: np.ndarray, centers: np.ndarray, side: int) -> np.ndarra
 
 def main() -> None:
     rng = np.random.default_rng(0)
+    print_machine()
     print(f"OpenCV threads: {cv2.getNumThreads()}")
     t0 = time.perf_counter()
     m = SemanticMap(H, W, K)
@@ -126,9 +131,52 @@ def main() -> None:
     plan_ms = median_ms(step, 7)
     cands = frontier_candidates(known, 100)
     print(
-        f"planning step: {plan_ms:.1f} ms median, {len(cands)} frontier candidates, "
-        f"best {result[-1]}"
+        f"planning step, tables rebuilt per step: {plan_ms:.1f} ms median, {len(cands)} "
+        f"frontier candidates, best {result[-1]}"
     )
+    # The service's step: the live map (AreaMap) keeps its observed mask and Eq. 2 tables; the
+    # perception pipeline rebuilds the tile rows a batch touched right after fusing it (off the
+    # request path), so next-waypoint only traces frontiers and scores. Hops of 100 m: a
+    # waypoint and 4 in-between frames, fused in one batch.
+    area = AreaMap(0, None, m, last_frame_id=0)
+    with area.lock:
+        area.score_tables(0.2, area.observed())  # the first step of a model version builds them
+    steps, refresh = [], []
+    frame_id = 0
+    for hop in range(7):
+        r0 = int(rng.integers(0, H - FRAME - 700))
+        c0 = int(rng.integers(0, W - FRAME))
+        for k in range(5):  # frames along a vertical 100 m (667-cell) hop
+            frame_id += 1
+            win = Window(r0 + k * 133, c0, FRAME, FRAME)
+            area.fuse(win, *frames[k % 4], training=k == 4, frame_id=frame_id)
+        t0 = time.perf_counter()
+        with area.lock:
+            area.refresh_tables()
+        refresh.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        with area.lock:
+            observed = area.observed()
+            plan_next_waypoint(
+                known=observed,
+                uncertainty=m.uncertainty,
+                train_count=m.train_hits,
+                current_rc=(3000, 3000),
+                budget_left_s=1800.0,
+                resolution_m=0.15,
+                footprint_cells=FRAME,
+                rng=np.random.default_rng(hop),
+                tables=area.score_tables(0.2, observed),
+            )
+        steps.append(time.perf_counter() - t0)
+    step_ms = float(np.median(steps) * 1e3)
+    print(
+        f"planning step as the service runs it (tables kept by the pipeline): {step_ms:.1f} ms "
+        f"median = {step_ms / plan_ms:.2f} x the uncached step (target <= 50 ms); the pipeline's "
+        f"table refresh after a 5-frame batch: {np.median(refresh) * 1e3:.1f} ms median"
+    )
+    known, uncertainty, train = m.observed, m.uncertainty, m.train_hits
+    cands = frontier_candidates(known, 100)
     unknown = ~known
     dense_ms = median_ms(lambda: dense_scores(unknown, uncertainty, train, cands, FRAME, 0.2), 3)
     contour_ms = median_ms(
@@ -147,9 +195,9 @@ def main() -> None:
     value = np.where(unknown, np.float32(0.2), uncertainty / np.maximum(train, 1))
     many = np.stack([rng.integers(0, H, 20000), rng.integers(0, W, 20000)], axis=1)
     build_ms = median_ms(
-        lambda: _SparsePrefix(known, uncertainty, train, 0.2, _active_tiles(known, _TILE)), 3
+        lambda: ScoreTables(known, uncertainty, train, 0.2, _active_tiles(known, _TILE)), 3
     )
-    prefix = _SparsePrefix(known, uncertainty, train, 0.2, _active_tiles(known, _TILE))
+    prefix = ScoreTables(known, uncertainty, train, 0.2, _active_tiles(known, _TILE))
     print(f"per-candidate scoring cost (prefix tables built once in {build_ms:.1f} ms):")
     for side in (100, 400, 1600):
         ours = median_ms(lambda s=side: _scores(prefix, (H, W), many, s, 0.2), 5)

@@ -46,8 +46,10 @@ class AreaMap:
     # Held while frames are fetched and fused, so concurrent uploads fuse in id order and
     # none is skipped (a later frame fused first would move last_frame_id past an earlier one).
     ingest: threading.Lock = field(default_factory=threading.Lock)
-    # The planner's Eq. 2 tables per c_u, and the tile rows each one has yet to catch up on.
+    # The planner's Eq. 2 tables per c_u, and the tile rows each one has yet to catch up on;
+    # the observed mask (map.observed) kept in step with fusion instead of recomputed per step.
     _tables: dict[float, tuple[ScoreTables, set[int]]] = field(default_factory=dict)
+    _known: npt.NDArray[np.bool_] | None = None
 
     def fuse(
         self,
@@ -63,13 +65,30 @@ class AreaMap:
                 return  # already in (a retried upload, or a rebuild that got there first)
             self.map.fuse(window, probs, uncertainty, training=training)
             self.last_frame_id = frame_id
+            if self._known is not None:
+                r0, c0 = max(window.row0, 0), max(window.col0, 0)
+                r1, c1 = window.row0 + window.rows, window.col0 + window.cols
+                self._known[r0:r1, c0:c1] = self.map.hits[r0:r1, c0:c1] > 0
             for tables, dirty in self._tables.values():
                 dirty.update(tables.tile_rows(window.row0, window.row0 + window.rows))
+
+    def observed(self) -> npt.NDArray[np.bool_]:
+        """``map.observed``, kept up to date as frames are fused (call with ``lock`` held; the
+        caller must not write to it)."""
+        if self._known is None:
+            self._known = self.map.observed
+        return self._known
+
+    def refresh_tables(self) -> None:
+        """Bring every kept Eq. 2 table up to date (the pipeline calls this after a batch, so
+        the planner finds them ready). Call with ``lock`` held."""
+        for c_u in list(self._tables):
+            self.score_tables(c_u, self.observed())
 
     def score_tables(self, c_u: float, known: npt.NDArray[np.bool_]) -> ScoreTables:
         """The planner's Eq. 2 tables of this map for ``c_u``, brought up to date with the
         frames fused since they were last asked for (only the tile rows those touched are
-        rebuilt). ``known`` is ``map.observed``; call with ``lock`` held."""
+        rebuilt). ``known`` is :meth:`observed`; call with ``lock`` held."""
         held = self._tables.get(c_u)
         m = self.map
         if held is None:
@@ -157,6 +176,8 @@ def fuse_next_batch(
         ):
             window = footprint_window(x, y, z, half_fov, env.resolution_m)
             area.fuse(window, probs, unc, training=kind == "waypoint", frame_id=frame_id)
+        with area.lock:
+            area.refresh_tables()  # the planner's tables follow the map, off the request path
         return len(rows)
 
 

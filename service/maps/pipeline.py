@@ -179,6 +179,10 @@ class PerceptionPipeline:
             env = session.get(Environment, env_id)
             if env is None:
                 return 0
+            # End this read before the runtime's lock is taken: on SQLite every transaction
+            # holds the write lock, and a request holding the runtime's lock may be waiting
+            # for it (a lock-order deadlock that only the busy timeout would break).
+            session.commit()
             area = self._area(session, env)
             _version, model = self._model(session, env)
         n = fuse_next_batch(self._sessions, env, area, model, self._samples, batch=self._batch)

@@ -277,7 +277,7 @@ def next_waypoint(
     result: flight.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
-            known = area.map.observed
+            known = area.observed()
             result = frontier.plan_next_waypoint(
                 known=known,
                 uncertainty=area.map.uncertainty,
