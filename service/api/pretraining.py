@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, File, Form, UploadFile
 from pydantic import BaseModel
 
-from service.api.deps import AnyRole, Operator, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.jobs import job_out
 from service.core.errors import ERROR_RESPONSES, Conflict, NotFound, Unprocessable
 from service.core.images import sha256
@@ -39,7 +39,7 @@ class PretrainingRunCreate(BaseModel):
 
 @router.post("/environments/{env_id}/pretraining-images", status_code=201)
 def upload_pretraining_image(
-    env_id: int,
+    env_id: IdPath,
     image: Annotated[UploadFile, File(description="RGB PNG")],
     labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
     split: Annotated[Literal["train", "val"], Form()],
@@ -79,7 +79,7 @@ def upload_pretraining_image(
 
 @router.post("/environments/{env_id}/pretraining-runs", status_code=201)
 def queue_pretraining_run(
-    env_id: int,
+    env_id: IdPath,
     spec: PretrainingRunCreate,
     session: SessionDep,
     runtime: RuntimeDep,
@@ -101,7 +101,7 @@ def queue_pretraining_run(
 
 
 @router.get("/pretraining-runs/{run_id}")
-def get_pretraining_run(run_id: int, session: SessionDep, _who: AnyRole) -> JobOut:
+def get_pretraining_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
     """Status, progress (epoch, val mIoU), result and error of a pretraining run."""
     job = session.get(Job, run_id)
     if job is None or job.kind != "pretrain":
