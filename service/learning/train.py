@@ -8,13 +8,15 @@ devices from its own process, never inside the web server.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import logging
+import math
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -24,15 +26,21 @@ from lightning.pytorch.callbacks import Callback, EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, Logger, TensorBoardLogger
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
-from torchmetrics.classification import MulticlassConfusionMatrix
 
-from service.learning.data import LabelledImage, SegmentationDataModule, SegmentationDataset
-from service.learning.module import SegmentationModule, real_class_argmax
+from service.learning.data import (
+    EpochMode,
+    LabelledImage,
+    SegmentationDataModule,
+    SegmentationDataset,
+)
+from service.learning.module import LossMode, SegmentationModule, real_class_argmax
+from service.perception.mc_dropout import mc_predict
 
 __all__ = [
     "EvalResult",
     "FitResult",
     "TrainConfig",
+    "bootstrap_miou_ci",
     "evaluate",
     "fit",
     "mc_dropout_weight_decay",
@@ -58,8 +66,20 @@ class TrainConfig(BaseModel):
     n_pseudo: int | None = Field(None, ge=1, description="pseudo images per mixed batch")
     max_epochs: int = Field(50, ge=1)
     min_epochs: int = Field(1, ge=0)
-    patience: int = Field(10, ge=1, description="validation epochs without mIoU gain")
+    patience: int = Field(
+        10, ge=1, description="validation epochs without mIoU gain, counted after the warm-up"
+    )
     lr: float = Field(1e-3, gt=0.0, description="maximum of the one-cycle schedule")
+    lr_initial: float | None = Field(None, gt=0.0, description="one-cycle start (None: lr/25)")
+    lr_final: float | None = Field(None, gt=0.0, description="one-cycle end (None: start/1e4)")
+    warmup_epochs: int | None = Field(
+        None, ge=1, description="one-cycle rise; None: 30 % of max_epochs (torch's default)"
+    )
+    epoch: EpochMode = Field("human", description="an epoch over the human or the longer loader")
+    loss: LossMode = Field("eq3", description="Eq. 3 (human mean + pseudo mean) or one joint mean")
+    val_smoothing: int = Field(
+        1, ge=1, description="select and stop on the mean val mIoU of the last k validations"
+    )
     weight_decay: float | None = Field(
         None, ge=0.0, description="None: the MC-dropout prior (1 - p) / (2N)"
     )
@@ -88,6 +108,44 @@ class EvalResult:
     accuracy: float
     per_class_iou: dict[int, float]  # real classes present in GT or prediction only
     confusion: npt.NDArray[np.int64]  # [K, K], rows = ground truth, cols = prediction
+    per_image_confusion: npt.NDArray[np.int64] | None = None  # [N, K, K], images in input order
+    miou_ci: tuple[float, float] | None = None  # bootstrap interval over the images
+
+
+def _miou_of(confusions: npt.NDArray[np.float64], void_id: int) -> npt.NDArray[np.float64]:
+    """mIoU of each [.., K, K] confusion matrix, as metrics_from_confusion computes it."""
+    tp = np.diagonal(confusions, axis1=-2, axis2=-1)
+    union = confusions.sum(-1) + confusions.sum(-2) - tp
+    real = np.arange(confusions.shape[-1]) != void_id
+    present = (union > 0) & real
+    iou = np.where(present, tp / np.where(union > 0, union, 1.0), 0.0)
+    n = present.sum(-1)
+    return np.where(n > 0, iou.sum(-1) / np.maximum(n, 1), 0.0)
+
+
+def bootstrap_miou_ci(
+    per_image_confusion: npt.NDArray[np.integer],
+    *,
+    void_id: int = 0,
+    resamples: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mIoU over test images: resample the images with
+    replacement, pool their confusion matrices, take the mIoU; the (1 ± level) / 2 quantiles."""
+    conf = np.asarray(per_image_confusion, np.float64)
+    if conf.ndim != 3 or conf.shape[1] != conf.shape[2] or conf.shape[0] == 0:
+        raise ValueError(f"per_image_confusion has shape {conf.shape}; expected [N>0, K, K]")
+    if not 0 < level < 1 or resamples < 1:
+        raise ValueError(f"level {level} must lie in (0, 1) and resamples {resamples} be >= 1")
+    n, k = conf.shape[0], conf.shape[1]
+    rng = np.random.default_rng(seed)
+    # How often each image is drawn in each resample: [B, N] multinomial counts.
+    counts = rng.multinomial(n, np.full(n, 1.0 / n), size=resamples).astype(np.float64)
+    pooled = (counts @ conf.reshape(n, k * k)).reshape(resamples, k, k)
+    mious = _miou_of(pooled, void_id)
+    lo, hi = np.quantile(mious, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
 
 
 def mc_dropout_weight_decay(dropout_p: float, n_train: int) -> float:
@@ -108,6 +166,27 @@ class _ProgressCallback(Callback):
             return
         value = trainer.callback_metrics.get("val/miou")
         self.progress(trainer.current_epoch, None if value is None else float(value))
+
+
+def warmup_epochs(config: TrainConfig) -> int:
+    """Epochs of the one-cycle rise: the configured ones, else torch's 30 % of max_epochs."""
+    if config.warmup_epochs is not None:
+        return min(config.warmup_epochs, config.max_epochs)
+    return math.ceil(0.3 * config.max_epochs)
+
+
+class EarlyStoppingAfterWarmup(EarlyStopping):
+    """Early stopping that neither counts nor fires before the learning-rate warm-up ends: a
+    rising one-cycle rate makes validation worse before it makes it better."""
+
+    def __init__(self, *, warmup_epochs: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.warmup_epochs = warmup_epochs
+
+    def _run_early_stopping_check(self, trainer: L.Trainer) -> None:
+        if trainer.current_epoch + 1 <= self.warmup_epochs:  # epochs 0 .. warmup - 1
+            return
+        super()._run_early_stopping_check(trainer)
 
 
 def _load_net_weights(module: SegmentationModule, checkpoint: Path) -> None:
@@ -153,6 +232,7 @@ def fit(
     weight_decay = config.weight_decay
     if weight_decay is None:
         weight_decay = mc_dropout_weight_decay(config.dropout_p, len(train))
+    warmup = warmup_epochs(config)
     module = SegmentationModule(
         width=config.width,
         num_classes=config.num_classes,
@@ -160,6 +240,11 @@ def fit(
         void_id=config.void_id,
         lr=config.lr,
         weight_decay=weight_decay,
+        lr_initial=config.lr_initial,
+        lr_final=config.lr_final,
+        warmup_share=min(warmup / config.max_epochs, 0.99),
+        loss=config.loss,
+        val_smoothing=config.val_smoothing,
     )
     if init_checkpoint is not None:
         _load_net_weights(module, Path(init_checkpoint))
@@ -170,20 +255,26 @@ def fit(
         num_workers=config.num_workers,
         n_pseudo=config.n_pseudo,
         seed=config.seed,
+        epoch=config.epoch,
     )
     has_val = len(val) > 0
+    monitor = "val/miou" if config.val_smoothing == 1 else "val/miou_smooth"
     checkpoint = ModelCheckpoint(
         dirpath=out_dir / "checkpoints",
         filename="best-epoch{epoch:03d}" if has_val else "last-epoch{epoch:03d}",
         auto_insert_metric_name=False,
-        monitor="val/miou" if has_val else None,
+        monitor=monitor if has_val else None,
         mode="max",
         save_top_k=1,
         save_weights_only=False,
     )
     callbacks: list[Callback] = [checkpoint]
     if has_val:
-        callbacks.append(EarlyStopping(monitor="val/miou", mode="max", patience=config.patience))
+        callbacks.append(
+            EarlyStoppingAfterWarmup(
+                warmup_epochs=warmup, monitor=monitor, mode="max", patience=config.patience
+            )
+        )
     if progress is not None:
         callbacks.append(_ProgressCallback(progress))
     n_batches = len(data.train_dataloader())
@@ -243,22 +334,31 @@ def _confusion_from_model(
     void_id: int,
     batch_size: int,
     device: torch.device,
+    mc_samples: int = 0,
 ) -> npt.NDArray[np.int64]:
-    confusion = MulticlassConfusionMatrix(
-        num_classes, ignore_index=void_id, validate_args=False
-    ).to(device)
-    by_size: dict[tuple[int, int], list[LabelledImage]] = defaultdict(list)
-    for image in images:
-        by_size[image.size].append(image)  # dense test images and frames may differ in size
+    """Per-image confusion matrices [N, K, K] (void ground truth ignored), in input order."""
+    out = np.zeros((len(images), num_classes, num_classes), np.int64)
+    by_size: dict[tuple[int, int], list[int]] = defaultdict(list)
+    for i, image in enumerate(images):
+        by_size[image.size].append(i)  # dense test images and frames may differ in size
+    dataset = SegmentationDataset(images)
     for group in by_size.values():
-        dataset = SegmentationDataset(group)
         for start in range(0, len(group), batch_size):
-            samples = [dataset[i] for i in range(start, min(start + batch_size, len(group)))]
+            idx = group[start : start + batch_size]
+            samples = [dataset[i] for i in idx]
             x = torch.stack([s["image"] for s in samples]).to(device)
             target = torch.stack([s["mask"] for s in samples]).to(device)
-            confusion.update(real_class_argmax(net(x), void_id), target)
-    result: npt.NDArray[np.int64] = confusion.compute().cpu().numpy().astype(np.int64)
-    return result
+            if mc_samples > 0:  # the MC mean over T dropout samples (the reference's test)
+                probs = mc_predict(net, x, mc_samples, bf16=False, seed=start).probs
+                pred = real_class_argmax(probs, void_id)
+            else:
+                pred = real_class_argmax(net(x), void_id)
+            for j, i in enumerate(idx):
+                keep = target[j] != void_id
+                flat = target[j][keep] * num_classes + pred[j][keep]
+                counts = torch.bincount(flat, minlength=num_classes * num_classes)
+                out[i] = counts.cpu().numpy().reshape(num_classes, num_classes)
+    return out
 
 
 def evaluate(
@@ -269,12 +369,16 @@ def evaluate(
     void_id: int = 0,
     batch_size: int = 8,
     device: str | torch.device | None = None,
+    mc_samples: int = 0,
+    ci_level: float = 0.95,
 ) -> EvalResult:
-    """Deterministic evaluation (eval mode: dropout off) over all pixels of ``images``.
+    """Deterministic evaluation (eval mode: dropout off) over all pixels of ``images``; with
+    ``mc_samples`` > 0 the predictions are the MC-dropout mean over that many samples.
 
     IoU per real class = TP / (TP + FP + FN) from the confusion matrix of all labelled pixels
     (void ignored); mIoU averages the real classes present in GT or prediction; accuracy =
-    correct / labelled. ``checkpoint_or_module`` is a SegmentationModule checkpoint path, a
+    correct / labelled; ``miou_ci`` is a bootstrap interval over the images
+    (:func:`bootstrap_miou_ci`). ``checkpoint_or_module`` is a SegmentationModule checkpoint path, a
     SegmentationModule or a bare network. ``device`` defaults to the model's own device (CPU
     for a checkpoint).
     """
@@ -299,13 +403,18 @@ def evaluate(
     net.eval().to(target_device)
     try:
         with torch.inference_mode():
-            confusion = _confusion_from_model(
-                net, images, num_classes, void_id, batch_size, target_device
+            per_image = _confusion_from_model(
+                net, images, num_classes, void_id, batch_size, target_device, mc_samples
             )
     finally:
         net.train(was_training)
         net.to(original_device)
-    return metrics_from_confusion(confusion, void_id)
+    pooled = metrics_from_confusion(per_image.sum(0), void_id)
+    return dataclasses.replace(
+        pooled,
+        per_image_confusion=per_image,
+        miou_ci=bootstrap_miou_ci(per_image, void_id=void_id, level=ci_level),
+    )
 
 
 def metrics_from_confusion(confusion: npt.NDArray[np.int64], void_id: int = 0) -> EvalResult:
