@@ -43,15 +43,15 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
         .order_by(LabelTask.mission_id)
     ).all()
     # Tasks made without a query count (by older code) are counted from their queries.
-    uncounted: dict[int, int] = {
-        mid: n
-        for mid, n in session.execute(
-            select(LabelTask.mission_id, func.count(PixelQuery.id))
-            .join(PixelQuery, PixelQuery.task_id == LabelTask.id)
-            .where(LabelTask.query_count.is_(None), _in_mission(mission_id))
-            .group_by(LabelTask.mission_id)
+    uncounted: dict[int, int] = {}
+    null_tasks = session.execute(
+        select(LabelTask.id, LabelTask.mission_id).where(
+            LabelTask.query_count.is_(None), _in_mission(mission_id)
         )
-    }
+    ).all()
+    for task_id, mid in null_tasks:
+        n = session.scalar(select(func.count(PixelQuery.id)).where(PixelQuery.task_id == task_id))
+        uncounted[mid] = uncounted.get(mid, 0) + int(n or 0)
     return [
         MissionProgress(
             mission_id=mid,

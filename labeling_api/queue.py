@@ -187,8 +187,9 @@ def release_task(*, session: Session, task_id: int, annotator: Principal) -> boo
     return False
 
 
-def task_view(session: Session, task: LabelTask) -> LeasedTask:
-    """The leased task as the annotator sees it: open queries, classes, image URL."""
+def task_view(session: Session, task: LabelTask, *, limit: int | None = None) -> LeasedTask:
+    """The leased task as the annotator sees it: its oldest ``limit`` open queries (all
+    when None), classes, image URL."""
     context = session.execute(
         select(Frame.width_px, Frame.height_px, Environment.classes, Environment.void_id)
         .select_from(LabelTask)
@@ -208,6 +209,7 @@ def task_view(session: Session, task: LabelTask) -> LeasedTask:
         select(PixelQuery.id, PixelQuery.row, PixelQuery.col)
         .where(PixelQuery.task_id == task.id, PixelQuery.answered == false())
         .order_by(PixelQuery.id)
+        .limit(limit)
     ).all()
     return LeasedTask(
         id=task.id,

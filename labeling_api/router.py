@@ -42,13 +42,27 @@ STATIC_TYPES = {"app.js": "text/javascript", "app.css": "text/css"}
     response_model=LeasedTask,
     responses={204: {"description": "Nothing is open to label."}},
 )
-def lease(session: SessionDep, runtime: RuntimeDep, annotator: Annotator) -> LeasedTask | Response:
+def lease(
+    session: SessionDep,
+    runtime: RuntimeDep,
+    annotator: Annotator,
+    queries_limit: Annotated[
+        int,
+        Query(
+            ge=1,
+            le=MAX_ANSWERS_PER_REQUEST,
+            description="the most open queries in the response (one answers request's "
+            "worth); answer them and lease again (the same task comes back) for the next",
+        ),
+    ] = MAX_ANSWERS_PER_REQUEST,
+) -> LeasedTask | Response:
     """Lease the oldest open task (or get back the one you hold), for
-    `lease_ttl_s` seconds; every answer renews the lease. 204 when nothing is open."""
+    `lease_ttl_s` seconds; every answer renews the lease. 204 when nothing is open. The
+    open queries come a page at a time: `total - answered` says how many are open."""
     task = lease_next_task(session=session, annotator=annotator, ttl_s=runtime.settings.lease_ttl_s)
     if task is None:
         return Response(status_code=204)
-    return task_view(session, task)
+    return task_view(session, task, limit=queries_limit)
 
 
 @labeling.post("/tasks/{task_id}/answers")

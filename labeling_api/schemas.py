@@ -33,7 +33,9 @@ class LeasedTask(BaseModel):
     kind: str = Field(description="sparse: answer the queries; dense: PUT a mask")
     total: int = Field(description="pixel queries of the task")
     answered: int = Field(description="queries with an answer (unsure included)")
-    queries: list[QueryOut] = Field(description="the open (unanswered) queries, oldest first")
+    queries: list[QueryOut] = Field(
+        description="the oldest open (unanswered) queries, at most `queries_limit`"
+    )
     image_url: str
     width_px: int
     height_px: int

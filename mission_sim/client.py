@@ -298,16 +298,24 @@ class GroundStation:
         return _object(self._request(method, path, idempotent=idempotent, **kwargs))
 
     def _json_list(self, method: str, path: str, **kwargs: Any) -> list[JSONObject]:
-        data = self._request(method, path, **kwargs).json()
-        if not isinstance(data, list):
-            raise ServiceError(
-                0,
-                "UnexpectedResponse",
-                f"expected a JSON list, got {data!r:.200}",
-                method=method,
-                url=path,
-            )
-        return data
+        """Every item of a paged list: the pages are followed by their `Link: rel="next"`."""
+        items: list[JSONObject] = []
+        next_path: str | None = path
+        while next_path is not None:
+            response = self._request(method, next_path, **kwargs)
+            data = response.json()
+            if not isinstance(data, list):
+                raise ServiceError(
+                    0,
+                    "UnexpectedResponse",
+                    f"expected a JSON list, got {data!r:.200}",
+                    method=method,
+                    url=next_path,
+                )
+            items.extend(data)
+            following = response.links.get("next")
+            next_path = following["url"] if following else None
+        return items
 
     def _request(
         self, method: str, path: str, *, idempotent: bool | None = None, **kwargs: Any

@@ -377,3 +377,79 @@ def test_an_operators_mission_is_bound_to_the_first_vehicle_that_flies_it(
     assert_error(client.post(f"/missions/{mid}/complete", headers=second), 403)
     assert _post_frame(client, operator, mid, 1).status_code == 201  # the operator may
     assert client.post(f"/missions/{mid}/complete", headers=first).status_code == 200
+
+
+# --- pages ------------------------------------------------------------------------------
+
+
+def _all_pages(client: TestClient, url: str, headers: Headers) -> tuple[list[Any], int]:
+    items: list[Any] = []
+    pages = 0
+    next_url: str | None = url
+    while next_url is not None:
+        r = client.get(next_url, headers=headers)
+        assert r.status_code == 200, r.text
+        items.extend(r.json())
+        pages += 1
+        link = r.links.get("next")
+        next_url = link["url"] if link else None
+    return items, pages
+
+
+def test_lists_come_in_pages_with_a_link_to_the_next(
+    client: TestClient, operator: Headers
+) -> None:
+    ids = []
+    for k in range(5):
+        r = client.post("/environments", json={**TINY_ENV, "name": f"page-{k}"}, headers=operator)
+        ids.append(r.json()["id"])
+    first = client.get("/environments?limit=2", headers=operator)
+    assert len(first.json()) == 2 and "rel=\"next\"" in first.headers["link"]
+    items, pages = _all_pages(client, "/environments?limit=2", operator)
+    assert [e["id"] for e in items if e["id"] in ids] == ids and pages == 3
+    last = client.get("/environments?limit=2&offset=4", headers=operator)
+    assert "link" not in last.headers
+    for _run in range(3):
+        r = client.post(f"/environments/{ids[0]}/training-runs", headers=operator)
+        if r.status_code == 201:
+            client.post(f"/training-runs/{r.json()['id']}/cancel", headers=operator)
+    runs, _ = _all_pages(client, f"/environments/{ids[0]}/training-runs?limit=1", operator)
+    everything = client.get(f"/environments/{ids[0]}/training-runs", headers=operator).json()
+    assert runs == everything and len(runs) == 3
+    assert client.get(f"/environments/{ids[0]}/history?limit=1", headers=operator).json() == []
+
+
+@pytest.mark.parametrize(
+    "url",
+    ["/environments?limit=0", "/environments?limit=1001", "/environments?offset=-1",
+     "/environments?limit=x", "/environments/1/training-runs?limit=100000",
+     "/environments/1/history?offset=99999999999", "/labeling/tasks/lease?queries_limit=0"],
+)
+def test_page_parameters_out_of_range_are_422(
+    client: TestClient, operator: Headers, annotator: Headers, url: str
+) -> None:
+    method = "POST" if "lease" in url else "GET"
+    headers = annotator if "lease" in url else operator
+    r = client.request(method, url, headers=headers)
+    assert_error(r, 422, "limit" if "limit" in url else "offset")
+
+
+def test_the_lease_pages_its_queries(
+    client: TestClient, annotator: Headers, db_sessions: Any
+) -> None:
+    from labeling_api.seed import seed_labelling_mission
+
+    with db_sessions() as session:
+        seed_labelling_mission(session, tasks=1, queries_per_task=25, size=16)
+        session.commit()
+    seen: list[int] = []
+    for _ in range(3):
+        task = client.post("/labeling/tasks/lease?queries_limit=10", headers=annotator).json()
+        assert task["total"] == 25 and task["answered"] == len(seen)
+        page_ids = [q["id"] for q in task["queries"]]
+        assert len(page_ids) == min(10, 25 - len(seen)) and not set(page_ids) & set(seen)
+        seen += page_ids
+        r = client.post(f"/labeling/tasks/{task['id']}/answers", headers=annotator,
+                        json=[{"query_id": q, "class_id": 1} for q in page_ids])
+        assert r.status_code == 200, r.text
+    assert len(seen) == 25 and r.json()["done"]

@@ -5,11 +5,12 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, File, Form, Query, Response, UploadFile
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
+from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
 from service.core.images import decode_label_png, decode_rgb_png, sha256
 from service.core.models import Environment, EvaluationImage, ModelVersion
@@ -80,12 +81,23 @@ def create_environment(
     return environment_out(session, env, runtime)
 
 
-@router.get("/environments")
+@router.get("/environments", responses=PAGE_RESPONSES)
 def list_environments(
-    session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    runtime: RuntimeDep,
+    _who: AnyRole,
+    limit: Limit = DEFAULT_PAGE,
+    offset: Offset = 0,
 ) -> list[EnvironmentOut]:
-    envs = session.scalars(select(Environment).order_by(Environment.id)).all()
-    return [environment_out(session, e, runtime) for e in envs]
+    """The areas, oldest first, one page at a time (`Link` names the next page)."""
+    envs = session.scalars(
+        select(Environment).order_by(Environment.id).offset(offset).limit(limit + 1)
+    ).all()
+    return [
+        environment_out(session, e, runtime) for e in page(request, response, envs, limit, offset)
+    ]
 
 
 @router.get("/environments/{env_id}")
@@ -174,9 +186,18 @@ def map_picture(
     return Response(png, media_type="image/png")
 
 
-@router.get("/environments/{env_id}/history")
-def get_history(env_id: IdPath, session: SessionDep, _who: AnyRole) -> list[HistoryRow]:
+@router.get("/environments/{env_id}/history", responses=PAGE_RESPONSES)
+def get_history(
+    env_id: IdPath,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    _who: AnyRole,
+    limit: Limit = DEFAULT_PAGE,
+    offset: Offset = 0,
+) -> list[HistoryRow]:
     """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
-    per-class IoU, human and pseudo pixels used, model version."""
+    per-class IoU, human and pseudo pixels used, model version; one page at a time."""
     env = get_environment(session, env_id)
-    return history.rows(session, env)
+    rows = history.rows(session, env)  # one per evaluation: as many as re-trainings
+    return page(request, response, rows[offset : offset + limit + 1], limit, offset)

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
 from sqlalchemy import select
 
 from service.api.deps import AnyRole, IdPath, Operator, SessionDep
+from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.models import Job
 from service.core.schemas import JobOut
@@ -47,13 +48,26 @@ def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> J
     return job_out(queue.enqueue_training(session, environment_id=env.id, mission_id=None))
 
 
-@router.get("/environments/{env_id}/training-runs")
-def list_training_runs(env_id: IdPath, session: SessionDep, _who: AnyRole) -> list[JobOut]:
+@router.get("/environments/{env_id}/training-runs", responses=PAGE_RESPONSES)
+def list_training_runs(
+    env_id: IdPath,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    _who: AnyRole,
+    limit: Limit = DEFAULT_PAGE,
+    offset: Offset = 0,
+) -> list[JobOut]:
+    """The area's training runs, oldest first, one page at a time (`Link` names the next)."""
     env = get_environment(session, env_id)
     jobs = session.scalars(
-        select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)
+        select(Job)
+        .where(Job.environment_id == env.id, Job.kind == "train")
+        .order_by(Job.id)
+        .offset(offset)
+        .limit(limit + 1)
     ).all()
-    return [job_out(j) for j in jobs]
+    return [job_out(j) for j in page(request, response, jobs, limit, offset)]
 
 
 @router.get("/training-runs/{run_id}")
