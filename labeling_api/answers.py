@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy import bindparam, case, func, insert, select, update
 from sqlalchemy.orm import Session
 
-from labeling_api.counters import Change, count_answers
+from labeling_api.counters import Change, count_answers, count_mask, count_task_done
 from labeling_api.queue import HeldTask, hold_lease
 from service.core.errors import Unprocessable
 from service.core.images import decode_label_png
@@ -185,6 +185,7 @@ def submit_answers(
         count_answers(
             session,
             task_id=task_id,
+            mission_id=task.mission_id,
             annotator_id=annotator.id,
             changes=[
                 Change(r.answered, r.class_id, r.answered_by_id, latest[r.id]) for r in changed_rows
@@ -194,6 +195,7 @@ def submit_answers(
     done = answered == total and total > 0
     if done:
         _complete(session, task)
+        count_task_done(session, task_id=task_id, mission_id=task.mission_id)  # progress
     return AnswerOutcome(
         task_id=task_id,
         total=total,
@@ -237,4 +239,5 @@ def submit_mask(
             f"(its ids are {sorted(class_ids)})."
         )
     _complete(session, task, mask_png=png, mask_by_id=annotator.id)
+    count_mask(session, mission_id=task.mission_id, annotator_id=annotator.id)  # progress
     return MaskOutcome(task_id=task_id, width_px=width_px, height_px=height_px)

@@ -1,8 +1,11 @@
 """Answer counters, kept in the answers' own transaction so progress never reads queries.
 
 ``label_task`` counts its answered and unsure queries; ``label_count`` holds, per task and
-annotator, the current answers that are theirs (and how many of those are unsure) and every
-answer they gave. A changed answer moves a current answer from its old author to the new one.
+annotator, the current answers that are theirs (unsure of those) and every answer they gave;
+``annotator_count`` sums those per mission and annotator, with the tasks that hold a current
+answer or mask of theirs (and how many of those are done), which is what progress reads:
+its rows grow with missions x annotators, not with queries or tasks. A changed answer moves
+a current answer from its old author to the new one.
 """
 
 from __future__ import annotations
@@ -10,12 +13,13 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
-from sqlalchemy import update
+from sqlalchemy import select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from service.core.models import LabelCount, LabelTask
+from service.core.models import AnnotatorCount, LabelCount, LabelTask
 
 
 @dataclass(frozen=True)
@@ -28,8 +32,36 @@ class Change:
     new_class: int | None
 
 
+def _upsert(session: Session, model: Any, keys: dict[str, int], add: dict[str, int]) -> Any:
+    """INSERT the row or add ``add`` to its columns; returns the row's new values."""
+    make = postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
+    table = model.__table__.c
+    statement = make(model).values(**keys, **add)
+    return session.execute(
+        statement.on_conflict_do_update(
+            index_elements=[table[k] for k in keys],
+            set_={k: table[k] + v for k, v in add.items()},
+        ).returning(*(table[k] for k in add))
+    ).one()
+
+
+def _add(session: Session, mission_id: int, who: int, **add: int) -> None:
+    defaults = dict.fromkeys(("answered", "unsure", "given", "tasks", "tasks_done", "masks"), 0)
+    _upsert(
+        session,
+        AnnotatorCount,
+        {"mission_id": mission_id, "principal_id": who},
+        {**defaults, **add},
+    )
+
+
 def count_answers(
-    session: Session, *, task_id: int, annotator_id: int, changes: Iterable[Change]
+    session: Session,
+    *,
+    task_id: int,
+    mission_id: int,
+    annotator_id: int,
+    changes: Iterable[Change],
 ) -> None:
     """Add ``changes`` (answers the annotator just wrote to the task) to the counters."""
     answered = unsure = 0
@@ -60,20 +92,37 @@ def count_answers(
         )
         .execution_options(synchronize_session=False)
     )
-    dialect = session.get_bind().dialect.name
-    make_insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
     for who, (n_answered, n_unsure, n_given) in sorted(per.items()):
-        statement = make_insert(LabelCount).values(
-            task_id=task_id, principal_id=who, answered=n_answered, unsure=n_unsure, given=n_given
+        row = _upsert(
+            session,
+            LabelCount,
+            {"task_id": task_id, "principal_id": who},
+            {"answered": n_answered, "unsure": n_unsure, "given": n_given},
         )
-        table = LabelCount.__table__.c
-        session.execute(
-            statement.on_conflict_do_update(
-                index_elements=[table.task_id, table.principal_id],
-                set_={
-                    "answered": table.answered + n_answered,
-                    "unsure": table.unsure + n_unsure,
-                    "given": table.given + n_given,
-                },
-            )
+        # The task counts for an annotator while it holds a current answer of theirs.
+        holds, held = row.answered > 0, row.answered - n_answered > 0
+        _add(
+            session,
+            mission_id,
+            who,
+            answered=n_answered,
+            unsure=n_unsure,
+            given=n_given,
+            tasks=int(holds) - int(held),
         )
+
+
+def count_task_done(session: Session, *, task_id: int, mission_id: int) -> None:
+    """A sparse task is done: one more done task for everyone holding an answer in it."""
+    holders = session.scalars(
+        select(LabelCount.principal_id).where(
+            LabelCount.task_id == task_id, LabelCount.answered > 0
+        )
+    ).all()
+    for who in sorted(holders):
+        _add(session, mission_id, who, tasks_done=1)
+
+
+def count_mask(session: Session, *, mission_id: int, annotator_id: int) -> None:
+    """A dense task is done with the annotator's mask."""
+    _add(session, mission_id, annotator_id, tasks=1, tasks_done=1, masks=1)

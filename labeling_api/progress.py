@@ -1,5 +1,6 @@
 """How far labelling has come, per mission and per annotator: sums of the counters kept
-with the answers (``labeling_api.counters``), so the cost grows with tasks, not queries."""
+with the answers (``labeling_api.counters``): one row per task, and one per mission and
+annotator, are read; never a query."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from sqlalchemy import ColumnElement, and_, case, func, select, true
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from labeling_api.schemas import AnnotatorProgress, MissionProgress, Progress
-from service.core.models import LabelCount, LabelTask, Mission, PixelQuery, Principal, utcnow
+from service.core.models import AnnotatorCount, LabelTask, Mission, PixelQuery, Principal, utcnow
 
 
 def _count_if(condition: ColumnElement[bool] | InstrumentedAttribute[bool]) -> ColumnElement[int]:
@@ -68,63 +69,37 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
 
 
 def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgress]:
-    counts = LabelCount
-    answers: dict[int, tuple[int, int, int, int, int]] = {
-        who: (int(n_tasks), int(n_done), int(given), int(answered), int(unsure))
-        for who, n_tasks, n_done, given, answered, unsure in session.execute(
-            select(
-                counts.principal_id,
-                _count_if(counts.answered > 0),
-                _count_if(and_(counts.answered > 0, LabelTask.status == "done")),
-                func.sum(counts.given),
-                func.sum(counts.answered),
-                func.sum(counts.unsure),
-            )
-            .join(LabelTask, LabelTask.id == counts.task_id)
-            .where(_in_mission(mission_id))
-            .group_by(counts.principal_id)
+    c = AnnotatorCount
+    rows = session.execute(
+        select(
+            c.principal_id,
+            Principal.name,
+            func.sum(c.tasks),
+            func.sum(c.tasks_done),
+            func.sum(c.given),
+            func.sum(c.answered),
+            func.sum(c.unsure),
+            func.sum(c.masks),
         )
-    }
-    # Dense tasks take no answers, so a task counts either through answers or a mask.
-    masks: dict[int, tuple[int, int]] = {
-        who: (int(n), int(n_done))
-        for who, n, n_done in session.execute(
-            select(
-                LabelTask.mask_by_id,
-                func.count(LabelTask.id),
-                _count_if(LabelTask.status == "done"),
-            )
-            .where(LabelTask.mask_by_id.is_not(None), _in_mission(mission_id))
-            .group_by(LabelTask.mask_by_id)
+        .join(Principal, Principal.id == c.principal_id)
+        .where(true() if mission_id is None else c.mission_id == mission_id)
+        .group_by(c.principal_id, Principal.name)
+        .order_by(c.principal_id)
+    ).all()
+    return [
+        AnnotatorProgress(
+            principal_id=who,
+            name=name,
+            tasks=int(tasks),
+            tasks_done=int(done),
+            answers_given=int(given),
+            answered=int(answered),
+            unsure=int(unsure),
+            masks=int(masks),
         )
-        if who is not None
-    }
-    ids = set(answers) | set(masks)
-    names: dict[int, str] = {
-        pid: name
-        for pid, name in session.execute(
-            select(Principal.id, Principal.name).where(Principal.id.in_(ids))
-        )
-    }
-    out = []
-    for who in sorted(ids):
-        n_tasks, n_done, given, n_answered, n_unsure = answers.get(who, (0, 0, 0, 0, 0))
-        n_masks, n_masks_done = masks.get(who, (0, 0))
-        if not (n_tasks or given or n_masks):
-            continue
-        out.append(
-            AnnotatorProgress(
-                principal_id=who,
-                name=names.get(who, ""),
-                tasks=n_tasks + n_masks,
-                tasks_done=n_done + n_masks_done,
-                answers_given=given,
-                answered=n_answered,
-                unsure=n_unsure,
-                masks=n_masks,
-            )
-        )
-    return out
+        for who, name, tasks, done, given, answered, unsure, masks in rows
+        if tasks or given or masks
+    ]
 
 
 def progress(*, session: Session, mission_id: int | None = None) -> Progress:

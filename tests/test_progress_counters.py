@@ -21,7 +21,7 @@ from labeling_api.seed import seed_labelling_mission
 from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade
-from service.core.models import LabelTask, PixelAnswer, PixelQuery
+from service.core.models import LabelTask, PixelAnswer, PixelQuery, Principal
 
 Headers = dict[str, str]
 T0 = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
@@ -41,18 +41,20 @@ def recount(session: Session) -> dict[str, Any]:
         .group_by(LabelTask.mission_id)
     ):
         missions[mid] = (n, answered, unsure)
-    current: dict[int, tuple[int, int, int]] = {}
-    for who, n, unsure, tasks in session.execute(
+    current: dict[int, tuple[int, int, int, int]] = {}
+    for who, n, unsure, tasks, done in session.execute(
         select(
             PixelQuery.answered_by_id,
             func.count(PixelQuery.id),
             func.count(PixelQuery.id).filter(PixelQuery.class_id.is_(None)),
             func.count(PixelQuery.task_id.distinct()),
+            func.count(PixelQuery.task_id.distinct()).filter(LabelTask.status == "done"),
         )
+        .join(LabelTask, LabelTask.id == PixelQuery.task_id)
         .where(PixelQuery.answered)
         .group_by(PixelQuery.answered_by_id)
     ):
-        current[who] = (n, unsure, tasks)
+        current[who] = (n, unsure, tasks, done)
     given = dict(
         session.execute(
             select(PixelAnswer.principal_id, func.count(PixelAnswer.id)).group_by(
@@ -69,9 +71,9 @@ def recount(session: Session) -> dict[str, Any]:
     )
     annotators = {}
     for who in set(current) | set(given) | set(masks):
-        n, unsure, tasks = current.get(who, (0, 0, 0))
+        n, unsure, tasks, done = current.get(who, (0, 0, 0, 0))
         annotators[who] = (n, unsure, given.get(who, 0), tasks + masks.get(who, 0),
-                           masks.get(who, 0))
+                           done + masks.get(who, 0), masks.get(who, 0))
     return {"missions": missions, "annotators": annotators}
 
 
@@ -80,8 +82,8 @@ def from_progress(session: Session) -> dict[str, Any]:
     return {
         "missions": {m.mission_id: (m.queries, m.answered, m.unsure) for m in p.missions
                      if m.queries},
-        "annotators": {a.principal_id: (a.answered, a.unsure, a.answers_given, a.tasks, a.masks)
-                       for a in p.annotators},
+        "annotators": {a.principal_id: (a.answered, a.unsure, a.answers_given, a.tasks,
+                                        a.tasks_done, a.masks) for a in p.annotators},
     }
 
 
@@ -131,8 +133,10 @@ def test_counters_equal_a_recount(
         assert from_progress(session) == recount(session)
         mine = [m for m in progress(session=session, mission_id=seeded.mission_id).missions]
         assert [m.mission_id for m in mine] == [seeded.mission_id]
-    with db_sessions() as session:  # leave no open task for the next example
-        session.execute(LabelTask.__table__.update().values(status="done"))
+    with db_sessions() as session:  # the next example's annotators lease only its tasks
+        someone = session.scalar(select(func.min(Principal.id)))
+        session.execute(LabelTask.__table__.update().where(LabelTask.status == "open").values(
+            lease_holder_id=someone, lease_expires_at=T0.replace(year=2100)))
         session.commit()
 
 
@@ -182,5 +186,5 @@ def test_the_migration_backfills_the_counters(tmp_path: Path) -> None:
         assert task is not None
         assert (task.query_count, task.answered_count, task.unsure_count) == (3, 2, 1)
         assert from_progress(session) == recount(session)
-        assert recount(session)["annotators"][2] == (1, 1, 2, 1, 0)
+        assert recount(session)["annotators"][2] == (1, 1, 2, 1, 0, 0)
     engine.dispose()

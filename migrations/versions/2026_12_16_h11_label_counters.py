@@ -1,4 +1,4 @@
-"""answer counters per task and per (task, annotator), backfilled
+"""answer counters per task, per (task, annotator) and per (mission, annotator), backfilled
 
 Revision ID: h11_label_counters
 Revises: h11_mission_vehicle
@@ -40,6 +40,26 @@ def upgrade() -> None:
         ),
         sa.PrimaryKeyConstraint("task_id", "principal_id", name=op.f("pk_label_count")),
     )
+    op.create_table(
+        "annotator_count",
+        sa.Column("mission_id", sa.Integer(), nullable=False),
+        sa.Column("principal_id", sa.Integer(), nullable=False),
+        sa.Column("answered", sa.Integer(), nullable=False),
+        sa.Column("unsure", sa.Integer(), nullable=False),
+        sa.Column("given", sa.Integer(), nullable=False),
+        sa.Column("tasks", sa.Integer(), nullable=False),
+        sa.Column("tasks_done", sa.Integer(), nullable=False),
+        sa.Column("masks", sa.Integer(), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["mission_id"], ["mission.id"], name=op.f("fk_annotator_count_mission_id_mission")
+        ),
+        sa.ForeignKeyConstraint(
+            ["principal_id"],
+            ["principal.id"],
+            name=op.f("fk_annotator_count_principal_id_principal"),
+        ),
+        sa.PrimaryKeyConstraint("mission_id", "principal_id", name=op.f("pk_annotator_count")),
+    )
     # Backfill from the queries and the answer history (one pass each).
     op.execute(
         """
@@ -66,9 +86,28 @@ def upgrade() -> None:
         GROUP BY task_id, who
         """
     )
+    op.execute(
+        """
+        INSERT INTO annotator_count
+            (mission_id, principal_id, answered, unsure, given, tasks, tasks_done, masks)
+        SELECT t.mission_id, x.who, SUM(x.a), SUM(x.u), SUM(x.g), SUM(x.tk), SUM(x.td), SUM(x.m)
+        FROM (
+            SELECT lc.task_id, lc.principal_id AS who, lc.answered AS a, lc.unsure AS u,
+                   lc.given AS g, CASE WHEN lc.answered > 0 THEN 1 ELSE 0 END AS tk,
+                   CASE WHEN lc.answered > 0 AND lt.status = 'done' THEN 1 ELSE 0 END AS td,
+                   0 AS m
+            FROM label_count lc JOIN label_task lt ON lt.id = lc.task_id
+            UNION ALL
+            SELECT id, mask_by_id, 0, 0, 0, 1, CASE WHEN status = 'done' THEN 1 ELSE 0 END, 1
+            FROM label_task WHERE mask_by_id IS NOT NULL
+        ) AS x JOIN label_task t ON t.id = x.task_id
+        GROUP BY t.mission_id, x.who
+        """
+    )
 
 
 def downgrade() -> None:
+    op.drop_table("annotator_count")
     op.drop_table("label_count")
     with op.batch_alter_table("label_task", schema=None) as batch_op:
         batch_op.drop_column("unsure_count")

@@ -92,8 +92,9 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         "content": {"application/json": {"example": error_body(kind, "what and why")}},
     }
     for code, kind in _HTTP_KINDS.items()
-    if code in (401, 403, 404, 409, 413, 422)
+    if code in (400, 401, 403, 404, 409, 413, 422)
 }
+ERROR_RESPONSES[400]["description"] = "BadRequest: the body could not be parsed (multipart)"
 
 
 def _describe_validation(exc: RequestValidationError) -> str:

@@ -215,6 +215,22 @@ class LabelCount(Base):
     given: Mapped[int] = mapped_column(Integer, default=0)
 
 
+class AnnotatorCount(Base):
+    """Per mission and annotator, the sums progress shows: current answers that are theirs
+    (unsure of those), answers given, tasks holding a current answer or mask of theirs
+    (done of those), masks; kept with the answers (labeling_api.counters)."""
+
+    __tablename__ = "annotator_count"
+    mission_id: Mapped[int] = mapped_column(ForeignKey("mission.id"), primary_key=True)
+    principal_id: Mapped[int] = mapped_column(ForeignKey("principal.id"), primary_key=True)
+    answered: Mapped[int] = mapped_column(Integer, default=0)
+    unsure: Mapped[int] = mapped_column(Integer, default=0)
+    given: Mapped[int] = mapped_column(Integer, default=0)
+    tasks: Mapped[int] = mapped_column(Integer, default=0)
+    tasks_done: Mapped[int] = mapped_column(Integer, default=0)
+    masks: Mapped[int] = mapped_column(Integer, default=0)
+
+
 class PixelAnswer(Base):
     """History of answers: who said what, when."""
 
