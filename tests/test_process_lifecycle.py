@@ -64,13 +64,25 @@ def parent_of(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
 
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
+def describe(pids: list[int]) -> str:
+    out = []
+    for pid in pids:
+        try:
+            args = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            out.append(f"{pid} (parent {parent_of(pid)}): {args[:150]}")
+        except OSError:
+            out.append(f"{pid} (gone)")
+    return "; ".join(out)
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str | Callable[[], str]) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if condition():
             return
         time.sleep(0.1)
-    raise AssertionError(f"{what} (after {timeout} s)")
+    message = what() if callable(what) else what
+    raise AssertionError(f"{message} (after {timeout} s)")
 
 
 @pytest.fixture
@@ -144,7 +156,7 @@ def test_serve_worker_and_job_end_with_the_server(
         wait_for(lambda: len(marked(mark)) >= 3, 10, "no server, worker and job process")
         os.kill(serve.pid, getattr(signal, how))
         serve.wait(timeout=30)
-        wait_for(lambda: not marked(mark), 10, f"processes left after {how}: {marked(mark)}")
+        wait_for(lambda: not marked(mark), 10, lambda: f"left after {how}: {describe(marked(mark))}")
     finally:
         if serve.poll() is None:
             serve.kill()
@@ -174,7 +186,7 @@ def test_a_killed_worker_is_restarted_by_serve(
                  "the server stopped answering")
         serve.terminate()
         serve.wait(timeout=30)
-        wait_for(lambda: not marked(mark), 10, f"processes left: {marked(mark)}")
+        wait_for(lambda: not marked(mark), 10, lambda: f"left: {describe(marked(mark))}")
     finally:
         if serve.poll() is None:
             serve.kill()
@@ -235,7 +247,7 @@ def test_demo_leaves_no_process_behind(tmp_path: Path, mark: str) -> None:
         check=False,
     )
     assert demo.returncode == 0, demo.stdout[-3000:] + demo.stderr[-3000:]
-    wait_for(lambda: not marked(mark), 10, f"processes left after the demo: {marked(mark)}")
+    wait_for(lambda: not marked(mark), 10, lambda: f"left after the demo: {describe(marked(mark))}")
 
 
 def test_killing_the_demo_ends_its_server_and_worker(tmp_path: Path, mark: str) -> None:
@@ -251,7 +263,7 @@ def test_killing_the_demo_ends_its_server_and_worker(tmp_path: Path, mark: str) 
         wait_for(lambda: len(marked(mark)) >= 3, 180, "the demo never started its service")
         os.kill(demo.pid, signal.SIGKILL)
         demo.wait(timeout=10)
-        wait_for(lambda: not marked(mark), 15, f"processes left: {marked(mark)}")
+        wait_for(lambda: not marked(mark), 15, lambda: f"left: {describe(marked(mark))}")
     finally:
         if demo.poll() is None:
             demo.kill()

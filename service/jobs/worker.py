@@ -148,7 +148,9 @@ class Worker:
         """The worker is stopping: end the job's process and put the job back in the queue
         (the attempt it used stays counted)."""
         log.warning("worker %s stops; job %s goes back to the queue", self.name, job_id)
-        stop_process(child, timeout_s=10)
+        # Lightning defers SIGTERM to the next batch; a job loses nothing by being killed
+        # (its results are written in one transaction at its end), so do not wait long.
+        stop_process(child, timeout_s=3)
         try:
             retry_transaction(
                 self.sessions,
