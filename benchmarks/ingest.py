@@ -1,15 +1,19 @@
-"""Frames/s for the storage path: a real uvicorn server on loopback, clients posting 400x400
-PNG frames (validation, sha256, SQLite insert). Target: >= 100 frames/s on 2 cores.
+"""Upload latency and fusion throughput: a real uvicorn server on loopback, clients posting
+400x400 PNG frames (validation, sha256, SQLite insert).
 
-    .venv/bin/python benchmarks/ingest.py [--frames 400] [--clients 4] [--fuse]
+    .venv/bin/python benchmarks/ingest.py [--frames 400] [--clients 4] [--perception off|pipeline]
 
-``--fuse`` also runs MC-dropout perception and map fusion per frame (the quick profile's
-model), to show what the full ingest path costs next to the storage path."""
+``--perception off`` (default): the storage path alone (target >= 100 frames/s on 2 cores).
+``--perception pipeline``: what the service runs: uploads answer once stored while the perception
+pipeline fuses behind them (quick profile's model, MC dropout); prints upload p50/p99 (target
+p99 <= 50 ms at 4 vehicles), frames fused per second per core, and the delay from an upload's
+answer to its frame being fused (polled from the live map)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -22,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.live import live_server, token
+from benchmarks.machine import print_machine
 from service.core.images import encode_png
 from service.core.settings import Settings
 
@@ -30,7 +35,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=400)
     parser.add_argument("--clients", type=int, default=4)
-    parser.add_argument("--fuse", action="store_true")
+    parser.add_argument("--perception", choices=["off", "pipeline"], default="off")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     # Smooth-ish images compress like real ones (pure noise would be 480 kB per PNG).
@@ -43,7 +48,7 @@ def main() -> None:
         noise = rng.integers(0, 8, img.shape, dtype=np.uint8)
         images.append(encode_png(cv2.add(img, noise)))
     with tempfile.TemporaryDirectory() as tmp:
-        settings = Settings(data_dir=Path(tmp), profile="quick", fuse_on_ingest=args.fuse,
+        settings = Settings(data_dir=Path(tmp), profile="quick", perception=args.perception,
                             embedded_worker=False)
         with live_server(settings) as url:
             op = {"Authorization": f"Bearer {token(settings, 'operator')}"}
@@ -57,7 +62,7 @@ def main() -> None:
             def post(seq: int) -> float:
                 x = 30 + (seq % 20) * 40.0
                 y = 30 + (seq // 20 % 20) * 40.0
-                meta = json.dumps({"seq": seq, "kind": "in_between",
+                meta = json.dumps({"seq": seq, "kind": "waypoint" if seq == 0 else "in_between",
                                    "pose": {"x": x, "y": y, "z": 30}})
                 t0 = time.perf_counter()
                 r = client.post(f"/missions/{mid}/frames", data={"meta": meta},
@@ -73,12 +78,31 @@ def main() -> None:
                 with ThreadPoolExecutor(args.clients) as pool:
                     latencies = list(pool.map(post, range(args.frames)))
                 elapsed = time.perf_counter() - t0
+                answered = time.perf_counter()
+                drained = None
+                if args.perception == "pipeline":
+                    # next-waypoint answers once every frame of the mission is fused.
+                    while True:
+                        r = client.get(f"/missions/{mid}/next-waypoint")
+                        if r.status_code == 200:
+                            break
+                        assert r.status_code == 202, r.text
+                    drained = time.perf_counter()
     lat = np.asarray(latencies) * 1000
     size_kb = np.mean([len(i) for i in images]) / 1024
-    print(f"ingest ({'storage + perception + fusion' if args.fuse else 'storage path'}): "
+    print_machine()
+    print(f"ingest ({'storage, perception pipeline behind it' if drained else 'storage path'}): "
           f"{args.frames} frames of 400x400 PNG (~{size_kb:.0f} KiB) with {args.clients} clients")
     print(f"  {args.frames / elapsed:.1f} frames/s   p50 {np.percentile(lat, 50):.1f} ms   "
-          f"p99 {np.percentile(lat, 99):.1f} ms   (target >= 100 frames/s for the storage path)")
+          f"p99 {np.percentile(lat, 99):.1f} ms   (targets: >= 100 frames/s storage path; "
+          f"p99 <= 50 ms with the pipeline)")
+    if drained is not None:
+        total = drained - t0
+        cores = os.cpu_count() or 1
+        print(f"  fused {args.frames} frames in {total:.1f} s from the first upload: "
+              f"{args.frames / total:.2f} frames/s = {args.frames / total / cores:.2f} per core; "
+              f"last upload answered -> all fused: {drained - answered:.1f} s "
+              f"(the end-to-end delay of the last frame)")
 
 
 if __name__ == "__main__":
