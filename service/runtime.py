@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.core.db import unit_of_work
+from service.core.db import read_sessions, unit_of_work
 from service.core.models import Environment, ModelVersion
 from service.core.settings import Settings
 from service.maps.area import (
@@ -66,11 +66,12 @@ class Runtime:
         if self.settings.perception != "pipeline" or self.pipeline is not None:
             return
         self.pipeline = PerceptionPipeline(
-            self.sessions,
+            read_sessions(self.sessions),  # it only reads: never queues an upload's write
             self.area,
             self.model,
             self.profile.mc_samples,
             batch=self.settings.perception_batch,
+            nice=self.settings.perception_nice,
         )
         self.pipeline.start()
 

@@ -176,3 +176,27 @@ def test_completion_sees_every_frame_fused(served: tuple[TestClient, Headers]) -
     assert r.status_code == 200, r.text
     assert runtime.areas[env_id].last_frame_id == max(ids)
     assert r.json()["tasks"] == 3  # one per waypoint frame
+
+
+def test_read_sessions_do_not_take_the_sqlite_write_lock(tmp_path: Path) -> None:
+    from sqlalchemy import text
+    from sqlalchemy.exc import OperationalError
+
+    from service.core.db import make_engine, make_sessionmaker, read_sessions
+
+    engine = make_engine(f"sqlite:///{tmp_path / 'x.sqlite3'}", busy_timeout_ms=200)
+    writes = make_sessionmaker(engine)
+    with writes() as session:
+        session.execute(text("CREATE TABLE t (x INTEGER)"))
+        session.commit()
+    writer = writes()
+    writer.execute(text("INSERT INTO t VALUES (1)"))  # holds the write lock
+    try:
+        with read_sessions(writes)() as reader:  # a snapshot from before the insert
+            assert reader.execute(text("SELECT count(*) FROM t")).scalar() == 0
+        with pytest.raises(OperationalError), writes() as other:
+            other.execute(text("SELECT 1"))  # a second writer queues on the lock
+    finally:
+        writer.commit()
+        writer.close()
+        engine.dispose()

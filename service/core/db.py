@@ -47,7 +47,10 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        # Readers (read_sessions) begin deferred: in WAL mode they never take the write lock,
+        # so a long read (the perception pipeline's frames) doesn't queue the writers.
+        deferred = connection.get_execution_options().get(READ_ONLY, False)
+        connection.exec_driver_sql("BEGIN" if deferred else "BEGIN IMMEDIATE")
 
     return engine
 
@@ -60,6 +63,19 @@ def engine_from_settings(settings: Settings) -> Engine:
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+READ_ONLY = "ipp_read_only"
+
+
+def read_sessions(factory: sessionmaker[Session]) -> sessionmaker[Session]:
+    """Sessions of ``factory`` for reading only: on SQLite their transactions begin deferred
+    (a snapshot, no write lock); a write in them may fail with "database is locked". A factory
+    bound to a connection (tests) is returned as is."""
+    bind = factory.kw.get("bind")
+    if not isinstance(bind, Engine):
+        return factory
+    return sessionmaker(bind=bind.execution_options(**{READ_ONLY: True}), expire_on_commit=False)
 
 
 @contextmanager

@@ -45,6 +45,13 @@ class Settings(BaseSettings):
     perception_batch: int = Field(
         default=4, ge=1, description="Frames per MC-dropout call in the perception pipeline."
     )
+    perception_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="Nice increment of the perception threads, so uploads and other requests "
+        "preempt MC dropout on a busy machine (Linux).",
+    )
     waypoint_wait_s: float = Field(
         default=20.0,
         ge=0,

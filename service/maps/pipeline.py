@@ -21,6 +21,7 @@ is left themselves (:meth:`Runtime.refresh_area`), taking turns with the pipelin
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -42,6 +43,18 @@ AreaSource = Callable[[Session, Environment], AreaMap]
 ModelSource = Callable[[Session, Environment], tuple[int | None, nn.Module]]
 
 _RETRY_AFTER_ERROR_S = 1.0  # a failed batch (e.g. the database is busy) is retried after this
+
+
+def _lower_priority(nice: int) -> None:
+    """Raise this thread's nice value (Linux: per thread; the OpenMP team torch starts from this
+    thread inherits it), so request threads preempt perception on a busy machine."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+    except OSError as exc:
+        log.warning("perception thread keeps its priority: %s", exc)
 
 
 @dataclass
@@ -73,7 +86,9 @@ class PerceptionPipeline:
         samples: int,
         *,
         batch: int,
+        nice: int = 0,
     ) -> None:
+        self._nice = nice
         self._sessions = sessions
         self._area = area
         self._model = model
@@ -156,6 +171,7 @@ class PerceptionPipeline:
     # -- the area thread -----------------------------------------------------------------------
 
     def _run(self, worker: _AreaWorker) -> None:
+        _lower_priority(self._nice)
         while not self._stopping.is_set():
             if not worker.wake.get():
                 return
