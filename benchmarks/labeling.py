@@ -1,6 +1,7 @@
 """Answered queries per second and latency per request of the labelling API, with 1, 4
 and 16 concurrent oracle annotators against a real uvicorn server (its own process, so the
-clients do not share its interpreter lock).
+clients do not share its interpreter lock). Reports requests/s beside answers/s (one POST
+carries ``--batch`` answers); any answer other than 2xx fails the run.
 
 Each level labels a fresh mission completely: 2 tasks per annotator (at least 4), each of
 ``--queries`` pixel queries, answered in POSTs of ``--batch`` answers. Target at 16
@@ -30,6 +31,7 @@ import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
+from benchmarks.machine import print_machine
 from labeling_api.seed import seed_labelling_mission, truth_class
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
@@ -45,6 +47,8 @@ class Samples:
     answer_s: list[float] = field(default_factory=list)
     lease_s: list[float] = field(default_factory=list)
     recorded: int = 0
+    requests: int = 0
+    failures: int = 0  # any answer other than 2xx
     statuses: dict[int, int] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -53,6 +57,8 @@ class Samples:
             (self.answer_s if kind == "answers" else self.lease_s).append(seconds)
             self.statuses[status] = self.statuses.get(status, 0) + 1
             self.recorded += recorded
+            self.requests += 1
+            self.failures += not 200 <= status < 300
 
 
 def free_port() -> int:
@@ -106,7 +112,7 @@ def annotate(base_url: str, token: str, seqs: dict[int, int], batch: int, sample
             response = client.post("/labeling/tasks/lease")
             samples.add("lease", time.perf_counter() - start, response.status_code)
             if response.status_code != 200:
-                return  # 204: the mission is labelled
+                return  # 204: the mission is labelled (anything else counts as a failure)
             task = response.json()
             seq = seqs[task["frame_id"]]
             answers = [
@@ -145,7 +151,7 @@ def percentile_ms(values: list[float], q: float) -> float:
 
 def run_level(
     base_url: str, engine: Engine, tokens: list[str], level: int, queries: int, batch: int
-) -> tuple[float, float]:
+) -> tuple[float, float, int]:
     seqs = seed_level(engine, tasks=max(4, 2 * level), queries=queries, seed=level)
     samples = Samples()
     threads = [
@@ -162,13 +168,15 @@ def run_level(
     p99 = percentile_ms(samples.answer_s, 99)
     print(
         f"{level:>3} annotators  {samples.recorded:>6} answers in {elapsed:6.2f} s  "
-        f"{rate:7.0f} answers/s  answers POST p50 {percentile_ms(samples.answer_s, 50):6.1f} ms "
+        f"{rate:7.0f} answers/s  {samples.requests / elapsed:6.0f} requests/s  "
+        f"{samples.failures} non-2xx  "
+        f"answers POST p50 {percentile_ms(samples.answer_s, 50):6.1f} ms "
         f"p99 {p99:6.1f} ms  lease p50 {percentile_ms(samples.lease_s, 50):6.1f} ms "
         f"p99 {percentile_ms(samples.lease_s, 99):6.1f} ms  "
         f"statuses {dict(sorted(samples.statuses.items()))}",
         flush=True,
     )
-    return rate, p99
+    return rate, p99, samples.failures
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -192,6 +200,7 @@ def main(argv: list[str] | None = None) -> None:
             ]
             session.commit()
         backend = engine.dialect.name
+        print_machine()
         print(
             f"labelling benchmark: {backend}, {args.queries} queries per task, "
             f"{args.batch} answers per POST, {os.cpu_count()} CPUs",
@@ -207,13 +216,16 @@ def main(argv: list[str] | None = None) -> None:
         finally:
             engine.dispose()
     top = max(results)
-    rate, p99 = results[top]
-    verdict = rate >= TARGET_ANSWERS_PER_S and p99 <= TARGET_P99_S * 1000
+    rate, p99, _failures = results[top]
+    failures = sum(f for _r, _p, f in results.values())
+    verdict = rate >= TARGET_ANSWERS_PER_S and p99 <= TARGET_P99_S * 1000 and failures == 0
     print(
         f"target at {top} annotators (>= {TARGET_ANSWERS_PER_S:.0f} answers/s, p99 <= "
-        f"{TARGET_P99_S * 1000:.0f} ms): {'met' if verdict else 'NOT met'} "
-        f"({rate:.0f} answers/s, p99 {p99:.1f} ms)"
+        f"{TARGET_P99_S * 1000:.0f} ms, no non-2xx answer): {'met' if verdict else 'NOT met'} "
+        f"({rate:.0f} answers/s, p99 {p99:.1f} ms, {failures} non-2xx)"
     )
+    if failures:
+        raise SystemExit(f"{failures} request(s) answered other than 2xx: the run failed")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ failing on a lock upgrade); PostgreSQL is used as it comes."""
 
 from __future__ import annotations
 
+import sqlite3
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +20,9 @@ from service.core.settings import Settings
 
 def is_sqlite(url: str) -> bool:
     return make_url(url).get_backend_name() == "sqlite"
+
+
+_HOLDS_WRITER = "ipp_holds_writer"
 
 
 def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
@@ -45,12 +50,36 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()
 
+    # One writer at a time inside this process, queued on a lock rather than on SQLite's busy
+    # handler: that one polls with growing sleeps (up to 100 ms), so with a dozen writers some
+    # wait seconds while others go through (the labelling API's p99). Other processes (the
+    # worker) still meet the busy timeout.
+    writer = threading.Lock()
+    wait_s = busy_timeout_ms / 1000
+
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
         # Readers (read_sessions) begin deferred: in WAL mode they never take the write lock,
         # so a long read (the perception pipeline's frames) doesn't queue the writers.
-        deferred = connection.get_execution_options().get(READ_ONLY, False)
-        connection.exec_driver_sql("BEGIN" if deferred else "BEGIN IMMEDIATE")
+        if connection.get_execution_options().get(READ_ONLY, False):
+            connection.exec_driver_sql("BEGIN")
+            return
+        if not writer.acquire(timeout=wait_s):
+            # What SQLite itself says after its busy timeout.
+            raise sqlite3.OperationalError("database is locked")
+        connection.info[_HOLDS_WRITER] = True
+        try:
+            connection.exec_driver_sql("BEGIN IMMEDIATE")
+        except BaseException:
+            _release(connection)
+            raise
+
+    def _release(connection: Any) -> None:
+        if connection.info.pop(_HOLDS_WRITER, False):
+            writer.release()
+
+    event.listen(engine, "commit", _release)
+    event.listen(engine, "rollback", _release)
 
     return engine
 
