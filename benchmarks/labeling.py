@@ -30,7 +30,7 @@ import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
-from labeling_api.seed import seed_labelling_mission, truth_class
+from tests.seed import seed_labelling_mission, truth_class
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade

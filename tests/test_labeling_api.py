@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from labeling_api.seed import SeededMission, oracle_answers, seed_labelling_mission
+from tests.seed import SeededMission, oracle_answers, seed_labelling_mission
 from service.core.auth import hash_token
 from service.core.images import decode_label_png, encode_png
 from service.core.models import (

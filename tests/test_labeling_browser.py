@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from labeling_api.seed import seed_labelling_mission
+from tests.seed import seed_labelling_mission
 from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from tests.live_server import LiveServer, live_server
 

@@ -24,7 +24,7 @@ from sqlalchemy import Engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
-from labeling_api.seed import SeededMission, seed_labelling_mission, truth_class
+from tests.seed import SeededMission, seed_labelling_mission, truth_class
 from service.app import create_app
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
