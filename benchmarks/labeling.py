@@ -32,7 +32,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from benchmarks.machine import print_machine
-from labeling_api.seed import seed_labelling_mission, truth_class
+from tests.seed import seed_labelling_mission, truth_class
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
