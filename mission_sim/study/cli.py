@@ -1,0 +1,78 @@
+"""``ipp study CONFIG``: registered in the ``ipp.commands`` entry-point group, so the
+service's CLI offers it without importing the simulator."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from mission_sim.station import StationError
+from mission_sim.study.config import StudyConfigError, load_study_config
+from mission_sim.study.rundir import StaleRunError
+from mission_sim.study.runner import run_study, study_state, write_summary
+
+__all__ = ["study_command"]
+
+
+def study_command(
+    config: Annotated[
+        Path, typer.Argument(help="Study file (YAML), e.g. studies/quick.yaml", show_default=False)
+    ],
+    out: Annotated[
+        Path | None, typer.Option(help="Results folder (default: the file's output_dir)")
+    ] = None,
+    list_runs: Annotated[
+        bool, typer.Option("--list", help="List the runs and which have finished; run nothing")
+    ] = False,
+    summary_only: Annotated[
+        bool, typer.Option(help="Rewrite runs.csv, the plots and table.md; run nothing")
+    ] = False,
+) -> None:
+    """A grid of whole campaigns (human × pseudo strategy × planner × α × world seed ×
+    repeat), each through a real service and worker as `ipp demo` runs it. Resumable: run it
+    again after an interruption and only unfinished runs are flown. Writes runs.csv,
+    miou.png, plots/ and table.md to results/<study>/. Exit status: 0 every run finished,
+    1 some failed, 2 a bad study file, 130 interrupted."""
+    console = Console()
+    logging.basicConfig(level=logging.WARNING)
+    try:
+        study = load_study_config(config)
+        target = (out or study.results_dir()).resolve()
+        if list_runs or summary_only:
+            runs, records = study_state(study, target)
+            if summary_only:
+                write_summary(study, target, runs, records)
+                console.print(
+                    f"summary of {sum(r is not None for r in records.values())} runs in {target}"
+                )
+                return
+            table = Table(title=f"study {study.name}: {len(runs)} runs in {target}")
+            for column in ("run", "grids", "finished", "minutes"):
+                table.add_column(column)
+            for run in runs:
+                record = records[run.run_id]
+                table.add_row(
+                    run.run_id,
+                    ", ".join(run.grids),
+                    "yes" if record else "no",
+                    f"{record.seconds / 60:.1f}" if record else "",
+                )
+            console.print(table)
+            return
+        outcome = run_study(study, out=target, console=console)
+    except (StudyConfigError, StaleRunError, StationError) as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    console.print(
+        f"{len(outcome.ran)} run(s) flown, {len(outcome.skipped)} kept from before, "
+        f"{len(outcome.failed)} failed; {outcome.out / 'runs.csv'}, {outcome.out / 'table.md'}"
+    )
+    if outcome.interrupted:
+        raise typer.Exit(130)
+    if outcome.failed:
+        raise typer.Exit(1)

@@ -1,0 +1,140 @@
+"""The runs of a study: every grid point × world seed × repeat, each a named campaign.
+
+Each grid point's profile is resolved by the service itself (``ipp profile show``, as the
+demo does), so a bad field or value fails when the study starts, not hours into it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import re
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mission_sim.demo import DemoProfile, resolve_profile
+from mission_sim.station import StationError
+from mission_sim.study.config import AXES, StudyConfig, StudyConfigError
+
+__all__ = ["MISSION_SEED_STRIDE", "Resolver", "RunSpec", "expand", "extra_axes", "service_profile"]
+
+# Repeat r flies its missions with seeds 1000 r + k: other label and path draws, same world.
+MISSION_SEED_STRIDE = 1000
+
+Resolver = Callable[[str, dict[str, Any]], DemoProfile]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One campaign of a study."""
+
+    run_id: str  # also the name of its directory under runs/
+    config_id: str  # the run id without world seed and repeat: one line in the plots
+    axes: tuple[tuple[str, Any], ...]  # every study axis with this run's value, in order
+    world_seed: int
+    repeat: int
+    profile: DemoProfile  # the whole configuration, as the service reads it
+    grids: tuple[str, ...] = ()  # the names of the grids this run belongs to
+
+    @property
+    def mission_seed(self) -> int:
+        return MISSION_SEED_STRIDE * self.repeat
+
+    def axis(self, name: str) -> Any:
+        return dict(self.axes)[name]
+
+
+_resolved: dict[str, DemoProfile] = {}
+
+
+def service_profile(name: str, values: dict[str, Any]) -> DemoProfile:
+    """The preset ``name`` with ``values`` applied, as the service validates and reads it
+    (memoised: one ``ipp profile show`` per distinct configuration and process)."""
+    key = json.dumps([name, values], sort_keys=True, default=str)
+    if key not in _resolved:
+        with tempfile.TemporaryDirectory(prefix="ipp-study-") as tmp:
+            path = Path(tmp) / "profile.yaml"
+            path.write_text(yaml.safe_dump(values))
+            _resolved[key] = resolve_profile(name, config=path)
+    return _resolved[key]
+
+
+def _slug(value: Any) -> str:
+    return re.sub(r"[^A-Za-z0-9.]+", "-", str(value)).strip("-") or "x"
+
+
+def extra_axes(config: StudyConfig) -> list[str]:
+    """Profile fields beyond the named axes that some grid varies, in first-seen order."""
+    seen: dict[str, None] = {}
+    for block in config.grids:
+        for name in block.fields:
+            seen.setdefault(name, None)
+    return list(seen)
+
+
+def _config_id(axes: dict[str, Any], extra: list[str]) -> str:
+    h, p, planner, alpha = (axes[a] for a in AXES)
+    parts = [f"{h}+{p}", str(planner), f"a{alpha}"]
+    parts += [f"{_slug(name)}-{_slug(axes[name])}" for name in extra]
+    return "--".join(parts)
+
+
+def _resolve(
+    resolve: Resolver, config: StudyConfig, values: dict[str, Any], where: str
+) -> DemoProfile:
+    try:
+        return resolve(config.profile, values)
+    except StationError as exc:
+        raise StudyConfigError(f"study {config.name!r}, {where}: {exc}") from None
+
+
+def expand(config: StudyConfig, resolve: Resolver = service_profile) -> list[RunSpec]:
+    """All runs in a stable order: grid by grid, point by point, then seed, then repeat.
+    A point that two grids share is one run. An axis a grid leaves out takes the profile's
+    value (after the study's overrides)."""
+    extra = extra_axes(config)
+    common = config.profile_values()
+    base = _resolve(resolve, config, common, "overrides")
+    unknown = sorted(set(extra) - set(base.fields))
+    if unknown:
+        raise StudyConfigError(
+            f"study {config.name!r}: grid fields {unknown} are not profile fields; "
+            f"choose from {sorted(base.fields)}"
+        )
+    runs: dict[str, RunSpec] = {}
+    for number, block in enumerate(config.grids, start=1):
+        axes = block.axes()
+        names = list(axes)
+        for values in itertools.product(*(axes[n] for n in names)):
+            chosen = dict(zip(names, values, strict=True))
+            full = {a: chosen.get(a, base.fields[a]) for a in (*AXES, *extra)}
+            config_id = _config_id(full, extra)
+            grid = block.name or f"grid {number}"
+            where = f"{grid} point {chosen}"
+            profile = _resolve(resolve, config, {**common, **full}, where)
+            for seed, repeat in itertools.product(config.world_seeds, range(config.repeats)):
+                run_id = f"{config_id}--w{seed}--r{repeat}"
+                if run_id in runs:
+                    known = runs[run_id]
+                    if grid not in known.grids:
+                        runs[run_id] = dataclasses.replace(known, grids=(*known.grids, grid))
+                    continue
+                seeded = dataclasses.replace(
+                    profile, world_seed=seed, fields={**profile.fields, "world_seed": seed}
+                )
+                runs[run_id] = RunSpec(
+                    run_id=run_id,
+                    config_id=config_id,
+                    axes=tuple(full.items()),
+                    world_seed=seed,
+                    repeat=repeat,
+                    profile=seeded,
+                    grids=(grid,),
+                )
+    return list(runs.values())

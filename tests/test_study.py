@@ -1,0 +1,366 @@
+"""`ipp study` without a service: the config file, the grid, the run bookkeeping, runs.csv,
+the plots and Table I."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mission_sim.study.config import StudyConfig, StudyConfigError, load_study_config
+from mission_sim.study.grid import RunSpec, expand
+from mission_sim.study.results import write_runs_csv
+from mission_sim.study.rundir import (
+    DONE,
+    RunRecord,
+    StaleRunError,
+    fresh_run_dir,
+    read_done,
+    run_dir,
+    write_done,
+)
+from mission_sim.study.summary import plot_miou, stat, table_one
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _config(**changes: Any) -> StudyConfig:
+    values: dict[str, Any] = {
+        "name": "t",
+        "profile": "tiny",
+        "world_seeds": [3, 4],
+        "grids": [
+            {"human_strategy": ["dense", "random"], "pseudo_strategy": ["none"]},
+            {"human_strategy": ["random"], "pseudo_strategy": ["none", "random"]},
+        ],
+    }
+    values.update(changes)
+    return StudyConfig.model_validate(values)
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "study.yaml"
+    path.write_text(text)
+    return path
+
+
+# --- config ------------------------------------------------------------------------------
+
+
+def test_shipped_studies_load_and_expand() -> None:
+    for name in ("tiny", "quick", "paper"):
+        config = load_study_config(REPO / "studies" / f"{name}.yaml")
+        assert config.name == name and config.profile == name
+        runs = expand(config)
+        assert len({r.run_id for r in runs}) == len(runs) > 1
+        assert {r.world_seed for r in runs} == set(config.world_seeds)
+
+
+def test_quick_study_covers_the_three_claims_on_two_worlds() -> None:
+    runs = expand(load_study_config(REPO / "studies" / "quick.yaml"))
+    points = {
+        (r.axis("human_strategy"), r.axis("pseudo_strategy"), r.axis("planner")) for r in runs
+    }
+    for human in ("dense", "random", "impurity_random"):
+        assert (human, "none", "frontier") in points
+    for pseudo in ("uncertainty_random", "random", "dist_align"):
+        assert ("impurity_random", pseudo, "frontier") in points
+    assert {p for h, s, p in points if (h, s) == ("impurity_random", "uncertainty_random")} >= {
+        "frontier",
+        "coverage",
+    }
+    alphas = {(r.axis("human_strategy"), r.axis("alpha_per_400")) for r in runs}
+    small = min(a for _h, a in alphas)
+    assert ("random", small) in alphas and ("impurity_random", small) in alphas
+    assert len({a for _h, a in alphas}) > 1
+    for config_id in {r.config_id for r in runs}:
+        assert len({r.world_seed for r in runs if r.config_id == config_id}) >= 2
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("name: x\nprofile: huge\nworld_seeds: [1]\ngrids: [{}]\n", "profile"),
+        ("name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{}]\nwat: 1\n", "wat"),
+        ("name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{planner: [zigzag]}]\n", "zigzag"),
+        ("name: x\nprofile: tiny\nworld_seeds: [1, 1]\ngrids: [{}]\n", "repeat a seed"),
+        ("name: x\nprofile: tiny\nworld_seeds: []\ngrids: [{}]\n", "world_seeds"),
+        (
+            "name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{fields: {world_seed: [2]}}]\n",
+            "world_seed",
+        ),
+        (
+            "name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{alpha_per_400: [-5]}]\n",
+            "alpha_per_400",
+        ),
+        (
+            "name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{fields: {planner: [a]}}]\n",
+            "own keys",
+        ),
+        ("name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{}]\noverrides: {name: q}\n", "name"),
+        (
+            "name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{}]\n"
+            "missions: 2\noverrides: {missions: 3}\n",
+            "either",
+        ),
+        ("name: ../up\nprofile: tiny\nworld_seeds: [1]\ngrids: [{}]\n", "name"),
+        ("- just\n- a list\n", "mapping"),
+        ("name: [unclosed\n", "not valid YAML"),
+    ],
+)
+def test_bad_study_files_name_the_problem(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(StudyConfigError, match=message) as info:
+        load_study_config(_write(tmp_path, text))
+    assert str(tmp_path / "study.yaml") in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"overrides": {"max_epoch": 3}}, "max_epoch"),
+        ({"overrides": {"max_epochs": 0}}, "max_epochs"),
+        ({"grids": [{"fields": {"beta": [0.1, 2.0]}}]}, "beta"),
+        ({"grids": [{"fields": {"no_such_field": [1]}}]}, "no_such_field"),
+    ],
+)
+def test_bad_profile_values_fail_when_the_runs_are_resolved(
+    changes: dict[str, Any], message: str
+) -> None:
+    # Checked by the service's own profile model (`ipp profile show`), before any run starts.
+    with pytest.raises(StudyConfigError, match=message):
+        expand(_config(**changes))
+
+
+def test_missing_study_file_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(StudyConfigError, match="cannot be read"):
+        load_study_config(tmp_path / "nope.yaml")
+
+
+def test_results_dir_defaults_to_results_name(tmp_path: Path) -> None:
+    assert _config().results_dir(tmp_path) == tmp_path / "results" / "t"
+    assert _config(output_dir="elsewhere").results_dir(tmp_path) == tmp_path / "elsewhere"
+    assert _config(output_dir=str(tmp_path / "abs")).results_dir() == tmp_path / "abs"
+
+
+def test_table_missions_default_to_thirds_and_the_last() -> None:
+    assert _config().missions_for_table(10) == [3, 6, 10]
+    assert _config().missions_for_table(3) == [1, 2, 3]
+    assert _config().missions_for_table(1) == [1]
+    assert _config(table_missions=[3, 2, 3, 9]).missions_for_table(3) == [2, 3]
+
+
+# --- grid --------------------------------------------------------------------------------
+
+
+def test_grid_is_the_union_of_products_times_seeds_and_repeats() -> None:
+    runs = expand(_config(repeats=2, missions=3, overrides={"max_epochs": 2}))
+    # (dense, random) x none, then random x (none, random): random+none is shared -> 3 points
+    assert len({r.config_id for r in runs}) == 3
+    assert len(runs) == 3 * 2 * 2
+    for r in runs:
+        assert r.profile.world_seed == r.profile.fields["world_seed"] == r.world_seed
+        assert r.profile.missions == 3 and r.profile.fields["max_epochs"] == 2
+        assert r.profile.human_strategy == r.axis("human_strategy")
+        assert r.profile.planner == r.axis("planner") == "frontier"  # the profile's default
+        assert r.mission_seed == 1000 * r.repeat
+        assert r.run_id == f"{r.config_id}--w{r.world_seed}--r{r.repeat}"
+    assert expand(_config(repeats=2)) == expand(_config(repeats=2))  # stable order and ids
+
+
+def test_extra_profile_fields_are_axes_too() -> None:
+    config = _config(grids=[{"human_strategy": ["random"], "fields": {"beta": [0.05, 0.1]}}, {}])
+    runs = expand(config)
+    betas = {r.config_id: r.profile.beta for r in runs}
+    assert {r.config_id: r.profile.fields["beta"] for r in runs} == betas
+    assert sorted(betas.values()) == [0.05, 0.05, 0.1]  # the bare grid takes the profile's β
+    assert all(dict(r.axes)["beta"] == r.profile.beta for r in runs)
+    assert {g for r in runs for g in r.grids} == {"grid 1", "grid 2"}
+    assert len(set(betas)) == 3
+
+
+# --- bookkeeping -------------------------------------------------------------------------
+
+
+def _history(missions: int, *, miou0: float = 0.3, step: float = 0.1) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = [
+        {
+            "mission_id": None,
+            "mission_index": None,
+            "model_version": 0,
+            "miou": miou0,
+            "accuracy": 0.5,
+            "per_class_iou": {"1": 0.5, "2": 0.1},
+            "human_pixels": 0,
+            "pseudo_pixels": 0,
+            "waypoint_frames": 0,
+            "mission_started_at": None,
+            "evaluated_at": "2026-12-16T10:00:00",
+        }
+    ]
+    for k in range(1, missions + 1):
+        rows.append(
+            {
+                "mission_id": 10 + k,
+                "mission_index": k,
+                "model_version": k,
+                "miou": miou0 + step * k,
+                "accuracy": 0.5 + step * k,
+                "per_class_iou": {"1": 0.5 + step * k, "2": 0.1 * k, "6": 0.05},
+                "human_pixels": 400 * k,
+                "pseudo_pixels": 100 * k,
+                "waypoint_frames": 5,
+                "mission_started_at": f"2026-12-16T10:0{k}:00",
+                "evaluated_at": f"2026-12-16T10:0{k}:30",
+            }
+        )
+    return rows
+
+
+def _record(run: RunSpec, history: list[dict[str, Any]], seconds: float = 60.0) -> RunRecord:
+    return RunRecord(
+        run_id=run.run_id,
+        config_id=run.config_id,
+        axes=dict(run.axes),
+        world_seed=run.world_seed,
+        repeat=run.repeat,
+        mission_seed=run.mission_seed,
+        profile=run.profile.fields,
+        camera_px=run.profile.camera_px,
+        alpha_px=run.profile.alpha,
+        seconds=seconds,
+        finished_at="2026-12-16T11:00:00",
+        class_names={"1": "impervious", "2": "building", "6": "clutter"},
+        history=history,
+        campaign=[
+            {"mission_index": h["mission_index"], "in_between_frames": 7}
+            for h in history
+            if h["mission_index"]
+        ],
+    )
+
+
+def test_done_json_marks_a_finished_run_and_anything_else_is_wiped(tmp_path: Path) -> None:
+    run = expand(_config())[0]
+    assert read_done(tmp_path, run) is None
+    directory = fresh_run_dir(tmp_path, run)
+    (directory / "data").mkdir()
+    (directory / "data" / "half.sqlite3").write_bytes(b"killed midway")
+    directory = fresh_run_dir(tmp_path, run)  # the killed attempt's files are gone
+    assert list(directory.iterdir()) == []
+    record = _record(run, _history(2))
+    write_done(tmp_path, record)
+    assert read_done(tmp_path, run) == record
+    assert [p.name for p in directory.iterdir()] == [DONE]  # no temporary file left
+    with pytest.raises(RuntimeError, match="finished already"):
+        fresh_run_dir(tmp_path, run)
+
+
+def test_a_run_finished_under_another_profile_is_refused_not_discarded(tmp_path: Path) -> None:
+    old = expand(_config(overrides={"max_epochs": 2}))[0]
+    write_done(tmp_path, _record(old, _history(1)))
+    new = expand(_config(overrides={"max_epochs": 4}))[0]
+    assert new.run_id == old.run_id
+    with pytest.raises(StaleRunError, match=r"max_epochs"):
+        read_done(tmp_path, new)
+    assert (run_dir(tmp_path, new) / DONE).exists()
+
+
+# --- runs.csv ----------------------------------------------------------------------------
+
+
+def test_runs_csv_has_a_row_per_run_and_mission(tmp_path: Path) -> None:
+    runs = expand(_config(missions=2))[:2]
+    history = _history(2)
+    # a retried training re-evaluated mission 2: the later evaluation wins
+    history.append({**history[-1], "miou": 0.77, "miou_ci_low": 0.7, "miou_ci_high": 0.8})
+    records = [_record(runs[0], history), _record(runs[1], _history(2, miou0=0.2))]
+    rows = write_runs_csv(tmp_path / "runs.csv", records)
+    with (tmp_path / "runs.csv").open() as handle:
+        read = list(csv.DictReader(handle))
+    assert len(read) == len(rows) == 6
+    assert [r["mission"] for r in read] == ["0", "1", "2"] * 2
+    first = read[:3]
+    camera = runs[0].profile.camera_px
+    assert first[2]["miou"] == "0.77" and first[2]["miou_ci_low"] == "0.7"
+    assert first[1]["miou_ci_low"] == ""  # no interval in that history row
+    assert [r["waypoint_frames_total"] for r in first] == ["0", "5", "10"]
+    assert float(first[2]["labelled_share"]) == pytest.approx(800 / (10 * camera**2))
+    assert first[0]["labelled_share"] == "0.0"
+    assert first[0]["iou_clutter"] == "" and first[1]["iou_clutter"] == "0.05"
+    assert first[1]["iou_building"] == "0.1"
+    assert float(first[1]["mission_wall_s"]) == 30.0 and first[0]["mission_wall_s"] == ""
+    assert first[1]["in_between_frames"] == "7"
+    assert first[1]["human_strategy"] == runs[0].axis("human_strategy")
+    assert first[1]["world_seed"] == str(runs[0].world_seed)
+    assert int(first[1]["alpha_px"]) == runs[0].profile.alpha
+    header = list(read[0])
+    assert (
+        header.index("iou_impervious") < header.index("iou_building") < header.index("iou_clutter")
+    )
+
+
+# --- plots and Table I -------------------------------------------------------------------
+
+
+def test_stat_is_mean_and_sample_std_ignoring_blanks() -> None:
+    s = stat([0.5, None, 0.7, float("nan")])
+    assert s is not None and s.n == 2
+    assert s.mean == pytest.approx(0.6) and s.std == pytest.approx(0.1414213, rel=1e-5)
+    single = stat([0.4])
+    assert single is not None and single.std == 0.0
+    assert stat([None]) is None
+
+
+def _study_rows(tmp_path: Path) -> tuple[list[dict[str, Any]], list[str]]:
+    config = _config(missions=2)
+    records = []
+    for i, run in enumerate(expand(config)):
+        dense = run.axis("human_strategy") == "dense"
+        records.append(
+            _record(
+                run,
+                _history(
+                    2,
+                    miou0=0.3 + 0.02 * (run.world_seed - 3),
+                    step=0.2 if dense else 0.1 + 0.01 * i,
+                ),
+            )
+        )
+    axes = ["human_strategy", "pseudo_strategy", "planner", "alpha_per_400"]
+    return write_runs_csv(tmp_path / "runs.csv", records), axes
+
+
+def test_table_one_has_a_block_per_mission_with_dense_last(tmp_path: Path) -> None:
+    rows, axes = _study_rows(tmp_path)
+    table = table_one(rows, axes, [1, 2])
+    lines = table.splitlines()
+    assert lines[0].startswith("| Method | Mission | impervious | building | clutter | mIoU | runs")
+    body = lines[2:]
+    assert len(body) == 2 * 3  # two missions x three configurations
+    assert body[0].split("|")[2].strip() == "1" and body[3].split("|")[2].strip() == "2"
+    assert body[1].split("|")[2].strip() == ""
+    assert body[2].startswith("| *dense") and body[5].startswith("| *dense")
+    # dense at mission 2: mIoU 0.3 + 0.4 (+0.02 on world 4): mean 71.0, std 1.4 over 2 runs
+    cells = [c.strip() for c in body[5].split("|")]
+    assert cells[-3] == "71.0 ± 1.4" and cells[-2] == "2"
+    # the best sparse mIoU at mission 2 is bold, and only one cell per column is
+    sparse = [[c.strip() for c in line.split("|")] for line in body[3:5]]
+    assert sum(cells[-3].startswith("**") for cells in sparse) == 1
+    assert "human only" in body[0] and "+ pseudo random" in table
+
+
+def test_plot_writes_a_png(tmp_path: Path) -> None:
+    rows, axes = _study_rows(tmp_path)
+    plot_miou(rows, axes, tmp_path / "miou.png", title="t")
+    assert (tmp_path / "miou.png").read_bytes().startswith(b"\x89PNG")
+    assert (tmp_path / "miou.png").stat().st_size > 20_000
+
+
+def test_done_record_round_trips_through_json(tmp_path: Path) -> None:
+    run = expand(_config())[0]
+    record = _record(run, _history(1))
+    path = write_done(tmp_path, record)
+    assert json.loads(path.read_text())["run_id"] == run.run_id
