@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from mission_sim.study.config import StudyConfig, StudyConfigError, load_study_config
-from mission_sim.study.grid import RunSpec, expand
+from mission_sim.study.grid import RunSpec, expand, run_profile
 from mission_sim.study.results import write_runs_csv
 from mission_sim.study.rundir import (
     DONE,
@@ -161,22 +161,29 @@ def test_grid_is_the_union_of_products_times_seeds_and_repeats() -> None:
     assert len({r.config_id for r in runs}) == 3
     assert len(runs) == 3 * 2 * 2
     for r in runs:
-        assert r.profile.world_seed == r.profile.fields["world_seed"] == r.world_seed
-        assert r.profile.missions == 3 and r.profile.fields["max_epochs"] == 2
-        assert r.profile.human_strategy == r.axis("human_strategy")
-        assert r.profile.planner == r.axis("planner") == "frontier"  # the profile's default
+        assert r.values["world_seed"] == r.fields["world_seed"] == r.world_seed
+        assert r.values["missions"] == r.fields["missions"] == 3
+        assert r.values["max_epochs"] == r.fields["max_epochs"] == 2
+        assert r.fields["human_strategy"] == r.axis("human_strategy")
+        assert r.fields["planner"] == r.axis("planner") == "frontier"  # the profile's default
+        assert r.fields["camera_px"] == 48  # the tiny preset's, untouched
         assert r.mission_seed == 1000 * r.repeat
         assert r.run_id == f"{r.config_id}--w{r.world_seed}--r{r.repeat}"
     assert expand(_config(repeats=2)) == expand(_config(repeats=2))  # stable order and ids
+    # the service reads a run's profile exactly as the study expects it to
+    config = _config(missions=3, overrides={"max_epochs": 2})
+    run = expand(config)[-1]
+    resolved = run_profile(config, run)
+    assert resolved.fields == run.fields
+    assert resolved.alpha == max(1, round(run.fields["alpha_per_400"] * (48 / 400) ** 2))
 
 
 def test_extra_profile_fields_are_axes_too() -> None:
     config = _config(grids=[{"human_strategy": ["random"], "fields": {"beta": [0.05, 0.1]}}, {}])
     runs = expand(config)
-    betas = {r.config_id: r.profile.beta for r in runs}
-    assert {r.config_id: r.profile.fields["beta"] for r in runs} == betas
+    betas = {r.config_id: r.fields["beta"] for r in runs}
     assert sorted(betas.values()) == [0.05, 0.05, 0.1]  # the bare grid takes the profile's β
-    assert all(dict(r.axes)["beta"] == r.profile.beta for r in runs)
+    assert all(dict(r.axes)["beta"] == r.fields["beta"] for r in runs)
     assert {g for r in runs for g in r.grids} == {"grid 1", "grid 2"}
     assert len(set(betas)) == 3
 
@@ -227,9 +234,9 @@ def _record(run: RunSpec, history: list[dict[str, Any]], seconds: float = 60.0) 
         world_seed=run.world_seed,
         repeat=run.repeat,
         mission_seed=run.mission_seed,
-        profile=run.profile.fields,
-        camera_px=run.profile.camera_px,
-        alpha_px=run.profile.alpha,
+        profile=run.fields,
+        camera_px=run.fields["camera_px"],
+        alpha_px=10,
         seconds=seconds,
         finished_at="2026-12-16T11:00:00",
         class_names={"1": "impervious", "2": "building", "6": "clutter"},
@@ -283,19 +290,19 @@ def test_runs_csv_has_a_row_per_run_and_mission(tmp_path: Path) -> None:
     assert len(read) == len(rows) == 6
     assert [r["mission"] for r in read] == ["0", "1", "2"] * 2
     first = read[:3]
-    camera = runs[0].profile.camera_px
+    camera = runs[0].fields["camera_px"]
     assert first[2]["miou"] == "0.77" and first[2]["miou_ci_low"] == "0.7"
     assert first[1]["miou_ci_low"] == ""  # no interval in that history row
     assert [r["waypoint_frames_total"] for r in first] == ["0", "5", "10"]
     assert float(first[2]["labelled_share"]) == pytest.approx(800 / (10 * camera**2))
-    assert first[0]["labelled_share"] == "0.0"
+    assert float(first[0]["labelled_share"]) == 0.0
     assert first[0]["iou_clutter"] == "" and first[1]["iou_clutter"] == "0.05"
     assert first[1]["iou_building"] == "0.1"
     assert float(first[1]["mission_wall_s"]) == 30.0 and first[0]["mission_wall_s"] == ""
     assert first[1]["in_between_frames"] == "7"
     assert first[1]["human_strategy"] == runs[0].axis("human_strategy")
     assert first[1]["world_seed"] == str(runs[0].world_seed)
-    assert int(first[1]["alpha_px"]) == runs[0].profile.alpha
+    assert first[1]["alpha_px"] == "10"
     header = list(read[0])
     assert (
         header.index("iou_impervious") < header.index("iou_building") < header.index("iou_clutter")

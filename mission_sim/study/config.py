@@ -146,6 +146,12 @@ def load_study_config(path: Path) -> StudyConfig:
         return StudyConfig.model_validate(loaded)
     except ValidationError as exc:
         problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or 'study'}: {e['msg']}" for e in exc.errors()
+            f"{'.'.join(str(p) for p in e['loc']) or 'study'}: {e['msg']}"
+            + (
+                f" (got {e['input']!r})"
+                if e["type"] != "missing" and not isinstance(e["input"], dict)
+                else ""
+            )
+            for e in exc.errors()
         )
         raise StudyConfigError(f"study file {path}: {problems}") from None

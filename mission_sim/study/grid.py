@@ -1,7 +1,10 @@
 """The runs of a study: every grid point × world seed × repeat, each a named campaign.
 
-Each grid point's profile is resolved by the service itself (``ipp profile show``, as the
-demo does), so a bad field or value fails when the study starts, not hours into it.
+Profiles are the service's (``ipp profile show``, as the demo reads them): the study's
+overrides and every value of an extra ``fields`` axis are checked by it when the study is
+expanded, so a bad field or value fails at the start, not hours into the study; the named
+axes are checked by the config's own types. A run's full profile (with the figures derived
+from it, such as α in pixels) is resolved when it starts.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import json
 import re
 import tempfile
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +26,15 @@ from mission_sim.demo import DemoProfile, resolve_profile
 from mission_sim.station import StationError
 from mission_sim.study.config import AXES, StudyConfig, StudyConfigError
 
-__all__ = ["MISSION_SEED_STRIDE", "Resolver", "RunSpec", "expand", "extra_axes", "service_profile"]
+__all__ = [
+    "MISSION_SEED_STRIDE",
+    "Resolver",
+    "RunSpec",
+    "expand",
+    "extra_axes",
+    "run_profile",
+    "service_profile",
+]
 
 # Repeat r flies its missions with seeds 1000 r + k: other label and path draws, same world.
 MISSION_SEED_STRIDE = 1000
@@ -39,7 +51,8 @@ class RunSpec:
     axes: tuple[tuple[str, Any], ...]  # every study axis with this run's value, in order
     world_seed: int
     repeat: int
-    profile: DemoProfile  # the whole configuration, as the service reads it
+    values: dict[str, Any]  # the profile fields this run sets (the IPP profile file)
+    fields: dict[str, Any]  # the preset's fields with ``values`` applied
     grids: tuple[str, ...] = ()  # the names of the grids this run belongs to
 
     @property
@@ -94,6 +107,13 @@ def _resolve(
         raise StudyConfigError(f"study {config.name!r}, {where}: {exc}") from None
 
 
+def run_profile(
+    config: StudyConfig, run: RunSpec, resolve: Resolver = service_profile
+) -> DemoProfile:
+    """The run's profile as the service reads it."""
+    return _resolve(resolve, config, run.values, f"run {run.run_id}")
+
+
 def expand(config: StudyConfig, resolve: Resolver = service_profile) -> list[RunSpec]:
     """All runs in a stable order: grid by grid, point by point, then seed, then repeat.
     A point that two grids share is one run. An axis a grid leaves out takes the profile's
@@ -107,17 +127,28 @@ def expand(config: StudyConfig, resolve: Resolver = service_profile) -> list[Run
             f"study {config.name!r}: grid fields {unknown} are not profile fields; "
             f"choose from {sorted(base.fields)}"
         )
+    checks = {
+        json.dumps([name, value], default=str): (block.name, name, value)
+        for block in config.grids
+        for name, values in block.fields.items()
+        for value in values
+    }
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        list(
+            pool.map(
+                lambda c: _resolve(resolve, config, {**common, c[1]: c[2]}, f"grid {c[0]!r}"),
+                checks.values(),
+            )
+        )
     runs: dict[str, RunSpec] = {}
     for number, block in enumerate(config.grids, start=1):
         axes = block.axes()
         names = list(axes)
-        for values in itertools.product(*(axes[n] for n in names)):
-            chosen = dict(zip(names, values, strict=True))
+        grid = block.name or f"grid {number}"
+        for chosen_values in itertools.product(*(axes[n] for n in names)):
+            chosen = dict(zip(names, chosen_values, strict=True))
             full = {a: chosen.get(a, base.fields[a]) for a in (*AXES, *extra)}
             config_id = _config_id(full, extra)
-            grid = block.name or f"grid {number}"
-            where = f"{grid} point {chosen}"
-            profile = _resolve(resolve, config, {**common, **full}, where)
             for seed, repeat in itertools.product(config.world_seeds, range(config.repeats)):
                 run_id = f"{config_id}--w{seed}--r{repeat}"
                 if run_id in runs:
@@ -125,16 +156,15 @@ def expand(config: StudyConfig, resolve: Resolver = service_profile) -> list[Run
                     if grid not in known.grids:
                         runs[run_id] = dataclasses.replace(known, grids=(*known.grids, grid))
                     continue
-                seeded = dataclasses.replace(
-                    profile, world_seed=seed, fields={**profile.fields, "world_seed": seed}
-                )
+                values = {**common, **full, "world_seed": seed}
                 runs[run_id] = RunSpec(
                     run_id=run_id,
                     config_id=config_id,
                     axes=tuple(full.items()),
                     world_seed=seed,
                     repeat=repeat,
-                    profile=seeded,
+                    values=values,
+                    fields={**base.fields, **values},
                     grids=(grid,),
                 )
     return list(runs.values())

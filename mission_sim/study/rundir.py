@@ -68,7 +68,7 @@ def read_done(out: Path, run: RunSpec) -> RunRecord | None:
     if not path.is_file():
         return None
     record = RunRecord.model_validate_json(path.read_text())
-    wanted = run.profile.fields
+    wanted = run.fields
     if record.profile != wanted:
         differ = sorted(
             k for k in set(wanted) | set(record.profile) if record.profile.get(k) != wanted.get(k)

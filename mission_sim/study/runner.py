@@ -37,7 +37,14 @@ from rich.text import Text
 
 from mission_sim.demo import run_demo
 from mission_sim.study.config import AXES, StudyConfig
-from mission_sim.study.grid import Resolver, RunSpec, expand, extra_axes, service_profile
+from mission_sim.study.grid import (
+    Resolver,
+    RunSpec,
+    expand,
+    extra_axes,
+    run_profile,
+    service_profile,
+)
 from mission_sim.study.results import Row, write_runs_csv
 from mission_sim.study.rundir import (
     RunRecord,
@@ -173,13 +180,19 @@ def write_summary(
     return rows
 
 
-def _run_one(config: StudyConfig, run: RunSpec, out: Path) -> RunRecord:
+def _run_one(config: StudyConfig, run: RunSpec, out: Path, resolve: Resolver) -> RunRecord:
     directory = fresh_run_dir(out, run)
     started = time.monotonic()
+    profile = run_profile(config, run, resolve)
+    if profile.fields != run.fields:
+        raise RunFailed(
+            f"the service reads run {run.run_id}'s profile otherwise than the study: "
+            f"{ {k: v for k, v in profile.fields.items() if run.fields.get(k) != v} }"
+        )
     with (directory / "console.log").open("w") as log:
         # The study's progress bar owns the terminal; the campaign's own display goes here.
         quiet = Console(file=log, width=120, force_terminal=False, color_system=None)
-        result = run_demo(run.profile, directory, console=quiet, mission_seed=run.mission_seed)
+        result = run_demo(profile, directory, console=quiet, mission_seed=run.mission_seed)
     not_done = [r for r in result.rows if r.status != "done"]
     if not_done:
         raise RunFailed(
@@ -193,9 +206,9 @@ def _run_one(config: StudyConfig, run: RunSpec, out: Path) -> RunRecord:
         world_seed=run.world_seed,
         repeat=run.repeat,
         mission_seed=run.mission_seed,
-        profile=run.profile.fields,
-        camera_px=run.profile.camera_px,
-        alpha_px=run.profile.alpha,
+        profile=profile.fields,
+        camera_px=profile.camera_px,
+        alpha_px=profile.alpha,
         seconds=time.monotonic() - started,
         finished_at=datetime.now(UTC).isoformat(timespec="seconds"),
         class_names=result.class_names,
@@ -262,7 +275,7 @@ def run_study(
             for run in pending:
                 bars.update(task, description=run.run_id, run_started=time.monotonic())
                 try:
-                    record = _run_one(config, run, out)
+                    record = _run_one(config, run, out, resolve)
                 except Exception as exc:  # one failed run must not end a study of hours
                     outcome.failed[run.run_id] = str(exc)
                     bars.console.print(
