@@ -98,6 +98,8 @@ class DemoResult:
     rows: list[CampaignRow]
     report: Path
     seconds: float
+    history: list[JSONObject]  # the area's evaluations (GET .../history), pretrained first
+    class_names: dict[str, str]  # class id (as in per_class_iou) -> name, from the area
 
 
 def resolve_profile(
@@ -264,6 +266,7 @@ def run_demo(
     *,
     console: Console | None = None,
     keep_data: bool = False,
+    mission_seed: int = 0,
 ) -> DemoResult:
     console = console or Console()
     started = time.monotonic()
@@ -303,7 +306,7 @@ def run_demo(
                 vehicle_token=tokens["vehicle"],
                 annotator_tokens=tokens["annotator"],
                 world=world,
-                mission_spec=profile.mission_spec(),
+                mission_spec=dataclasses.replace(profile.mission_spec(), seed=mission_seed),
                 missions=profile.missions,
                 env_id=env_id,
                 console=console,
@@ -312,8 +315,10 @@ def run_demo(
             )
             seconds = time.monotonic() - started
             report = _write_report(out, operator, env_id, rows, station_env, profile, seconds)
+            history = operator.history(env_id)
+            class_names = {str(c["id"]): str(c["name"]) for c in env["classes"]}
     console.print(f"report: {report}  ({seconds / 60:.1f} min)")
-    return DemoResult(rows, report, seconds)
+    return DemoResult(rows, report, seconds, history, class_names)
 
 
 def demo_command(

@@ -4,8 +4,10 @@ operator would; the simulator imports nothing of the service."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -84,11 +86,14 @@ def running_service(
     port = port or free_port()
     url = f"http://{host}:{port}"
     with log.open("w") as out:
+        # A process group of its own (the service, its worker and the worker's job process),
+        # so that whatever is left once the service has stopped can be ended as one.
         proc = subprocess.Popen(
             [ipp_executable(), "serve"],
             env={**os.environ, **env, "IPP_HOST": host, "IPP_PORT": str(port)},
             stdout=out,
             stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
         try:
             wait_for_health(url, proc, log)
@@ -100,3 +105,11 @@ def running_service(
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+            _end_group(proc.pid)
+
+
+def _end_group(pgid: int) -> None:
+    """SIGKILL what is left of a process group: a worker the service could not stop in
+    time, and its job process (Ctrl-C or SIGTERM must leave no process behind)."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):  # empty: all stopped
+        os.killpg(pgid, signal.SIGKILL)

@@ -159,7 +159,9 @@ def table_one(rows: Sequence[Row], axes: Sequence[str], missions: Sequence[int])
         block.sort(key=lambda entry: entry[1])  # stable: sparse first, dense last
         best: list[float] = []
         for j in range(len(classes) + 1):
-            sparse = [cells[j].mean for _n, dense, cells, _k in block if not dense and cells[j]]
+            sparse = [
+                cell.mean for _n, dense, cells, _k in block if not dense and (cell := cells[j])
+            ]
             best.append(max(sparse) if sparse else math.inf)
         for i, (name, dense, cells, count) in enumerate(block):
             shown_cells: list[str] = []
