@@ -35,7 +35,7 @@ import numpy as np
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
-from labeling_api.seed import seed_labelling_mission, truth_class
+from tests.seed import seed_labelling_mission, truth_class
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.images import encode_png

@@ -20,7 +20,7 @@ import pytest
 from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from labeling_api.seed import seed_labelling_mission
+from tests.seed import seed_labelling_mission
 from mission_sim.client import GroundStation, Pose, ServiceError
 from service.core.auth import Role, create_token
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work

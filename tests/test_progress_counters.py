@@ -17,7 +17,7 @@ from sqlalchemy import func, insert, select, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from labeling_api.progress import progress
-from labeling_api.seed import seed_labelling_mission
+from tests.seed import seed_labelling_mission
 from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade

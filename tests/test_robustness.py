@@ -437,7 +437,7 @@ def test_page_parameters_out_of_range_are_422(
 def test_the_lease_pages_its_queries(
     client: TestClient, annotator: Headers, db_sessions: Any
 ) -> None:
-    from labeling_api.seed import seed_labelling_mission
+    from tests.seed import seed_labelling_mission
 
     with db_sessions() as session:
         seed_labelling_mission(session, tasks=1, queries_per_task=25, size=16)

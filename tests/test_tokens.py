@@ -14,7 +14,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 from typer.testing import CliRunner
 
-from labeling_api.seed import seed_labelling_mission
+from tests.seed import seed_labelling_mission
 from service.cli import app as cli_app
 from service.core.auth import Role, create_token, parse_expiry, revoke_token
 from service.core.db import make_engine, make_sessionmaker
