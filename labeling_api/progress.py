@@ -1,4 +1,6 @@
-"""How far labelling has come, per mission and per annotator (aggregates only, no rows)."""
+"""How far labelling has come, per mission and per annotator: sums of the counters kept
+with the answers (``labeling_api.counters``): one row per task, and one per mission and
+annotator, are read; never a query."""
 
 from __future__ import annotations
 
@@ -6,7 +8,7 @@ from sqlalchemy import ColumnElement, and_, case, func, select, true
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from labeling_api.schemas import AnnotatorProgress, MissionProgress, Progress
-from service.core.models import LabelTask, Mission, PixelAnswer, PixelQuery, Principal, utcnow
+from service.core.models import AnnotatorCount, LabelTask, Mission, PixelQuery, Principal, utcnow
 
 
 def _count_if(condition: ColumnElement[bool] | InstrumentedAttribute[bool]) -> ColumnElement[int]:
@@ -24,6 +26,7 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
         LabelTask.lease_holder_id.is_not(None),
         LabelTask.lease_expires_at > now,
     )
+    # label_task's counters: one row per task (a frame), never the queries themselves.
     tasks = session.execute(
         select(
             LabelTask.mission_id,
@@ -31,117 +34,72 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
             func.count(LabelTask.id),
             _count_if(LabelTask.status == "done"),
             _count_if(leased),
+            func.coalesce(func.sum(LabelTask.query_count), 0),
+            func.coalesce(func.sum(LabelTask.answered_count), 0),
+            func.coalesce(func.sum(LabelTask.unsure_count), 0),
         )
         .join(Mission, Mission.id == LabelTask.mission_id)
         .where(_in_mission(mission_id))
         .group_by(LabelTask.mission_id, Mission.status)
         .order_by(LabelTask.mission_id)
-    )
-    queries: dict[int, tuple[int, int, int]] = {
-        mid: (n, answered, unsure)
-        for mid, n, answered, unsure in session.execute(
-            select(
-                LabelTask.mission_id,
-                func.count(PixelQuery.id),
-                _count_if(PixelQuery.answered),
-                _count_if(and_(PixelQuery.answered, PixelQuery.class_id.is_(None))),
-            )
-            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-            .where(_in_mission(mission_id))
-            .group_by(LabelTask.mission_id)
+    ).all()
+    # Tasks made without a query count (by older code) are counted from their queries.
+    uncounted: dict[int, int] = {}
+    null_tasks = session.execute(
+        select(LabelTask.id, LabelTask.mission_id).where(
+            LabelTask.query_count.is_(None), _in_mission(mission_id)
         )
-    }
-    out = []
-    for mid, status, n_tasks, n_done, n_leased in tasks:
-        n_queries, n_answered, n_unsure = queries.get(mid, (0, 0, 0))
-        out.append(
-            MissionProgress(
-                mission_id=mid,
-                status=status,
-                tasks=n_tasks,
-                tasks_done=n_done,
-                tasks_leased=n_leased,
-                queries=n_queries,
-                answered=n_answered,
-                unsure=n_unsure,
-            )
+    ).all()
+    for task_id, mid in null_tasks:
+        n = session.scalar(select(func.count(PixelQuery.id)).where(PixelQuery.task_id == task_id))
+        uncounted[mid] = uncounted.get(mid, 0) + int(n or 0)
+    return [
+        MissionProgress(
+            mission_id=mid,
+            status=status,
+            tasks=n_tasks,
+            tasks_done=n_done,
+            tasks_leased=n_leased,
+            queries=int(n_queries) + uncounted.get(mid, 0),
+            answered=int(n_answered),
+            unsure=int(n_unsure),
         )
-    return out
+        for mid, status, n_tasks, n_done, n_leased, n_queries, n_answered, n_unsure in tasks
+    ]
 
 
 def _annotators(session: Session, mission_id: int | None) -> list[AnnotatorProgress]:
-    answered_by = PixelQuery.answered_by_id
-    current: dict[int, tuple[int, int]] = {
-        who: (n, unsure)
-        for who, n, unsure in session.execute(
-            select(answered_by, func.count(PixelQuery.id), _count_if(PixelQuery.class_id.is_(None)))
-            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-            .where(PixelQuery.answered, answered_by.is_not(None), _in_mission(mission_id))
-            .group_by(answered_by)
+    c = AnnotatorCount
+    rows = session.execute(
+        select(
+            c.principal_id,
+            Principal.name,
+            func.sum(c.tasks),
+            func.sum(c.tasks_done),
+            func.sum(c.given),
+            func.sum(c.answered),
+            func.sum(c.unsure),
+            func.sum(c.masks),
         )
-        if who is not None
-    }
-    given: dict[int, int] = {
-        who: n
-        for who, n in session.execute(
-            select(PixelAnswer.principal_id, func.count(PixelAnswer.id))
-            .join(PixelQuery, PixelQuery.id == PixelAnswer.query_id)
-            .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-            .where(_in_mission(mission_id))
-            .group_by(PixelAnswer.principal_id)
+        .join(Principal, Principal.id == c.principal_id)
+        .where(true() if mission_id is None else c.mission_id == mission_id)
+        .group_by(c.principal_id, Principal.name)
+        .order_by(c.principal_id)
+    ).all()
+    return [
+        AnnotatorProgress(
+            principal_id=who,
+            name=name,
+            tasks=int(tasks),
+            tasks_done=int(done),
+            answers_given=int(given),
+            answered=int(answered),
+            unsure=int(unsure),
+            masks=int(masks),
         )
-    }
-    # A task counts for everyone with a current answer in it, and for its mask's author;
-    # UNION (not UNION ALL) leaves one row per (annotator, task).
-    contributions = (
-        select(answered_by.label("who"), LabelTask.id.label("task_id"))
-        .join(LabelTask, LabelTask.id == PixelQuery.task_id)
-        .where(PixelQuery.answered, answered_by.is_not(None), _in_mission(mission_id))
-        .union(
-            select(LabelTask.mask_by_id.label("who"), LabelTask.id.label("task_id")).where(
-                LabelTask.mask_by_id.is_not(None), _in_mission(mission_id)
-            )
-        )
-        .subquery()
-    )
-    tasks: dict[int, tuple[int, int, int]] = {
-        who: (n, n_done, n_masks)
-        for who, n, n_done, n_masks in session.execute(
-            select(
-                contributions.c.who,
-                func.count(contributions.c.task_id),
-                _count_if(LabelTask.status == "done"),
-                _count_if(LabelTask.mask_by_id == contributions.c.who),
-            )
-            .join(LabelTask, LabelTask.id == contributions.c.task_id)
-            .group_by(contributions.c.who)
-        )
-        if who is not None
-    }
-    ids = set(current) | set(given) | set(tasks)
-    names: dict[int, str] = {
-        pid: name
-        for pid, name in session.execute(
-            select(Principal.id, Principal.name).where(Principal.id.in_(ids))
-        )
-    }
-    out = []
-    for who in sorted(ids):
-        n_answered, n_unsure = current.get(who, (0, 0))
-        n_tasks, n_done, n_masks = tasks.get(who, (0, 0, 0))
-        out.append(
-            AnnotatorProgress(
-                principal_id=who,
-                name=names.get(who, ""),
-                tasks=n_tasks,
-                tasks_done=n_done,
-                answers_given=given.get(who, 0),
-                answered=n_answered,
-                unsure=n_unsure,
-                masks=n_masks,
-            )
-        )
-    return out
+        for who, name, tasks, done, given, answered, unsure, masks in rows
+        if tasks or given or masks
+    ]
 
 
 def progress(*, session: Session, mission_id: int | None = None) -> Progress:

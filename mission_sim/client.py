@@ -217,6 +217,47 @@ class GroundStation:
             data={"split": split},
         )
 
+    def upload_pretraining_image(
+        self,
+        env_id: int,
+        *,
+        name: str,
+        image_png: bytes,
+        labels_png: bytes,
+        split: Literal["train", "val"],
+    ) -> JSONObject:
+        files = {
+            "image": ("image.png", image_png, "image/png"),
+            "labels": ("labels.png", labels_png, "image/png"),
+        }
+        return self._json(
+            "POST",
+            f"/environments/{env_id}/pretraining-images",
+            idempotent=False,
+            files=files,
+            data={"split": split, "name": name},
+        )
+
+    def queue_pretraining(
+        self, env_id: int, init: Literal["dataset", "random"] = "dataset"
+    ) -> JSONObject:
+        return self._json(
+            "POST",
+            f"/environments/{env_id}/pretraining-runs",
+            idempotent=False,
+            json={"init": init},
+        )
+
+    def get_pretraining_run(self, run_id: int) -> JSONObject:
+        return self._json("GET", f"/pretraining-runs/{run_id}")
+
+    def map_png(self, env_id: int, layer: str, *, mission_id: int | None = None) -> bytes:
+        """A picture of one map layer (as it stood after ``mission_id``), as PNG bytes."""
+        params = {} if mission_id is None else {"mission_id": mission_id}
+        return self._request(
+            "GET", f"/environments/{env_id}/maps/{layer}.png", params=params
+        ).content
+
     def history(self, env_id: int) -> list[JSONObject]:
         return self._json_list("GET", f"/environments/{env_id}/history")
 
@@ -316,16 +357,24 @@ class GroundStation:
         return _object(self._request(method, path, idempotent=idempotent, **kwargs))
 
     def _json_list(self, method: str, path: str, **kwargs: Any) -> list[JSONObject]:
-        data = self._request(method, path, **kwargs).json()
-        if not isinstance(data, list):
-            raise ServiceError(
-                0,
-                "UnexpectedResponse",
-                f"expected a JSON list, got {data!r:.200}",
-                method=method,
-                url=path,
-            )
-        return data
+        """Every item of a paged list: the pages are followed by their `Link: rel="next"`."""
+        items: list[JSONObject] = []
+        next_path: str | None = path
+        while next_path is not None:
+            response = self._request(method, next_path, **kwargs)
+            data = response.json()
+            if not isinstance(data, list):
+                raise ServiceError(
+                    0,
+                    "UnexpectedResponse",
+                    f"expected a JSON list, got {data!r:.200}",
+                    method=method,
+                    url=next_path,
+                )
+            items.extend(data)
+            following = response.links.get("next")
+            next_path = following["url"] if following else None
+        return items
 
     def _request(
         self, method: str, path: str, *, idempotent: bool | None = None, **kwargs: Any

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import logging
 import random
+import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -25,6 +27,9 @@ T = TypeVar("T")
 
 def is_sqlite(url: str) -> bool:
     return make_url(url).get_backend_name() == "sqlite"
+
+
+_HOLDS_WRITER = "ipp_holds_writer"
 
 
 def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
@@ -52,9 +57,36 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()
 
+    # One writer at a time inside this process, queued on a lock rather than on SQLite's busy
+    # handler: that one polls with growing sleeps (up to 100 ms), so with a dozen writers some
+    # wait seconds while others go through (the labelling API's p99). Other processes (the
+    # worker) still meet the busy timeout.
+    writer = threading.Lock()
+    wait_s = busy_timeout_ms / 1000
+
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        # Readers (read_sessions) begin deferred: in WAL mode they never take the write lock,
+        # so a long read (the perception pipeline's frames) doesn't queue the writers.
+        if connection.get_execution_options().get(READ_ONLY, False):
+            connection.exec_driver_sql("BEGIN")
+            return
+        if not writer.acquire(timeout=wait_s):
+            # What SQLite itself says after its busy timeout.
+            raise sqlite3.OperationalError("database is locked")
+        connection.info[_HOLDS_WRITER] = True
+        try:
+            connection.exec_driver_sql("BEGIN IMMEDIATE")
+        except BaseException:
+            _release(connection)
+            raise
+
+    def _release(connection: Any) -> None:
+        if connection.info.pop(_HOLDS_WRITER, False):
+            writer.release()
+
+    event.listen(engine, "commit", _release)
+    event.listen(engine, "rollback", _release)
 
     return engine
 
@@ -67,6 +99,19 @@ def engine_from_settings(settings: Settings) -> Engine:
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+READ_ONLY = "ipp_read_only"
+
+
+def read_sessions(factory: sessionmaker[Session]) -> sessionmaker[Session]:
+    """Sessions of ``factory`` for reading only: on SQLite their transactions begin deferred
+    (a snapshot, no write lock); a write in them may fail with "database is locked". A factory
+    bound to a connection (tests) is returned as is."""
+    bind = factory.kw.get("bind")
+    if not isinstance(bind, Engine):
+        return factory
+    return sessionmaker(bind=bind.execution_options(**{READ_ONLY: True}), expire_on_commit=False)
 
 
 @contextmanager

@@ -64,6 +64,13 @@ class Settings(BaseSettings):
     perception_batch: int = Field(
         default=4, ge=1, description="Frames per MC-dropout call in the perception pipeline."
     )
+    perception_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="Nice increment of the perception threads, so uploads and other requests "
+        "preempt MC dropout on a busy machine (Linux).",
+    )
     waypoint_wait_s: float = Field(
         default=20.0,
         ge=0,
@@ -77,6 +84,12 @@ class Settings(BaseSettings):
     job_stale_after_s: float = Field(default=60.0, gt=0)
     job_max_attempts: int = Field(default=3, ge=1)
     job_poll_s: float = Field(default=1.0, gt=0)
+    complete_stale_after_s: float = Field(
+        default=300.0,
+        gt=0,
+        description="A mission 'completing' this long without progress (its service "
+        "died mid-way) may be completed again.",
+    )
 
     train_accelerator: str = "auto"
     train_devices: str = "auto"

@@ -74,7 +74,9 @@ def create_mission(
     *, session: Session, env: Environment, spec: MissionCreate, vehicle_id: int | None = None
 ) -> Mission:
     flying = session.scalar(
-        select(Mission.id).where(Mission.environment_id == env.id, Mission.status == "flying")
+        select(Mission.id).where(
+            Mission.environment_id == env.id, Mission.status.in_(("flying", "completing"))
+        )
     )
     if flying is not None:
         raise Conflict(
@@ -316,7 +318,7 @@ def next_waypoint(
     result: flight.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
-            known = area.map.observed
+            known = area.observed()
             result = frontier.plan_next_waypoint(
                 known=known,
                 uncertainty=area.map.uncertainty,
