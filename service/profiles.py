@@ -126,9 +126,10 @@ PROFILES: dict[str, Profile] = {
         patience=6,
         pretrain_steps=1200,
         pretrain_lr=5e-3,
-        # A ±1 point bootstrap interval of the test mIoU takes about 80-90 test images
-        # (benchmarks/eval_ci.py); selecting on one epoch of 8 val images picks lucky spikes.
-        eval_test_images=96,
+        # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
+        # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
+        # images picks lucky spikes.
+        eval_test_images=400,
         eval_val_images=16,
         val_smoothing=3,
     ),
