@@ -136,24 +136,29 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, default=5000)
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--database-url", default=None)
+    parser.add_argument("--keep", type=Path, default=None,
+                        help="seed this SQLite file once and time it again on later runs")
     args = parser.parse_args()
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
-        url = args.database_url or f"sqlite:///{Path(tmp) / 'progress.sqlite3'}"
-        if args.database_url:
+        url = args.database_url or f"sqlite:///{args.keep or Path(tmp) / 'progress.sqlite3'}"
+        if args.keep is not None and args.keep.exists():
+            print(f"timing the queries seeded in {args.keep} before")
+        elif args.database_url:
             with make_engine(url).begin() as conn:
                 conn.execute(text("DROP SCHEMA public CASCADE"))
                 conn.execute(text("CREATE SCHEMA public"))
-        upgrade(url, "h11_mission_vehicle")  # the revision before the counters
-        engine = make_engine(url)
-        start = time.perf_counter()
-        seed(engine, args.queries, args.tasks)
-        print(f"seeded {args.queries} queries in {args.tasks} tasks in "
-              f"{time.perf_counter() - start:.1f} s")
-        engine.dispose()
-        start = time.perf_counter()
-        upgrade(url)  # backfills the counters
-        print(f"migration with backfill: {time.perf_counter() - start:.1f} s")
+        if args.keep is None or not args.keep.exists():
+            upgrade(url, "h11_mission_vehicle")  # the revision before the counters
+            engine = make_engine(url)
+            start = time.perf_counter()
+            seed(engine, args.queries, args.tasks)
+            print(f"seeded {args.queries} queries in {args.tasks} tasks in "
+                  f"{time.perf_counter() - start:.1f} s")
+            engine.dispose()
+            start = time.perf_counter()
+            upgrade(url)  # backfills the counters
+            print(f"migration with backfill: {time.perf_counter() - start:.1f} s")
         engine = make_engine(url)
         with Session(engine) as session:
             session.execute(text("SELECT 1"))
