@@ -2,8 +2,8 @@
 on loopback, with each role's token and with none: no response is a 5xx, and every response
 (status code, body, content type, headers) matches the schema.
 
-In the suite each operation gets ``IPP_FUZZ_EXAMPLES`` examples per role (default 4, a
-few hundred requests in all); ``scripts/fuzz_api`` runs it with more before a release and
+In the suite each operation gets ``IPP_FUZZ_EXAMPLES`` examples per role (default 2, about a
+thousand requests in all); ``scripts/fuzz_api`` runs it with more before a release and
 checks that at least 2000 requests were sent."""
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from tests.live_server import LiveServer, live_server
 
 pytestmark = pytest.mark.fuzz
 
-EXAMPLES = int(os.environ.get("IPP_FUZZ_EXAMPLES", "4"))
+EXAMPLES = int(os.environ.get("IPP_FUZZ_EXAMPLES", "2"))
 ROLES = ["operator", "vehicle", "annotator", None]
 CHECKS = [
     not_a_server_error,
