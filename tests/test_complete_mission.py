@@ -171,3 +171,32 @@ def test_a_new_mission_waits_for_the_completion(runtime: Runtime, mission_id: in
         with pytest.raises(Conflict, match="still flying"):
             create_mission(session=session, env=env,
                            spec=MissionCreate(budget_s=100, altitude_m=14.4, camera_px=48))
+
+
+def test_a_read_only_session_never_blocks_a_writer(engine: Engine, file_settings: Settings) -> None:
+    """A long read (training data, a flight's frames) holds no write lock on SQLite, while an
+    ordinary unit of work does: a writer with a 0.1 s busy timeout gets through the first
+    and is refused by the second."""
+    import sqlite3
+
+    from service.core.db import read_only
+
+    sessions = make_sessionmaker(engine)
+
+    def write() -> None:
+        other = sqlite3.connect(str(file_settings.data_dir / "ipp.sqlite3"), timeout=0.1,
+                                isolation_level=None)
+        try:
+            other.execute("BEGIN IMMEDIATE")
+            other.execute("UPDATE principal SET name = name")
+            other.execute("COMMIT")
+        finally:
+            other.close()
+
+    with read_only(sessions) as session:
+        assert session.scalar(select(func.count()).select_from(Mission)) == 0
+        write()  # the reader's snapshot is open, yet the writer is not kept waiting
+    with sessions() as session:
+        session.scalar(select(func.count()).select_from(Mission))
+        with pytest.raises(sqlite3.OperationalError, match="locked"):
+            write()

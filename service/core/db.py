@@ -1,6 +1,10 @@
 """Engine and session factory. SQLite gets WAL, foreign keys, a busy timeout and real
 transactions (``BEGIN IMMEDIATE``, so two writers queue on the busy timeout instead of
-failing on a lock upgrade); PostgreSQL is used as it comes."""
+failing on a lock upgrade); PostgreSQL is used as it comes.
+
+On SQLite every ``BEGIN IMMEDIATE`` transaction holds the one write lock until it ends, reads
+included; :func:`read_only` gives a session for long reads that takes none (a deferred
+transaction: a WAL snapshot, which never blocks the writer)."""
 
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ from service.core.settings import Settings
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+READ_ONLY = "ipp_read_only"
 
 
 def is_sqlite(url: str) -> bool:
@@ -54,7 +59,8 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        read_only = connection.get_execution_options().get(READ_ONLY, False)
+        connection.exec_driver_sql("BEGIN" if read_only else "BEGIN IMMEDIATE")
 
     return engine
 
@@ -79,6 +85,20 @@ def unit_of_work(factory: sessionmaker[Session]) -> Iterator[Session]:
     except BaseException:
         session.rollback()
         raise
+    finally:
+        session.close()
+
+
+@contextmanager
+def read_only(factory: sessionmaker[Session]) -> Iterator[Session]:
+    """A session that only reads: on SQLite a deferred transaction, so a long read (training
+    data, a flight's frames) never holds the write lock. It must not write (a deferred
+    transaction cannot wait for the lock); it is rolled back when the block ends."""
+    session = factory()
+    try:
+        if isinstance(factory.kw.get("bind"), Engine):
+            session.connection(execution_options={READ_ONLY: True})
+        yield session
     finally:
         session.close()
 

@@ -14,7 +14,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.db import retry_transaction, unit_of_work
+from service.core.db import read_only, retry_transaction, unit_of_work
 from service.core.models import Environment, Job, Mission, ModelVersion
 from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
@@ -26,7 +26,12 @@ from service.jobs.versions import (
     init_checkpoint,
     store_model_version,
 )
-from service.labels.after_flight import pseudo_spec, render_pseudo_labels, store_pseudo_labels
+from service.labels.after_flight import (
+    pseudo_chunks,
+    pseudo_spec,
+    render_pseudo_labels,
+    store_pseudo_labels,
+)
 from service.learning.train import EvalResult, TrainConfig, evaluate, fit
 from service.maps.area import fuse_stored_frames, new_area_map, snapshot
 from service.perception.registry import initial_model, load_checkpoint
@@ -83,7 +88,7 @@ def run_train(
 ) -> dict[str, Any]:
     """Fit on every human label and the current pseudo labels, evaluate on the test images,
     promote the new version and queue the map rebuild — all results in one transaction."""
-    with sessions() as session:
+    with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
         humans, human_pixels = human_images(session, env)
@@ -188,7 +193,7 @@ def run_rebuild_maps(
 ) -> dict[str, Any]:
     """Recompute the maps from every stored frame with the new model (the informed prior for
     the next mission), re-render the pseudo labels from them, and finish the mission."""
-    with sessions() as session:
+    with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
         model_id = env.current_model_id
@@ -215,19 +220,25 @@ def run_rebuild_maps(
         progress=lambda n: progress({"stage": "fusing", "frames": n}),
     )
     pseudo = render_pseudo_labels(sessions, env, area, pseudo_spec(mission)) if mission else []
-    with unit_of_work(sessions) as session:
-        if mission is not None:
-            # Lock the mission before inserting rows that refer to it: on PostgreSQL those
-            # inserts take a shared lock on it, and two rebuilds upgrading theirs deadlock.
+    if mission is not None:
+        # Bounded write transactions (no long hold of SQLite's write lock); a crash part-way
+        # leaves extra rows that are harmless: training reads each frame's newest labels.
+        for chunk in pseudo_chunks(pseudo):
+            with unit_of_work(sessions) as session:
+                # Lock the mission before inserting rows that refer to it: on PostgreSQL
+                # those inserts take a shared lock on it, and two rebuilds upgrading theirs
+                # deadlock.
+                session.get(Mission, mission.id, with_for_update=True)
+                store_pseudo_labels(
+                    session,
+                    chunk,
+                    model_version_id=model_id,
+                    after_mission_id=mission.id,
+                    strategy=mission.pseudo_strategy,
+                )
+        with unit_of_work(sessions) as session:
             live = session.get(Mission, mission.id, with_for_update=True)
             session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
-            store_pseudo_labels(
-                session,
-                pseudo,
-                model_version_id=model_id,
-                after_mission_id=mission.id,
-                strategy=mission.pseudo_strategy,
-            )
             if live is not None and live.status == "training":
                 live.status = "done"
     return {"frames": fused, "pseudo_frames": len(pseudo)}

@@ -15,6 +15,7 @@ from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
+from service.core.db import read_only
 from service.core.errors import Conflict
 from service.core.images import decode_rgb_png
 from service.core.models import (
@@ -96,7 +97,7 @@ def render_pseudo_labels(
     its footprint at image resolution, then pick α pixels from the β lowest uncertainty."""
     if spec.strategy == "none":
         return []
-    with sessions() as session:
+    with read_only(sessions) as session:
         frames = session.execute(
             select(Frame.id, Frame.x, Frame.y, Frame.z, Frame.width_px, Mission.half_fov_deg)
             .join(Mission, Frame.mission_id == Mission.id)
@@ -215,7 +216,7 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
         _discard_partial(runtime, claim)
         queries, pseudo, snap, version = _select(runtime, env, mission, claim)
         _insert_tasks(runtime, claim, queries)
-        for chunk in _pseudo_chunks(pseudo):
+        for chunk in pseudo_chunks(pseudo):
             with runtime.unit_of_work() as session:
                 claim.renew(session)
                 store_pseudo_labels(
@@ -269,9 +270,9 @@ def _select(
 ]:
     """The selection work, outside any write transaction (frames read one at a time)."""
     area = runtime.refresh_area(env)
-    with runtime.sessions() as session:
+    with read_only(runtime.sessions) as session:
         version, model = runtime.model(session, env)
-    with runtime.sessions() as session:
+    with read_only(runtime.sessions) as session:
         frame_ids = session.scalars(
             select(Frame.id)
             .where(Frame.mission_id == mission.id, Frame.kind == "waypoint")
@@ -280,7 +281,7 @@ def _select(
     rng = np.random.default_rng([mission.seed, mission.id])
     queries: list[tuple[int, npt.NDArray[np.int64] | None]] = []
     for frame_id in frame_ids:
-        with runtime.sessions() as session:
+        with read_only(runtime.sessions) as session:
             png = session.scalar(select(Frame.image_png).where(Frame.id == frame_id))
         assert png is not None
         queries.append(
@@ -341,7 +342,9 @@ def _insert_tasks(
                 )
 
 
-def _pseudo_chunks(pseudo: list[FramePseudo]) -> list[list[FramePseudo]]:
+def pseudo_chunks(pseudo: list[FramePseudo]) -> list[list[FramePseudo]]:
+    """Consecutive groups of frames' pseudo labels of at most ``WRITE_CHUNK_ROWS`` pixels
+    (a frame with more is a group of its own), one write transaction each."""
     chunks: list[list[FramePseudo]] = [[]]
     size = 0
     for label in pseudo:
