@@ -75,7 +75,9 @@ def serve(
 
             settings.data_dir.mkdir(parents=True, exist_ok=True)
             upgrade(settings.effective_database_url)
-            supervisor = WorkerSupervisor({**os.environ, **settings.as_env()})
+            supervisor = WorkerSupervisor(
+                {**os.environ, **settings.as_env()}, restart=lambda: not server.should_exit
+            )
             supervisor.start()
         server.run()
     finally:

@@ -136,25 +136,30 @@ def fitting(sessions: sessionmaker[Session], job_id: int) -> bool:
     return job.status == "running" and job.progress.get("stage") == "fitting"
 
 
-def start_serve(settings: Settings, mark: str, port: int) -> subprocess.Popen[bytes]:
+def start_serve(settings: Settings, mark: str, port: int,
+                group: bool = False) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
         env={**os.environ, **settings.as_env(), MARK: mark},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=group,
     )
 
 
-@pytest.mark.parametrize("how", ["SIGTERM", "SIGINT", "SIGKILL"])
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGINT", "SIGKILL", "Ctrl-C"])
 def test_serve_worker_and_job_end_with_the_server(
     how: str, long_settings: Settings, sessions: sessionmaker[Session], mark: str
 ) -> None:
     job_id = queue_training(sessions)
-    serve = start_serve(long_settings, mark, free_port())
+    serve = start_serve(long_settings, mark, free_port(), group=how == "Ctrl-C")
     try:
         wait_for(lambda: fitting(sessions, job_id), 120, "the job never started fitting")
         wait_for(lambda: len(marked(mark)) >= 3, 10, "no server, worker and job process")
-        os.kill(serve.pid, getattr(signal, how))
+        if how == "Ctrl-C":  # a terminal's SIGINT reaches the whole process group
+            os.killpg(serve.pid, signal.SIGINT)
+        else:
+            os.kill(serve.pid, getattr(signal, how))
         serve.wait(timeout=30)
         wait_for(lambda: not marked(mark), 10, lambda: f"left after {how}: {describe(marked(mark))}")
     finally:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 from service.core.processes import child_env, die_with_parent, stop_process
 
@@ -25,12 +26,14 @@ class WorkerSupervisor:
         env: dict[str, str],
         *,
         command: list[str] | None = None,
+        restart: Callable[[], bool] = lambda: True,
         check_s: float = 0.5,
         first_backoff_s: float = 1.0,
         max_backoff_s: float = 30.0,
     ) -> None:
         self.command = command or [sys.executable, "-m", "service.cli", "worker"]
         self.env = env
+        self.restart = restart  # asked before each restart: False once the server is stopping
         self.check_s, self.first_backoff_s, self.max_backoff_s = (
             check_s,
             first_backoff_s,
@@ -64,6 +67,8 @@ class WorkerSupervisor:
             while self.process.poll() is None:
                 if self._stopping.wait(self.check_s):
                     return
+            if not self.restart():
+                return
             if time.monotonic() - started > _HEALTHY_S:
                 backoff = self.first_backoff_s
             log.error(
