@@ -1,6 +1,10 @@
 """Engine and session factory. SQLite gets WAL, foreign keys, a busy timeout and real
 transactions (``BEGIN IMMEDIATE``, so two writers queue on the busy timeout instead of
-failing on a lock upgrade); PostgreSQL is used as it comes."""
+failing on a lock upgrade); PostgreSQL is used as it comes.
+
+On SQLite every ``BEGIN IMMEDIATE`` transaction holds the one write lock until it ends, reads
+included; :func:`read_only` gives a session for long reads that takes none (a deferred
+transaction: a WAL snapshot, which never blocks the writer)."""
 
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from service.core.settings import Settings
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+READ_ONLY = "ipp_read_only"
 
 
 def is_sqlite(url: str) -> bool:
@@ -101,9 +106,6 @@ def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
-READ_ONLY = "ipp_read_only"
-
-
 def read_sessions(factory: sessionmaker[Session]) -> sessionmaker[Session]:
     """Sessions of ``factory`` for reading only: on SQLite their transactions begin deferred
     (a snapshot, no write lock); a write in them may fail with "database is locked". A factory
@@ -126,6 +128,14 @@ def unit_of_work(factory: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+@contextmanager
+def read_only(factory: sessionmaker[Session]) -> Iterator[Session]:
+    """One session of :func:`read_sessions`: a long read (training data, a flight's frames)
+    never holds the write lock. It must not write; it is rolled back when the block ends."""
+    with read_sessions(factory)() as session:
+        yield session
 
 
 def retry_transaction(
