@@ -27,8 +27,16 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.machine import print_machine
 from service.perception.erfnet import ERFNet, Width
-from service.perception.mc_dropout import MCResult, bf16_supported, mc_predict
+from service.perception.mc_dropout import bf16_supported, mc_predict
+from service.perception.mc_fast import (
+    _dropout_mask,
+    _get_plan,
+    _merge,
+    _NonBottleneck,
+    _run_step,
+)
 from service.perception.registry import initial_model
 
 FP32_FLOOR_S = 0.42  # T = 8, full ERFNet, 400x400 (from the design brief)
@@ -102,7 +110,30 @@ def gflop_per_pass(model: nn.Module, size: int) -> float:
     return total / 1e9
 
 
-def median_time(fn: Callable[[], MCResult], runs: int, warmup: int = 2) -> float:
+def floor_pass(model: ERFNet, x: torch.Tensor, samples: int, bf16: bool) -> torch.Tensor:
+    """The floor of MC dropout (issue 12): the deterministic prefix once, then the layers after
+    the first dropout as ONE batched call at batch T (dropout masks applied), and the head;
+    no softmax statistics. What any MC-dropout implementation has to compute at least."""
+    plan = _get_plan(model, torch.bfloat16 if bf16 else torch.float32)
+    first = plan.first_dropout
+    assert first is not None
+    n = int(x.shape[0])
+    with torch.inference_mode():
+        h = ERFNet.pad_input(x).to(dtype=plan.dtype, memory_format=torch.channels_last)
+        for step in plan.steps[:first]:
+            h = _run_step(step, h, None, stochastic=False)
+        split = plan.steps[first]
+        assert isinstance(split, _NonBottleneck)
+        branch = split.branch(h)
+        skip = h.repeat(samples, 1, 1, 1)
+        mask = _dropout_mask(n * samples, split.channels, split.p, x.device, None)
+        h = _merge(branch.repeat(samples, 1, 1, 1), skip, mask.to(plan.dtype))
+        for step in plan.steps[first + 1 :]:
+            h = _run_step(step, h, None, stochastic=True)
+        return plan.head(h)
+
+
+def median_time(fn: Callable[[], object], runs: int, warmup: int = 2) -> float:
     for _ in range(warmup):
         fn()
     times = []
@@ -137,9 +168,24 @@ def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> N
     x, _ = blob_batch(1, size, seed=12345)
     native = bf16_supported("cpu")
 
-    plain = median_time(lambda: mc_predict(model, x, samples, fast=False, bf16=False), runs)
-    fast32 = median_time(lambda: mc_predict(model, x, samples, fast=True, bf16=False), runs)
-    fast16 = median_time(lambda: mc_predict(model, x, samples, fast=True, bf16=True), runs)
+    # Interleaved rounds: each round times every variant once, so load drifts hit all alike.
+    variants: dict[str, Callable[[], object]] = {
+        "plain": lambda: mc_predict(model, x, samples, fast=False, bf16=False),
+        "fast32": lambda: mc_predict(model, x, samples, fast=True, bf16=False),
+        "floor32": lambda: floor_pass(model, x, samples, bf16=False),
+        "fast16": lambda: mc_predict(model, x, samples, fast=True, bf16=True),
+        "floor16": lambda: floor_pass(model, x, samples, bf16=True),
+    }
+    for fn in variants.values():
+        fn()  # warm-up: plans, allocator
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(runs):
+        for key, fn in variants.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    plain, fast32, fast16 = med["plain"], med["fast32"], med["fast16"]
 
     def line(name: str, secs: float) -> str:
         rate = gflop * samples / secs
@@ -150,6 +196,12 @@ def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> N
     print(line("(b) fast fp32", fast32) + f"  speed-up x{plain / fast32:.2f}")
     bf16_note = "native" if native else "EMULATED (no AMX/AVX512-BF16)"
     print(line(f"(c) fast bf16 [{bf16_note}]", fast16) + f"  speed-up x{plain / fast16:.2f}")
+    print(line("(d) floor fp32 (same run)", med["floor32"]))
+    print(line("(e) floor bf16 (same run)", med["floor16"]))
+    print(
+        f"  fast fp32 = {fast32 / med['floor32']:.2f} x its floor (target <= 1.25); "
+        f"fast bf16 = {fast16 / med['floor16']:.2f} x its floor"
+    )
 
     ref = mc_predict(model, x, samples, fast=True, bf16=False, seed=0)
     low = mc_predict(model, x, samples, fast=True, bf16=True, seed=0)
@@ -195,6 +247,7 @@ def main() -> None:
         f"{torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16_supported('cpu')}, "
         f"load average {os.getloadavg()[0]:.2f} (other processes distort timings)"
     )
+    print_machine()
     bench("full", 400, args.samples, args.runs, args.fit_steps)
     bench("lite", 200, args.samples, args.runs, args.fit_steps)
 

@@ -151,6 +151,23 @@ def test_fast_path_equals_plain_path_with_same_masks(tiny: ERFNet) -> None:
     torch.testing.assert_close(fast.uncertainty, plain.uncertainty, atol=1e-5, rtol=1e-4)
 
 
+def test_fast_path_in_sample_chunks_equals_plain_path(
+    tiny: ERFNet, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Samples run batched, in chunks when a batch would be large: 1, 2 or 3 samples per call
+    # (3 of 7: a short last chunk) all draw the plain path's masks.
+    import service.perception.mc_fast as mc_fast
+
+    x = _images(2, 27, 35)
+    plain = mc_predict(tiny, x, 7, fast=False, bf16=False, seed=5)
+    for per_call in (1, 2, 3):
+        cells = 2 * 4 * 5  # images x cells at the first dropout (1/8 of 27 x 35, padded)
+        monkeypatch.setattr(mc_fast, "_SAMPLE_PIXELS", per_call * cells)
+        fast = mc_predict(tiny, x, 7, fast=True, bf16=False, seed=5)
+        torch.testing.assert_close(fast.probs, plain.probs, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(fast.uncertainty, plain.uncertainty, atol=1e-5, rtol=1e-4)
+
+
 def test_seeded_runs_repeat_and_seeds_differ(tiny: ERFNet) -> None:
     x = _images()
     a = mc_predict(tiny, x, 4, bf16=False, seed=7)

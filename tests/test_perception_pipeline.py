@@ -134,6 +134,11 @@ def test_next_waypoint_answers_202_while_frames_are_not_fused(data_dir: Path) ->
             after = client.get(f"/missions/{mission_id}", headers=headers).json()
             assert after["budget_used_s"] == before["budget_used_s"]  # nothing charged
             assert area.last_frame_id < min(ids)
+        assert runtime.pipeline is not None
+        with runtime.sessions() as session:
+            env = session.get(Environment, env_id)
+            assert env is not None
+        assert runtime.pipeline.wait_fused(env, max(ids), timeout_s=120) is area
         r = client.get(f"/missions/{mission_id}/next-waypoint", headers=headers)
         assert r.status_code == 200, r.text
         assert area.last_frame_id == max(ids)

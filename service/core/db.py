@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -65,8 +65,10 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
             connection.exec_driver_sql("BEGIN")
             return
         if not writer.acquire(timeout=wait_s):
-            # What SQLite itself says after its busy timeout.
-            raise sqlite3.OperationalError("database is locked")
+            # What SQLite itself says after its busy timeout, as SQLAlchemy wraps it.
+            raise exc.OperationalError(
+                "BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked")
+            )
         connection.info[_HOLDS_WRITER] = True
         try:
             connection.exec_driver_sql("BEGIN IMMEDIATE")

@@ -225,6 +225,10 @@ def _get_plan(model: ERFNet, dtype: torch.dtype) -> _Plan:
 
 Generators = torch.Generator | list[torch.Generator] | None
 
+# Samples per batched call: as many as keep (samples x images x cells at the first dropout's
+# resolution) under this, e.g. all 8 samples of one 400 x 400 frame (100 x 100 cells there).
+_SAMPLE_PIXELS = 8 * 100 * 100
+
 
 def _dropout_mask(
     n: int, channels: int, p: float, device: torch.device, generator: Generators
@@ -266,14 +270,35 @@ def fast_predict(
             h = _run_step(step, h, None, stochastic=False)
         split = plan.steps[first]
         assert isinstance(split, _NonBottleneck)
+        suffix = plan.steps[first + 1 :]
+        # Every mask up front, sample by sample and layer by layer: the very RNG calls (and so
+        # the masks) of running the samples one after another, as nn.Dropout2d would.
+        dropped = [split] + [s for s in suffix if isinstance(s, _NonBottleneck) and s.p > 0]
+        masks = [
+            [_dropout_mask(n, b.channels, b.p, x.device, generator).to(dtype) for b in dropped]
+            for _ in range(samples)
+        ]
         skip = h
         cached_branch = split.branch(skip)
-        for _ in range(samples):
-            mask = _dropout_mask(n, split.channels, split.p, x.device, generator).to(dtype)
-            h = _merge(cached_branch, skip, mask)
-            for step in plan.steps[first + 1 :]:
-                h = _run_step(step, h, generator, stochastic=True)
-            acc.add(plan.head(h)[..., : out_hw[0], : out_hw[1]])
+        # The samples run as one batch (chunked to bound memory): the layers after the first
+        # dropout at batch T are the floor of MC dropout; looping over samples costs ~1.5x it.
+        chunk = max(1, min(samples, _SAMPLE_PIXELS // max(1, n * int(h.shape[-2] * h.shape[-1]))))
+        for s0 in range(0, samples, chunk):
+            group = masks[s0 : s0 + chunk]
+            c = len(group)
+            layer_masks = [torch.cat([m[i] for m in group]) for i in range(len(dropped))]
+            h = _merge(cached_branch.repeat(c, 1, 1, 1), skip.repeat(c, 1, 1, 1), layer_masks[0])
+            k = 1
+            for step in suffix:
+                if isinstance(step, _NonBottleneck) and step.p > 0:
+                    branch = step.branch(h)
+                    h = branch.mul_(layer_masks[k]).add_(h).relu_()
+                    k += 1
+                else:
+                    h = _run_step(step, h, None, stochastic=False)
+            logits = plan.head(h)[..., : out_hw[0], : out_hw[1]]
+            for i in range(c):
+                acc.add(logits[i * n : (i + 1) * n])
     return acc.result()
 
 
