@@ -28,7 +28,7 @@ from mission_sim.camera import Camera
 from mission_sim.client import GroundStation, JSONObject
 from mission_sim.evalset import upload_evaluation_set
 from mission_sim.oracle import OracleStats, run_oracle
-from mission_sim.vehicle import FlightEvent, MissionSpec, fly_mission
+from mission_sim.vehicle import FlightEvent, FlightLog, MissionSpec, fly_mission
 from mission_sim.world import World
 
 __all__ = [
@@ -196,6 +196,33 @@ def run_campaign(
     return rows
 
 
+def fly_with_bar(
+    bars: Progress,
+    vehicle: GroundStation,
+    env_id: int,
+    world: World,
+    spec: MissionSpec,
+    label: str,
+) -> FlightLog:
+    """Fly one mission; the bar counts budget seconds spent, as the service accounts them."""
+    flight = bars.add_task(label, total=spec.budget_s, info="")
+
+    def on_frame(event: FlightEvent) -> None:
+        bars.update(
+            flight,
+            completed=event.budget_s - event.budget_left_s,
+            info=f"mission {event.mission_id} seq {event.seq} {event.kind}",
+        )
+
+    log = fly_mission(vehicle, env_id, world, spec, progress=on_frame)
+    bars.update(
+        flight,
+        completed=spec.budget_s,
+        info=f"{log.waypoint_frames} waypoint + {log.in_between_frames} in-between frames",
+    )
+    return log
+
+
 def _one_mission(
     bars: Progress,
     operator: GroundStation,
@@ -217,21 +244,7 @@ def _one_mission(
     transport: httpx.BaseTransport | None,
 ) -> CampaignRow:
     # 1. Fly: the bar counts budget seconds spent, as the service accounts them.
-    flight = bars.add_task(f"{number}/{of} flight", total=spec.budget_s, info="")
-
-    def on_frame(event: FlightEvent) -> None:
-        bars.update(
-            flight,
-            completed=event.budget_s - event.budget_left_s,
-            info=f"seq {event.seq} {event.kind}",
-        )
-
-    log = fly_mission(vehicle, env_id, world, spec, progress=on_frame)
-    bars.update(
-        flight,
-        completed=spec.budget_s,
-        info=f"{log.waypoint_frames} waypoint + {log.in_between_frames} in-between frames",
-    )
+    log = fly_with_bar(bars, vehicle, env_id, world, spec, f"{number}/{of} flight")
 
     # 2. Label: the oracle answers every task of this mission.
     tasks = int(log.mission.get("tasks", 0))
@@ -261,27 +274,15 @@ def _one_mission(
     bars.update(labelling, completed=max(tasks, 1), info=info)
 
     # 3. Train: the service's worker re-trains and evaluates; we only watch.
-    training = bars.add_task(f"{number}/{of} training", total=None, info="")
-
-    def on_poll(mission: JSONObject) -> None:
-        runs = [
-            r for r in operator.list_training_runs(env_id) if r.get("mission_id") == log.mission_id
-        ]
-        if runs:
-            run = runs[-1]
-            shown = ", ".join(
-                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                for k, v in run.get("progress", {}).items()
-            )
-            bars.update(training, info=f"run {run['id']} {run['status']} {shown}".strip())
-        else:
-            bars.update(training, info=str(mission.get("status")))
-
-    mission = wait_for_training(
-        operator, log.mission_id, timeout_s=training_timeout_s, poll_s=poll_s, on_poll=on_poll
+    mission = _watch_training(
+        bars,
+        operator,
+        env_id,
+        log.mission_id,
+        f"{number}/{of} training",
+        timeout_s=training_timeout_s,
+        poll_s=poll_s,
     )
-    bars.update(training, total=1, completed=1, info=str(mission["status"]))
-
     # 4. Collect the evaluation of the model trained after this mission.
     history = _history_row(operator.history(env_id), log.mission_id)
     return CampaignRow(
@@ -297,6 +298,38 @@ def _one_mission(
         model_version=None if history is None else int(history["model_version"]),
         error=mission.get("error"),
     )
+
+
+def _watch_training(
+    bars: Progress,
+    operator: GroundStation,
+    env_id: int,
+    mission_id: int,
+    label: str,
+    *,
+    timeout_s: float,
+    poll_s: float,
+) -> JSONObject:
+    """Follow the mission's training run on a progress bar until the mission is through."""
+    training = bars.add_task(label, total=None, info="")
+
+    def on_poll(mission: JSONObject) -> None:
+        runs = [r for r in operator.list_training_runs(env_id) if r.get("mission_id") == mission_id]
+        if runs:
+            run = runs[-1]
+            shown = ", ".join(
+                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                for k, v in run.get("progress", {}).items()
+            )
+            bars.update(training, info=f"run {run['id']} {run['status']} {shown}".strip())
+        else:
+            bars.update(training, info=str(mission.get("status")))
+
+    mission = wait_for_training(
+        operator, mission_id, timeout_s=timeout_s, poll_s=poll_s, on_poll=on_poll
+    )
+    bars.update(training, total=1, completed=1, info=str(mission["status"]))
+    return mission
 
 
 def render_table(rows: Sequence[CampaignRow], *, title: str = "Campaign") -> Table:

@@ -205,16 +205,8 @@ class GroundStation:
     def upload_evaluation_image(
         self, env_id: int, *, image_png: bytes, labels_png: bytes, split: Literal["test", "val"]
     ) -> JSONObject:
-        files = {
-            "image": ("image.png", image_png, "image/png"),
-            "labels": ("labels.png", labels_png, "image/png"),
-        }
-        return self._json(
-            "POST",
-            f"/environments/{env_id}/evaluation-images",
-            idempotent=False,
-            files=files,
-            data={"split": split},
+        return self._upload_pair(
+            f"/environments/{env_id}/evaluation-images", image_png, labels_png, {"split": split}
         )
 
     def upload_pretraining_image(
@@ -226,17 +218,22 @@ class GroundStation:
         labels_png: bytes,
         split: Literal["train", "val"],
     ) -> JSONObject:
+        return self._upload_pair(
+            f"/environments/{env_id}/pretraining-images",
+            image_png,
+            labels_png,
+            {"split": split, "name": name},
+        )
+
+    def _upload_pair(
+        self, path: str, image_png: bytes, labels_png: bytes, form: dict[str, str]
+    ) -> JSONObject:
+        """An RGB PNG and its label PNG as one multipart upload (not retried: it creates)."""
         files = {
             "image": ("image.png", image_png, "image/png"),
             "labels": ("labels.png", labels_png, "image/png"),
         }
-        return self._json(
-            "POST",
-            f"/environments/{env_id}/pretraining-images",
-            idempotent=False,
-            files=files,
-            data={"split": split, "name": name},
-        )
+        return self._json("POST", path, idempotent=False, files=files, data=form)
 
     def queue_pretraining(
         self, env_id: int, init: Literal["dataset", "random"] = "dataset"

@@ -234,6 +234,74 @@ class _Stopped(Exception):
     """Another annotator failed; this one stops mid-task (its task is released)."""
 
 
+class _MissionWatch:
+    """Idle annotators ask whether the mission is through: one client of its own, shared
+    under a lock, so no annotator's client is used from two threads at once."""
+
+    def __init__(self, client: GroundStation, mission_id: int | None) -> None:
+        self.client, self.mission_id, self.lock = client, mission_id, threading.Lock()
+
+    def finished(self) -> bool:
+        if self.mission_id is None:
+            return False
+        with self.lock:
+            mission = self.client.get_mission(self.mission_id)
+        return bool(
+            mission.get("status") != "labelling"
+            or mission.get("tasks_done") == mission.get("tasks")
+        )
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def _checked_tokens(
+    tokens: str | Sequence[str], noise_rate: float, annotators: int, batch_size: int
+) -> list[str]:
+    if not 0.0 <= noise_rate <= 1.0:
+        raise ValueError(f"noise_rate must be in [0, 1], got {noise_rate}")
+    if annotators < 1:
+        raise ValueError(f"annotators must be at least 1, got {annotators}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be at least 1, got {batch_size}")
+    token_list = [tokens] if isinstance(tokens, str) else list(tokens)
+    if not token_list:
+        raise ValueError("run_oracle needs at least one annotator token")
+    return token_list
+
+
+def _run_annotators(
+    workers: list[_Annotator],
+    stop: threading.Event,
+    *,
+    stop_when_idle: bool,
+    idle_poll_s: float,
+    expired: Callable[[], bool],
+    finished: Callable[[], bool],
+) -> None:
+    """One thread per annotator; the first error stops the others and is raised."""
+    with ThreadPoolExecutor(max_workers=len(workers), thread_name_prefix="oracle") as pool:
+        futures = [
+            pool.submit(
+                w.run,
+                stop_when_idle=stop_when_idle,
+                idle_poll_s=idle_poll_s,
+                expired=expired,
+                finished=finished,
+            )
+            for w in workers
+        ]
+        wait(futures, return_when=FIRST_EXCEPTION)
+        stop.set()  # the others finish their current request and return
+        errors = [
+            exc
+            for exc in (f.exception() for f in futures)
+            if exc is not None and not isinstance(exc, _Stopped)
+        ]
+        if errors:
+            raise errors[0]
+
+
 def run_oracle(
     base_url: str,
     tokens: str | Sequence[str],
@@ -258,15 +326,7 @@ def run_oracle(
     real parallelism needs one token per annotator. ``progress`` is called after each
     finished task with that task's counts (from the annotator's thread). Raises the first
     error any annotator hit; the others stop at their next request."""
-    if not 0.0 <= noise_rate <= 1.0:
-        raise ValueError(f"noise_rate must be in [0, 1], got {noise_rate}")
-    if annotators < 1:
-        raise ValueError(f"annotators must be at least 1, got {annotators}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be at least 1, got {batch_size}")
-    token_list = [tokens] if isinstance(tokens, str) else list(tokens)
-    if not token_list:
-        raise ValueError("run_oracle needs at least one annotator token")
+    token_list = _checked_tokens(tokens, noise_rate, annotators, batch_size)
 
     stop = threading.Event()
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -280,59 +340,36 @@ def run_oracle(
     def expired() -> bool:
         return deadline is not None and time.monotonic() > deadline
 
-    # Idle annotators ask whether the mission is through: one client of its own, shared
-    # under a lock, so no annotator's client is used from two threads at once.
-    watcher = GroundStation(base_url, token_list[0], transport=transport)
-    watcher_lock = threading.Lock()
-
-    def finished() -> bool:
-        if mission_id is None:
-            return False
-        with watcher_lock:
-            mission = watcher.get_mission(mission_id)
-        return bool(
-            mission.get("status") != "labelling"
-            or mission.get("tasks_done") == mission.get("tasks")
-        )
+    watcher = _MissionWatch(GroundStation(base_url, token_list[0], transport=transport), mission_id)
 
     seeds = np.random.SeedSequence(rng_seed).spawn(annotators)
     token_locks = {t: threading.Lock() for t in token_list}
-    workers = [
-        _Annotator(
+
+    def annotator(i: int) -> _Annotator:
+        token = token_list[i % len(token_list)]
+        return _Annotator(
             number=i,
-            client=GroundStation(base_url, token_list[i % len(token_list)], transport=transport),
+            client=GroundStation(base_url, token, transport=transport),
             world=world,
             noise_rate=noise_rate,
             rng=np.random.default_rng(seeds[i]),
             batch_size=batch_size,
             stop=stop,
             on_task=on_task,
-            token_lock=token_locks[token_list[i % len(token_list)]],
+            token_lock=token_locks[token],
         )
-        for i in range(annotators)
-    ]
+
+    workers = [annotator(i) for i in range(annotators)]
     total = OracleStats()
     try:
-        with ThreadPoolExecutor(max_workers=annotators, thread_name_prefix="oracle") as pool:
-            futures = [
-                pool.submit(
-                    w.run,
-                    stop_when_idle=stop_when_idle,
-                    idle_poll_s=idle_poll_s,
-                    expired=expired,
-                    finished=finished,
-                )
-                for w in workers
-            ]
-            wait(futures, return_when=FIRST_EXCEPTION)
-            stop.set()  # the others finish their current request and return
-            errors = [
-                exc
-                for exc in (f.exception() for f in futures)
-                if exc is not None and not isinstance(exc, _Stopped)
-            ]
-            if errors:
-                raise errors[0]
+        _run_annotators(
+            workers,
+            stop,
+            stop_when_idle=stop_when_idle,
+            idle_poll_s=idle_poll_s,
+            expired=expired,
+            finished=watcher.finished,
+        )
     finally:
         for w in workers:
             total.add(w.stats, w.number)

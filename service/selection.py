@@ -3,22 +3,5 @@
 The code lives in :mod:`service.labels.selection` (Eq. 4 and the pseudo-label strategies).
 """
 
-from service.labels.selection import (
-    HUMAN_STRATEGIES,
-    PSEUDO_STRATEGIES,
-    region_impurity,
-    sample_top_share,
-    scale_alpha,
-    select_human_pixels,
-    select_pseudo_pixels,
-)
-
-__all__ = [
-    "HUMAN_STRATEGIES",
-    "PSEUDO_STRATEGIES",
-    "region_impurity",
-    "sample_top_share",
-    "scale_alpha",
-    "select_human_pixels",
-    "select_pseudo_pixels",
-]
+from service.labels.selection import *  # noqa: F403  (this module is only the old path)
+from service.labels.selection import __all__ as __all__

@@ -201,3 +201,25 @@ def test_pretrained_checkpoint_is_cached_by_dataset_content(tmp_path: Path) -> N
     write_pair(tmp_path / "ds" / "val", "v", seed=10)
     changed = pretrained_checkpoint(settings, profile, env, "dataset", tmp_path / "ds", progress)
     assert changed != first and changed.exists()
+
+
+@pytest.mark.parametrize(
+    ("labels", "needle"),
+    [
+        (np.full((16, 16), 42, np.uint8), "class ids [42] not among [0, 1, 2, 3, 4, 5, 6]"),
+        (np.zeros((8, 8), np.uint8), "labels are 8x8 px but the image is 16x16"),
+    ],
+)
+def test_evaluation_upload_shares_the_checks(
+    client: TestClient, operator: Headers, env_id: int, labels: Any, needle: str
+) -> None:
+    rgb = np.zeros((16, 16, 3), np.uint8)
+    files = {"image": ("i.png", encode_png(rgb)), "labels": ("l.png", encode_png(labels, rgb=False))}
+    response = client.post(f"/environments/{env_id}/evaluation-images", headers=operator,
+                           files=files, data={"split": "test"})
+    assert response.status_code == 422 and needle in response.json()["detail"]
+    good = {"image": files["image"], "labels": ("l.png", encode_png(np.ones((16, 16), np.uint8),
+                                                                    rgb=False))}
+    ok = client.post(f"/environments/{env_id}/evaluation-images", headers=operator, files=good,
+                     data={"split": "test"})
+    assert ok.status_code == 201 and ok.json()["width_px"] == 16

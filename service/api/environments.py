@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-import numpy as np
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from service.api.deps import AnyRole, Operator, OperatorOrVehicle, RuntimeDep, SessionDep
-from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
-from service.core.images import decode_label_png, decode_rgb_png, sha256
+from service.core.errors import ERROR_RESPONSES, Conflict
+from service.core.images import sha256
 from service.core.models import Environment, EvaluationImage, ModelVersion
 from service.core.schemas import (
     ClassSpec,
@@ -21,6 +20,7 @@ from service.core.schemas import (
     HistoryRow,
 )
 from service.learning import history
+from service.learning.datasets import labelled_pair
 from service.maps import view as maps_view
 from service.maps.area import area_shape
 from service.missions.flights import get_environment
@@ -98,22 +98,12 @@ def upload_evaluation_image(
     """A dense image and its label mask for evaluation (`test`) or model selection (`val`)."""
     env = get_environment(session, env_id)
     image_png, labels_png = image.file.read(), labels.file.read()
-    rgb = decode_rgb_png(image_png, "image")
-    mask = decode_label_png(labels_png, "labels")
-    if mask.shape != rgb.shape[:2]:
-        raise Unprocessable(
-            f"labels are {mask.shape[1]}x{mask.shape[0]} px but the image is "
-            f"{rgb.shape[1]}x{rgb.shape[0]}."
-        )
-    known = {c["id"] for c in env.classes}
-    unknown = sorted(set(np.unique(mask).tolist()) - known)
-    if unknown:
-        raise Unprocessable(f"labels hold class ids {unknown} not in environment {env.id}.")
+    pair = labelled_pair(env, image_png, labels_png, name="evaluation image")
     row = EvaluationImage(
         environment_id=env.id,
         split=split,
-        width_px=rgb.shape[1],
-        height_px=rgb.shape[0],
+        width_px=pair.size[1],
+        height_px=pair.size[0],
         image_png=image_png,
         labels_png=labels_png,
         sha256=sha256(image_png),

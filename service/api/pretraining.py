@@ -16,7 +16,7 @@ from service.core.models import Job
 from service.core.schemas import JobOut
 from service.jobs import queue
 from service.jobs.pretraining import uploaded_dataset_dir
-from service.learning.datasets import DatasetError, dataset_files, validate_pair
+from service.learning.datasets import DatasetError, dataset_files, labelled_pair
 from service.missions.flights import get_environment
 
 router = APIRouter(tags=["pretraining"], responses=ERROR_RESPONSES)
@@ -54,10 +54,7 @@ def upload_pretraining_image(
     stem = name.removesuffix(".png") if name is not None else sha256(image_png)[:16]
     if not _NAME.match(stem):
         raise Unprocessable(f"name {name!r} is not a plain file name (letters, digits, _ . -)")
-    try:
-        pair = validate_pair(image_png, labels_png, {c["id"] for c in env.classes}, name=stem)
-    except DatasetError as exc:
-        raise Unprocessable(str(exc)) from exc
+    pair = labelled_pair(env, image_png, labels_png, name=stem)
     folder = uploaded_dataset_dir(runtime.settings, env.id) / split
     targets = [folder / kind / f"{stem}.png" for kind in ("images", "labels")]
     if targets[0].exists():

@@ -13,14 +13,13 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.db import unit_of_work
 from service.core.errors import Unprocessable
 from service.core.models import Environment, Job
 from service.core.settings import Settings
 from service.jobs.training_data import evaluation_images
-from service.jobs.versions import Progress, evaluation_row, store_model_version
+from service.jobs.versions import LabelsUsed, Progress, evaluate_and_promote
 from service.learning.datasets import DatasetError, LabelledDataset, read_dataset
-from service.learning.train import TrainConfig, evaluate, fit
+from service.learning.train import TrainConfig, fit
 from service.perception.registry import initial_model, save_checkpoint
 from service.profiles import Profile
 
@@ -141,51 +140,29 @@ def run_pretrain(
     with sessions() as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
-        num_classes = len(env.classes)
         test = evaluation_images(session, env.id, "test")
         session.expunge(env)
     checkpoint = pretrained_checkpoint(settings, profile, env, init, dataset, progress)
     # The starting point of the history: what the model scores before any mission.
-    scores = None
-    if test:
-        progress({"stage": "evaluating"})
-        scores = evaluate(
-            checkpoint_or_module=checkpoint,
-            images=test,
-            num_classes=num_classes,
-            void_id=env.void_id,
-            batch_size=profile.batch_size,
-        )
-    with unit_of_work(sessions) as session:
-        env = session.get(Environment, job.environment_id, with_for_update=True)
-        assert env is not None
-        row = store_model_version(
-            session,
-            settings,
-            env,
-            checkpoint,
-            width=profile.model_width,
-            job_id=job.id,
-            val_miou=None,
-            parent_id=None,
-        )
-        env.pretrained_model_id = row.id
-        env.current_model_id = row.id
-        if scores is not None:
-            session.add(
-                evaluation_row(
-                    scores,
-                    environment_id=env.id,
-                    mission_id=None,
-                    model_version_id=row.id,
-                    job_id=job.id,
-                )
-            )
+    progress({"stage": "evaluating"})
+    promoted = evaluate_and_promote(
+        sessions,
+        settings,
+        profile,
+        job,
+        env,
+        checkpoint,
+        test=test,
+        val_miou=None,
+        parent_id=None,
+        labels=LabelsUsed(),
+        pretrained=True,
+    )
     return {
-        "model_version": row.version,
-        "model_version_id": row.id,
+        "model_version": promoted.version,
+        "model_version_id": promoted.model_version_id,
         "init": init,
         "dataset": str(dataset) if init == "dataset" else None,
         "checkpoint": str(checkpoint),
-        "test_miou": scores.miou if scores else None,
+        "test_miou": promoted.scores.miou if promoted.scores else None,
     }

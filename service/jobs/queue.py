@@ -96,39 +96,26 @@ def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None
     query = select(Job.id).where(Job.status == "queued").order_by(Job.id).limit(1)
     if kinds:
         query = query.where(Job.kind.in_(kinds))
-    now = utcnow()
     if session.get_bind().dialect.name == "postgresql":
-        job_id = session.scalar(query.with_for_update(skip_locked=True))
-        if job_id is None:
-            return None
-        session.execute(
-            update(Job)
-            .where(Job.id == job_id)
-            .values(
-                status="running",
-                worker=worker,
-                heartbeat_at=now,
-                started_at=now,
-                attempts=Job.attempts + 1,
-            )
+        query = query.with_for_update(skip_locked=True)
+    job_id = session.scalar(query)
+    if job_id is None:
+        return None
+    now = utcnow()
+    # On PostgreSQL the row is locked already; the status condition is SQLite's claim.
+    claimed = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status == "queued")
+        .values(
+            status="running",
+            worker=worker,
+            heartbeat_at=now,
+            started_at=now,
+            attempts=Job.attempts + 1,
         )
-    else:
-        job_id = session.scalar(query)
-        if job_id is None:
-            return None
-        claimed = session.execute(
-            update(Job)
-            .where(Job.id == job_id, Job.status == "queued")
-            .values(
-                status="running",
-                worker=worker,
-                heartbeat_at=now,
-                started_at=now,
-                attempts=Job.attempts + 1,
-            )
-        )
-        if claimed.rowcount != 1:  # type: ignore[attr-defined]
-            return None
+    )
+    if claimed.rowcount != 1:  # type: ignore[attr-defined]
+        return None
     job = session.get(Job, job_id, populate_existing=True)
     return job
 

@@ -20,14 +20,9 @@ from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
 from service.jobs.queue import enqueue
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
-from service.jobs.versions import (
-    Progress,
-    evaluation_row,
-    init_checkpoint,
-    store_model_version,
-)
+from service.jobs.versions import LabelsUsed, Progress, evaluate_and_promote, init_checkpoint
 from service.labels.after_flight import pseudo_spec, render_pseudo_labels, store_pseudo_labels
-from service.learning.train import EvalResult, TrainConfig, evaluate, fit
+from service.learning.train import TrainConfig, fit
 from service.maps.area import fuse_stored_frames, new_area_map, snapshot
 from service.perception.registry import initial_model, load_checkpoint
 from service.profiles import Profile
@@ -117,43 +112,8 @@ def run_train(
         progress=on_epoch,
     )
     progress({"stage": "evaluating", "epochs": result.epochs_run})
-    scores: EvalResult | None = None
-    if test:
-        scores = evaluate(
-            checkpoint_or_module=result.checkpoint_path,
-            images=test,
-            num_classes=len(env.classes),
-            void_id=env.void_id,
-            batch_size=profile.batch_size,
-        )
-    with unit_of_work(sessions) as session:
-        env = session.get(Environment, job.environment_id, with_for_update=True)
-        assert env is not None
-        row = store_model_version(
-            session,
-            settings,
-            env,
-            result.checkpoint_path,
-            width=profile.model_width,
-            job_id=job.id,
-            val_miou=result.best_val_miou,
-            parent_id=parent_id,
-        )
-        env.current_model_id = row.id
-        if scores is not None:
-            session.add(
-                evaluation_row(
-                    scores,
-                    environment_id=env.id,
-                    mission_id=job.mission_id,
-                    model_version_id=row.id,
-                    job_id=job.id,
-                    human_pixels=human_pixels,
-                    pseudo_pixels=pseudo_pixels,
-                    human_images=len(humans),
-                    pseudo_images=len(pseudos),
-                )
-            )
+
+    def queue_rebuild(session: Session, row: ModelVersion) -> None:
         enqueue(
             session,
             kind="rebuild_maps",
@@ -162,9 +122,25 @@ def run_train(
             payload={"model_version_id": row.id},
             max_attempts=settings.job_max_attempts,
         )
+
+    labels = LabelsUsed(human_pixels, pseudo_pixels, len(humans), len(pseudos))
+    promoted = evaluate_and_promote(
+        sessions,
+        settings,
+        profile,
+        job,
+        env,
+        result.checkpoint_path,
+        test=test,
+        val_miou=result.best_val_miou,
+        parent_id=parent_id,
+        labels=labels,
+        then=queue_rebuild,
+    )
+    scores = promoted.scores
     return {
-        "model_version": row.version,
-        "model_version_id": row.id,
+        "model_version": promoted.version,
+        "model_version_id": promoted.model_version_id,
         "best_val_miou": result.best_val_miou,
         "epochs": result.epochs_run,
         "test_miou": scores.miou if scores else None,

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.models import Environment, Evaluation, ModelVersion
+from service.core.db import unit_of_work
+from service.core.models import Environment, Evaluation, Job, ModelVersion
 from service.core.settings import Settings
-from service.learning.train import EvalResult
+from service.learning.data import LabelledImage
+from service.learning.train import EvalResult, evaluate
+from service.profiles import Profile
 
 Progress = Callable[[dict[str, Any]], None]
 
@@ -90,3 +94,79 @@ def evaluation_row(
         human_images=human_images,
         pseudo_images=pseudo_images,
     )
+
+
+@dataclass(frozen=True)
+class LabelsUsed:
+    """What a model version was trained on, for its history entry."""
+
+    human_pixels: int = 0
+    pseudo_pixels: int = 0
+    human_images: int = 0
+    pseudo_images: int = 0
+
+
+@dataclass(frozen=True)
+class Promoted:
+    version: int
+    model_version_id: int
+    scores: EvalResult | None
+
+
+def evaluate_and_promote(
+    sessions: sessionmaker[Session],
+    settings: Settings,
+    profile: Profile,
+    job: Job,
+    env: Environment,
+    checkpoint: Path,
+    *,
+    test: list[LabelledImage],
+    val_miou: float | None,
+    parent_id: int | None,
+    labels: LabelsUsed,
+    pretrained: bool = False,
+    then: Callable[[Session, ModelVersion], None] | None = None,
+) -> Promoted:
+    """Evaluate a checkpoint on the test images, store it as the area's next model version,
+    make it current (and the pretrained one, for version 0) and record its scores — all in
+    one transaction, with ``then`` for the caller's own rows, so a crash changes nothing."""
+    scores = None
+    if test:
+        scores = evaluate(
+            checkpoint_or_module=checkpoint,
+            images=test,
+            num_classes=len(env.classes),
+            void_id=env.void_id,
+            batch_size=profile.batch_size,
+        )
+    with unit_of_work(sessions) as session:
+        locked = session.get(Environment, env.id, with_for_update=True)
+        assert locked is not None
+        row = store_model_version(
+            session,
+            settings,
+            locked,
+            checkpoint,
+            width=profile.model_width,
+            job_id=job.id,
+            val_miou=val_miou,
+            parent_id=parent_id,
+        )
+        locked.current_model_id = row.id
+        if pretrained:
+            locked.pretrained_model_id = row.id
+        if scores is not None:
+            session.add(
+                evaluation_row(
+                    scores,
+                    environment_id=locked.id,
+                    mission_id=job.mission_id,
+                    model_version_id=row.id,
+                    job_id=job.id,
+                    **vars(labels),
+                )
+            )
+        if then is not None:
+            then(session, row)
+        return Promoted(row.version, row.id, scores)

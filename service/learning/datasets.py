@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core.errors import AppError
+from service.core.errors import AppError, Unprocessable
 from service.core.images import decode_label_png, decode_rgb_png
+from service.core.models import Environment
 from service.learning.data import LabelledImage
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "DatasetError",
     "LabelledDataset",
     "dataset_files",
+    "labelled_pair",
     "read_dataset",
     "validate_pair",
 ]
@@ -101,6 +103,16 @@ def validate_pair(
     if unknown:
         raise DatasetError(f"{name}: labels hold class ids {unknown} not among {sorted(class_ids)}")
     return LabelledImage(rgb=rgb, mask=mask, source="human")
+
+
+def labelled_pair(
+    env: Environment, image_png: bytes, labels_png: bytes, *, name: str
+) -> LabelledImage:
+    """:func:`validate_pair` against an area's classes, for an upload: 422 naming the file."""
+    try:
+        return validate_pair(image_png, labels_png, {int(c["id"]) for c in env.classes}, name=name)
+    except DatasetError as exc:
+        raise Unprocessable(str(exc)) from exc
 
 
 def read_dataset(root: Path, class_ids: Collection[int]) -> LabelledDataset:

@@ -130,6 +130,28 @@ def _loggers(log_dir: Path) -> list[Logger]:
     return loggers
 
 
+def _callbacks(
+    config: TrainConfig, out_dir: Path, has_val: bool, progress: Progress | None
+) -> tuple[ModelCheckpoint, list[Callback]]:
+    """Keep the best ``val/miou`` weights (the last ones without validation images) and stop
+    early on a plateau."""
+    checkpoint = ModelCheckpoint(
+        dirpath=out_dir / "checkpoints",
+        filename="best-epoch{epoch:03d}" if has_val else "last-epoch{epoch:03d}",
+        auto_insert_metric_name=False,
+        monitor="val/miou" if has_val else None,
+        mode="max",
+        save_top_k=1,
+        save_weights_only=False,
+    )
+    callbacks: list[Callback] = [checkpoint]
+    if has_val:
+        callbacks.append(EarlyStopping(monitor="val/miou", mode="max", patience=config.patience))
+    if progress is not None:
+        callbacks.append(_ProgressCallback(progress))
+    return checkpoint, callbacks
+
+
 def fit(
     *,
     config: TrainConfig,
@@ -172,20 +194,7 @@ def fit(
         seed=config.seed,
     )
     has_val = len(val) > 0
-    checkpoint = ModelCheckpoint(
-        dirpath=out_dir / "checkpoints",
-        filename="best-epoch{epoch:03d}" if has_val else "last-epoch{epoch:03d}",
-        auto_insert_metric_name=False,
-        monitor="val/miou" if has_val else None,
-        mode="max",
-        save_top_k=1,
-        save_weights_only=False,
-    )
-    callbacks: list[Callback] = [checkpoint]
-    if has_val:
-        callbacks.append(EarlyStopping(monitor="val/miou", mode="max", patience=config.patience))
-    if progress is not None:
-        callbacks.append(_ProgressCallback(progress))
+    checkpoint, callbacks = _callbacks(config, out_dir, has_val, progress)
     n_batches = len(data.train_dataloader())
     trainer = L.Trainer(
         accelerator=config.accelerator,
