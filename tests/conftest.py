@@ -24,7 +24,15 @@ from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.settings import Settings
 
-BACKENDS = ["sqlite"] + (["postgres"] if os.environ.get("IPP_TEST_DATABASE_URL") else [])
+POSTGRES_URL = os.environ.get("IPP_TEST_DATABASE_URL", "")
+# Without a server the PostgreSQL runs are reported as skipped, not silently left out.
+BACKENDS = [
+    "sqlite",
+    pytest.param(
+        "postgres",
+        marks=pytest.mark.skipif(not POSTGRES_URL, reason="IPP_TEST_DATABASE_URL is unset"),
+    ),
+]
 
 
 def reset_postgres(url: str) -> None:

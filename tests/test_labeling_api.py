@@ -141,6 +141,7 @@ def test_holder_gets_the_same_task_back_and_others_get_the_next(
     other_annotator: Headers,
     seed: Callable[..., SeededMission],
     db_sessions: Sessions,
+    make_token: Callable[[str], str],
 ) -> None:
     seeded = seed(tasks=2, queries_per_task=3)
     first = lease(client, annotator)
@@ -148,11 +149,11 @@ def test_holder_gets_the_same_task_back_and_others_get_the_next(
     assert again["id"] == first["id"] == seeded.task_ids[0]
     assert again["lease_expires_at"] >= first["lease_expires_at"]  # renewed
     assert lease(client, other_annotator)["id"] == seeded.task_ids[1]
+    # The second annotator asking again renews its own lease, never takes the first's.
+    assert lease(client, other_annotator)["id"] == seeded.task_ids[1]
     # Both taken: a third annotator finds nothing.
-    assert (
-        client.post("/labeling/tasks/lease", headers=other_annotator).json()["id"]
-        == (seeded.task_ids[1])
-    )
+    third = {"Authorization": f"Bearer {make_token('annotator')}"}
+    assert client.post("/labeling/tasks/lease", headers=third).status_code == 204
     with db_sessions() as session:
         holders = dict(session.execute(select(LabelTask.id, LabelTask.lease_holder_id)).all())
     assert holders[seeded.task_ids[0]] == principal_id(db_sessions, annotator)

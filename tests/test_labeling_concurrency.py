@@ -24,6 +24,7 @@ from sqlalchemy import Engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
+from tests.conftest import BACKENDS
 from tests.seed import SeededMission, seed_labelling_mission, truth_class
 from service.app import create_app
 from service.core.auth import Role, create_token
@@ -40,8 +41,6 @@ QUERIES = 50
 BATCH = 25
 LEASE_TTL_S = 5.0  # long enough that a loaded CI box does not expire working leases
 SCHEMA = "labeling_concurrency"
-
-BACKENDS = ["sqlite"] + (["postgres"] if os.environ.get("IPP_TEST_DATABASE_URL") else [])
 
 
 @pytest.fixture(params=BACKENDS)

@@ -261,10 +261,15 @@ def test_weight_decay_prior() -> None:
     assert mc_dropout_weight_decay(0.5, 25) == pytest.approx(0.01)
 
 
-def test_fit_improves_miou_on_its_training_pixels(tmp_path: Path) -> None:
+def test_fit_improves_miou_on_images_it_did_not_train_on(tmp_path: Path) -> None:
     rng = np.random.default_rng(7)
     human = [grid_image(rng, labelled=0.3) for _ in range(18)]
     pseudo = [grid_image(rng, labelled=0.1, source="pseudo") for _ in range(6)]
+    # Validation and test images come from streams of their own: none was trained on.
+    val = [grid_image(np.random.default_rng(70 + i)) for i in range(6)]
+    unseen = [grid_image(np.random.default_rng(170 + i)) for i in range(8)]
+    trained_on = {image.rgb.tobytes() for image in human + pseudo}
+    assert not trained_on & {image.rgb.tobytes() for image in val + unseen}
     config = TrainConfig(
         width="tiny",
         num_classes=6,
@@ -280,14 +285,14 @@ def test_fit_improves_miou_on_its_training_pixels(tmp_path: Path) -> None:
     torch.manual_seed(0)
     initial = evaluate(
         checkpoint_or_module=SegmentationModule(width="tiny", num_classes=6),
-        images=human + pseudo,
+        images=unseen,
         num_classes=6,
     )
     reports: list[tuple[int, float | None]] = []
     result = fit(
         config=config,
         train=human + pseudo,
-        val=human[:6],
+        val=val,
         init_checkpoint=None,
         out_dir=tmp_path / "run",
         progress=lambda epoch, miou: reports.append((epoch, miou)),
@@ -295,16 +300,14 @@ def test_fit_improves_miou_on_its_training_pixels(tmp_path: Path) -> None:
     assert result.checkpoint_path.is_file() and result.epochs_run >= 1
     assert [e for e, _ in reports] == list(range(len(reports))) and len(reports) >= 1
     assert result.best_val_miou == pytest.approx(max(m for _, m in reports if m is not None))
-    trained = evaluate(
-        checkpoint_or_module=result.checkpoint_path, images=human + pseudo, num_classes=6
-    )
+    trained = evaluate(checkpoint_or_module=result.checkpoint_path, images=unseen, num_classes=6)
     assert trained.miou > initial.miou + 0.1, (initial.miou, trained.miou)
     assert list((tmp_path / "run" / "logs").rglob("metrics.csv"))
 
     # Re-training starts from the given checkpoint's weights.
     fresh = SegmentationModule(width="tiny", num_classes=6)
     _load_net_weights(fresh, result.checkpoint_path)
-    again = evaluate(checkpoint_or_module=fresh, images=human + pseudo, num_classes=6)
+    again = evaluate(checkpoint_or_module=fresh, images=unseen, num_classes=6)
     assert again.miou == pytest.approx(trained.miou)
     with pytest.raises(ValueError, match="does not fit ERFNet"):
         _load_net_weights(SegmentationModule(width="lite", num_classes=6), result.checkpoint_path)
@@ -312,7 +315,7 @@ def test_fit_improves_miou_on_its_training_pixels(tmp_path: Path) -> None:
     second = fit(
         config=short,
         train=human + pseudo,
-        val=human[:6],
+        val=val,
         init_checkpoint=result.checkpoint_path,
         out_dir=tmp_path / "retrain",
     )
@@ -347,14 +350,18 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path: Path) -> None:
 
 
 def test_fit_without_validation_keeps_last_weights(tmp_path: Path) -> None:
-    rng = np.random.default_rng(9)
+    images = [squares_image(np.random.default_rng(9), 32) for _ in range(4)]
     config = TrainConfig(width="tiny", num_classes=6, max_epochs=2, accelerator="cpu", devices=1)
-    result = fit(
-        config=config,
-        train=[squares_image(rng, 32) for _ in range(4)],
-        val=[],
-        init_checkpoint=None,
-        out_dir=tmp_path,
-    )
+    result = fit(config=config, train=images, val=[], init_checkpoint=None, out_dir=tmp_path / "2")
     assert result.best_val_miou is None and result.epochs_run == 2
-    assert result.checkpoint_path.is_file()
+    saved = torch.load(result.checkpoint_path, map_location="cpu", weights_only=False)
+    assert saved["epoch"] == 1 and saved["global_step"] == 2  # after the last of 2 epochs
+    # The same seeded run stopped one epoch earlier holds other weights: the file is the
+    # last epoch's, not the first's.
+    one = fit(config=config.model_copy(update={"max_epochs": 1}), train=images, val=[],
+              init_checkpoint=None, out_dir=tmp_path / "1")
+    first = torch.load(one.checkpoint_path, map_location="cpu", weights_only=False)
+    weights = [k for k in saved["state_dict"] if k.endswith("weight")]
+    assert weights and any(
+        not torch.equal(saved["state_dict"][k], first["state_dict"][k]) for k in weights
+    )

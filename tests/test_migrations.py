@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -13,7 +12,7 @@ from sqlalchemy import inspect, text
 from service.core.db import make_engine
 from service.core.migrate import downgrade, upgrade
 from service.core.models import Base
-from tests.conftest import BACKENDS, fresh_database_url
+from tests.conftest import BACKENDS, POSTGRES_URL, fresh_database_url
 
 
 @pytest.fixture(params=BACKENDS)
@@ -52,7 +51,23 @@ def test_sqlite_runs_in_wal_with_foreign_keys(tmp_path: Path) -> None:
     engine.dispose()
 
 
-@pytest.mark.skipif(not os.environ.get("IPP_TEST_DATABASE_URL"), reason="no PostgreSQL given")
+@pytest.mark.skipif(not POSTGRES_URL, reason="IPP_TEST_DATABASE_URL is unset")
 def test_postgres_is_really_used() -> None:
-    assert "postgresql" in os.environ["IPP_TEST_DATABASE_URL"]
-    assert "postgres" in BACKENDS
+    """The server behind IPP_TEST_DATABASE_URL answers as PostgreSQL, and the migrated
+    schema there is the models' (asked of the server, not of the variable)."""
+    url = fresh_database_url("postgres", Path("unused"))
+    upgrade(url)
+    engine = make_engine(url)
+    with engine.connect() as conn:
+        version = conn.execute(text("SELECT version()")).scalar_one()
+        tables = set(inspect(conn).get_table_names())
+    engine.dispose()
+    assert str(version).startswith("PostgreSQL")
+    assert {t.name for t in Base.metadata.sorted_tables} <= tables
+
+
+def test_postgres_runs_are_counted_when_skipped() -> None:
+    postgres = [p for p in BACKENDS if getattr(p, "values", None) == ("postgres",)]
+    assert len(postgres) == 1
+    skips = [m for m in postgres[0].marks if m.name == "skipif"]  # type: ignore[union-attr]
+    assert skips and skips[0].args == (not POSTGRES_URL,)

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 
 from service.core.models import Environment, ModelVersion
 from service.maps.area import fuse_stored_frames, new_area_map
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from service.maps.semantic_map import _P_MAX, _P_MIN, EVIDENCE_SCALE
+from tests.helpers import TINY_ENV, TINY_MISSION, fuse_independently, meta, png
 
 Headers = dict[str, str]
 
@@ -48,6 +49,16 @@ def test_frames_are_fused_on_arrival_and_a_rebuild_equals_the_live_map(
     np.testing.assert_array_equal(rebuilt.map.uncertainty, live.map.uncertainty)
     np.testing.assert_array_equal(rebuilt.map.hits, live.map.hits)
     np.testing.assert_array_equal(rebuilt.map.train_hits, live.map.train_hits)
+    # ... and both equal the map fused independently from the stored frames: counts exactly
+    # (two of the four frames are waypoints), the rest to fixed-point rounding.
+    truth = fuse_independently(db_session, env_id, model, runtime.profile.mc_samples,
+                               live.map.shape, len(env.classes), (_P_MIN, _P_MAX))
+    np.testing.assert_array_equal(live.map.hits, truth.hits)
+    np.testing.assert_array_equal(live.map.train_hits, truth.train_hits)
+    assert truth.train_hits.max() == 2 and truth.hits.max() >= 2
+    np.testing.assert_allclose(live.map.uncertainty, truth.uncertainty, atol=1e-5)
+    evidence = live.map.evidence.astype(np.float64) / EVIDENCE_SCALE
+    np.testing.assert_allclose(evidence, truth.log_odds, atol=4 * 0.5 / EVIDENCE_SCALE)
 
 
 def test_map_pictures(client: TestClient, operator: Headers) -> None:

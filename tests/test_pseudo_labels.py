@@ -10,8 +10,8 @@ from sqlalchemy.orm import Session
 
 from service.core.models import Environment, Frame
 from service.labels.after_flight import PseudoSpec, render_pseudo_labels
-from service.maps.semantic_map import footprint_window
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from service.maps.semantic_map import _P_MAX, _P_MIN
+from tests.helpers import TINY_ENV, TINY_MISSION, fuse_independently, meta, png, readme_window
 
 Headers = dict[str, str]
 
@@ -42,20 +42,24 @@ def test_pseudo_labels_are_the_map_argmax_on_low_uncertainty_pixels(
     in_between = db_session.scalars(
         select(Frame).where(Frame.kind == "in_between").order_by(Frame.id)).all()
     assert [p.frame_id for p in labels] == [f.id for f in in_between]
-    argmax = area.map.argmax(real_classes_only=True)
+    # The expectation is computed without the service's fusion, footprint or render code.
+    _version, model = runtime.model(db_session, env)
+    truth = fuse_independently(db_session, env_id, model, runtime.profile.mc_samples,
+                               area.map.shape, len(env.classes), (_P_MIN, _P_MAX))
+    argmax, margin = truth.real_argmax()
     for pseudo, frame in zip(labels, in_between, strict=True):
         assert len(pseudo.pixels) == 30
-        window = footprint_window(frame.x, frame.y, frame.z, 45.0, env.resolution_m)
-        assert window.rows == frame.width_px  # one image pixel is one cell in this profile
+        row0, col0, side = readme_window(frame.x, frame.y, frame.z, 45.0, env.resolution_m)
+        assert side == frame.width_px  # one image pixel is one cell in this profile
         rows, cols, classes = pseudo.pixels.T
-        expected = argmax[window.row0 + rows, window.col0 + cols]
-        np.testing.assert_array_equal(classes, expected)
+        clear = margin[row0 + rows, col0 + cols] > 0.01  # not a fixed-point near-tie
+        assert clear.mean() > 0.8
+        np.testing.assert_array_equal(classes[clear], argmax[row0 + rows, col0 + cols][clear])
         assert (classes != env.void_id).all()
-        # drawn from the β = 10 % lowest-uncertainty pixels of the rendered footprint
-        uncertainty = area.map.uncertainty[window.row0:window.row0 + window.rows,
-                                           window.col0:window.col0 + window.cols]
+        # drawn from the β = 10 % lowest-uncertainty pixels of the footprint
+        uncertainty = truth.uncertainty[row0:row0 + side, col0:col0 + side]
         threshold = np.quantile(uncertainty, 0.1)
-        assert (uncertainty[rows, cols] <= threshold + 1e-6).all()
+        assert (uncertainty[rows, cols] <= threshold + 1e-5).all()
 
 
 def test_no_pseudo_labels_for_strategy_none(

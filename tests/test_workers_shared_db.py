@@ -6,13 +6,12 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
 from sqlalchemy import select
 
+from mission_sim.station import wait_for_health
 from service.core.db import make_engine, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Job
@@ -38,20 +37,16 @@ def test_two_workers_share_the_queue(backend: str, tmp_path: Path) -> None:
                               mission_id=seeded.mission_id).id for _ in range(8)]
     env = {**os.environ, **settings.as_env()}
     port = free_port()
+    log = tmp_path / "service.log"
     service = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
-                                "--port", str(port)], env=env, stderr=subprocess.DEVNULL)
+                                "--port", str(port)], env=env, stderr=log.open("w"))
     workers = [subprocess.Popen([sys.executable, "-m", "service.cli", "worker",
                                  "--idle-exit", "4"], env=env) for _ in range(2)]
     try:
         for worker in workers:
             assert worker.wait(timeout=300) == 0
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            try:
-                assert httpx.get(f"http://127.0.0.1:{port}/health").status_code == 200
-                break
-            except httpx.HTTPError:
-                time.sleep(0.2)
+        # the service must answer: a server that never came up fails here, naming its log
+        wait_for_health(f"http://127.0.0.1:{port}", service, log, timeout_s=30)
     finally:
         for proc in (*workers, service):
             proc.terminate()
