@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-import numpy as np
 from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -12,7 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
-from service.core.images import decode_label_png, decode_rgb_png, sha256
+from service.core.images import sha256
 from service.core.models import Environment, EvaluationImage, ModelVersion
 from service.core.schemas import (
     ClassSpec,
@@ -22,6 +21,7 @@ from service.core.schemas import (
     HistoryRow,
 )
 from service.learning import history
+from service.learning.datasets import labelled_pair
 from service.maps import view as maps_view
 from service.maps.area import area_shape
 from service.maps.cache import map_bytes
@@ -121,28 +121,18 @@ def upload_evaluation_image(
     Operator only: these images decide which model is kept and what the history says."""
     env = get_environment(session, env_id)
     image_png, labels_png = image.file.read(), labels.file.read()
-    # Both refused from their headers (too many pixels, other sizes) before any decoding.
-    rgb = decode_rgb_png(image_png, "image", max_pixels=runtime.settings.max_image_pixels)
-    mask = decode_label_png(
+    pair = labelled_pair(
+        env,
+        image_png,
         labels_png,
-        "labels",
-        max_pixels=rgb.shape[0] * rgb.shape[1],
-        size=(rgb.shape[1], rgb.shape[0]),
+        name="evaluation image",
+        max_pixels=runtime.settings.max_image_pixels,
     )
-    if mask.shape != rgb.shape[:2]:
-        raise Unprocessable(
-            f"labels are {mask.shape[1]}x{mask.shape[0]} px but the image is "
-            f"{rgb.shape[1]}x{rgb.shape[0]}."
-        )
-    known = {c["id"] for c in env.classes}
-    unknown = sorted(set(np.unique(mask).tolist()) - known)
-    if unknown:
-        raise Unprocessable(f"labels hold class ids {unknown} not in environment {env.id}.")
     row = EvaluationImage(
         environment_id=env.id,
         split=split,
-        width_px=rgb.shape[1],
-        height_px=rgb.shape[0],
+        width_px=pair.size[1],
+        height_px=pair.size[0],
         image_png=image_png,
         labels_png=labels_png,
         sha256=sha256(image_png),

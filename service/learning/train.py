@@ -209,6 +209,33 @@ def _loggers(log_dir: Path) -> list[Logger]:
     return loggers
 
 
+def _callbacks(
+    config: TrainConfig, out_dir: Path, has_val: bool, warmup: int, progress: Progress | None
+) -> tuple[ModelCheckpoint, list[Callback]]:
+    """Keep the best (optionally smoothed) ``val/miou`` weights (the last ones without
+    validation images) and stop early on a plateau, never before the warm-up ends."""
+    monitor = "val/miou" if config.val_smoothing == 1 else "val/miou_smooth"
+    checkpoint = ModelCheckpoint(
+        dirpath=out_dir / "checkpoints",
+        filename="best-epoch{epoch:03d}" if has_val else "last-epoch{epoch:03d}",
+        auto_insert_metric_name=False,
+        monitor=monitor if has_val else None,
+        mode="max",
+        save_top_k=1,
+        save_weights_only=False,
+    )
+    callbacks: list[Callback] = [checkpoint]
+    if has_val:
+        callbacks.append(
+            EarlyStoppingAfterWarmup(
+                warmup_epochs=warmup, monitor=monitor, mode="max", patience=config.patience
+            )
+        )
+    if progress is not None:
+        callbacks.append(_ProgressCallback(progress))
+    return checkpoint, callbacks
+
+
 def fit(
     *,
     config: TrainConfig,
@@ -258,25 +285,7 @@ def fit(
         epoch=config.epoch,
     )
     has_val = len(val) > 0
-    monitor = "val/miou" if config.val_smoothing == 1 else "val/miou_smooth"
-    checkpoint = ModelCheckpoint(
-        dirpath=out_dir / "checkpoints",
-        filename="best-epoch{epoch:03d}" if has_val else "last-epoch{epoch:03d}",
-        auto_insert_metric_name=False,
-        monitor=monitor if has_val else None,
-        mode="max",
-        save_top_k=1,
-        save_weights_only=False,
-    )
-    callbacks: list[Callback] = [checkpoint]
-    if has_val:
-        callbacks.append(
-            EarlyStoppingAfterWarmup(
-                warmup_epochs=warmup, monitor=monitor, mode="max", patience=config.patience
-            )
-        )
-    if progress is not None:
-        callbacks.append(_ProgressCallback(progress))
+    checkpoint, callbacks = _callbacks(config, out_dir, has_val, warmup, progress)
     n_batches = len(data.train_dataloader())
     trainer = L.Trainer(
         accelerator=config.accelerator,
