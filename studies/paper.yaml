@@ -38,3 +38,11 @@ grids:
     pseudo_strategy: [uncertainty_random]
     planner: [frontier, coverage]
     alpha_per_400: [1000]
+  # Eq. 3 as written against the reference's joint mean, once the profile has the field
+  # `loss` (issue 10, part 2): uncomment.
+  # - name: "the loss: Eq. 3 vs the reference's joint mean"
+  #   human_strategy: [impurity_random]
+  #   pseudo_strategy: [random, uncertainty_random, dist_align]
+  #   planner: [frontier]
+  #   alpha_per_400: [1000]
+  #   fields: {loss: [eq3, joint]}

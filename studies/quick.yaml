@@ -26,6 +26,14 @@ grids:
     pseudo_strategy: [none, uncertainty_random, random, dist_align]
     planner: [frontier]
     alpha_per_400: [1000]
+  # Eq. 3 as written (human mean + pseudo mean) against the reference's single joint mean,
+  # once the profile has the field `loss` (issue 10, part 2): uncomment, +2 runs.
+  # - name: "the loss: Eq. 3 vs the reference's joint mean"
+  #   human_strategy: [impurity_random]
+  #   pseudo_strategy: [uncertainty_random]
+  #   planner: [frontier]
+  #   alpha_per_400: [1000]
+  #   fields: {loss: [eq3, joint]}
   - name: "claim 3: frontier vs coverage for the full method"
     human_strategy: [impurity_random]
     pseudo_strategy: [uncertainty_random]

@@ -49,6 +49,7 @@ def _processes_using(directory: Path) -> list[int]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # three tiny campaigns; minutes alone, far more on a busy machine
 def test_tiny_study_runs_resumes_and_redoes_a_killed_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
