@@ -99,7 +99,7 @@ class DemoResult:
     report: Path
     seconds: float
     history: list[JSONObject]  # the area's evaluations (GET .../history), pretrained first
-    class_names: dict[str, str]  # class id (as in per_class_iou) -> name, from the area
+    class_names: dict[str, str]  # real class id (as in per_class_iou) -> name, void left out
 
 
 def resolve_profile(
@@ -316,7 +316,9 @@ def run_demo(
             seconds = time.monotonic() - started
             report = _write_report(out, operator, env_id, rows, station_env, profile, seconds)
             history = operator.history(env_id)
-            class_names = {str(c["id"]): str(c["name"]) for c in env["classes"]}
+            class_names = {
+                str(c["id"]): str(c["name"]) for c in env["classes"] if c["id"] != env["void_id"]
+            }
     console.print(f"report: {report}  ({seconds / 60:.1f} min)")
     return DemoResult(rows, report, seconds, history, class_names)
 

@@ -239,7 +239,7 @@ def _record(run: RunSpec, history: list[dict[str, Any]], seconds: float = 60.0) 
         alpha_px=10,
         seconds=seconds,
         finished_at="2026-12-16T11:00:00",
-        class_names={"1": "impervious", "2": "building", "6": "clutter"},
+        class_names={"1": "impervious surfaces", "2": "building", "6": "clutter"},
         history=history,
         campaign=[
             {"mission_index": h["mission_index"], "in_between_frames": 7}
@@ -305,7 +305,9 @@ def test_runs_csv_has_a_row_per_run_and_mission(tmp_path: Path) -> None:
     assert first[1]["alpha_px"] == "10"
     header = list(read[0])
     assert (
-        header.index("iou_impervious") < header.index("iou_building") < header.index("iou_clutter")
+        header.index("iou_impervious_surfaces")
+        < header.index("iou_building")
+        < header.index("iou_clutter")
     )
 
 
@@ -344,7 +346,9 @@ def test_table_one_has_a_block_per_mission_with_dense_last(tmp_path: Path) -> No
     rows, axes = _study_rows(tmp_path)
     table = table_one(rows, axes, [1, 2])
     lines = table.splitlines()
-    assert lines[0].startswith("| Method | Mission | impervious | building | clutter | mIoU | runs")
+    assert lines[0].startswith(
+        "| Method | Mission | impervious surfaces | building | clutter | mIoU | runs"
+    )
     body = lines[2:]
     assert len(body) == 2 * 3  # two missions x three configurations
     assert body[0].split("|")[2].strip() == "1" and body[3].split("|")[2].strip() == "2"

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import io
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -59,11 +60,17 @@ def _seconds_between(start: str | None, end: str | None) -> float | None:
 
 
 def class_columns(records: Iterable[RunRecord]) -> list[tuple[str, str]]:
-    """(class id, column name) for every real class the runs' areas name, by class id."""
+    """(class id, column name) for every real class the runs' areas name, by class id
+    (void is not among them: the areas' class names leave it out)."""
     names: dict[str, str] = {}
     for record in records:
         names.update(record.class_names)
-    return [(cid, f"iou_{names[cid]}") for cid in sorted(names, key=int)]
+    return [(cid, f"iou_{_column(names[cid])}") for cid in sorted(names, key=int)]
+
+
+def _column(name: str) -> str:
+    """A class name as a CSV column suffix: "low vegetation" -> "low_vegetation"."""
+    return re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_").lower()
 
 
 def rows_for(record: RunRecord, classes: Sequence[tuple[str, str]]) -> list[Row]:

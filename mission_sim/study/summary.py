@@ -139,7 +139,8 @@ def table_one(rows: Sequence[Row], axes: Sequence[str], missions: Sequence[int])
     shown = varying_axes(rows, axes)
     grouped = configurations(rows)
     classes = _class_names(rows)
-    header = ["Method", "Mission", *(c.removeprefix("iou_") for c in classes), "mIoU", "runs"]
+    names = (c.removeprefix("iou_").replace("_", " ") for c in classes)
+    header = ["Method", "Mission", *names, "mIoU", "runs"]
     lines = [
         "| " + " | ".join(header) + " |",
         "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|",
