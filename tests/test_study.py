@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -375,3 +378,33 @@ def test_done_record_round_trips_through_json(tmp_path: Path) -> None:
     record = _record(run, _history(1))
     path = write_done(tmp_path, record)
     assert json.loads(path.read_text())["run_id"] == run.run_id
+
+
+# --- the command -------------------------------------------------------------------------
+
+
+def _ipp(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "200"},
+        check=False,
+    )
+
+
+def test_ipp_study_is_a_plugin_command_that_lists_runs(tmp_path: Path) -> None:
+    listed = _ipp("study", str(REPO / "studies" / "tiny.yaml"), "--list", cwd=tmp_path)
+    assert listed.returncode == 0, listed.stdout + listed.stderr
+    for run in expand(load_study_config(REPO / "studies" / "tiny.yaml")):
+        assert run.run_id in listed.stdout
+    assert not (tmp_path / "results").exists()  # listing runs nothing and writes nothing
+
+
+def test_ipp_study_refuses_a_bad_file_with_exit_2(tmp_path: Path) -> None:
+    bad = _write(tmp_path, "name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{planner: [up]}]\n")
+    done = _ipp("study", str(bad), cwd=tmp_path)
+    assert done.returncode == 2
+    assert "'up'" in done.stdout and "planner" in done.stdout
