@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -239,7 +242,7 @@ def _record(run: RunSpec, history: list[dict[str, Any]], seconds: float = 60.0) 
         alpha_px=10,
         seconds=seconds,
         finished_at="2026-12-16T11:00:00",
-        class_names={"1": "impervious", "2": "building", "6": "clutter"},
+        class_names={"1": "impervious surfaces", "2": "building", "6": "clutter"},
         history=history,
         campaign=[
             {"mission_index": h["mission_index"], "in_between_frames": 7}
@@ -305,7 +308,9 @@ def test_runs_csv_has_a_row_per_run_and_mission(tmp_path: Path) -> None:
     assert first[1]["alpha_px"] == "10"
     header = list(read[0])
     assert (
-        header.index("iou_impervious") < header.index("iou_building") < header.index("iou_clutter")
+        header.index("iou_impervious_surfaces")
+        < header.index("iou_building")
+        < header.index("iou_clutter")
     )
 
 
@@ -344,7 +349,9 @@ def test_table_one_has_a_block_per_mission_with_dense_last(tmp_path: Path) -> No
     rows, axes = _study_rows(tmp_path)
     table = table_one(rows, axes, [1, 2])
     lines = table.splitlines()
-    assert lines[0].startswith("| Method | Mission | impervious | building | clutter | mIoU | runs")
+    assert lines[0].startswith(
+        "| Method | Mission | impervious surfaces | building | clutter | mIoU | runs"
+    )
     body = lines[2:]
     assert len(body) == 2 * 3  # two missions x three configurations
     assert body[0].split("|")[2].strip() == "1" and body[3].split("|")[2].strip() == "2"
@@ -371,3 +378,33 @@ def test_done_record_round_trips_through_json(tmp_path: Path) -> None:
     record = _record(run, _history(1))
     path = write_done(tmp_path, record)
     assert json.loads(path.read_text())["run_id"] == run.run_id
+
+
+# --- the command -------------------------------------------------------------------------
+
+
+def _ipp(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "200"},
+        check=False,
+    )
+
+
+def test_ipp_study_is_a_plugin_command_that_lists_runs(tmp_path: Path) -> None:
+    listed = _ipp("study", str(REPO / "studies" / "tiny.yaml"), "--list", cwd=tmp_path)
+    assert listed.returncode == 0, listed.stdout + listed.stderr
+    for run in expand(load_study_config(REPO / "studies" / "tiny.yaml")):
+        assert run.run_id in listed.stdout
+    assert not (tmp_path / "results").exists()  # listing runs nothing and writes nothing
+
+
+def test_ipp_study_refuses_a_bad_file_with_exit_2(tmp_path: Path) -> None:
+    bad = _write(tmp_path, "name: x\nprofile: tiny\nworld_seeds: [1]\ngrids: [{planner: [up]}]\n")
+    done = _ipp("study", str(bad), cwd=tmp_path)
+    assert done.returncode == 2
+    assert "'up'" in done.stdout and "planner" in done.stdout
