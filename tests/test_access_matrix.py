@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 import service.core.auth as auth
 from service.core.models import Principal
-from labeling_api.seed import seed_labelling_mission
+from tests.seed import seed_labelling_mission
 from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 
 Headers = dict[str, str]
@@ -32,6 +32,9 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/environments"): ANY,
     ("GET", "/environments/{env_id}"): ANY,
     ("POST", "/environments/{env_id}/evaluation-images"): OP,
+    ("POST", "/environments/{env_id}/pretraining-images"): OP,
+    ("POST", "/environments/{env_id}/pretraining-runs"): OP,
+    ("GET", "/pretraining-runs/{run_id}"): ANY,
     ("GET", "/environments/{env_id}/maps/{layer}.png"): ANY,
     ("GET", "/environments/{env_id}/history"): ANY,
     ("POST", "/environments/{env_id}/missions"): OP_VEHICLE,

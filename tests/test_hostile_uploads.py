@@ -19,7 +19,7 @@ import httpx
 import pytest
 from sqlalchemy.orm import Session
 
-from labeling_api.seed import seed_labelling_mission
+from tests.seed import seed_labelling_mission
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
@@ -140,6 +140,14 @@ def test_hostile_uploads_are_4xx_store_nothing_and_cost_no_memory(service: Servi
                 f"/environments/{env['id']}/evaluation-images", headers=op,
                 files={"image": ("i.png", png(size), "image/png"),
                        "labels": ("l.png", data, "image/png")}, data={"split": "val"}),
+            "pretraining image": lambda data: http.post(
+                f"/environments/{env['id']}/pretraining-images", headers=op,
+                files={"image": ("i.png", data, "image/png"),
+                       "labels": ("l.png", labels, "image/png")}, data={"split": "train"}),
+            "pretraining labels": lambda data: http.post(
+                f"/environments/{env['id']}/pretraining-images", headers=op,
+                files={"image": ("i.png", png(size), "image/png"),
+                       "labels": ("l.png", data, "image/png")}, data={"split": "val"}),
             "dense mask": lambda data: http.put(
                 f"/labeling/tasks/{task['id']}/mask", content=data,
                 headers={**annotator, "Content-Type": "image/png"}),
@@ -156,6 +164,10 @@ def test_hostile_uploads_are_4xx_store_nothing_and_cost_no_memory(service: Servi
                 if not (400 <= r.status_code < 500 and set(body) == {"error", "detail"}):
                     failures.append((target, name, r.status_code, body))
         peak = status_kib(service.pid, "VmHWM")
+        # No pretraining file was kept either: the area still has no dataset to pretrain on.
+        queued = http.post(f"/environments/{env['id']}/pretraining-runs", headers=op,
+                           json={"init": "dataset"})
+        assert queued.status_code == 422, queued.text
         with Session(engine) as session:
             after = db_state(session)
         engine.dispose()
