@@ -85,3 +85,31 @@ def test_evaluate_keeps_per_image_confusions_and_reports_an_interval() -> None:
     mc = evaluate(checkpoint_or_module=net, images=images, num_classes=6, mc_samples=8)
     assert mc.confusion.sum() == result.confusion.sum()
     assert not np.array_equal(mc.confusion, result.confusion)  # p = 0.5: the mean differs
+
+
+def test_the_history_row_carries_the_interval(client, operator, db_session) -> None:  # type: ignore[no-untyped-def]
+    from service.core.models import Environment, ModelVersion
+    from service.jobs.versions import evaluation_row
+    from service.learning.history import rows
+    from service.learning.train import EvalResult
+    from tests.helpers import TINY_ENV
+
+    env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
+    version = ModelVersion(environment_id=env_id, version=1, checkpoint_path="x.ckpt",
+                           width="tiny")
+    db_session.add(version)
+    db_session.flush()
+    conf = np.zeros((4, 3, 3), np.int64)
+    conf[:, 1, 1], conf[:, 2, 2], conf[1:, 2, 1] = 5, 4, 1
+    lo, hi = bootstrap_miou_ci(conf)
+    scores = EvalResult(metrics_from_confusion(conf.sum(0)).miou, 0.9, {1: 0.8}, conf.sum(0),
+                        conf, (lo, hi))
+    row = evaluation_row(scores, environment_id=env_id, mission_id=None,
+                         model_version_id=version.id, job_id=0)
+    row.job_id = None  # no job: stored directly
+    db_session.add(row)
+    db_session.commit()
+    env = db_session.get(Environment, env_id)
+    (row,) = rows(db_session, env)
+    assert (row.miou_ci_low, row.miou_ci_high, row.test_images) == (lo, hi, 4)
+    assert row.miou_ci_low <= row.miou <= row.miou_ci_high
