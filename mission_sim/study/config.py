@@ -1,7 +1,8 @@
 """A study's YAML file: which profile, which grid of campaigns, where the results go.
 
 ```yaml
-name: quick                 # results go to results/quick/ unless output_dir says otherwise
+name: quick                 # results go to results/quick/ (from the working directory)
+output_dir: elsewhere/      # ... or here instead
 profile: quick              # tiny | quick | paper: the base preset of every run
 overrides: {max_epochs: 20} # profile fields changed for every run
 missions: 3                 # missions per campaign (the profile's own count when left out)
@@ -16,9 +17,15 @@ grids:                      # the study is the union of these grids (duplicates 
     pseudo_strategy: [none]
     alpha_per_400: [250]
     fields: {some_profile_field: [a, b]}   # any other profile field as an axis
+table_missions: [1, 3]      # missions of table.md (default: a third, two thirds, the last)
+keep_data: false            # keep each run's database, checkpoints and world (large)
 ```
 
-An axis a grid leaves out takes the profile's value (after ``overrides``).
+An axis a grid leaves out takes the profile's value (after ``overrides``). A repeat changes
+the seeds of the missions' draws (pixel selection, random planner); the training seed is
+the service's own (its job id), so with a fresh database per run it is the same in every
+repeat: repeats measure the spread from what is flown and labelled, world seeds the spread
+from the terrain.
 """
 
 from __future__ import annotations
