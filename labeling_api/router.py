@@ -23,7 +23,7 @@ from labeling_api.schemas import (
     Progress,
     ReleaseResult,
 )
-from service.api.deps import Annotator, RuntimeDep, SessionDep, require
+from service.api.deps import MAX_ID, Annotator, IdPath, RuntimeDep, SessionDep, require
 from service.core.auth import Role
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.models import Principal
@@ -42,18 +42,32 @@ STATIC_TYPES = {"app.js": "text/javascript", "app.css": "text/css"}
     response_model=LeasedTask,
     responses={204: {"description": "Nothing is open to label."}},
 )
-def lease(session: SessionDep, runtime: RuntimeDep, annotator: Annotator) -> LeasedTask | Response:
+def lease(
+    session: SessionDep,
+    runtime: RuntimeDep,
+    annotator: Annotator,
+    queries_limit: Annotated[
+        int,
+        Query(
+            ge=1,
+            le=MAX_ANSWERS_PER_REQUEST,
+            description="the most open queries in the response (one answers request's "
+            "worth); answer them and lease again (the same task comes back) for the next",
+        ),
+    ] = MAX_ANSWERS_PER_REQUEST,
+) -> LeasedTask | Response:
     """Lease the oldest open task (or get back the one you hold), for
-    `lease_ttl_s` seconds; every answer renews the lease. 204 when nothing is open."""
+    `lease_ttl_s` seconds; every answer renews the lease. 204 when nothing is open. The
+    open queries come a page at a time: `total - answered` says how many are open."""
     task = lease_next_task(session=session, annotator=annotator, ttl_s=runtime.settings.lease_ttl_s)
     if task is None:
         return Response(status_code=204)
-    return task_view(session, task)
+    return task_view(session, task, limit=queries_limit)
 
 
 @labeling.post("/tasks/{task_id}/answers")
 def answer(
-    task_id: int,
+    task_id: IdPath,
     answers: Annotated[list[AnswerIn], Body(max_length=MAX_ANSWERS_PER_REQUEST)],
     session: SessionDep,
     runtime: RuntimeDep,
@@ -82,7 +96,7 @@ def answer(
 
 @labeling.put("/tasks/{task_id}/mask")
 def put_mask(
-    task_id: int,
+    task_id: IdPath,
     png: Annotated[
         bytes,
         Body(
@@ -109,7 +123,7 @@ def put_mask(
 
 
 @labeling.post("/tasks/{task_id}/release")
-def release(task_id: int, session: SessionDep, annotator: Annotator) -> ReleaseResult:
+def release(task_id: IdPath, session: SessionDep, annotator: Annotator) -> ReleaseResult:
     """Hand a leased task back to the queue; its answers stay."""
     released = release_task(session=session, task_id=task_id, annotator=annotator)
     return ReleaseResult(task_id=task_id, released=released)
@@ -120,7 +134,7 @@ def release(task_id: int, session: SessionDep, annotator: Annotator) -> ReleaseR
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-def image(task_id: int, session: SessionDep, _who: AnnotatorOrOperator) -> Response:
+def image(task_id: IdPath, session: SessionDep, _who: AnnotatorOrOperator) -> Response:
     """The task's frame as PNG."""
     # Frames never change once stored, so the browser may keep the image.
     return Response(
@@ -134,7 +148,9 @@ def image(task_id: int, session: SessionDep, _who: AnnotatorOrOperator) -> Respo
 def get_progress(
     session: SessionDep,
     _who: AnnotatorOrOperator,
-    mission_id: Annotated[int | None, Query(description="only this mission")] = None,
+    mission_id: Annotated[
+        int | None, Query(ge=1, le=MAX_ID, description="only this mission")
+    ] = None,
 ) -> Progress:
     """Tasks and queries per mission, and each annotator's share."""
     return progress(session=session, mission_id=mission_id)

@@ -205,16 +205,8 @@ class GroundStation:
     def upload_evaluation_image(
         self, env_id: int, *, image_png: bytes, labels_png: bytes, split: Literal["test", "val"]
     ) -> JSONObject:
-        files = {
-            "image": ("image.png", image_png, "image/png"),
-            "labels": ("labels.png", labels_png, "image/png"),
-        }
-        return self._json(
-            "POST",
-            f"/environments/{env_id}/evaluation-images",
-            idempotent=False,
-            files=files,
-            data={"split": split},
+        return self._upload_pair(
+            f"/environments/{env_id}/evaluation-images", image_png, labels_png, {"split": split}
         )
 
     def upload_pretraining_image(
@@ -226,17 +218,22 @@ class GroundStation:
         labels_png: bytes,
         split: Literal["train", "val"],
     ) -> JSONObject:
+        return self._upload_pair(
+            f"/environments/{env_id}/pretraining-images",
+            image_png,
+            labels_png,
+            {"split": split, "name": name},
+        )
+
+    def _upload_pair(
+        self, path: str, image_png: bytes, labels_png: bytes, form: dict[str, str]
+    ) -> JSONObject:
+        """An RGB PNG and its label PNG as one multipart upload (not retried: it creates)."""
         files = {
             "image": ("image.png", image_png, "image/png"),
             "labels": ("labels.png", labels_png, "image/png"),
         }
-        return self._json(
-            "POST",
-            f"/environments/{env_id}/pretraining-images",
-            idempotent=False,
-            files=files,
-            data={"split": split, "name": name},
-        )
+        return self._json("POST", path, idempotent=False, files=files, data=form)
 
     def queue_pretraining(
         self, env_id: int, init: Literal["dataset", "random"] = "dataset"
@@ -290,10 +287,28 @@ class GroundStation:
             data={"meta": meta},
         )
 
-    def next_waypoint(self, mission_id: int) -> NextWaypoint:
-        # The service hands out the same waypoint until its frame arrives, so a repeat after
-        # a lost answer is not charged twice.
-        return NextWaypoint.from_json(self._json("GET", f"/missions/{mission_id}/next-waypoint"))
+    def next_waypoint(self, mission_id: int, *, max_wait_s: float = 900.0) -> NextWaypoint:
+        """The next waypoint. The service hands out the same waypoint until its frame arrives,
+        so a repeat after a lost answer is not charged twice; while the mission's frames are
+        still being fused it answers 202 with ``retry_after_s``, and this asks again then
+        (for up to ``max_wait_s``)."""
+        deadline = time.monotonic() + max_wait_s
+        path = f"/missions/{mission_id}/next-waypoint"
+        while True:
+            response = self._request("GET", path)
+            if response.status_code != 202:
+                return NextWaypoint.from_json(_object(response))
+            body = _object(response)
+            retry = float(body.get("retry_after_s", 1.0))
+            if time.monotonic() + retry > deadline:
+                raise ServiceError(
+                    202,
+                    "FusionPending",
+                    f"frames still not fused after {max_wait_s} s: {body.get('detail')}",
+                    method="GET",
+                    url=path,
+                )
+            time.sleep(retry)
 
     def complete_mission(self, mission_id: int) -> JSONObject:
         return self._json("POST", f"/missions/{mission_id}/complete", idempotent=False)
@@ -339,16 +354,24 @@ class GroundStation:
         return _object(self._request(method, path, idempotent=idempotent, **kwargs))
 
     def _json_list(self, method: str, path: str, **kwargs: Any) -> list[JSONObject]:
-        data = self._request(method, path, **kwargs).json()
-        if not isinstance(data, list):
-            raise ServiceError(
-                0,
-                "UnexpectedResponse",
-                f"expected a JSON list, got {data!r:.200}",
-                method=method,
-                url=path,
-            )
-        return data
+        """Every item of a paged list: the pages are followed by their `Link: rel="next"`."""
+        items: list[JSONObject] = []
+        next_path: str | None = path
+        while next_path is not None:
+            response = self._request(method, next_path, **kwargs)
+            data = response.json()
+            if not isinstance(data, list):
+                raise ServiceError(
+                    0,
+                    "UnexpectedResponse",
+                    f"expected a JSON list, got {data!r:.200}",
+                    method=method,
+                    url=next_path,
+                )
+            items.extend(data)
+            following = response.links.get("next")
+            next_path = following["url"] if following else None
+        return items
 
     def _request(
         self, method: str, path: str, *, idempotent: bool | None = None, **kwargs: Any

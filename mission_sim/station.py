@@ -5,6 +5,7 @@ operator would; the simulator imports nothing of the service."""
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import shutil
 import signal
@@ -13,10 +14,21 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import httpx
+
+# `ipp serve` stops (and stops its worker and jobs) when the process named here is gone.
+PARENT_PID_ENV = "IPP_PARENT_PID"
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Linux: SIGTERM to the child when this process dies (the pid watch covers the rest)."""
+    if sys.platform.startswith("linux"):
+        with suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
 
 
 class StationError(RuntimeError):
@@ -90,7 +102,14 @@ def running_service(
         # so that whatever is left once the service has stopped can be ended as one.
         proc = subprocess.Popen(
             [ipp_executable(), "serve"],
-            env={**os.environ, **env, "IPP_HOST": host, "IPP_PORT": str(port)},
+            env={
+                **os.environ,
+                **env,
+                "IPP_HOST": host,
+                "IPP_PORT": str(port),
+                PARENT_PID_ENV: str(os.getpid()),
+            },
+            preexec_fn=_die_with_parent,  # no server outlives the demo or study
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,

@@ -37,6 +37,9 @@ class Profile(BaseModel):
     budget_s: float = Field(gt=0)
     capture_spacing_m: float = Field(default=20.0, gt=0)
     planner: Literal["frontier", "coverage", "random"] = "frontier"
+    # Coverage baseline: lane spacings cycled over missions, orientation alternating (the
+    # authors' 30 / 50 / 70 m under a 60 m footprint); None: those fractions of the footprint.
+    coverage_lane_spacings_m: tuple[float, ...] | None = None
     step_px: int = Field(default=100, gt=0)
     c_u: float = Field(default=0.2, ge=0)
     missions: int = Field(gt=0)
@@ -54,7 +57,17 @@ class Profile(BaseModel):
     max_epochs: int = Field(gt=0)
     min_epochs: int = Field(default=1, ge=0)
     patience: int = Field(default=5, ge=0)
-    lr: float = Field(default=1e-3, gt=0)
+    lr: float = Field(default=1e-3, gt=0)  # the one-cycle maximum
+    # One-cycle start and end (None: torch's lr / 25 and that / 1e4) and rising epochs (None:
+    # 30 % of max_epochs); early stopping never counts or fires before the rise ends.
+    lr_initial: float | None = Field(default=None, gt=0)
+    lr_final: float | None = Field(default=None, gt=0)
+    warmup_epochs: int | None = Field(default=None, gt=0)
+    epoch_over: Literal["human", "longer"] = "human"  # "longer": of the human / pseudo loaders
+    loss: Literal["eq3", "joint"] = "eq3"  # Eq. 3 as written, or the reference's joint mean
+    image_width_px: int | None = Field(default=None, gt=0)  # resize images for training/eval
+    test_mc_samples: int = Field(default=0, ge=0)  # test predictions: 0 deterministic, else MC
+    val_smoothing: int = Field(default=1, gt=0)  # select on the mean of the last k val mIoUs
     pretrain_steps: int = Field(gt=0)
     pretrain_lr: float = Field(default=2e-3, gt=0)
     # Evaluation set, sampled at mission altitude
@@ -81,6 +94,7 @@ PROFILES: dict[str, Profile] = {
         camera_px=48,
         budget_s=150.0,
         capture_spacing_m=12.0,
+        coverage_lane_spacings_m=(14.4, 24.0, 33.6),  # the paper's, scaled to 28.8 m
         step_px=24,
         missions=2,
         model_width="tiny",
@@ -100,6 +114,7 @@ PROFILES: dict[str, Profile] = {
         resolution_m=0.3,
         camera_px=160,
         budget_s=700.0,
+        coverage_lane_spacings_m=(24.0, 40.0, 56.0),  # the paper's, scaled to 48 m
         step_px=60,
         missions=3,
         model_width="lite",
@@ -111,8 +126,12 @@ PROFILES: dict[str, Profile] = {
         patience=6,
         pretrain_steps=1200,
         pretrain_lr=5e-3,
-        eval_test_images=16,
-        eval_val_images=8,
+        # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
+        # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
+        # images picks lucky spikes.
+        eval_test_images=400,
+        eval_val_images=16,
+        val_smoothing=3,
     ),
     "paper": Profile(
         name="paper",
@@ -120,12 +139,21 @@ PROFILES: dict[str, Profile] = {
         resolution_m=0.15,
         camera_px=400,
         budget_s=1800.0,
+        coverage_lane_spacings_m=(30.0, 50.0, 70.0),
         step_px=100,
         missions=10,
         model_width="full",
         mc_samples=50,
-        max_epochs=150,
-        patience=15,
+        # The authors' Bayesian-ERFNet Potsdam configuration.
+        max_epochs=100,
+        patience=100,
+        lr=0.05,
+        lr_initial=1e-5,
+        lr_final=1e-4,
+        warmup_epochs=20,
+        epoch_over="longer",
+        image_width_px=344,
+        test_mc_samples=50,
         pretrain_steps=20_000,
         eval_test_images=100,
         eval_val_images=30,

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.core.db import unit_of_work
+from service.core.db import read_sessions, unit_of_work
 from service.core.models import Environment, ModelVersion
 from service.core.settings import Settings
 from service.maps.area import (
@@ -20,6 +20,8 @@ from service.maps.area import (
     latest_snapshot,
     new_area_map,
 )
+from service.maps.cache import LruBytes, map_bytes
+from service.maps.pipeline import PerceptionPipeline
 from service.perception.registry import (
     CheckpointError,
     LoadedModel,
@@ -33,6 +35,10 @@ log = logging.getLogger(__name__)
 
 # A fresh model from a fixed seed stands in until an area has a model version.
 INITIAL_MODEL_SEED = 0
+
+
+def area_bytes(area: AreaMap) -> int:
+    return map_bytes(area.map.height, area.map.width, area.map.num_classes)
 
 
 def load_area_model(
@@ -55,9 +61,38 @@ class Runtime:
     profile: Profile
     sessions: sessionmaker[Session]
     models: ModelRegistry = field(default_factory=ModelRegistry)
-    areas: dict[int, AreaMap] = field(default_factory=dict)
+    areas: LruBytes[int, AreaMap] = field(init=False)
     model_errors: dict[int, str] = field(default_factory=dict)
+    pipeline: PerceptionPipeline | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def start_pipeline(self) -> None:
+        """Start the perception pipeline (``settings.perception == 'pipeline'``)."""
+        if self.settings.perception != "pipeline" or self.pipeline is not None:
+            return
+        self.pipeline = PerceptionPipeline(
+            read_sessions(self.sessions),  # it only reads: never queues an upload's write
+            self.area,
+            self.model,
+            self.profile.mc_samples,
+            batch=self.settings.perception_batch,
+            nice=self.settings.perception_nice,
+        )
+        self.pipeline.start()
+
+    def stop_pipeline(self) -> None:
+        if self.pipeline is not None:
+            self.pipeline.stop()
+
+    def frame_stored(self, env: Environment) -> None:
+        """A frame of ``env`` was committed: fuse it now (inline) or behind the answer."""
+        if self.pipeline is not None:
+            self.pipeline.submit(env.id)
+        elif self.settings.perception == "inline":
+            self.refresh_area(env)
+
+    def __post_init__(self) -> None:
+        self.areas = LruBytes(self.settings.map_cache_bytes, area_bytes)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)
@@ -70,23 +105,24 @@ class Runtime:
         except KeyError:
             loaded = None
         if loaded is not None and loaded.version == env.current_model_id:
+            self.model_errors.pop(env.id, None)  # the current version is the one held
             return loaded.version, loaded.model
         try:
             version, model = load_area_model(session, env, self.profile)
         except CheckpointError as exc:
+            # Reported until a model loads (the stand-in below is no loaded version).
             self.model_errors[env.id] = str(exc)
             log.error("area %s keeps its previous model: %s", env.id, exc)
-            if loaded is not None:
-                return loaded.version, loaded.model
-            version, model = (
-                None,
-                initial_model(
+            if loaded is None:
+                model = initial_model(
                     self.profile.model_width,
                     len(env.classes),
                     self.profile.dropout_p,
                     seed=INITIAL_MODEL_SEED,
-                ),
-            )
+                )
+                self.models.set(str(env.id), None, model)
+                return None, model
+            return loaded.version, loaded.model
         self.models.set(str(env.id), version, model)
         self.model_errors.pop(env.id, None)
         return version, model
@@ -109,7 +145,8 @@ class Runtime:
         return area
 
     def refresh_area(self, env: Environment) -> AreaMap:
-        """The live maps of ``env`` with every stored frame fused (reads in short sessions)."""
+        """The live maps of ``env`` with every stored frame fused (reads in short sessions):
+        what the pipeline has not fused yet is fused here, taking turns with it."""
         with self.sessions() as session:
             area = self.area(session, env)
             _version, model = self.model(session, env)

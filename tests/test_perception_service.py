@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 
 from service.core.models import Environment, ModelVersion
 from service.maps.area import fuse_stored_frames, new_area_map
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from service.maps.semantic_map import _P_MAX, _P_MIN, EVIDENCE_SCALE
+from tests.helpers import TINY_ENV, TINY_MISSION, fuse_independently, meta, png
 
 Headers = dict[str, str]
 
@@ -48,6 +49,16 @@ def test_frames_are_fused_on_arrival_and_a_rebuild_equals_the_live_map(
     np.testing.assert_array_equal(rebuilt.map.uncertainty, live.map.uncertainty)
     np.testing.assert_array_equal(rebuilt.map.hits, live.map.hits)
     np.testing.assert_array_equal(rebuilt.map.train_hits, live.map.train_hits)
+    # ... and both equal the map fused independently from the stored frames: counts exactly
+    # (two of the four frames are waypoints), the rest to fixed-point rounding.
+    truth = fuse_independently(db_session, env_id, model, runtime.profile.mc_samples,
+                               live.map.shape, len(env.classes), (_P_MIN, _P_MAX))
+    np.testing.assert_array_equal(live.map.hits, truth.hits)
+    np.testing.assert_array_equal(live.map.train_hits, truth.train_hits)
+    assert truth.train_hits.max() == 2 and truth.hits.max() >= 2
+    np.testing.assert_allclose(live.map.uncertainty, truth.uncertainty, atol=1e-5)
+    evidence = live.map.evidence.astype(np.float64) / EVIDENCE_SCALE
+    np.testing.assert_allclose(evidence, truth.log_odds, atol=4 * 0.5 / EVIDENCE_SCALE)
 
 
 def test_map_pictures(client: TestClient, operator: Headers) -> None:
@@ -84,3 +95,34 @@ def test_corrupted_checkpoint_keeps_the_previous_model(
     got = client.get(f"/environments/{env_id}", headers=operator).json()
     assert "broken.ckpt" in got["model_error"]
     assert client.get(f"/missions/{mission_id}/next-waypoint", headers=operator).status_code == 200
+
+
+def test_checkpoint_error_stays_visible_when_no_model_was_held(
+    client: TestClient, operator: Headers, db_session: Session, tmp_path: Any
+) -> None:
+    # Regression (issue 10, 1.6): one model() call with no previous model held recorded the error
+    # and erased it on the way out; the error must stay until a model loads.
+    env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
+    broken = tmp_path / "broken.ckpt"
+    broken.write_bytes(b"this is not a checkpoint")
+    version = ModelVersion(environment_id=env_id, version=1, checkpoint_path=str(broken),
+                           width="tiny")
+    db_session.add(version)
+    db_session.flush()
+    env = db_session.get(Environment, env_id)
+    assert env is not None
+    env.current_model_id = version.id
+    db_session.commit()
+    runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    assert env_id not in runtime.model_errors
+    got_version, model = runtime.model(db_session, env)  # exactly once
+    assert got_version is None and model is not None  # the fixed-seed stand-in serves meanwhile
+    assert "broken.ckpt" in runtime.model_errors[env_id]
+    shown = client.get(f"/environments/{env_id}", headers=operator).json()
+    assert "broken.ckpt" in shown["model_error"]
+    # Once a model loads (here: the version is withdrawn), the error goes.
+    env.current_model_id = None
+    db_session.commit()
+    assert runtime.model(db_session, env)[0] is None
+    assert env_id not in runtime.model_errors
+    assert client.get(f"/environments/{env_id}", headers=operator).json()["model_error"] is None

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-import numpy as np
-from fastapi import APIRouter, File, Form, Query, Response, UploadFile
+from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from service.api.deps import AnyRole, Operator, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
+from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
-from service.core.images import decode_label_png, decode_rgb_png, sha256
+from service.core.images import sha256
 from service.core.models import Environment, EvaluationImage, ModelVersion
 from service.core.schemas import (
     ClassSpec,
@@ -21,8 +21,10 @@ from service.core.schemas import (
     HistoryRow,
 )
 from service.learning import history
+from service.learning.datasets import labelled_pair
 from service.maps import view as maps_view
 from service.maps.area import area_shape
+from service.maps.cache import map_bytes
 from service.missions.flights import get_environment
 
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
@@ -55,6 +57,14 @@ def environment_out(session: SessionDep, env: Environment, runtime: RuntimeDep) 
 def create_environment(
     spec: EnvironmentCreate, session: SessionDep, runtime: RuntimeDep, _who: Operator
 ) -> EnvironmentOut:
+    """An area; its maps (cells x classes) must fit in `IPP_MAX_MAP_BYTES`."""
+    rows, cols = spec.shape
+    size, limit = map_bytes(rows, cols, len(spec.classes)), runtime.settings.max_map_bytes
+    if size > limit:
+        raise Unprocessable(
+            f"the maps of a {rows}x{cols}-cell area with {len(spec.classes)} classes would "
+            f"take {size} bytes; at most {limit} (IPP_MAX_MAP_BYTES) are allowed."
+        )
     env = Environment(
         name=spec.name,
         width_m=spec.width_m,
@@ -71,49 +81,58 @@ def create_environment(
     return environment_out(session, env, runtime)
 
 
-@router.get("/environments")
+@router.get("/environments", responses=PAGE_RESPONSES)
 def list_environments(
-    session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    runtime: RuntimeDep,
+    _who: AnyRole,
+    limit: Limit = DEFAULT_PAGE,
+    offset: Offset = 0,
 ) -> list[EnvironmentOut]:
-    envs = session.scalars(select(Environment).order_by(Environment.id)).all()
-    return [environment_out(session, e, runtime) for e in envs]
+    """The areas, oldest first, one page at a time (`Link` names the next page)."""
+    envs = session.scalars(
+        select(Environment).order_by(Environment.id).offset(offset).limit(limit + 1)
+    ).all()
+    return [
+        environment_out(session, e, runtime) for e in page(request, response, envs, limit, offset)
+    ]
 
 
 @router.get("/environments/{env_id}")
 def get_environment_endpoint(
-    env_id: int, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    env_id: IdPath, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> EnvironmentOut:
     return environment_out(session, get_environment(session, env_id), runtime)
 
 
 @router.post("/environments/{env_id}/evaluation-images", status_code=201)
 def upload_evaluation_image(
-    env_id: int,
+    env_id: IdPath,
     image: Annotated[UploadFile, File(description="RGB PNG")],
     labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
     split: Annotated[Literal["test", "val"], Form()],
     session: SessionDep,
-    _who: OperatorOrVehicle,
+    runtime: RuntimeDep,
+    _who: Operator,
 ) -> EvaluationImageOut:
-    """A dense image and its label mask for evaluation (`test`) or model selection (`val`)."""
+    """A dense image and its label mask for evaluation (`test`) or model selection (`val`).
+    Operator only: these images decide which model is kept and what the history says."""
     env = get_environment(session, env_id)
     image_png, labels_png = image.file.read(), labels.file.read()
-    rgb = decode_rgb_png(image_png, "image")
-    mask = decode_label_png(labels_png, "labels")
-    if mask.shape != rgb.shape[:2]:
-        raise Unprocessable(
-            f"labels are {mask.shape[1]}x{mask.shape[0]} px but the image is "
-            f"{rgb.shape[1]}x{rgb.shape[0]}."
-        )
-    known = {c["id"] for c in env.classes}
-    unknown = sorted(set(np.unique(mask).tolist()) - known)
-    if unknown:
-        raise Unprocessable(f"labels hold class ids {unknown} not in environment {env.id}.")
+    pair = labelled_pair(
+        env,
+        image_png,
+        labels_png,
+        name="evaluation image",
+        max_pixels=runtime.settings.max_image_pixels,
+    )
     row = EvaluationImage(
         environment_id=env.id,
         split=split,
-        width_px=rgb.shape[1],
-        height_px=rgb.shape[0],
+        width_px=pair.size[1],
+        height_px=pair.size[0],
         image_png=image_png,
         labels_png=labels_png,
         sha256=sha256(image_png),
@@ -136,13 +155,17 @@ def upload_evaluation_image(
     responses={200: {"content": {"image/png": {}}}},
 )
 def map_picture(
-    env_id: int,
+    env_id: IdPath,
     layer: Literal["semantics", "uncertainty", "coverage"],
     runtime: RuntimeDep,
     _who: AnyRole,
     mission_id: Annotated[
         int | None,
-        Query(description="The map as it stood at the end of this mission (its snapshot)"),
+        Query(
+            ge=1,
+            le=MAX_ID,
+            description="The map as it stood at the end of this mission (its snapshot)",
+        ),
     ] = None,
     paths: Annotated[bool, Query(description="Draw the mission paths on top")] = True,
 ) -> Response:
@@ -153,9 +176,18 @@ def map_picture(
     return Response(png, media_type="image/png")
 
 
-@router.get("/environments/{env_id}/history")
-def get_history(env_id: int, session: SessionDep, _who: AnyRole) -> list[HistoryRow]:
+@router.get("/environments/{env_id}/history", responses=PAGE_RESPONSES)
+def get_history(
+    env_id: IdPath,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    _who: AnyRole,
+    limit: Limit = DEFAULT_PAGE,
+    offset: Offset = 0,
+) -> list[HistoryRow]:
     """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
-    per-class IoU, human and pseudo pixels used, model version."""
+    per-class IoU, human and pseudo pixels used, model version; one page at a time."""
     env = get_environment(session, env_id)
-    return history.rows(session, env)
+    rows = history.rows(session, env)  # one per evaluation: as many as re-trainings
+    return page(request, response, rows[offset : offset + limit + 1], limit, offset)

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
 from sqlalchemy import select
 
-from service.api.deps import AnyRole, Operator, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, SessionDep
+from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.models import Job
 from service.core.schemas import JobOut
@@ -41,29 +42,42 @@ def _training_run(session: SessionDep, run_id: int) -> Job:
 
 
 @router.post("/environments/{env_id}/training-runs", status_code=201)
-def queue_training_run(env_id: int, session: SessionDep, _who: Operator) -> JobOut:
+def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Re-train the area's model on every label so far (409 if a run is queued or running)."""
     env = get_environment(session, env_id)
     return job_out(queue.enqueue_training(session, environment_id=env.id, mission_id=None))
 
 
-@router.get("/environments/{env_id}/training-runs")
-def list_training_runs(env_id: int, session: SessionDep, _who: AnyRole) -> list[JobOut]:
+@router.get("/environments/{env_id}/training-runs", responses=PAGE_RESPONSES)
+def list_training_runs(
+    env_id: IdPath,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    _who: AnyRole,
+    limit: Limit = DEFAULT_PAGE,
+    offset: Offset = 0,
+) -> list[JobOut]:
+    """The area's training runs, oldest first, one page at a time (`Link` names the next)."""
     env = get_environment(session, env_id)
     jobs = session.scalars(
-        select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)
+        select(Job)
+        .where(Job.environment_id == env.id, Job.kind == "train")
+        .order_by(Job.id)
+        .offset(offset)
+        .limit(limit + 1)
     ).all()
-    return [job_out(j) for j in jobs]
+    return [job_out(j) for j in page(request, response, jobs, limit, offset)]
 
 
 @router.get("/training-runs/{run_id}")
-def get_training_run(run_id: int, session: SessionDep, _who: AnyRole) -> JobOut:
+def get_training_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
     """Status (queued/running/succeeded/failed/cancelled), attempts, progress (epoch, val
     mIoU), result and error."""
     return job_out(_training_run(session, run_id))
 
 
 @router.post("/training-runs/{run_id}/cancel")
-def cancel_training_run(run_id: int, session: SessionDep, _who: Operator) -> JobOut:
+def cancel_training_run(run_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Cancel a queued run at once, or ask a running one to stop; the previous model stays."""
     return job_out(queue.cancel(session, _training_run(session, run_id)))

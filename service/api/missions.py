@@ -3,18 +3,30 @@
 from __future__ import annotations
 
 import json
+import math
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from service.api.deps import AnyRole, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import inspect_png, sha256
 from service.core.models import Frame
-from service.core.schemas import FrameMeta, FrameOut, MissionCreate, MissionOut, NextWaypoint, Pose
+from service.core.schemas import (
+    MAX_CAMERA_PX,
+    FrameMeta,
+    FrameOut,
+    FusionPending,
+    MissionCreate,
+    MissionOut,
+    NextWaypoint,
+    Pose,
+)
 from service.labels import after_flight as labels
 from service.missions import flights as missions
+from service.runtime import Runtime
 
 router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
 
@@ -36,18 +48,20 @@ def frame_out(frame: Frame) -> FrameOut:
 
 @router.post("/environments/{env_id}/missions", status_code=201)
 def create_mission(
-    env_id: int, spec: MissionCreate, session: SessionDep, _who: OperatorOrVehicle
+    env_id: IdPath, spec: MissionCreate, session: SessionDep, who: OperatorOrVehicle
 ) -> MissionOut:
     """Start a mission; the response's `start_pose` is where the vehicle takes its first
-    (waypoint) frame before it asks for the next waypoint."""
+    (waypoint) frame before it asks for the next waypoint. A vehicle that creates a mission
+    flies it; one an operator creates is bound to the first vehicle that flies it."""
     # The area's row lock orders concurrent creations (index numbering, one flying mission).
     env = missions.get_environment(session, env_id, for_update=True)
-    mission = missions.create_mission(session=session, env=env, spec=spec)
+    vehicle_id = who.id if who.role == "vehicle" else None
+    mission = missions.create_mission(session=session, env=env, spec=spec, vehicle_id=vehicle_id)
     return missions.mission_out(session, mission)
 
 
 @router.get("/missions/{mission_id}")
-def get_mission(mission_id: int, session: SessionDep, _who: AnyRole) -> MissionOut:
+def get_mission(mission_id: IdPath, session: SessionDep, _who: AnyRole) -> MissionOut:
     return missions.mission_out(session, missions.get_mission(session, mission_id))
 
 
@@ -66,22 +80,27 @@ def _parse_meta(meta: str) -> FrameMeta:
 
 @router.post("/missions/{mission_id}/frames", status_code=201)
 def upload_frame(
-    mission_id: int,
+    mission_id: IdPath,
     image: Annotated[UploadFile, File(description="The frame as an RGB PNG.")],
     meta: Annotated[str, Form(description='JSON {"seq", "kind", "pose": {"x","y","z"}}')],
     response: Response,
     runtime: RuntimeDep,
-    _who: OperatorOrVehicle,
+    who: OperatorOrVehicle,
 ) -> FrameOut:
-    """Store a frame, then fuse it into the area's maps before answering (so the next
-    planning step sees it). Same seq and bytes again: 200 with the stored frame."""
+    """Store a frame and answer once it is committed; perception and fusion run behind the
+    answer, in frame order (``next-waypoint`` waits for them). Same seq and bytes again: 200
+    with the stored frame."""
     frame_meta = _parse_meta(meta)
     png = image.file.read()
     # The expensive checks run before the write transaction, which stays short.
-    info, digest = inspect_png(png), sha256(png)
+    # Refused from the header beyond the largest camera; inflated in bounded pieces.
+    info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id)
-        env = missions.get_environment(session, mission.environment_id)
+        missions.fly_as(session, mission, who)
+        # The area's row lock makes an area's frames commit in id order, so the perception
+        # pipeline's high-water mark never passes a frame that is still being committed.
+        env = missions.get_environment(session, mission.environment_id, for_update=True)
         frame, created = missions.store_frame(
             session=session,
             env=env,
@@ -93,23 +112,49 @@ def upload_frame(
         )
     if not created:
         response.status_code = 200
-    if runtime.settings.fuse_on_ingest:
-        runtime.refresh_area(env)
+    runtime.frame_stored(env)
     return frame_out(frame)
 
 
-@router.get("/missions/{mission_id}/next-waypoint")
-def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> NextWaypoint:
+@router.get(
+    "/missions/{mission_id}/next-waypoint",
+    response_model=NextWaypoint,
+    responses={
+        202: {
+            "model": FusionPending,
+            "description": "The mission's frames are still "
+            "being fused; ask again after `retry_after_s` (also in Retry-After).",
+        }
+    },
+)
+def next_waypoint(
+    mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle
+) -> NextWaypoint | JSONResponse:
     """Where to fly next, from the planner over the live maps; the flight time is charged to
-    the mission's budget here, so a vehicle can't overspend it."""
+    the mission's budget here, so a vehicle can't overspend it. Waits up to
+    ``waypoint_wait_s`` for the mission's frames to be fused (the planner must see them); if
+    they are not by then, answers 202 with `{"pending": true, "frames_pending", "retry_after_s"}`
+    and charges nothing."""
     with runtime.sessions() as session:
         mission = missions.get_mission(session, mission_id)
         env = missions.get_environment(session, mission.environment_id)
-    area = runtime.refresh_area(env)
+        newest = missions.newest_frame_id(session, mission)
+    if runtime.pipeline is None:
+        area = runtime.refresh_area(env)
+    else:
+        waited = runtime.pipeline.wait_fused(env, newest, runtime.settings.waypoint_wait_s)
+        if waited is None:
+            return _fusion_pending(runtime, mission_id)
+        area = waited
     with runtime.unit_of_work() as session:
         mission = missions.get_mission(session, mission_id, for_update=True)
+        missions.fly_as(session, mission, who)
         target, eta, reason = missions.next_waypoint(
-            session=session, env=env, mission=mission, area=area
+            session=session,
+            env=env,
+            mission=mission,
+            area=area,
+            coverage_lane_spacings_m=runtime.profile.coverage_lane_spacings_m,
         )
         left = max(0.0, mission.budget_s - mission.budget_used_s)
         if target is None:
@@ -121,17 +166,41 @@ def next_waypoint(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle)
         )
 
 
+def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
+    with runtime.sessions() as session:
+        mission = missions.get_mission(session, mission_id)
+        env = missions.get_environment(session, mission.environment_id)
+        area = runtime.area(session, env)
+        pending = missions.frames_after(session, mission, area.last_frame_id)
+    assert runtime.pipeline is not None
+    stats = runtime.pipeline.stats
+    per_frame = stats.busy_s / stats.frames if stats.frames else 1.0
+    retry = round(min(30.0, max(0.5, pending * per_frame)), 1)
+    body = FusionPending(
+        frames_pending=pending,
+        retry_after_s=retry,
+        detail=f"{pending} frame(s) of mission {mission_id} are not fused into the map yet; "
+        f"ask again in {retry} s.",
+    )
+    return JSONResponse(
+        body.model_dump(), status_code=202, headers={"Retry-After": str(math.ceil(retry))}
+    )
+
+
 @router.post("/missions/{mission_id}/complete")
-def complete_mission(mission_id: int, runtime: RuntimeDep, _who: OperatorOrVehicle) -> MissionOut:
+def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle) -> MissionOut:
     """End the flight: pick the human pixels per waypoint frame (Eq. 4) and queue them as
-    labelling tasks, render pseudo labels from the map, and snapshot the maps."""
+    labelling tasks, render pseudo labels from the map, and snapshot the maps. Its vehicle
+    or an operator only."""
+    with runtime.unit_of_work() as session:
+        missions.fly_as(session, missions.get_mission(session, mission_id), who)
     labels.complete_mission(runtime=runtime, mission_id=mission_id)
     with runtime.sessions() as session:
         return missions.mission_out(session, missions.get_mission(session, mission_id))
 
 
 @router.get("/frames/{frame_id}")
-def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
+def get_frame(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> FrameOut:
     """A frame's metadata: seq, kind, pose (annotators and tools use the pose)."""
     frame = session.get(Frame, frame_id)
     if frame is None:
@@ -144,7 +213,7 @@ def get_frame(frame_id: int, session: SessionDep, _who: AnyRole) -> FrameOut:
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-def frame_image(frame_id: int, session: SessionDep, _who: AnyRole) -> Response:
+def frame_image(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> Response:
     frame = session.get(Frame, frame_id)
     if frame is None:
         raise NotFound(f"Frame {frame_id} does not exist.")

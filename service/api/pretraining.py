@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, File, Form, UploadFile
 from pydantic import BaseModel
 
-from service.api.deps import AnyRole, Operator, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.jobs import job_out
 from service.core.errors import ERROR_RESPONSES, Conflict, NotFound, Unprocessable
 from service.core.images import sha256
@@ -16,7 +16,7 @@ from service.core.models import Job
 from service.core.schemas import JobOut
 from service.jobs import queue
 from service.jobs.pretraining import uploaded_dataset_dir
-from service.learning.datasets import DatasetError, dataset_files, validate_pair
+from service.learning.datasets import DatasetError, dataset_files, labelled_pair
 from service.missions.flights import get_environment
 
 router = APIRouter(tags=["pretraining"], responses=ERROR_RESPONSES)
@@ -39,7 +39,7 @@ class PretrainingRunCreate(BaseModel):
 
 @router.post("/environments/{env_id}/pretraining-images", status_code=201)
 def upload_pretraining_image(
-    env_id: int,
+    env_id: IdPath,
     image: Annotated[UploadFile, File(description="RGB PNG")],
     labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
     split: Annotated[Literal["train", "val"], Form()],
@@ -54,10 +54,9 @@ def upload_pretraining_image(
     stem = name.removesuffix(".png") if name is not None else sha256(image_png)[:16]
     if not _NAME.match(stem):
         raise Unprocessable(f"name {name!r} is not a plain file name (letters, digits, _ . -)")
-    try:
-        pair = validate_pair(image_png, labels_png, {c["id"] for c in env.classes}, name=stem)
-    except DatasetError as exc:
-        raise Unprocessable(str(exc)) from exc
+    pair = labelled_pair(
+        env, image_png, labels_png, name=stem, max_pixels=runtime.settings.max_image_pixels
+    )
     folder = uploaded_dataset_dir(runtime.settings, env.id) / split
     targets = [folder / kind / f"{stem}.png" for kind in ("images", "labels")]
     if targets[0].exists():
@@ -79,7 +78,7 @@ def upload_pretraining_image(
 
 @router.post("/environments/{env_id}/pretraining-runs", status_code=201)
 def queue_pretraining_run(
-    env_id: int,
+    env_id: IdPath,
     spec: PretrainingRunCreate,
     session: SessionDep,
     runtime: RuntimeDep,
@@ -101,7 +100,7 @@ def queue_pretraining_run(
 
 
 @router.get("/pretraining-runs/{run_id}")
-def get_pretraining_run(run_id: int, session: SessionDep, _who: AnyRole) -> JobOut:
+def get_pretraining_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
     """Status, progress (epoch, val mIoU), result and error of a pretraining run."""
     job = session.get(Job, run_id)
     if job is None or job.kind != "pretrain":

@@ -1,23 +1,40 @@
 """Engine and session factory. SQLite gets WAL, foreign keys, a busy timeout and real
 transactions (``BEGIN IMMEDIATE``, so two writers queue on the busy timeout instead of
-failing on a lock upgrade); PostgreSQL is used as it comes."""
+failing on a lock upgrade); PostgreSQL is used as it comes.
+
+On SQLite every ``BEGIN IMMEDIATE`` transaction holds the one write lock until it ends, reads
+included; :func:`read_only` gives a session for long reads that takes none (a deferred
+transaction: a WAL snapshot, which never blocks the writer)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import logging
+import random
+import sqlite3
+import threading
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.settings import Settings
 
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+READ_ONLY = "ipp_read_only"
+
 
 def is_sqlite(url: str) -> bool:
     return make_url(url).get_backend_name() == "sqlite"
+
+
+_HOLDS_WRITER = "ipp_holds_writer"
 
 
 def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
@@ -45,9 +62,38 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()
 
+    # One writer at a time inside this process, queued on a lock rather than on SQLite's busy
+    # handler: that one polls with growing sleeps (up to 100 ms), so with a dozen writers some
+    # wait seconds while others go through (the labelling API's p99). Other processes (the
+    # worker) still meet the busy timeout.
+    writer = threading.Lock()
+    wait_s = busy_timeout_ms / 1000
+
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        # Readers (read_sessions) begin deferred: in WAL mode they never take the write lock,
+        # so a long read (the perception pipeline's frames) doesn't queue the writers.
+        if connection.get_execution_options().get(READ_ONLY, False):
+            connection.exec_driver_sql("BEGIN")
+            return
+        if not writer.acquire(timeout=wait_s):
+            # What SQLite itself says after its busy timeout, as SQLAlchemy wraps it.
+            raise exc.OperationalError(
+                "BEGIN IMMEDIATE", None, sqlite3.OperationalError("database is locked")
+            )
+        connection.info[_HOLDS_WRITER] = True
+        try:
+            connection.exec_driver_sql("BEGIN IMMEDIATE")
+        except BaseException:
+            _release(connection)
+            raise
+
+    def _release(connection: Any) -> None:
+        if connection.info.pop(_HOLDS_WRITER, False):
+            writer.release()
+
+    event.listen(engine, "commit", _release)
+    event.listen(engine, "rollback", _release)
 
     return engine
 
@@ -62,6 +108,16 @@ def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
+def read_sessions(factory: sessionmaker[Session]) -> sessionmaker[Session]:
+    """Sessions of ``factory`` for reading only: on SQLite their transactions begin deferred
+    (a snapshot, no write lock); a write in them may fail with "database is locked". A factory
+    bound to a connection (tests) is returned as is."""
+    bind = factory.kw.get("bind")
+    if not isinstance(bind, Engine):
+        return factory
+    return sessionmaker(bind=bind.execution_options(**{READ_ONLY: True}), expire_on_commit=False)
+
+
 @contextmanager
 def unit_of_work(factory: sessionmaker[Session]) -> Iterator[Session]:
     """One transaction: commit on success, roll back on any error."""
@@ -74,3 +130,45 @@ def unit_of_work(factory: sessionmaker[Session]) -> Iterator[Session]:
         raise
     finally:
         session.close()
+
+
+@contextmanager
+def read_only(factory: sessionmaker[Session]) -> Iterator[Session]:
+    """One session of :func:`read_sessions`: a long read (training data, a flight's frames)
+    never holds the write lock. It must not write; it is rolled back when the block ends."""
+    with read_sessions(factory)() as session:
+        yield session
+
+
+def retry_transaction(
+    factory: sessionmaker[Session],
+    work: Callable[[Session], T],
+    *,
+    what: str,
+    attempts: int = 6,
+    first_delay_s: float = 0.5,
+    max_delay_s: float = 8.0,
+) -> T:
+    """Run ``work`` in one unit of work; when the database is busy or unreachable
+    (``OperationalError``: SQLite's "database is locked" after its busy timeout, a dropped
+    PostgreSQL connection) roll back and try again with exponential backoff and jitter.
+    ``work`` must be safe to repeat: a failed attempt stored nothing."""
+    delay = first_delay_s
+    for attempt in range(1, attempts + 1):
+        try:
+            with unit_of_work(factory) as session:
+                return work(session)
+        except OperationalError as exc:
+            if attempt == attempts:
+                raise
+            log.warning(
+                "%s met a busy database (%s); retry %d of %d in %.1f s",
+                what,
+                exc.orig,
+                attempt,
+                attempts - 1,
+                delay,
+            )
+            time.sleep(delay * (1.0 + 0.25 * random.random()))
+            delay = min(2 * delay, max_delay_s)
+    raise AssertionError("unreachable")  # pragma: no cover

@@ -14,20 +14,21 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.db import unit_of_work
+from service.core.db import read_only, unit_of_work
 from service.core.models import Environment, Job, Mission, ModelVersion
 from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
 from service.jobs.queue import enqueue
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
-from service.jobs.versions import (
-    Progress,
-    evaluation_row,
-    init_checkpoint,
-    store_model_version,
+from service.jobs.versions import LabelsUsed, Progress, evaluate_and_promote, init_checkpoint
+from service.labels.after_flight import (
+    pseudo_chunks,
+    pseudo_spec,
+    render_pseudo_labels,
+    store_pseudo_labels,
 )
-from service.labels.after_flight import pseudo_spec, render_pseudo_labels, store_pseudo_labels
-from service.learning.train import EvalResult, TrainConfig, evaluate, fit
+from service.learning.data import resize_labelled
+from service.learning.train import TrainConfig, fit
 from service.maps.area import fuse_stored_frames, new_area_map, snapshot
 from service.perception.registry import initial_model, load_checkpoint
 from service.profiles import Profile
@@ -60,6 +61,12 @@ def train_config(
         "min_epochs": profile.min_epochs,
         "patience": max(1, profile.patience),
         "lr": profile.lr,
+        "lr_initial": profile.lr_initial,
+        "lr_final": profile.lr_final,
+        "warmup_epochs": profile.warmup_epochs,
+        "epoch": profile.epoch_over,
+        "loss": profile.loss,
+        "val_smoothing": profile.val_smoothing,
         "accelerator": settings.train_accelerator,
         "devices": devices,
         "strategy": settings.train_strategy,
@@ -83,7 +90,7 @@ def run_train(
 ) -> dict[str, Any]:
     """Fit on every human label and the current pseudo labels, evaluate on the test images,
     promote the new version and queue the map rebuild — all results in one transaction."""
-    with sessions() as session:
+    with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
         humans, human_pixels = human_images(session, env)
@@ -94,6 +101,12 @@ def run_train(
         parent_id = env.current_model_id
     if not humans and not pseudos:
         raise ValueError(f"environment {env.id} has no labelled pixels to train on yet")
+    if profile.image_width_px is not None:  # the reference trains and tests at 344 px wide
+        width = profile.image_width_px
+        humans, pseudos, val, test = (
+            [resize_labelled(image, width) for image in images]
+            for images in (humans, pseudos, val, test)
+        )
     out_dir = settings.runs_dir / f"job-{job.id}-attempt-{job.attempts}"
     config = train_config(settings, profile, env, seed=job.id, log_dir=out_dir / "logs")
     progress({"stage": "fitting", "human_images": len(humans), "pseudo_images": len(pseudos)})
@@ -117,43 +130,8 @@ def run_train(
         progress=on_epoch,
     )
     progress({"stage": "evaluating", "epochs": result.epochs_run})
-    scores: EvalResult | None = None
-    if test:
-        scores = evaluate(
-            checkpoint_or_module=result.checkpoint_path,
-            images=test,
-            num_classes=len(env.classes),
-            void_id=env.void_id,
-            batch_size=profile.batch_size,
-        )
-    with unit_of_work(sessions) as session:
-        env = session.get(Environment, job.environment_id, with_for_update=True)
-        assert env is not None
-        row = store_model_version(
-            session,
-            settings,
-            env,
-            result.checkpoint_path,
-            width=profile.model_width,
-            job_id=job.id,
-            val_miou=result.best_val_miou,
-            parent_id=parent_id,
-        )
-        env.current_model_id = row.id
-        if scores is not None:
-            session.add(
-                evaluation_row(
-                    scores,
-                    environment_id=env.id,
-                    mission_id=job.mission_id,
-                    model_version_id=row.id,
-                    job_id=job.id,
-                    human_pixels=human_pixels,
-                    pseudo_pixels=pseudo_pixels,
-                    human_images=len(humans),
-                    pseudo_images=len(pseudos),
-                )
-            )
+
+    def queue_rebuild(session: Session, row: ModelVersion) -> None:
         enqueue(
             session,
             kind="rebuild_maps",
@@ -162,9 +140,25 @@ def run_train(
             payload={"model_version_id": row.id},
             max_attempts=settings.job_max_attempts,
         )
+
+    labels = LabelsUsed(human_pixels, pseudo_pixels, len(humans), len(pseudos))
+    promoted = evaluate_and_promote(
+        sessions,
+        settings,
+        profile,
+        job,
+        env,
+        result.checkpoint_path,
+        test=test,
+        val_miou=result.best_val_miou,
+        parent_id=parent_id,
+        labels=labels,
+        then=queue_rebuild,
+    )
+    scores = promoted.scores
     return {
-        "model_version": row.version,
-        "model_version_id": row.id,
+        "model_version": promoted.version,
+        "model_version_id": promoted.model_version_id,
         "best_val_miou": result.best_val_miou,
         "epochs": result.epochs_run,
         "test_miou": scores.miou if scores else None,
@@ -183,7 +177,7 @@ def run_rebuild_maps(
 ) -> dict[str, Any]:
     """Recompute the maps from every stored frame with the new model (the informed prior for
     the next mission), re-render the pseudo labels from them, and finish the mission."""
-    with sessions() as session:
+    with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
         model_id = env.current_model_id
@@ -210,19 +204,25 @@ def run_rebuild_maps(
         progress=lambda n: progress({"stage": "fusing", "frames": n}),
     )
     pseudo = render_pseudo_labels(sessions, env, area, pseudo_spec(mission)) if mission else []
-    with unit_of_work(sessions) as session:
-        if mission is not None:
-            # Lock the mission before inserting rows that refer to it: on PostgreSQL those
-            # inserts take a shared lock on it, and two rebuilds upgrading theirs deadlock.
+    if mission is not None:
+        # Bounded write transactions (no long hold of SQLite's write lock); a crash part-way
+        # leaves extra rows that are harmless: training reads each frame's newest labels.
+        for chunk in pseudo_chunks(pseudo):
+            with unit_of_work(sessions) as session:
+                # Lock the mission before inserting rows that refer to it: on PostgreSQL
+                # those inserts take a shared lock on it, and two rebuilds upgrading theirs
+                # deadlock.
+                session.get(Mission, mission.id, with_for_update=True)
+                store_pseudo_labels(
+                    session,
+                    chunk,
+                    model_version_id=model_id,
+                    after_mission_id=mission.id,
+                    strategy=mission.pseudo_strategy,
+                )
+        with unit_of_work(sessions) as session:
             live = session.get(Mission, mission.id, with_for_update=True)
             session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
-            store_pseudo_labels(
-                session,
-                pseudo,
-                model_version_id=model_id,
-                after_mission_id=mission.id,
-                strategy=mission.pseudo_strategy,
-            )
             if live is not None and live.status == "training":
                 live.status = "done"
     return {"frames": fused, "pseudo_frames": len(pseudo)}

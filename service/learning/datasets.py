@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.core.errors import AppError
-from service.core.images import decode_label_png, decode_rgb_png
+from service.core.errors import AppError, Unprocessable
+from service.core.images import MAX_DECODE_PIXELS, decode_label_png, decode_rgb_png
+from service.core.models import Environment
 from service.learning.data import LabelledImage
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "DatasetError",
     "LabelledDataset",
     "dataset_files",
+    "labelled_pair",
     "read_dataset",
     "validate_pair",
 ]
@@ -84,12 +86,22 @@ def _pairs(folder: Path) -> list[tuple[Path, Path]]:
 
 
 def validate_pair(
-    image_png: bytes, labels_png: bytes, class_ids: Collection[int], *, name: str
+    image_png: bytes,
+    labels_png: bytes,
+    class_ids: Collection[int],
+    *,
+    name: str,
+    max_pixels: int = MAX_DECODE_PIXELS,
 ) -> LabelledImage:
-    """Decode one image and its label mask; errors name the file and the bad value."""
+    """Decode one image and its label mask (both bounded by their headers before any pixel is
+    inflated: at most ``max_pixels``, the labels the image's size); errors name the file and
+    the bad value."""
     try:
-        rgb = decode_rgb_png(image_png, f"{name} image")
-        mask = decode_label_png(labels_png, f"{name} labels")
+        rgb = decode_rgb_png(image_png, f"{name} image", max_pixels=max_pixels)
+        height, width = rgb.shape[:2]
+        mask = decode_label_png(
+            labels_png, f"{name} labels", max_pixels=height * width, size=(width, height)
+        )
     except AppError as exc:
         raise DatasetError(exc.detail) from exc
     if mask.shape != rgb.shape[:2]:
@@ -101,6 +113,22 @@ def validate_pair(
     if unknown:
         raise DatasetError(f"{name}: labels hold class ids {unknown} not among {sorted(class_ids)}")
     return LabelledImage(rgb=rgb, mask=mask, source="human")
+
+
+def labelled_pair(
+    env: Environment, image_png: bytes, labels_png: bytes, *, name: str, max_pixels: int
+) -> LabelledImage:
+    """:func:`validate_pair` against an area's classes, for an upload: 422 naming the file."""
+    try:
+        return validate_pair(
+            image_png,
+            labels_png,
+            {int(c["id"]) for c in env.classes},
+            name=name,
+            max_pixels=max_pixels,
+        )
+    except DatasetError as exc:
+        raise Unprocessable(str(exc)) from exc
 
 
 def read_dataset(root: Path, class_ids: Collection[int]) -> LabelledDataset:

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.core.errors import Conflict, NotFound, Unprocessable
+from service.core.errors import Conflict, Forbidden, NotFound, Unprocessable
 from service.core.images import PngInfo
-from service.core.models import Environment, Frame, LabelTask, Mission, utcnow
+from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose
 from service.labels.selection import scale_alpha
 from service.maps.area import AreaMap, area_shape
@@ -33,6 +34,27 @@ def get_mission(session: Session, mission_id: int, *, for_update: bool = False) 
     return mission
 
 
+def fly_as(session: Session, mission: Mission, who: Principal) -> None:
+    """A vehicle flies only its own mission: the one it created, or the first it flew (a
+    conditional UPDATE binds an unbound mission, so of two racing vehicles one wins). The
+    operator may fly, complete or abort any mission. 403 for another vehicle."""
+    if who.role != "vehicle":
+        return
+    if mission.vehicle_id is None:
+        session.execute(
+            update(Mission)
+            .where(Mission.id == mission.id, Mission.vehicle_id.is_(None))
+            .values(vehicle_id=who.id)
+            .execution_options(synchronize_session=False)
+        )
+        session.refresh(mission, ["vehicle_id"])
+    if mission.vehicle_id != who.id:
+        raise Forbidden(
+            f"Mission {mission.id} is flown by vehicle {mission.vehicle_id}, not by "
+            f"{who.name!r} ({who.id}); only that vehicle or an operator may fly or complete it."
+        )
+
+
 def footprint_cells(env: Environment, altitude_m: float, half_fov_deg: float) -> int:
     return footprint_window(0.0, 0.0, altitude_m, half_fov_deg, env.resolution_m).rows
 
@@ -48,9 +70,13 @@ def pose_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
     return math.floor(y / env.resolution_m + 1e-6), math.floor(x / env.resolution_m + 1e-6)
 
 
-def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -> Mission:
+def create_mission(
+    *, session: Session, env: Environment, spec: MissionCreate, vehicle_id: int | None = None
+) -> Mission:
     flying = session.scalar(
-        select(Mission.id).where(Mission.environment_id == env.id, Mission.status == "flying")
+        select(Mission.id).where(
+            Mission.environment_id == env.id, Mission.status.in_(("flying", "completing"))
+        )
     )
     if flying is not None:
         raise Conflict(
@@ -59,6 +85,11 @@ def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -
         )
     rows, cols = area_shape(env)
     side = footprint_cells(env, spec.altitude_m, spec.half_fov_deg)
+    if side < 1:
+        raise Unprocessable(
+            f"At altitude_m={spec.altitude_m} the footprint is under one "
+            f"{env.resolution_m} m cell; fly higher."
+        )
     if side > min(rows, cols):
         raise Unprocessable(
             f"At altitude_m={spec.altitude_m} the footprint is {side} cells wide, larger than "
@@ -98,6 +129,7 @@ def create_mission(*, session: Session, env: Environment, spec: MissionCreate) -
         pose_x=x,
         pose_y=y,
         waypoints=[],
+        vehicle_id=vehicle_id,
     )
     session.add(mission)
     session.flush()
@@ -142,6 +174,7 @@ def mission_out(session: Session, mission: Mission) -> MissionOut:
         tasks_done=task_counts[1],
         created_at=mission.created_at,
         completed_at=mission.completed_at,
+        vehicle_id=mission.vehicle_id,
         error=mission.error,
     )
 
@@ -221,6 +254,20 @@ def store_frame(
     return frame, True
 
 
+def newest_frame_id(session: Session, mission: Mission) -> int:
+    """The id of the mission's newest stored frame (0 before its first)."""
+    newest = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission.id))
+    return int(newest or 0)
+
+
+def frames_after(session: Session, mission: Mission, frame_id: int) -> int:
+    """How many of the mission's frames have an id above ``frame_id`` (not fused yet)."""
+    count = session.scalar(
+        select(func.count(Frame.id)).where(Frame.mission_id == mission.id, Frame.id > frame_id)
+    )
+    return int(count or 0)
+
+
 def _same_or_conflict(existing: Frame, digest: str, meta: FrameMeta) -> Frame:
     if existing.sha256 != digest:
         raise Conflict(
@@ -231,9 +278,17 @@ def _same_or_conflict(existing: Frame, digest: str, meta: FrameMeta) -> Frame:
 
 
 def next_waypoint(
-    *, session: Session, env: Environment, mission: Mission, area: AreaMap
+    *,
+    session: Session,
+    env: Environment,
+    mission: Mission,
+    area: AreaMap,
+    coverage_lane_spacings_m: Sequence[float] | None = None,
 ) -> tuple[tuple[float, float] | None, float, str | None]:
     """Grant the next waypoint and charge its flight time to the mission budget.
+
+    ``coverage_lane_spacings_m`` are the coverage planner's lane spacings, cycled over missions
+    (the profile's; the paper's fractions of the footprint where None).
 
     Asking again before the granted waypoint's frame has arrived returns the same waypoint
     (a vehicle retrying after a dropped connection is not charged twice)."""
@@ -263,8 +318,9 @@ def next_waypoint(
     result: flight.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
+            known = area.observed()
             result = frontier.plan_next_waypoint(
-                known=area.map.observed,
+                known=known,
                 uncertainty=area.map.uncertainty,
                 train_count=area.map.train_hits,
                 current_rc=current,
@@ -276,9 +332,13 @@ def next_waypoint(
                 v_max=mission.v_max,
                 a_max=mission.a_max,
                 rng=rng,
+                # Eq. 2 tables kept per map version: only rows fused since the last step change.
+                tables=area.score_tables(mission.c_u, known),
             )
         elif mission.planner == "coverage":
-            result = _next_coverage(env, mission, rows, cols, side, current, budget_left)
+            result = _next_coverage(
+                env, mission, rows, cols, side, current, budget_left, coverage_lane_spacings_m
+            )
         else:
             result = baselines.random_waypoint(
                 rows,
@@ -308,11 +368,21 @@ def _next_coverage(
     side: int,
     current: tuple[int, int],
     budget_left: float,
+    lane_spacings_m: Sequence[float] | None,
 ) -> flight.PlanResult | None:
-    lane = mission.lane_spacing_m or 0.8 * side * env.resolution_m
+    # A mission's own lane spacing wins; otherwise spacing and orientation vary per mission.
+    if mission.lane_spacing_m:
+        spacings: Sequence[float] = (mission.lane_spacing_m,)
+    elif lane_spacings_m:
+        spacings = lane_spacings_m
+    else:
+        spacings = [f * side * env.resolution_m for f in baselines.PAPER_LANE_FRACTIONS]
+    lane, along_columns = baselines.coverage_pattern(mission.index, mission.seed, spacings)
     lane_cells = max(1, round(lane / env.resolution_m))
     start = pose_rc(env, mission.start_x, mission.start_y)
-    path = baselines.coverage_waypoints(rows, cols, side, lane_cells, start)
+    path = baselines.coverage_waypoints(
+        rows, cols, side, lane_cells, start, along_columns=along_columns
+    )
     index = len(mission.waypoints)
     while index < len(path) and tuple(path[index]) == current:
         index += 1
