@@ -1,6 +1,6 @@
 # The paper's experiments (Sec. IV) on the paper profile (400² images at 0.15 m, full
 # ERFNet, T = 50, 10 missions of 1800 s, β = 5 %), three runs each as in the paper, here on
-# three synthetic worlds. For a GPU: 24 configurations x 3 worlds = 72 campaigns.
+# three synthetic worlds. For a GPU: 27 configurations x 3 worlds = 81 campaigns.
 #
 # α is per 400² image (profile field alpha_per_400), the paper's unit.
 name: paper
@@ -38,11 +38,10 @@ grids:
     pseudo_strategy: [uncertainty_random]
     planner: [frontier, coverage]
     alpha_per_400: [1000]
-  # Eq. 3 as written against the reference's joint mean, once the profile has the field
-  # `loss` (issue 10, part 2): uncomment.
-  # - name: "the loss: Eq. 3 vs the reference's joint mean"
-  #   human_strategy: [impurity_random]
-  #   pseudo_strategy: [random, uncertainty_random, dist_align]
-  #   planner: [frontier]
-  #   alpha_per_400: [1000]
-  #   fields: {loss: [eq3, joint]}
+  # Eq. 3 as written (human mean + pseudo mean) vs the reference's single joint mean.
+  - name: "the loss: Eq. 3 vs the reference's joint mean"
+    human_strategy: [impurity_random]
+    pseudo_strategy: [random, uncertainty_random, dist_align]
+    planner: [frontier]
+    alpha_per_400: [1000]
+    fields: {loss: [eq3, joint]}

@@ -1,7 +1,7 @@
 # The paper's three claims on the CPU profile (160 px images, lite ERFNet, 3 missions), each
-# configuration on two synthetic worlds. 9 configurations x 2 worlds = 18 campaigns; see
-# docs/study.md for the time it takes. Resumable: `ipp study studies/quick.yaml` again after
-# an interruption flies only what is unfinished.
+# configuration on two synthetic worlds. 10 configurations x 2 worlds = 20 campaigns; the
+# progress bar estimates the time left from the first runs. Resumable: run `ipp study
+# studies/quick.yaml` again after an interruption and only what is unfinished is flown.
 #
 # α is given per 400² image (the paper's unit, profile field alpha_per_400) and scaled with
 # the image area: 1000 -> 160 px per 160² image (0.6 %), 100 -> 16 px (0.06 %).
@@ -26,14 +26,13 @@ grids:
     pseudo_strategy: [none, uncertainty_random, random, dist_align]
     planner: [frontier]
     alpha_per_400: [1000]
-  # Eq. 3 as written (human mean + pseudo mean) against the reference's single joint mean,
-  # once the profile has the field `loss` (issue 10, part 2): uncomment, +2 runs.
-  # - name: "the loss: Eq. 3 vs the reference's joint mean"
-  #   human_strategy: [impurity_random]
-  #   pseudo_strategy: [uncertainty_random]
-  #   planner: [frontier]
-  #   alpha_per_400: [1000]
-  #   fields: {loss: [eq3, joint]}
+  # Eq. 3 as written (human mean + pseudo mean) vs the reference's single joint mean.
+  - name: "the loss: Eq. 3 vs the reference's joint mean"
+    human_strategy: [impurity_random]
+    pseudo_strategy: [uncertainty_random]
+    planner: [frontier]
+    alpha_per_400: [1000]
+    fields: {loss: [eq3, joint]}
   - name: "claim 3: frontier vs coverage for the full method"
     human_strategy: [impurity_random]
     pseudo_strategy: [uncertainty_random]

@@ -81,6 +81,10 @@ def test_quick_study_covers_the_three_claims_on_two_worlds() -> None:
     assert len({a for _h, a in alphas}) > 1
     for config_id in {r.config_id for r in runs}:
         assert len({r.world_seed for r in runs if r.config_id == config_id}) >= 2
+    # Eq. 3 as written and the reference's joint mean, for the full method
+    full = {(r.axis("loss"), r.axis("pseudo_strategy")) for r in runs}
+    assert {("eq3", "uncertainty_random"), ("joint", "uncertainty_random")} <= full
+    assert len(runs) == 20
 
 
 @pytest.mark.parametrize(

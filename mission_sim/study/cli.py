@@ -9,7 +9,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from mission_sim.station import StationError
 from mission_sim.study.config import StudyConfigError, load_study_config
@@ -51,18 +50,14 @@ def study_command(
                     f"summary of {sum(r is not None for r in records.values())} runs in {target}"
                 )
                 return
-            table = Table(title=f"study {study.name}: {len(runs)} runs in {target}")
-            for column in ("run", "grids", "finished", "minutes"):
-                table.add_column(column)
+            finished = sum(r is not None for r in records.values())
+            console.print(
+                f"study {study.name}: {finished} of {len(runs)} runs finished in {target}"
+            )
             for run in runs:
                 record = records[run.run_id]
-                table.add_row(
-                    run.run_id,
-                    ", ".join(run.grids),
-                    "yes" if record else "no",
-                    f"{record.seconds / 60:.1f}" if record else "",
-                )
-            console.print(table)
+                state = f"done {record.seconds / 60:5.1f} min" if record else "to run        "
+                console.print(f"{state}  {run.run_id}", soft_wrap=True, highlight=False)
             return
         outcome = run_study(study, out=target, console=console)
     except (StudyConfigError, StaleRunError, StationError) as exc:
