@@ -280,9 +280,14 @@ def fast_predict(
         ]
         skip = h
         cached_branch = split.branch(skip)
-        # The samples run as one batch (chunked to bound memory): the layers after the first
-        # dropout at batch T are the floor of MC dropout; looping over samples costs ~1.5x it.
-        chunk = max(1, min(samples, _SAMPLE_PIXELS // max(1, n * int(h.shape[-2] * h.shape[-1]))))
+        # With several threads the samples run as one batch (chunked to bound memory): the
+        # layers after the first dropout at batch T are the floor of MC dropout, and a loop of
+        # small calls costs 4x it on a busy 2-core machine (each op's thread sync). On one
+        # thread the loop's small working set wins (0.74x the batched floor): one at a time.
+        cells = n * int(h.shape[-2] * h.shape[-1])
+        chunk = max(1, min(samples, _SAMPLE_PIXELS // max(1, cells)))
+        if torch.get_num_threads() == 1:
+            chunk = 1
         for s0 in range(0, samples, chunk):
             group = masks[s0 : s0 + chunk]
             c = len(group)
