@@ -234,14 +234,47 @@ def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> N
             print(f"  {name}: {value:.4f}; target >= {target} {verdict}")
 
 
+def floor_only(samples: int, runs: int) -> None:
+    model = initial_model("full", 7, 0.5, seed=0).eval()
+    x, _ = blob_batch(1, 400, seed=1)
+    variants: dict[str, Callable[[], object]] = {
+        "fast fp32": lambda: mc_predict(model, x, samples, fast=True, bf16=False),
+        "floor fp32": lambda: floor_pass(model, x, samples, bf16=False),
+    }
+    for fn in variants.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(runs):  # interleaved rounds
+        for key, fn in variants.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for key, v in times.items():
+        print(f"  {key:<11} median {med[key]:.3f} s (min {min(v):.3f}, max {max(v):.3f})")
+    ratio = med["fast fp32"] / med["floor fp32"]
+    threads = torch.get_num_threads()
+    print(f"  fast fp32 = {ratio:.2f} x its floor (target <= 1.25), {threads} threads")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--fit-steps", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument(
+        "--floor-only",
+        action="store_true",
+        help="only fast fp32 against its floor, full ERFNet 400^2 (no fit, no bf16)",
+    )
     args = parser.parse_args()
-    threads = os.cpu_count() or 1
+    threads = args.threads
     torch.set_num_threads(threads)
+    if args.floor_only:
+        print_machine()
+        floor_only(args.samples, args.runs)
+        return
     print(
         f"torch {torch.__version__}, {threads} threads, CPU capability "
         f"{torch.backends.cpu.get_cpu_capability()}, native bf16: {bf16_supported('cpu')}, "
