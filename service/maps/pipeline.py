@@ -182,8 +182,9 @@ class PerceptionPipeline:
                 while not self._stopping.is_set() and self._fuse_batch(worker.env_id):
                     pass
             except Exception as exc:  # keep the thread alive; the frames stay in the database
-                self.stats.errors += 1
-                self.stats.last_error = f"{type(exc).__name__}: {exc}"
+                with self._lock:
+                    self.stats.errors += 1
+                    self.stats.last_error = f"{type(exc).__name__}: {exc}"
                 log.exception("perception of area %s failed; retrying", worker.env_id)
                 if self._stopping.wait(_RETRY_AFTER_ERROR_S):
                     return
@@ -203,9 +204,10 @@ class PerceptionPipeline:
             _version, model = self._model(session, env)
         n = fuse_next_batch(self._sessions, env, area, model, self._samples, batch=self._batch)
         if n:
-            self.stats.frames += n
-            self.stats.batches += 1
-            self.stats.busy_s += time.perf_counter() - t0
+            with self._lock:  # several area threads count into one FusionStats
+                self.stats.frames += n
+                self.stats.batches += 1
+                self.stats.busy_s += time.perf_counter() - t0
         with self._fused:
             self._fused.notify_all()
         return n
