@@ -162,13 +162,7 @@ class _Annotator:
                 f"frame {lease.frame_id}"
             )
         true_ids = truth[rows, cols]
-        given, flipped = answer_labels(
-            true_ids,
-            noise_rate=self.noise_rate,
-            rng=self.rng,
-            real_classes=real,
-            void_id=lease.void_id,
-        )
+        given, flipped = self._noisy(true_ids, lease, real)
         # Void is never an answer: a person could not tell, so the oracle says unsure.
         answers: list[tuple[int, int | None]] = [
             (q.id, None if t == lease.void_id else g)
@@ -185,15 +179,19 @@ class _Annotator:
             noisy=int(np.count_nonzero(flipped)),
         )
 
-    def _dense(self, lease: Lease, truth: U8, real: list[int]) -> OracleStats:
-        # Void stays void in the mask: the service treats it as "not labelled".
-        given, flipped = answer_labels(
+    def _noisy(self, truth: U8, lease: Lease, real: list[int]) -> tuple[U8, npt.NDArray[np.bool_]]:
+        """The true classes, each wrong with probability ``noise_rate``; void stays void."""
+        return answer_labels(
             truth,
             noise_rate=self.noise_rate,
             rng=self.rng,
             real_classes=real,
             void_id=lease.void_id,
         )
+
+    def _dense(self, lease: Lease, truth: U8, real: list[int]) -> OracleStats:
+        # Void stays void in the mask: the service treats it as "not labelled".
+        given, flipped = self._noisy(truth, lease, real)
         self.client.put_mask(lease.task_id, encode_png(given))
         return OracleStats(tasks=1, masks=1, noisy=int(np.count_nonzero(flipped)))
 

@@ -162,6 +162,7 @@ def test_upload_refusals(
     client: TestClient, operator: Headers, env_id: int, kw: dict[str, Any], status: int,
     needle: str,
 ) -> None:
+    kw = dict(kw)  # the parameters are shared by both database backends
     name = kw.pop("name", "tile")
     response = _upload(client, operator, env_id, name, **kw)
     assert response.status_code == status

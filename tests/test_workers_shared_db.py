@@ -38,8 +38,9 @@ def test_two_workers_share_the_queue(backend: str, tmp_path: Path) -> None:
     env = {**os.environ, **settings.as_env()}
     port = free_port()
     log = tmp_path / "service.log"
-    service = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
-                                "--port", str(port)], env=env, stderr=log.open("w"))
+    with log.open("w") as service_log:
+        service = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
+                                    "--port", str(port)], env=env, stderr=service_log)
     workers = [subprocess.Popen([sys.executable, "-m", "service.cli", "worker",
                                  "--idle-exit", "4"], env=env) for _ in range(2)]
     try:

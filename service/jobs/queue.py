@@ -120,6 +120,16 @@ def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None
     return job
 
 
+def _update_if_held(session: Session, job_id: int, worker: str, values: dict[str, Any]) -> bool:
+    """Update the job only while this worker still runs it; True when it did."""
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
+        .values(**values)
+    )
+    return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
+
+
 def heartbeat(
     session: Session, job_id: int, worker: str, progress: dict[str, Any] | None = None
 ) -> bool:
@@ -127,13 +137,9 @@ def heartbeat(
     values: dict[str, Any] = {"heartbeat_at": utcnow()}
     if progress is not None:
         values["progress"] = progress
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
-        .values(**values)
-    )
+    renewed = _update_if_held(session, job_id, worker, values)
     cancel = session.scalar(select(Job.cancel_requested).where(Job.id == job_id))
-    return result.rowcount == 1 and not cancel  # type: ignore[attr-defined]
+    return renewed and not cancel
 
 
 def finish(
@@ -148,12 +154,7 @@ def finish(
     values: dict[str, Any] = {"status": status, "finished_at": utcnow(), "error": error}
     if result is not None:
         values["result"] = result
-    done = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
-        .values(**values)
-    )
-    return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
+    return _update_if_held(session, job_id, worker, values)
 
 
 def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
