@@ -4,8 +4,10 @@ operator would; the simulator imports nothing of the service."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -89,14 +91,30 @@ def running_service(
             env={**os.environ, **env, "IPP_HOST": host, "IPP_PORT": str(port)},
             stdout=out,
             stderr=subprocess.STDOUT,
+            start_new_session=True,  # its own process group: the worker goes down with it
         )
         try:
             wait_for_health(url, proc, log)
             yield url
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_group(proc)
+
+
+def stop_group(proc: subprocess.Popen[bytes], *, timeout_s: float = 60.0) -> None:
+    """SIGTERM to the child's whole process group (the server and the worker it started:
+    uvicorn re-raises SIGTERM after its shutdown, so ``ipp serve`` may not live to stop its
+    worker), then SIGKILL to whatever is left after ``timeout_s``."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=timeout_s)
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)  # anyone of the group still there?
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
