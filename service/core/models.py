@@ -184,7 +184,7 @@ class LabelTask(Base):
     mask_by_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     completed_at: Mapped[dt.datetime | None] = mapped_column()
-    # Counters kept with the answers (labeling_api.counters), so progress reads no queries.
+    # Counters kept with the answers (by the annotator API), so progress reads no queries.
     # query_count is set when the task is made (NULL: counted from pixel_query on read).
     query_count: Mapped[int | None] = mapped_column(Integer)
     answered_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
@@ -208,7 +208,7 @@ class PixelQuery(Base):
 
 class LabelCount(Base):
     """Per task and annotator: current answers that are theirs (unsure of those), and every
-    answer they gave; kept in the answers' transaction (labeling_api.counters)."""
+    answer they gave; kept in the answers' transaction (the annotator API's counters module)."""
 
     __tablename__ = "label_count"
     task_id: Mapped[int] = mapped_column(ForeignKey("label_task.id"), primary_key=True)
@@ -221,7 +221,7 @@ class LabelCount(Base):
 class AnnotatorCount(Base):
     """Per mission and annotator, the sums progress shows: current answers that are theirs
     (unsure of those), answers given, tasks holding a current answer or mask of theirs
-    (done of those), masks; kept with the answers (labeling_api.counters)."""
+    (done of those), masks; kept with the answers (the annotator API's counters module)."""
 
     __tablename__ = "annotator_count"
     mission_id: Mapped[int] = mapped_column(ForeignKey("mission.id"), primary_key=True)
