@@ -172,3 +172,14 @@ def test_worker_killed_mid_run_is_retried_by_another(
     with file_sessions() as session:
         assert session.scalar(select(func.count()).select_from(Evaluation)) == 1
         assert session.scalar(select(func.count()).select_from(ModelVersion)) == 1
+
+
+def test_training_seed_follows_the_mission_seed_and_the_job() -> None:
+    """Repeats of a campaign reuse job ids (a fresh database each); their re-trainings must
+    still draw differently, and one job of one mission always the same."""
+    from service.jobs.tasks import training_seed
+
+    assert training_seed(2, 0) == training_seed(2, 0)
+    assert len({training_seed(2, s) for s in (0, 1000, 2000)}) == 3
+    assert len({training_seed(j, 0) for j in (2, 5, 8)}) == 3
+    assert all(0 <= training_seed(j, s) < 2**31 for j in (1, 99) for s in (0, 7))

@@ -11,6 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -38,6 +39,13 @@ log = logging.getLogger(__name__)
 
 class JobCancelled(Exception):
     """Raised from a progress callback when the job was cancelled."""
+
+
+def training_seed(job_id: int, mission_seed: int) -> int:
+    """The re-training's seed (weights' dropout, batches, augmentation): from the job and the
+    mission's seed, so repeats of a campaign (other mission seeds, same job ids in a fresh
+    database) also differ in training, the largest source of their spread."""
+    return int(np.random.SeedSequence([job_id, mission_seed]).generate_state(1)[0] >> 1)
 
 
 def train_config(
@@ -99,6 +107,11 @@ def run_train(
         test = evaluation_images(session, env.id, "test")
         init = init_checkpoint(session, settings, env)
         parent_id = env.current_model_id
+        mission_seed = (
+            session.scalar(select(Mission.seed).where(Mission.id == job.mission_id))
+            if job.mission_id is not None
+            else None
+        )
     if not humans and not pseudos:
         raise ValueError(f"environment {env.id} has no labelled pixels to train on yet")
     if profile.image_width_px is not None:  # the reference trains and tests at 344 px wide
@@ -108,7 +121,8 @@ def run_train(
             for images in (humans, pseudos, val, test)
         )
     out_dir = settings.runs_dir / f"job-{job.id}-attempt-{job.attempts}"
-    config = train_config(settings, profile, env, seed=job.id, log_dir=out_dir / "logs")
+    seed = training_seed(job.id, mission_seed or 0)
+    config = train_config(settings, profile, env, seed=seed, log_dir=out_dir / "logs")
     progress({"stage": "fitting", "human_images": len(humans), "pseudo_images": len(pseudos)})
 
     def on_epoch(epoch: int, val_miou: float | None) -> None:
