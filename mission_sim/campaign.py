@@ -135,12 +135,15 @@ def run_campaign(
     poll_s: float = 2.0,
     console: Console | None = None,
     transport: httpx.BaseTransport | None = None,
+    on_mission_done: Callable[[list[CampaignRow]], str | None] | None = None,
 ) -> list[CampaignRow]:
     """Fly ``missions`` missions one after another and return one row per mission.
 
     Without ``env_id`` an area matching the world is created (named ``env_name``) and
     ``n_test``/``n_val`` dense evaluation images are uploaded to it first. Mission k gets
-    seed ``mission_spec.seed + k`` so repeated missions do not replay the same draws."""
+    seed ``mission_spec.seed + k`` so repeated missions do not replay the same draws.
+    ``on_mission_done`` gets the rows so far after each mission; what it returns is shown
+    beside the campaign bar (the demo's remaining-time estimate)."""
     if missions < 1:
         raise ValueError(f"missions must be at least 1, got {missions}")
     console = console or Console()
@@ -188,7 +191,9 @@ def run_campaign(
                 )
                 rows.append(row)
                 miou = "–" if row.miou is None else f"{100 * row.miou:.1f} %"
-                bars.update(overall, advance=1, info=f"last mIoU {miou}")
+                extra = on_mission_done(rows) if on_mission_done is not None else None
+                info = f"last mIoU {miou}" + (f"; {extra}" if extra else "")
+                bars.update(overall, advance=1, info=info)
     finally:
         operator.close()
         vehicle.close()

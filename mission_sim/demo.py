@@ -14,7 +14,9 @@ import dataclasses
 import json
 import logging
 import shutil
+import statistics
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -33,6 +35,50 @@ from mission_sim.vehicle import MissionSpec, Planner
 from mission_sim.world import World, generate_world, save_world
 
 ROLES = ("operator", "vehicle", "annotator")
+
+# Before any mission has finished, one mission (flight, fusion, re-training, evaluation) is
+# priced in pretraining steps: a rough prior of 8 per re-training epoch plus 100 (the first
+# slow-machine run: 3 missions at 25 epochs took about as long as 3 x 300 pretraining steps).
+STEPS_PER_EPOCH_PRIOR = 8.0
+STEPS_PER_MISSION_PRIOR = 100.0
+
+
+def estimate_remaining_s(
+    *,
+    missions_left: int,
+    mission_seconds: Sequence[float] = (),
+    steps_done: int = 0,
+    max_steps: int = 0,
+    elapsed_s: float = 0.0,
+    retrain_epochs: int = 0,
+) -> float | None:
+    """Seconds the demo still needs: the pretraining steps left at the rate so far (an upper
+    bound: the plateau may stop it sooner) plus the missions left, each priced at the mean of
+    the missions done, or before any is done at the prior in pretraining steps. None while
+    neither a step rate nor a finished mission is known."""
+    per_step = elapsed_s / steps_done if steps_done > 0 and elapsed_s > 0 else None
+    per_mission: float
+    if mission_seconds:
+        per_mission = statistics.fmean(mission_seconds)
+    elif per_step is not None:
+        per_mission = per_step * (STEPS_PER_EPOCH_PRIOR * retrain_epochs + STEPS_PER_MISSION_PRIOR)
+    else:
+        return None if missions_left > 0 else 0.0
+    pretraining = 0.0
+    if max_steps > steps_done:
+        if per_step is None:
+            return None
+        pretraining = (max_steps - steps_done) * per_step
+    return pretraining + max(0, missions_left) * per_mission
+
+
+def format_duration(seconds: float | None) -> str:
+    """``about 4 min 10 s`` (``unknown`` for None)."""
+    if seconds is None:
+        return "unknown"
+    total = max(0, round(seconds))
+    minutes, secs = divmod(total, 60)
+    return f"about {minutes} min {secs:02d} s" if minutes else f"about {secs} s"
 
 
 @dataclass(frozen=True)
@@ -114,12 +160,26 @@ def resolve_profile(
     return DemoProfile.from_show(json.loads(ipp(args, {})))
 
 
-def _pretrain(client: GroundStation, env_id: int, dataset: Path, console: Console) -> None:
-    """Upload the pretraining dataset, queue version 0 and follow it; the service's worker
-    runs it, from its cache when this dataset was pretrained on before."""
+def _retrain_epochs(profile: DemoProfile, max_steps: int) -> int:
+    """The re-training epoch cap the service runs at: the service scales its budgets to the
+    machine, and the pretraining step cap it reports shows by how much."""
+    full = int(profile.fields.get("pretrain_steps") or 0)
+    epochs = int(profile.fields.get("max_epochs") or 0)
+    if full <= 0 or max_steps <= 0:
+        return epochs
+    return max(1, round(epochs * min(1.0, max_steps / full)))
+
+
+def _pretrain(
+    client: GroundStation, env_id: int, dataset: Path, console: Console, profile: DemoProfile
+) -> int:
+    """Upload the pretraining dataset, queue version 0 and follow it, with the time left;
+    the service's worker runs it, from its cache when this dataset was pretrained on before.
+    Returns the re-training epoch cap the service runs at."""
     with console.status("uploading the pretraining dataset"):
         upload_dataset(client, env_id, dataset)
     run_id = int(client.queue_pretraining(env_id)["id"])
+    retrain_epochs = int(profile.fields.get("max_epochs") or 0)
     with Progress(
         TextColumn("[bold]pretraining[/bold] {task.description}"),
         BarColumn(),
@@ -129,13 +189,53 @@ def _pretrain(client: GroundStation, env_id: int, dataset: Path, console: Consol
         bar = bars.add_task("queued", total=None)
         while True:
             run = client.get_pretraining_run(run_id)
-            status, epoch = run["status"], run["progress"].get("epoch")
+            status, info = run["status"], run["progress"]
             if status in ("succeeded", "failed", "cancelled"):
                 break
-            bars.update(bar, description=f"{status} epoch {epoch}" if epoch is not None else status)
+            text = status
+            step, max_steps = info.get("step"), info.get("max_steps")
+            if step is not None and max_steps:
+                retrain_epochs = _retrain_epochs(profile, int(max_steps))
+                miou = info.get("val_miou")
+                left = estimate_remaining_s(
+                    missions_left=profile.missions,
+                    steps_done=int(step),
+                    max_steps=int(max_steps),
+                    elapsed_s=float(info.get("elapsed_s") or 0.0),
+                    retrain_epochs=retrain_epochs,
+                )
+                text = (
+                    f"step {step}/{max_steps}"
+                    + (f", val mIoU {100 * miou:.1f} %" if miou is not None else "")
+                    + f"; demo done in {format_duration(left)} (at most)"
+                )
+                bars.update(bar, total=int(max_steps), completed=int(step))
+            elif info.get("stage"):
+                text = f"{status}: {info['stage']}"
+            bars.update(bar, description=text)
             time.sleep(0.5)
     if status != "succeeded":
         raise StationError(f"pretraining {status}: {run['error']}")
+    return retrain_epochs
+
+
+class _MissionClock:
+    """Times the missions as the campaign reports them and estimates the time left."""
+
+    def __init__(self, missions: int, console: Console) -> None:
+        self.missions = missions
+        self.console = console
+        self.last = time.monotonic()
+        self.seconds: list[float] = []
+
+    def __call__(self, rows: Sequence[CampaignRow]) -> str:
+        now = time.monotonic()
+        self.seconds.append(now - self.last)
+        self.last = now
+        left = estimate_remaining_s(
+            missions_left=self.missions - len(rows), mission_seconds=self.seconds
+        )
+        return f"mission {len(rows)} took {self.seconds[-1]:.0f} s; {format_duration(left)} left"
 
 
 def _pct(value: float | None) -> str:
@@ -299,7 +399,12 @@ def run_demo(
                     profile.eval_val_images,
                     seed=profile.world_seed,
                 )
-            _pretrain(operator, env_id, dataset, console)
+            phase = time.monotonic()
+            _pretrain(operator, env_id, dataset, console, profile)
+            phases = {"setup": phase - started, "pretraining": time.monotonic() - phase}
+            console.print(f"pretraining took {phases['pretraining']:.0f} s")
+            phase = time.monotonic()
+            clock = _MissionClock(profile.missions, console)
             rows = run_campaign(
                 base_url=url,
                 operator_token=tokens["operator"],
@@ -312,14 +417,22 @@ def run_demo(
                 console=console,
                 training_timeout_s=3600.0,
                 poll_s=1.0,
+                on_mission_done=clock,
             )
+            phases["missions"] = time.monotonic() - phase
+            phases.update({f"mission {i + 1}": s for i, s in enumerate(clock.seconds)})
             seconds = time.monotonic() - started
             report = _write_report(out, operator, env_id, rows, station_env, profile, seconds)
             history = operator.history(env_id)
             class_names = {
                 str(c["id"]): str(c["name"]) for c in env["classes"] if c["id"] != env["void_id"]
             }
-    console.print(f"report: {report}  ({seconds / 60:.1f} min)")
+    (out / "phases.json").write_text(json.dumps({**phases, "total": seconds}, indent=2))
+    console.print(
+        f"report: {report}  ({seconds / 60:.1f} min: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in phases.items())
+        + ")"
+    )
     return DemoResult(rows, report, seconds, history, class_names)
 
 

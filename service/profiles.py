@@ -68,8 +68,19 @@ class Profile(BaseModel):
     image_width_px: int | None = Field(default=None, gt=0)  # resize images for training/eval
     test_mc_samples: int = Field(default=0, ge=0)  # test predictions: 0 deterministic, else MC
     val_smoothing: int = Field(default=1, gt=0)  # select on the mean of the last k val mIoUs
-    pretrain_steps: int = Field(gt=0)
+    pretrain_steps: int = Field(gt=0)  # the cap; pretraining stops earlier on its plateau
     pretrain_lr: float = Field(default=2e-3, gt=0)
+    # Pretraining validates on the dataset's val crops every pretrain_eval_every steps (0: once
+    # an epoch) and stops after pretrain_patience validations without a gain of the (smoothed,
+    # val_smoothing) val mIoU, never before pretrain_min_steps nor the one-cycle rise (30 %).
+    pretrain_eval_every: int = Field(default=0, ge=0)
+    pretrain_patience: int = Field(default=10_000, gt=0)
+    pretrain_min_steps: int = Field(default=0, ge=0)
+    # Budgets scaled to the machine (see scaled_to_machine): pretrain_steps, max_epochs and
+    # patience are sized for a machine of reference_gflops fp32 matmul GFLOP/s (all threads);
+    # None: fixed budgets.
+    reference_gflops: float | None = Field(default=None, gt=0)
+    min_budget_share: float = Field(default=0.25, gt=0, le=1)
     # Evaluation set, sampled at mission altitude
     eval_test_images: int = Field(gt=0)
     eval_val_images: int = Field(gt=0)
@@ -126,6 +137,21 @@ PROFILES: dict[str, Profile] = {
         patience=6,
         pretrain_steps=1200,
         pretrain_lr=5e-3,
+        # Validate every 50 steps (16 val crops: ~1 % of the steps' cost), stop after 6
+        # validations (300 steps) without a gain of the 3-validation mean, never before 200.
+        pretrain_eval_every=50,
+        pretrain_patience=6,
+        pretrain_min_steps=200,
+        # Cost scales with the machine. The demo costs about pretraining + 3 x (re-training +
+        # fusion + evaluation); at full budgets (1200 steps, 25 epochs) that was ~35 min of
+        # compute on a 2-core 50 GFLOP/s/core machine (100 GFLOP/s). The budgets that dominate
+        # (pretrain_steps, max_epochs, patience) are multiplied by share = G / 400 (G: the fp32
+        # GFLOP/s measured at start, service.perception.hardware.fp32_gflops), rounded down to
+        # eighths, at most 1 and at least 1/4: full budgets from 400 GFLOP/s up (a fast machine
+        # loses nothing), 1/4 (300 steps, 6 epochs, patience 2) at 100 GFLOP/s, sized for the
+        # demo to take about 8 minutes of compute there (README: the measured figure).
+        reference_gflops=400.0,
+        min_budget_share=0.25,
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
         # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
         # images picks lucky spikes.
@@ -178,6 +204,40 @@ def load_profile(
     return Profile.model_validate(values)
 
 
+def budget_share(profile: Profile, gflops: float) -> float:
+    """The share of its budgets a profile runs at on a machine of ``gflops`` fp32 GFLOP/s:
+    gflops / reference_gflops, rounded down to eighths (so measurement noise rarely moves it),
+    within [min_budget_share, 1]; 1 for a profile without a reference."""
+    if profile.reference_gflops is None:
+        return 1.0
+    share = math.floor(8.0 * gflops / profile.reference_gflops) / 8.0
+    return min(1.0, max(profile.min_budget_share, share))
+
+
+def scaled_to_machine(profile: Profile, gflops: float) -> Profile:
+    """The profile with its dominant budgets (pretraining step cap, re-training epochs and
+    patience) scaled by :func:`budget_share`; the world, α, β and the method are untouched."""
+    share = budget_share(profile, gflops)
+    if share >= 1.0:
+        return profile
+    max_epochs = max(1, profile.min_epochs, round(profile.max_epochs * share))
+    return profile.model_copy(
+        update={
+            "pretrain_steps": max(
+                1, profile.pretrain_min_steps, round(profile.pretrain_steps * share)
+            ),
+            "max_epochs": max_epochs,
+            "patience": min(profile.patience, max(2, round(profile.patience * share))),
+        }
+    )
+
+
 def settings_profile(settings: Settings) -> Profile:
-    """The profile a service or worker runs with: the preset, updated from its file."""
-    return load_profile(settings.profile, file=settings.profile_file)
+    """The profile a service or worker runs with: the preset, updated from its file, with its
+    budgets scaled to this machine's measured fp32 GFLOP/s (profiles with a reference only)."""
+    profile = load_profile(settings.profile, file=settings.profile_file)
+    if profile.reference_gflops is None:
+        return profile
+    from service.perception.hardware import fp32_gflops  # torch: only where it is needed
+
+    return scaled_to_machine(profile, fp32_gflops())

@@ -8,6 +8,7 @@ import hashlib
 import json
 import math
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +45,13 @@ def pretrain_cache_key(
             "pretrain_steps",
             "pretrain_lr",
             "batch_size",
+            "pretrain_eval_every",
+            "pretrain_patience",
+            "pretrain_min_steps",
+            "val_smoothing",
         )
     }
-    fields.update(num_classes=num_classes, init=init, dataset=dataset_hash, v=2)
+    fields.update(num_classes=num_classes, init=init, dataset=dataset_hash, v=3)
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -59,27 +64,51 @@ def _fit_dataset(
     progress: Progress,
 ) -> Path:
     batches_per_epoch = math.ceil(len(data.train) / profile.batch_size)
+    every = profile.pretrain_eval_every or None
     config = TrainConfig(
         width=profile.model_width,
         num_classes=num_classes,
         dropout_p=profile.dropout_p,
         batch_size=profile.batch_size,
-        # Whole epochs (so each ends with a validation) adding up to pretrain_steps.
+        # At most pretrain_steps (the one-cycle schedule spans them); whole epochs when
+        # validating once an epoch, so each ends with a validation.
         max_epochs=max(1, math.ceil(profile.pretrain_steps / batches_per_epoch)),
-        patience=10_000,
+        max_steps=profile.pretrain_steps if every else -1,
+        val_every_steps=min(every, profile.pretrain_steps) if every else None,
+        # Patience in validations on the val crops' (smoothed) mIoU: the plateau stops it.
+        patience=profile.pretrain_patience,
+        min_steps=profile.pretrain_min_steps,
+        val_smoothing=profile.val_smoothing,
         lr=profile.pretrain_lr,
         seed=profile.source_seed,
         accelerator=settings.train_accelerator,
         precision=settings.train_precision,
         log_dir=out_dir / "logs",
     )
+    started = time.monotonic()
+    max_steps = config.max_steps if every else config.max_epochs * batches_per_epoch
+
+    def report(at: int, val_miou: float | None) -> None:
+        step = at if every else (at + 1) * batches_per_epoch
+        progress(
+            {
+                "stage": "pretraining",
+                "step": step,
+                "max_steps": max_steps,
+                "epoch": step // batches_per_epoch,
+                "val_miou": val_miou,
+                "elapsed_s": round(time.monotonic() - started, 2),
+            }
+        )
+
+    progress({"stage": "pretraining", "step": 0, "max_steps": max_steps, "elapsed_s": 0.0})
     result = fit(
         config=config,
         train=data.train,
         val=data.val,
         init_checkpoint=None,
         out_dir=out_dir,
-        progress=lambda e, m: progress({"stage": "pretraining", "epoch": e, "val_miou": m}),
+        progress=report,
     )
     return result.checkpoint_path
 

@@ -90,6 +90,10 @@ class TrainConfig(BaseModel):
     seed: int = 0
     num_workers: int = Field(0, ge=0)
     max_steps: int = Field(-1, ge=-1, description="-1: no step limit")
+    val_every_steps: int | None = Field(
+        None, ge=1, description="validate every N steps (across epochs); None: every epoch"
+    )
+    min_steps: int = Field(0, ge=0, description="early stopping never fires before this step")
     limit_train_batches: int | float | None = None
     limit_val_batches: int | float | None = None
     log_dir: Path | None = Field(None, description="loggers' root; default out_dir / 'logs'")
@@ -100,6 +104,7 @@ class FitResult:
     checkpoint_path: Path
     best_val_miou: float | None  # None when there was no validation set
     epochs_run: int
+    steps_run: int = 0  # optimizer steps
 
 
 @dataclass(frozen=True)
@@ -156,16 +161,19 @@ def mc_dropout_weight_decay(dropout_p: float, n_train: int) -> float:
 
 
 class _ProgressCallback(Callback):
-    """Reports ``(epoch, val_miou)`` after every validation (epoch 0-based, as logged)."""
+    """Reports ``(epoch, val_miou)`` after every validation (epoch 0-based, as logged), or
+    ``(step, val_miou)`` (optimizer steps done) when validating every N steps."""
 
-    def __init__(self, progress: Progress) -> None:
+    def __init__(self, progress: Progress, *, by_step: bool = False) -> None:
         self.progress = progress
+        self.by_step = by_step
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking or not trainer.is_global_zero:
             return
         value = trainer.callback_metrics.get("val/miou")
-        self.progress(trainer.current_epoch, None if value is None else float(value))
+        at = trainer.global_step if self.by_step else trainer.current_epoch
+        self.progress(at, None if value is None else float(value))
 
 
 def warmup_epochs(config: TrainConfig) -> int:
@@ -179,12 +187,15 @@ class EarlyStoppingAfterWarmup(EarlyStopping):
     """Early stopping that neither counts nor fires before the learning-rate warm-up ends: a
     rising one-cycle rate makes validation worse before it makes it better."""
 
-    def __init__(self, *, warmup_epochs: int, **kwargs: Any) -> None:
+    def __init__(self, *, warmup_epochs: int, min_steps: int = 0, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.warmup_epochs = warmup_epochs
+        self.min_steps = min_steps
 
     def _run_early_stopping_check(self, trainer: L.Trainer) -> None:
         if trainer.current_epoch + 1 <= self.warmup_epochs:  # epochs 0 .. warmup - 1
+            return
+        if trainer.global_step < self.min_steps:
             return
         super()._run_early_stopping_check(trainer)
 
@@ -228,11 +239,15 @@ def _callbacks(
     if has_val:
         callbacks.append(
             EarlyStoppingAfterWarmup(
-                warmup_epochs=warmup, monitor=monitor, mode="max", patience=config.patience
+                warmup_epochs=warmup,
+                min_steps=config.min_steps,
+                monitor=monitor,
+                mode="max",
+                patience=config.patience,
             )
         )
     if progress is not None:
-        callbacks.append(_ProgressCallback(progress))
+        callbacks.append(_ProgressCallback(progress, by_step=config.val_every_steps is not None))
     return checkpoint, callbacks
 
 
@@ -287,6 +302,13 @@ def fit(
     has_val = len(val) > 0
     checkpoint, callbacks = _callbacks(config, out_dir, has_val, warmup, progress)
     n_batches = len(data.train_dataloader())
+    # Validation every N steps across epoch boundaries (pretraining's plateau check), else
+    # after each epoch (Lightning's defaults, the re-training fit).
+    val_schedule: dict[str, Any] = (
+        {"val_check_interval": config.val_every_steps, "check_val_every_n_epoch": None}
+        if config.val_every_steps is not None and has_val
+        else {}
+    )
     trainer = L.Trainer(
         accelerator=config.accelerator,
         devices=config.devices,
@@ -305,6 +327,7 @@ def fit(
         num_sanity_val_steps=0,
         log_every_n_steps=max(1, min(50, n_batches)),
         use_distributed_sampler=False,  # MixedBatchSampler shards itself
+        **val_schedule,
     )
     trainer.fit(module, datamodule=data)
     if not checkpoint.best_model_path:
@@ -314,6 +337,7 @@ def fit(
         checkpoint_path=Path(checkpoint.best_model_path),
         best_val_miou=float(score) if has_val and score is not None else None,
         epochs_run=trainer.current_epoch,
+        steps_run=trainer.global_step,
     )
 
 

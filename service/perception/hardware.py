@@ -1,13 +1,20 @@
-"""Which number formats the hardware computes natively (bf16 on CPU AMX / AVX512-BF16, CUDA)."""
+"""Which number formats the hardware computes natively (bf16 on CPU AMX / AVX512-BF16, CUDA),
+and how fast it multiplies fp32 matrices (what the quick profile sizes its budgets by)."""
 
 from __future__ import annotations
 
 import functools
+import os
+import time
 
 import torch
 from torch import nn
 
-__all__ = ["bf16_supported", "model_device"]
+__all__ = ["GFLOPS_ENV", "bf16_supported", "fp32_gflops", "matmul_gflops", "model_device"]
+
+# The service measures once and puts the figure here, so its worker and job processes (which
+# inherit the environment) size their budgets by the same number without measuring again.
+GFLOPS_ENV = "IPP_MACHINE_GFLOPS"
 
 
 @functools.cache
@@ -48,3 +55,39 @@ def model_device(model: nn.Module) -> torch.device:
     for p in model.parameters():
         return p.device
     return torch.device("cpu")
+
+
+def matmul_gflops(threads: int | None = None, n: int = 1024, seconds: float = 0.5) -> float:
+    """Sustained fp32 GEMM rate with ``threads`` torch threads (None: torch's current number),
+    the best of repeated n x n matmuls over about ``seconds``."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads or before)
+    try:
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        torch.mm(a, b)  # warm-up
+        best = float("inf")
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            best = min(best, time.perf_counter() - t0)
+        return 2 * n**3 / best / 1e9
+    finally:
+        torch.set_num_threads(before)
+
+
+@functools.cache
+def fp32_gflops() -> float:
+    """This machine's fp32 matmul GFLOP/s on all of torch's threads: from ``IPP_MACHINE_GFLOPS``
+    when a parent process measured it, else measured now (0.3 s) and exported for children."""
+    given = os.environ.get(GFLOPS_ENV)
+    if given:
+        try:
+            value = float(given)
+            if value > 0:
+                return value
+        except ValueError:
+            pass
+    value = matmul_gflops(seconds=0.3)
+    os.environ[GFLOPS_ENV] = f"{value:.1f}"
+    return value
