@@ -33,8 +33,14 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def _fit_steps(
-    tmp_path: Path, *, lr: float, min_steps: int, max_steps: int, patience: int = 2
-) -> tuple[int, list[tuple[int, float]]]:
+    tmp_path: Path,
+    *,
+    lr: float,
+    min_steps: int,
+    max_steps: int,
+    patience: int = 2,
+    progress_every: int | None = None,
+) -> tuple[int, list[tuple[int, float | None]]]:
     rng = np.random.default_rng(1)
     images = [grid_image(rng, size=16, cell=8, labelled=0.5) for _ in range(8)]
     config = TrainConfig(
@@ -49,13 +55,13 @@ def _fit_steps(
         min_steps=min_steps,
         warmup_epochs=1,
         lr=lr,
+        progress_every_steps=progress_every,
         accelerator="cpu",
         devices=1,
     )
-    reported: list[tuple[int, float]] = []
+    reported: list[tuple[int, float | None]] = []
 
     def progress(step: int, miou: float | None) -> None:
-        assert miou is not None
         reported.append((step, miou))
 
     result = fit(
@@ -69,12 +75,12 @@ def _fit_steps(
     return result.steps_run, reported
 
 
-def _plateau_step(reported: list[tuple[int, float]], min_steps: int, patience: int) -> int:
+def _plateau_step(reported: list[tuple[int, float | None]], min_steps: int, patience: int) -> int:
     """Where the rule says to stop: the first validation at or after ``min_steps`` that ends
     ``patience`` validations (from the minimum on) without a gain over the best so far."""
     best, wait = -np.inf, 0
     for step, miou in reported:
-        if step < min_steps:
+        if step < min_steps or miou is None:
             continue
         best, wait = (miou, 0) if miou > best else (best, wait + 1)
         if wait >= patience:
@@ -96,9 +102,15 @@ def test_a_plateau_stops_the_fit_before_its_cap_but_never_before_the_minimum(
 
 def test_without_a_plateau_the_cap_ends_the_fit(tmp_path: Path) -> None:
     # Patience longer than the cap allows: the step cap ends it, exactly.
-    steps, reported = _fit_steps(tmp_path, lr=1e-12, min_steps=0, max_steps=30, patience=50)
+    steps, reported = _fit_steps(
+        tmp_path, lr=1e-12, min_steps=0, max_steps=30, patience=50, progress_every=2
+    )
     assert steps == 30
-    assert reported[-1][0] == 30
+    # Every 2 steps and at every validation (5 steps), each step once; no val mIoU before
+    # the first validation, then the last one.
+    assert [s for s, _ in reported] == sorted({*range(2, 31, 2), *range(5, 31, 5)})
+    assert [m is None for s, m in reported if s < 5] == [True, True]
+    assert all(m is not None for s, m in reported if s >= 5)
 
 
 def test_the_quick_profile_runs_its_full_budgets_on_a_fast_machine() -> None:

@@ -75,6 +75,7 @@ def _fit_dataset(
         max_epochs=max(1, math.ceil(profile.pretrain_steps / batches_per_epoch)),
         max_steps=profile.pretrain_steps if every else -1,
         val_every_steps=min(every, profile.pretrain_steps) if every else None,
+        progress_every_steps=5,  # the step rate for the demo's estimate, between validations
         # Patience in validations on the val crops' (smoothed) mIoU: the plateau stops it.
         patience=profile.pretrain_patience,
         min_steps=profile.pretrain_min_steps,

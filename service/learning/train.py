@@ -94,6 +94,9 @@ class TrainConfig(BaseModel):
         None, ge=1, description="validate every N steps (across epochs); None: every epoch"
     )
     min_steps: int = Field(0, ge=0, description="early stopping never fires before this step")
+    progress_every_steps: int | None = Field(
+        None, ge=1, description="with val_every_steps: also report every N steps (last val mIoU)"
+    )
     limit_train_batches: int | float | None = None
     limit_val_batches: int | float | None = None
     log_dir: Path | None = Field(None, description="loggers' root; default out_dir / 'logs'")
@@ -164,16 +167,36 @@ class _ProgressCallback(Callback):
     """Reports ``(epoch, val_miou)`` after every validation (epoch 0-based, as logged), or
     ``(step, val_miou)`` (optimizer steps done) when validating every N steps."""
 
-    def __init__(self, progress: Progress, *, by_step: bool = False) -> None:
+    def __init__(
+        self,
+        progress: Progress,
+        *,
+        val_every_steps: int | None = None,
+        every_steps: int | None = None,
+    ) -> None:
         self.progress = progress
-        self.by_step = by_step
+        self.by_step = val_every_steps is not None
+        self.val_every_steps = val_every_steps
+        self.every_steps = every_steps if self.by_step else None
+        self.last: float | None = None
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any, **kwargs: Any
+    ) -> None:
+        step = trainer.global_step
+        if self.every_steps is None or not trainer.is_global_zero or step % self.every_steps:
+            return
+        if self.val_every_steps and step % self.val_every_steps == 0:
+            return  # the validation that follows reports this step
+        self.progress(step, self.last)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking or not trainer.is_global_zero:
             return
         value = trainer.callback_metrics.get("val/miou")
+        self.last = None if value is None else float(value)
         at = trainer.global_step if self.by_step else trainer.current_epoch
-        self.progress(at, None if value is None else float(value))
+        self.progress(at, self.last)
 
 
 def warmup_epochs(config: TrainConfig) -> int:
@@ -247,7 +270,13 @@ def _callbacks(
             )
         )
     if progress is not None:
-        callbacks.append(_ProgressCallback(progress, by_step=config.val_every_steps is not None))
+        callbacks.append(
+            _ProgressCallback(
+                progress,
+                val_every_steps=config.val_every_steps if has_val else None,
+                every_steps=config.progress_every_steps,
+            )
+        )
     return checkpoint, callbacks
 
 
