@@ -148,8 +148,10 @@ PROFILES: dict[str, Profile] = {
         # (pretrain_steps, max_epochs, patience) are multiplied by share = G / 400 (G: the fp32
         # GFLOP/s measured at start, service.perception.hardware.fp32_gflops), rounded down to
         # eighths, at most 1 and at least 1/4: full budgets from 400 GFLOP/s up (a fast machine
-        # loses nothing), 1/4 (300 steps, 6 epochs, patience 2) at 100 GFLOP/s, sized for the
-        # demo to take about 8 minutes of compute there (README: the measured figure).
+        # loses nothing), 1/4 (300 steps, 6 epochs, patience 2) at 100 GFLOP/s and below.
+        # The floor keeps the pretrained model learning (val mIoU 0.08 / 0.25 / 0.47 / 0.49
+        # after 50 / 100 / 200 / 300 steps; test 29.0 % after 300) but does not yet bring the
+        # demo to 8 min there: 300 steps took 909 s on a loaded 49 GFLOP/s machine (issue 12).
         reference_gflops=400.0,
         min_budget_share=0.25,
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
