@@ -37,10 +37,11 @@ from mission_sim.world import World, generate_world, save_world
 ROLES = ("operator", "vehicle", "annotator")
 
 # Before any mission has finished, one mission (flight, fusion, re-training, evaluation) is
-# priced in pretraining steps: a rough prior of 8 per re-training epoch plus 100 (the first
-# slow-machine run: 3 missions at 25 epochs took about as long as 3 x 300 pretraining steps).
-STEPS_PER_EPOCH_PRIOR = 8.0
-STEPS_PER_MISSION_PRIOR = 100.0
+# priced in pretraining steps: 6 per re-training epoch plus 25, fitted to two runs (25 epochs:
+# a mission took about 180 pretraining steps' time, issue 12's first slow-machine run; 6
+# epochs: about 60, the machine-scaled run of 16 Dec 2026). Measured missions replace it.
+STEPS_PER_EPOCH_PRIOR = 6.0
+STEPS_PER_MISSION_PRIOR = 25.0
 
 
 def estimate_remaining_s(

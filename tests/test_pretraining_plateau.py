@@ -136,7 +136,7 @@ def test_budgets_shrink_with_the_machine_never_below_their_floors(a: float, b: f
 
 def test_the_estimate_runs_the_steps_left_at_the_rate_so_far_and_prices_missions() -> None:
     # 100 of 300 steps in 50 s: 0.5 s a step, 100 s of pretraining left; a mission at
-    # 6 epochs is priced at (8 * 6 + 100) steps before one is done.
+    # 6 epochs is priced at the prior's steps before one is done.
     per_mission = 0.5 * (STEPS_PER_EPOCH_PRIOR * 6 + STEPS_PER_MISSION_PRIOR)
     left = estimate_remaining_s(
         missions_left=3, steps_done=100, max_steps=300, elapsed_s=50.0, retrain_epochs=6
