@@ -142,18 +142,12 @@ PROFILES: dict[str, Profile] = {
         pretrain_eval_every=50,
         pretrain_patience=6,
         pretrain_min_steps=200,
-        # Cost scales with the machine. The demo costs about pretraining + 3 x (re-training +
-        # fusion + evaluation); at full budgets (1200 steps, 25 epochs) that was ~35 min of
-        # compute on a 2-core 50 GFLOP/s/core machine (100 GFLOP/s). The budgets that dominate
-        # (pretrain_steps, max_epochs, patience) are multiplied by share = G / 400 (G: the fp32
-        # GFLOP/s measured at start, service.perception.hardware.fp32_gflops), rounded down to
-        # eighths, at most 1 and at least 1/4: full budgets from 400 GFLOP/s up (a fast machine
-        # loses nothing), 1/4 (300 steps, 6 epochs, patience 2) at 100 GFLOP/s and below.
-        # The floor keeps the pretrained model learning (val mIoU 0.08 / 0.25 / 0.47 / 0.49
-        # after 50 / 100 / 200 / 300 steps; test 29.0 % after 300) but does not yet bring the
-        # demo to 8 min there: 300 steps took 909 s on a loaded 49 GFLOP/s machine (issue 12).
-        reference_gflops=400.0,
-        min_budget_share=0.25,
+        # Budgets can scale with the machine (reference_gflops: see scaled_to_machine), but
+        # quick keeps fixed budgets: the GFLOP/s measured at start moves with the load, so
+        # one machine would train different budgets from run to run, and at the 1/4 floor
+        # (300 steps, 6 epochs) the demo's pretrained model fell from 38 % to 29 % mIoU and
+        # mission 3 to 40 % (26.6 min on a loaded 49 GFLOP/s machine; issue 12). A slow
+        # machine can opt in with a config file: `reference_gflops: 400`.
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
         # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
         # images picks lucky spikes.

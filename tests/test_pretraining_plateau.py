@@ -113,15 +113,20 @@ def test_without_a_plateau_the_cap_ends_the_fit(tmp_path: Path) -> None:
     assert all(m is not None for s, m in reported if s >= 5)
 
 
-def test_the_quick_profile_runs_its_full_budgets_on_a_fast_machine() -> None:
-    quick = PROFILES["quick"]
-    assert scaled_to_machine(quick, 10 * quick.reference_gflops) == quick  # type: ignore[operator]
+# quick with the machine scaling a slow machine opts into (`reference_gflops: 400`).
+SCALED_QUICK = PROFILES["quick"].model_copy(update={"reference_gflops": 400.0})
+
+
+def test_budgets_are_fixed_unless_a_profile_opts_into_scaling() -> None:
+    assert scaled_to_machine(PROFILES["quick"], 1.0) == PROFILES["quick"]
     assert budget_share(PROFILES["tiny"], 1.0) == 1.0  # no reference: fixed budgets
+    assert scaled_to_machine(SCALED_QUICK, 4000.0) == SCALED_QUICK  # a fast machine loses nothing
+    assert scaled_to_machine(SCALED_QUICK, 100.0).pretrain_steps < SCALED_QUICK.pretrain_steps
 
 
 @given(st.floats(1.0, 5000.0), st.floats(1.0, 5000.0))
 def test_budgets_shrink_with_the_machine_never_below_their_floors(a: float, b: float) -> None:
-    quick = PROFILES["quick"]
+    quick = SCALED_QUICK
     slow, fast = sorted((a, b))
     s, f = scaled_to_machine(quick, slow), scaled_to_machine(quick, fast)
     assert s.pretrain_steps <= f.pretrain_steps <= quick.pretrain_steps
