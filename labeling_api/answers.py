@@ -89,13 +89,14 @@ def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]
 def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     """Mark the task done and, in the same transaction, let the mission move on to training
     once it was its last open task (``mission_labels_done`` queues that run exactly once)."""
-    # Lock the mission row before the task row is written a second time in this transaction:
-    # PostgreSQL re-checks the foreign keys of a row that the same transaction already
-    # updated (``hold_lease`` did), which takes a KEY SHARE lock on the mission. Two
-    # annotators finishing tasks together would each hold that lock and then both wait for
-    # the FOR UPDATE in ``mission_labels_done``: a deadlock. Taking FOR UPDATE first makes
-    # them queue instead. (SQLite ignores FOR UPDATE; its write transaction serialises.)
-    session.execute(select(Mission.id).where(Mission.id == task.mission_id).with_for_update())
+    # The mission's lock (FOR NO KEY UPDATE, as ``mission_labels_done`` takes it) comes
+    # first: on PostgreSQL every row written above that refers to the mission (the task, the
+    # answer counters) holds a KEY SHARE lock on it, which FOR UPDATE would wait for — two
+    # annotators finishing tasks together then deadlock. NO KEY UPDATE does not conflict with
+    # KEY SHARE, so they queue instead. (SQLite ignores it; its write transaction serialises.)
+    session.execute(
+        select(Mission.id).where(Mission.id == task.mission_id).with_for_update(key_share=True)
+    )
     session.execute(
         update(LabelTask)
         .where(LabelTask.id == task.id)

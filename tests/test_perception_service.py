@@ -57,8 +57,12 @@ def test_frames_are_fused_on_arrival_and_a_rebuild_equals_the_live_map(
     np.testing.assert_array_equal(live.map.train_hits, truth.train_hits)
     assert truth.train_hits.max() == 2 and truth.hits.max() >= 2
     np.testing.assert_allclose(live.map.uncertainty, truth.uncertainty, atol=1e-5)
+    # The map keeps each class's log-odds relative to the cell's leader (floored 20.48 nat
+    # below it), rounded to 1/EVIDENCE_SCALE nat after each of the 4 fusions.
     evidence = live.map.evidence.astype(np.float64) / EVIDENCE_SCALE
-    np.testing.assert_allclose(evidence, truth.log_odds, atol=4 * 0.5 / EVIDENCE_SCALE)
+    relative = truth.log_odds - truth.log_odds.max(axis=0)
+    expected = np.maximum(relative, -32768 / EVIDENCE_SCALE)
+    np.testing.assert_allclose(evidence, expected, atol=4 * 1.0 / EVIDENCE_SCALE)
 
 
 def test_map_pictures(client: TestClient, operator: Headers) -> None:

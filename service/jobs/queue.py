@@ -69,8 +69,10 @@ def mission_labels_done(session: Session, mission: Mission, *, max_attempts: int
     """Call in the transaction that finished one of the mission's tasks. When every task is
     done and the mission is still 'labelling', it moves to 'training' and its training run
     is queued — exactly once, because the status change and the check happen under the
-    mission row's lock (SQLite: the write transaction; PostgreSQL: FOR UPDATE)."""
-    session.refresh(mission, with_for_update=True)
+    mission row's lock (SQLite: the write transaction; PostgreSQL: FOR NO KEY UPDATE, which
+    queues other completions but not the KEY SHARE locks that rows referring to the mission
+    take: counters and tasks written earlier in the same transactions)."""
+    session.refresh(mission, with_for_update={"key_share": True})
     if mission.status != "labelling":
         return None
     open_task = session.scalar(

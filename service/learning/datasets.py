@@ -94,14 +94,12 @@ def validate_pair(
     max_pixels: int = MAX_DECODE_PIXELS,
 ) -> LabelledImage:
     """Decode one image and its label mask (both bounded by their headers before any pixel is
-    inflated: at most ``max_pixels``, the labels the image's size); errors name the file and
-    the bad value."""
+    inflated: at most ``max_pixels``, the labels the image's pixel count); errors name the
+    file and the bad value."""
     try:
         rgb = decode_rgb_png(image_png, f"{name} image", max_pixels=max_pixels)
         height, width = rgb.shape[:2]
-        mask = decode_label_png(
-            labels_png, f"{name} labels", max_pixels=height * width, size=(width, height)
-        )
+        mask = decode_label_png(labels_png, f"{name} labels", max_pixels=height * width)
     except AppError as exc:
         raise DatasetError(exc.detail) from exc
     if mask.shape != rgb.shape[:2]:
