@@ -20,10 +20,9 @@ import numpy as np
 from benchmarks.machine import print_machine
 from service.maps.area import AreaMap
 from service.maps.semantic_map import SemanticMap, Window
+from service.maps.score_tables import TILE as _TILE
+from service.maps.score_tables import ScoreTables, active_tiles
 from service.missions.frontier import (
-    _TILE,
-    ScoreTables,
-    _active_tiles,
     _scores,
     frontier_candidates,
     information_scores,
@@ -195,9 +194,9 @@ def main() -> None:
     value = np.where(unknown, np.float32(0.2), uncertainty / np.maximum(train, 1))
     many = np.stack([rng.integers(0, H, 20000), rng.integers(0, W, 20000)], axis=1)
     build_ms = median_ms(
-        lambda: ScoreTables(known, uncertainty, train, 0.2, _active_tiles(known, _TILE)), 3
+        lambda: ScoreTables(known, uncertainty, train, 0.2, active_tiles(known, _TILE)), 3
     )
-    prefix = ScoreTables(known, uncertainty, train, 0.2, _active_tiles(known, _TILE))
+    prefix = ScoreTables(known, uncertainty, train, 0.2, active_tiles(known, _TILE))
     print(f"per-candidate scoring cost (prefix tables built once in {build_ms:.1f} ms):")
     for side in (100, 400, 1600):
         ours = median_ms(lambda s=side: _scores(prefix, (H, W), many, s, 0.2), 5)

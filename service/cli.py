@@ -271,8 +271,8 @@ def history(
 ) -> None:
     """The per-mission mIoU history of an area as a table (and a plot)."""
     from service.core.db import engine_from_settings, make_sessionmaker
+    from service.core.lookup import get_environment
     from service.learning.history import rows
-    from service.missions.flights import get_environment
 
     settings = _settings()
     engine = engine_from_settings(settings)

@@ -469,7 +469,7 @@ def test_chosen_candidate_scores_exactly_the_camera_footprint(
 def test_score_tables_updated_in_place_equal_a_fresh_build(
     maps: tuple[np.ndarray, np.ndarray, np.ndarray], seed: int, side: int
 ) -> None:
-    from service.missions.frontier import ScoreTables
+    from service.maps.score_tables import ScoreTables
 
     known, unc, tc = (a.copy() for a in maps)
     h, w = known.shape

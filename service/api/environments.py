@@ -12,6 +12,7 @@ from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, Sess
 from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
 from service.core.images import sha256
+from service.core.lookup import get_environment
 from service.core.models import Environment, EvaluationImage, ModelVersion
 from service.core.schemas import (
     ClassSpec,
@@ -25,7 +26,6 @@ from service.learning.datasets import labelled_pair
 from service.maps import view as maps_view
 from service.maps.area import area_shape
 from service.maps.cache import map_bytes
-from service.missions.flights import get_environment
 
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
 

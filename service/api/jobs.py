@@ -8,10 +8,10 @@ from sqlalchemy import select
 from service.api.deps import AnyRole, IdPath, Operator, SessionDep
 from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
 from service.core.errors import ERROR_RESPONSES, NotFound
+from service.core.lookup import get_environment
 from service.core.models import Job
 from service.core.schemas import JobOut
 from service.jobs import queue
-from service.missions.flights import get_environment
 
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 

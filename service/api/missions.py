@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.core import lookup
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import inspect_png, sha256
 from service.core.models import Frame
@@ -54,7 +55,7 @@ def create_mission(
     (waypoint) frame before it asks for the next waypoint. A vehicle that creates a mission
     flies it; one an operator creates is bound to the first vehicle that flies it."""
     # The area's row lock orders concurrent creations (index numbering, one flying mission).
-    env = missions.get_environment(session, env_id, for_update=True)
+    env = lookup.get_environment(session, env_id, for_update=True)
     vehicle_id = who.id if who.role == "vehicle" else None
     mission = missions.create_mission(session=session, env=env, spec=spec, vehicle_id=vehicle_id)
     return missions.mission_out(session, mission)
@@ -62,7 +63,7 @@ def create_mission(
 
 @router.get("/missions/{mission_id}")
 def get_mission(mission_id: IdPath, session: SessionDep, _who: AnyRole) -> MissionOut:
-    return missions.mission_out(session, missions.get_mission(session, mission_id))
+    return missions.mission_out(session, lookup.get_mission(session, mission_id))
 
 
 def _parse_meta(meta: str) -> FrameMeta:
@@ -96,11 +97,11 @@ def upload_frame(
     # Refused from the header beyond the largest camera; inflated in bounded pieces.
     info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
     with runtime.unit_of_work() as session:
-        mission = missions.get_mission(session, mission_id)
+        mission = lookup.get_mission(session, mission_id)
         missions.fly_as(session, mission, who)
         # The area's row lock makes an area's frames commit in id order, so the perception
         # pipeline's high-water mark never passes a frame that is still being committed.
-        env = missions.get_environment(session, mission.environment_id, for_update=True)
+        env = lookup.get_environment(session, mission.environment_id, for_update=True)
         frame, created = missions.store_frame(
             session=session,
             env=env,
@@ -136,8 +137,8 @@ def next_waypoint(
     they are not by then, answers 202 with `{"pending": true, "frames_pending", "retry_after_s"}`
     and charges nothing."""
     with runtime.sessions() as session:
-        mission = missions.get_mission(session, mission_id)
-        env = missions.get_environment(session, mission.environment_id)
+        mission = lookup.get_mission(session, mission_id)
+        env = lookup.get_environment(session, mission.environment_id)
         newest = missions.newest_frame_id(session, mission)
     if runtime.pipeline is None:
         area = runtime.refresh_area(env)
@@ -147,7 +148,7 @@ def next_waypoint(
             return _fusion_pending(runtime, mission_id)
         area = waited
     with runtime.unit_of_work() as session:
-        mission = missions.get_mission(session, mission_id, for_update=True)
+        mission = lookup.get_mission(session, mission_id, for_update=True)
         missions.fly_as(session, mission, who)
         target, eta, reason = missions.next_waypoint(
             session=session,
@@ -168,8 +169,8 @@ def next_waypoint(
 
 def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
     with runtime.sessions() as session:
-        mission = missions.get_mission(session, mission_id)
-        env = missions.get_environment(session, mission.environment_id)
+        mission = lookup.get_mission(session, mission_id)
+        env = lookup.get_environment(session, mission.environment_id)
         area = runtime.area(session, env)
         pending = missions.frames_after(session, mission, area.last_frame_id)
     assert runtime.pipeline is not None
@@ -193,10 +194,10 @@ def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVeh
     labelling tasks, render pseudo labels from the map, and snapshot the maps. Its vehicle
     or an operator only."""
     with runtime.unit_of_work() as session:
-        missions.fly_as(session, missions.get_mission(session, mission_id), who)
+        missions.fly_as(session, lookup.get_mission(session, mission_id), who)
     labels.complete_mission(runtime=runtime, mission_id=mission_id)
     with runtime.sessions() as session:
-        return missions.mission_out(session, missions.get_mission(session, mission_id))
+        return missions.mission_out(session, lookup.get_mission(session, mission_id))
 
 
 @router.get("/frames/{frame_id}")

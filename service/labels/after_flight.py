@@ -21,6 +21,7 @@ from torch import nn
 from service.core.db import read_only
 from service.core.errors import Conflict
 from service.core.images import decode_label_png, decode_rgb_png
+from service.core.lookup import get_environment, get_mission
 from service.core.models import (
     Environment,
     EvaluationImage,
@@ -43,7 +44,6 @@ from service.labels.selection import (
 )
 from service.maps.area import AreaMap, snapshot
 from service.maps.semantic_map import footprint_window
-from service.missions.flights import get_environment, get_mission
 from service.perception.mc_dropout import predict_image
 from service.runtime import Runtime
 

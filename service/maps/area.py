@@ -20,8 +20,8 @@ from torch import nn
 
 from service.core.images import decode_rgb_png
 from service.core.models import Environment, Frame, MapSnapshot, Mission
+from service.maps.score_tables import ScoreTables
 from service.maps.semantic_map import SemanticMap, Window, footprint_window
-from service.missions.frontier import ScoreTables
 from service.perception.mc_dropout import predict_images
 
 

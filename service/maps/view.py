@@ -6,10 +6,10 @@ from sqlalchemy import select
 
 from service.core.errors import NotFound
 from service.core.images import encode_png
+from service.core.lookup import get_environment
 from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.maps import render as map_render
 from service.maps.area import AreaMap, area_from_snapshot
-from service.missions.flights import get_environment
 from service.runtime import Runtime
 
 # One colour per mission, chosen to stand out from the Potsdam class colours.

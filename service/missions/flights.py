@@ -10,7 +10,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.core.errors import Conflict, Forbidden, NotFound, Unprocessable
+from service.core.errors import Conflict, Forbidden, Unprocessable
 from service.core.images import PngInfo
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose
@@ -18,20 +18,6 @@ from service.labels.selection import scale_alpha
 from service.maps.area import AreaMap, area_shape
 from service.maps.semantic_map import footprint_center_xy, footprint_window
 from service.missions import baselines, flight, frontier
-
-
-def get_environment(session: Session, env_id: int, *, for_update: bool = False) -> Environment:
-    env = session.get(Environment, env_id, with_for_update=for_update)
-    if env is None:
-        raise NotFound(f"Environment {env_id} does not exist.")
-    return env
-
-
-def get_mission(session: Session, mission_id: int, *, for_update: bool = False) -> Mission:
-    mission = session.get(Mission, mission_id, with_for_update=for_update)
-    if mission is None:
-        raise NotFound(f"Mission {mission_id} does not exist.")
-    return mission
 
 
 def fly_as(session: Session, mission: Mission, who: Principal) -> None:
