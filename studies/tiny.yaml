@@ -1,5 +1,5 @@
 # The smallest study: the paper's method on two tiny worlds, two missions each (seconds to
-# a minute a run). tests/test_study_end_to_end.py runs it against a real service.
+# a minute a run). tests/mission_sim/test_study_end_to_end.py runs it against a real service.
 name: tiny
 profile: tiny
 missions: 2

@@ -16,7 +16,7 @@ from service.learning.data import MixedBatchSampler
 from service.learning.module import HUMAN, PSEUDO, one_cycle_factors, semi_supervised_loss
 from service.learning.train import TrainConfig, fit, warmup_epochs
 from service.profiles import PROFILES
-from tests.test_learning import grid_image
+from tests.learning.test_learning import grid_image
 
 
 @pytest.fixture(autouse=True)

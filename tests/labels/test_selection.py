@@ -266,7 +266,7 @@ def test_pseudo_uncertainty_random_takes_the_most_certain_share() -> None:
     assert uncertainty[tuple(px.T)].max() <= observed[math.ceil(0.1 * observed.size) - 1]
 
 
-# Dist-Align: tests/test_dist_align.py
+# Dist-Align: tests/labels/test_dist_align.py
 
 
 def test_selection_is_deterministic_given_the_generator() -> None:

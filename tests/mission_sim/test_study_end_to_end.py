@@ -20,7 +20,7 @@ from rich.console import Console
 from mission_sim.study.config import load_study_config
 from mission_sim.study.runner import run_study
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _quiet() -> Console:

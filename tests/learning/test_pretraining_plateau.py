@@ -21,7 +21,7 @@ from mission_sim.demo import (
 )
 from service.learning.train import TrainConfig, fit
 from service.profiles import PROFILES, budget_share, scaled_to_machine
-from tests.test_learning import grid_image
+from tests.learning.test_learning import grid_image
 
 
 @pytest.fixture(autouse=True)

@@ -11,7 +11,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from live_server import LiveServer, live_server
+from tests.live_server import LiveServer, live_server
 from sqlalchemy import select
 from starlette.types import ASGIApp, Receive, Scope, Send
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from service.learning.module import SegmentationModule
 from service.learning.train import bootstrap_miou_ci, evaluate, metrics_from_confusion
-from tests.test_learning import grid_image
+from tests.learning.test_learning import grid_image
 
 
 @pytest.fixture(autouse=True)

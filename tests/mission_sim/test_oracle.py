@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 import pytest
-from live_server import LiveServer, live_server
+from tests.live_server import LiveServer, live_server
 from sqlalchemy import select
 
 from mission_sim.client import GroundStation

@@ -27,7 +27,7 @@ from mission_sim.study.rundir import (
 )
 from mission_sim.study.summary import plot_miou, stat, table_one
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _config(**changes: Any) -> StudyConfig:
