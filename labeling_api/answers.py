@@ -33,7 +33,7 @@ from service.core.models import (
     Principal,
     utcnow,
 )
-from service.jobs.queue import mission_labels_done
+from service.core.queue import mission_labels_done
 
 _queries = Base.metadata.tables["pixel_query"]
 _SET_ANSWER = (

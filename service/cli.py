@@ -216,8 +216,8 @@ def pretrain(
     init: Annotated[str, typer.Option(help="dataset | random")] = "dataset",
 ) -> None:
     """Store model version 0 of an area: pretrained on a labelled dataset, or random init."""
+    from service.core import queue
     from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
-    from service.jobs import queue
     from service.jobs.pretraining import INITS, uploaded_dataset_dir
     from service.jobs.worker import Worker
     from service.learning.datasets import DatasetError, dataset_files

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from mission_sim.demo import run_demo, resolve_profile
+from mission_sim.demo import resolve_profile, run_demo
 from service.core.db import make_engine, make_sessionmaker
 from service.core.models import Evaluation, Job, Mission, ModelVersion, PixelQuery
 

@@ -7,11 +7,11 @@ from sqlalchemy import select
 
 from service.api.deps import AnyRole, IdPath, Operator, SessionDep
 from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
+from service.core import queue
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.lookup import get_environment
 from service.core.models import Job
 from service.core.schemas import JobOut
-from service.jobs import queue
 
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 

@@ -10,12 +10,12 @@ from pydantic import BaseModel
 
 from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.jobs import job_out
+from service.core import queue
 from service.core.errors import ERROR_RESPONSES, Conflict, NotFound, Unprocessable
 from service.core.images import sha256
 from service.core.lookup import get_environment
 from service.core.models import Job
 from service.core.schemas import JobOut
-from service.jobs import queue
 from service.jobs.pretraining import uploaded_dataset_dir
 from service.learning.datasets import DatasetError, dataset_files, labelled_pair
 

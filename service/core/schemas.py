@@ -100,6 +100,17 @@ class Pose(Strict):
 MAX_CAMERA_PX = 4096
 
 
+def scale_alpha(alpha_ref: int, image_px: int, ref_px: int = 400) -> int:
+    """The per-image pixel budget scaled with image area (α = 1000 for a 400² image, the
+    paper's; a mission that names no α gets this); >= 1."""
+    if alpha_ref < 0 or image_px < 1 or ref_px < 1:
+        raise ValueError(
+            f"scale_alpha got alpha_ref={alpha_ref}, image_px={image_px}, ref_px={ref_px}; "
+            "expected alpha_ref >= 0 and positive sizes"
+        )
+    return max(1, round(alpha_ref * (image_px / ref_px) ** 2))
+
+
 class MissionCreate(Strict):
     planner: Literal["frontier", "coverage", "random"] = "frontier"
     budget_s: float = Field(gt=0, le=100_000)

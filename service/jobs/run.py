@@ -11,6 +11,7 @@ from typing import Any
 
 from sqlalchemy.exc import OperationalError
 
+from service.core import queue
 from service.core.db import (
     engine_from_settings,
     make_sessionmaker,
@@ -20,7 +21,6 @@ from service.core.db import (
 from service.core.models import Job, Mission
 from service.core.processes import watch_parent
 from service.core.settings import Settings
-from service.jobs import queue
 from service.jobs.tasks import HANDLERS, JobCancelled
 from service.profiles import settings_profile
 

@@ -17,9 +17,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import read_only, unit_of_work
 from service.core.models import Environment, Job, Mission, ModelVersion
+from service.core.queue import enqueue
 from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
-from service.jobs.queue import enqueue
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
 from service.jobs.versions import LabelsUsed, Progress, evaluate_and_promote, init_checkpoint
 from service.labels.after_flight import (

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core import queue
 from service.core.db import (
     engine_from_settings,
     make_sessionmaker,
@@ -34,7 +35,6 @@ from service.core.db import (
 from service.core.models import Job
 from service.core.processes import child_env, die_with_parent, stop_process, watch_parent
 from service.core.settings import Settings
-from service.jobs import queue
 
 log = logging.getLogger(__name__)
 

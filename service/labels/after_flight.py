@@ -10,7 +10,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +33,7 @@ from service.core.models import (
     PseudoLabel,
     utcnow,
 )
-from service.jobs.queue import mission_labels_done
+from service.core.queue import mission_labels_done
 from service.labels.selection import (
     DIST_ALIGN_BINS,
     class_frequencies,
@@ -45,7 +45,9 @@ from service.labels.selection import (
 from service.maps.area import AreaMap, snapshot
 from service.maps.semantic_map import footprint_window
 from service.perception.mc_dropout import predict_image
-from service.runtime import Runtime
+
+if TYPE_CHECKING:  # the runtime holds these rooms; only its type is needed here
+    from service.runtime import Runtime
 
 log = logging.getLogger(__name__)
 

@@ -36,6 +36,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from service.core.schemas import scale_alpha
+
 __all__ = [
     "DIST_ALIGN_BINS",
     "HUMAN_STRATEGIES",
@@ -400,13 +402,3 @@ def select_pseudo_pixels(
         below = observed & (uncertainty < thr[labels.astype(np.intp)])
         return _random_pixels(shape, alpha, rng, below)  # all of them, or α uniformly
     return sample_top_share(uncertainty, alpha, beta, rng, valid=observed, highest=False)
-
-
-def scale_alpha(alpha_ref: int, image_px: int, ref_px: int = 400) -> int:
-    """Scale the per-image pixel budget with image area (α = 1000 for a 400² image); >= 1."""
-    if alpha_ref < 0 or image_px < 1 or ref_px < 1:
-        raise ValueError(
-            f"scale_alpha got alpha_ref={alpha_ref}, image_px={image_px}, ref_px={ref_px}; "
-            "expected alpha_ref >= 0 and positive sizes"
-        )
-    return max(1, round(alpha_ref * (image_px / ref_px) ** 2))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from sqlalchemy import select
 
 from service.core.errors import NotFound
@@ -10,7 +12,9 @@ from service.core.lookup import get_environment
 from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.maps import render as map_render
 from service.maps.area import AreaMap, area_from_snapshot
-from service.runtime import Runtime
+
+if TYPE_CHECKING:  # the runtime holds these rooms; only its type is needed here
+    from service.runtime import Runtime
 
 # One colour per mission, chosen to stand out from the Potsdam class colours.
 PATH_COLORS = [(255, 0, 255), (255, 128, 0), (128, 0, 255), (0, 128, 128), (255, 64, 128)]

@@ -13,8 +13,7 @@ from sqlalchemy.orm import Session
 from service.core.errors import Conflict, Forbidden, Unprocessable
 from service.core.images import PngInfo
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
-from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose
-from service.labels.selection import scale_alpha
+from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, scale_alpha
 from service.maps.area import AreaMap, area_shape
 from service.maps.semantic_map import footprint_center_xy, footprint_window
 from service.missions import baselines, flight, frontier

@@ -19,7 +19,6 @@ import httpx
 import pytest
 from sqlalchemy.orm import Session
 
-from tests.seed import seed_labelling_mission
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
@@ -27,6 +26,7 @@ from service.core.settings import Settings
 from tests.helpers import TINY_ENV, TINY_MISSION, db_state, meta, png
 from tests.live_server import free_port
 from tests.pngs import bomb, header_only_bomb, jpeg, random_png
+from tests.seed import seed_labelling_mission
 
 pytestmark = pytest.mark.slow
 

@@ -14,11 +14,11 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 from typer.testing import CliRunner
 
-from tests.seed import seed_labelling_mission
 from service.cli import app as cli_app
 from service.core.auth import Role, create_token, parse_expiry, revoke_token
 from service.core.db import make_engine, make_sessionmaker
 from service.core.models import PixelAnswer, Principal, utcnow
+from tests.seed import seed_labelling_mission
 
 Sessions = sessionmaker[Session]
 

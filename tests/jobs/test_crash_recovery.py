@@ -20,8 +20,8 @@ import pytest
 from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from tests.seed import seed_labelling_mission
 from mission_sim.client import GroundStation, Pose, ServiceError
+from service.core import queue
 from service.core.auth import Role, create_token
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
@@ -35,10 +35,9 @@ from service.core.models import (
     Principal,
 )
 from service.core.settings import Settings
-from service.jobs import queue
 from tests.helpers import TINY_ENV, TINY_MISSION, png
 from tests.live_server import free_port
-from tests.seed import seed_labelled_area
+from tests.seed import seed_labelled_area, seed_labelling_mission
 
 pytestmark = pytest.mark.slow
 

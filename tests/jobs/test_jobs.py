@@ -15,11 +15,11 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Environment, Evaluation, Job, MapSnapshot, Mission, ModelVersion
 from service.core.settings import Settings
-from service.jobs import queue
 from service.jobs.worker import Worker
 from service.learning.history import rows as history_rows
 from tests.seed import seed_labelled_area

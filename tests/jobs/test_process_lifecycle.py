@@ -26,11 +26,11 @@ import pytest
 from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Job
 from service.core.settings import Settings
-from service.jobs import queue
 from tests.live_server import free_port
 from tests.seed import seed_labelled_area
 

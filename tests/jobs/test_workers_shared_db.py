@@ -12,11 +12,11 @@ import pytest
 from sqlalchemy import select
 
 from mission_sim.station import wait_for_health
+from service.core import queue
 from service.core.db import make_engine, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Job
 from service.core.settings import Settings
-from service.jobs import queue
 from tests.conftest import BACKENDS, fresh_database_url
 from tests.live_server import free_port
 from tests.seed import seed_labelled_area

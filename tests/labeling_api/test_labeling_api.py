@@ -15,7 +15,6 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from tests.seed import SeededMission, oracle_answers, seed_labelling_mission
 from service.core.auth import hash_token
 from service.core.images import decode_label_png, encode_png
 from service.core.models import (
@@ -30,6 +29,7 @@ from service.core.models import (
     utcnow,
 )
 from tests.helpers import db_state
+from tests.seed import SeededMission, oracle_answers, seed_labelling_mission
 
 Headers = dict[str, str]
 Sessions = sessionmaker[Session]

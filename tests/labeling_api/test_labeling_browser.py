@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from tests.seed import seed_labelling_mission
 from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from tests.live_server import LiveServer, live_server
+from tests.seed import seed_labelling_mission
 
 pytestmark = pytest.mark.browser
 

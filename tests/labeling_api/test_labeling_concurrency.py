@@ -24,13 +24,13 @@ from sqlalchemy import Engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
-from tests.conftest import BACKENDS
-from tests.seed import SeededMission, seed_labelling_mission, truth_class
 from service.app import create_app
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from service.core.settings import Settings
+from tests.conftest import BACKENDS
+from tests.seed import SeededMission, seed_labelling_mission, truth_class
 
 pytestmark = pytest.mark.slow
 

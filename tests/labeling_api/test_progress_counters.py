@@ -17,11 +17,11 @@ from sqlalchemy import func, insert, select, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from labeling_api.progress import progress
-from tests.seed import seed_labelling_mission
 from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade
 from service.core.models import LabelTask, PixelAnswer, PixelQuery, Principal
+from tests.seed import seed_labelling_mission
 
 Headers = dict[str, str]
 T0 = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)

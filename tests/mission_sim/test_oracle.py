@@ -9,7 +9,6 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 import pytest
-from tests.live_server import LiveServer, live_server
 from sqlalchemy import select
 
 from mission_sim.client import GroundStation
@@ -17,6 +16,7 @@ from mission_sim.oracle import answer_labels, run_oracle
 from mission_sim.vehicle import FlightLog, MissionSpec, fly_mission
 from mission_sim.world import REAL_CLASSES, VOID, World, generate_world
 from service.core.models import Frame, LabelTask, PixelAnswer, PixelQuery
+from tests.live_server import LiveServer, live_server
 
 RES = 0.6
 CAMERA_PX = 48

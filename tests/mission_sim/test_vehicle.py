@@ -11,7 +11,6 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from tests.live_server import LiveServer, live_server
 from sqlalchemy import select
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -19,6 +18,7 @@ from mission_sim.client import GroundStation, Pose, ServiceError
 from mission_sim.vehicle import FlightEvent, FlightLog, MissionSpec, fly_mission
 from mission_sim.world import World, generate_world
 from service.core.models import Frame
+from tests.live_server import LiveServer, live_server
 
 # One image pixel is one world cell: 48 px over 2 * 14.4 m * tan(45°) = 28.8 m = 48 cells.
 RES = 0.6
