@@ -114,3 +114,51 @@ def test_ipp_demo_is_the_simulators_plugin() -> None:
     assert done.returncode == 0, done.stderr
     for option in ("--profile", "--missions", "--out", "--config"):
         assert option in done.stdout
+
+
+# The rooms inside the service and the rooms each may import (the README's map of rooms).
+# Imports under ``if TYPE_CHECKING:`` name types only and are left out.
+ROOMS: dict[str, set[str]] = {
+    "core": set(),
+    "perception": set(),
+    "maps": {"core", "perception"},
+    "missions": {"core", "maps"},
+    "labels": {"core", "maps", "perception"},
+    "learning": {"core", "perception"},
+    "jobs": {"core", "perception", "maps", "missions", "labels", "learning", "profiles"},
+    "api": {"core", "perception", "maps", "missions", "labels", "learning", "jobs", "runtime",
+            "profiles"},
+}
+
+
+def _runtime_imports(tree: ast.Module) -> set[str]:
+    """Absolute ``service.*`` imports outside ``if TYPE_CHECKING:`` blocks."""
+    skipped: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
+            skipped.update(id(n) for child in node.body for n in ast.walk(child))
+    names = set()
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module)
+        elif isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+    return {n for n in names if n.startswith("service.")}
+
+
+@pytest.mark.parametrize("room", sorted(ROOMS))
+def test_each_room_imports_only_the_rooms_below_it(room: str) -> None:
+    bad = {}
+    for path in sorted((ROOT / "service" / room).rglob("*.py")):
+        rooms = {n.split(".")[1] for n in _runtime_imports(ast.parse(path.read_text()))}
+        extra = rooms - ROOMS[room] - {room}
+        if extra:
+            bad[str(path.relative_to(ROOT))] = sorted(extra)
+    assert bad == {}, f"service/{room} may import only {sorted(ROOMS[room])}"
+
+
+def test_the_room_check_can_fail() -> None:
+    tree = ast.parse("from service.api.deps import SessionDep\nimport service.maps.area\n")
+    assert _runtime_imports(tree) == {"service.api.deps", "service.maps.area"}

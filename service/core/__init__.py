@@ -1,1 +1,1 @@
-"""Core: settings, db, ORM models, auth, errors, PNG codec, REST shapes; imports no other room."""
+"""Core: settings, db, models, job queue, auth, errors, PNGs, REST shapes; imports no room."""

@@ -1,1 +1,1 @@
-"""Jobs as rows (train, rebuild_maps, pretrain), claimed atomically by any number of workers."""
+"""Jobs: the worker and job kinds (train, rebuild maps, pretrain); imports every room but api."""

@@ -1,1 +1,1 @@
-"""Labels: Eq. 4, pseudo labels, tasks after a flight; imports core, maps, missions, perception."""
+"""Labels: Eq. 4, pseudo labels, tasks after a flight; imports core, maps, perception."""

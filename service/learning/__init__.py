@@ -1,1 +1,1 @@
-"""Lightning training core: arrays in, checkpoint and metrics out (no database)."""
+"""Learning: Lightning module, data, fit, evaluate, datasets, history; imports core, perception."""

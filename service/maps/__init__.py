@@ -1,1 +1,1 @@
-"""Maps: semantic map and fusion, live maps, snapshots, pictures; imports core and perception."""
+"""Maps: semantic map and fusion, Eq. 2 tables, live maps, pictures; imports core, perception."""

@@ -1,1 +1,1 @@
-"""Perception: Bayesian ERFNet, MC-dropout inference and the per-area model registry."""
+"""Perception: Bayesian ERFNet, MC-dropout inference, the model registry; imports no room."""
