@@ -26,59 +26,55 @@ log = logging.getLogger(__name__)
 
 
 class AppError(Exception):
+    """An error with its HTTP status; a subclass names its status (``status=``) and its
+    kind is its class name."""
+
     status_code = 500
     kind = "InternalError"
+
+    def __init_subclass__(cls, *, status: int, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.status_code = status
+        cls.kind = cls.__name__
 
     def __init__(self, detail: str) -> None:
         super().__init__(detail)
         self.detail = detail
 
 
-class BadRequest(AppError):
-    status_code = 400
-    kind = "BadRequest"
+class BadRequest(AppError, status=400):
+    """The request could not be parsed."""
 
 
-class Unauthorized(AppError):
-    status_code = 401
-    kind = "Unauthorized"
+class Unauthorized(AppError, status=401):
+    """Missing or unknown bearer token."""
 
 
-class Forbidden(AppError):
-    status_code = 403
-    kind = "Forbidden"
+class Forbidden(AppError, status=403):
+    """The token's role may not do this."""
 
 
-class NotFound(AppError):
-    status_code = 404
-    kind = "NotFound"
+class NotFound(AppError, status=404):
+    """No such resource."""
 
 
-class Conflict(AppError):
-    status_code = 409
-    kind = "Conflict"
+class Conflict(AppError, status=409):
+    """The request contradicts stored state."""
 
 
-class PayloadTooLarge(AppError):
-    status_code = 413
-    kind = "PayloadTooLarge"
+class PayloadTooLarge(AppError, status=413):
+    """The body is over its size limit."""
 
 
-class Unprocessable(AppError):
-    status_code = 422
-    kind = "Unprocessable"
+class Unprocessable(AppError, status=422):
+    """The request is well-formed but its values are not acceptable."""
 
 
-_HTTP_KINDS = {
-    400: "BadRequest",
-    401: "Unauthorized",
-    403: "Forbidden",
-    404: "NotFound",
+_APP_ERRORS: tuple[type[AppError], ...] = tuple(AppError.__subclasses__())
+# Kinds of the errors Starlette raises itself: ours, and two only it raises.
+_HTTP_KINDS = {err.status_code: err.kind for err in _APP_ERRORS} | {
     405: "MethodNotAllowed",
-    409: "Conflict",
-    413: "PayloadTooLarge",
     415: "UnsupportedMediaType",
-    422: "Unprocessable",
 }
 
 
@@ -87,12 +83,11 @@ def error_body(kind: str, detail: str) -> dict[str, str]:
 
 
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    code: {
-        "description": kind,
-        "content": {"application/json": {"example": error_body(kind, "what and why")}},
+    err.status_code: {
+        "description": err.kind,
+        "content": {"application/json": {"example": error_body(err.kind, "what and why")}},
     }
-    for code, kind in _HTTP_KINDS.items()
-    if code in (400, 401, 403, 404, 409, 413, 422)
+    for err in _APP_ERRORS
 }
 ERROR_RESPONSES[400]["description"] = "BadRequest: the body could not be parsed (multipart)"
 
