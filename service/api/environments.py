@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
-from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
+from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
 from service.core.images import sha256
 from service.core.lookup import get_environment
@@ -83,21 +83,11 @@ def create_environment(
 
 @router.get("/environments", responses=PAGE_RESPONSES)
 def list_environments(
-    request: Request,
-    response: Response,
-    session: SessionDep,
-    runtime: RuntimeDep,
-    _who: AnyRole,
-    limit: Limit = DEFAULT_PAGE,
-    offset: Offset = 0,
+    paging: PageDep, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> list[EnvironmentOut]:
     """The areas, oldest first, one page at a time (`Link` names the next page)."""
-    envs = session.scalars(
-        select(Environment).order_by(Environment.id).offset(offset).limit(limit + 1)
-    ).all()
-    return [
-        environment_out(session, e, runtime) for e in page(request, response, envs, limit, offset)
-    ]
+    envs = paging.of_query(session, select(Environment).order_by(Environment.id))
+    return [environment_out(session, e, runtime) for e in envs]
 
 
 @router.get("/environments/{env_id}")
@@ -178,16 +168,10 @@ def map_picture(
 
 @router.get("/environments/{env_id}/history", responses=PAGE_RESPONSES)
 def get_history(
-    env_id: IdPath,
-    request: Request,
-    response: Response,
-    session: SessionDep,
-    _who: AnyRole,
-    limit: Limit = DEFAULT_PAGE,
-    offset: Offset = 0,
+    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
 ) -> list[HistoryRow]:
     """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
     per-class IoU, human and pseudo pixels used, model version; one page at a time."""
     env = get_environment(session, env_id)
     rows = history.rows(session, env)  # one per evaluation: as many as re-trainings
-    return page(request, response, rows[offset : offset + limit + 1], limit, offset)
+    return paging.of_list(rows)

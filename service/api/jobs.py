@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter
 from sqlalchemy import select
 
 from service.api.deps import AnyRole, IdPath, Operator, SessionDep
-from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
+from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.lookup import get_environment
 from service.core.models import Job
@@ -50,24 +50,12 @@ def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> J
 
 @router.get("/environments/{env_id}/training-runs", responses=PAGE_RESPONSES)
 def list_training_runs(
-    env_id: IdPath,
-    request: Request,
-    response: Response,
-    session: SessionDep,
-    _who: AnyRole,
-    limit: Limit = DEFAULT_PAGE,
-    offset: Offset = 0,
+    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
 ) -> list[JobOut]:
     """The area's training runs, oldest first, one page at a time (`Link` names the next)."""
     env = get_environment(session, env_id)
-    jobs = session.scalars(
-        select(Job)
-        .where(Job.environment_id == env.id, Job.kind == "train")
-        .order_by(Job.id)
-        .offset(offset)
-        .limit(limit + 1)
-    ).all()
-    return [job_out(j) for j in page(request, response, jobs, limit, offset)]
+    query = select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)
+    return [job_out(j) for j in paging.of_query(session, query)]
 
 
 @router.get("/training-runs/{run_id}")

@@ -4,9 +4,12 @@ endpoint; a ``Link: <...>; rel="next"`` header names the next page while there i
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
-from fastapi import Query, Request, Response
+from fastapi import Depends, Query, Request, Response
+from sqlalchemy import Select
+from sqlalchemy.orm import Session
 
 T = TypeVar("T")
 
@@ -31,12 +34,37 @@ PAGE_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def page(
-    request: Request, response: Response, items: Sequence[T], limit: int, offset: int
-) -> list[T]:
-    """The first ``limit`` of ``items`` (fetched with ``limit + 1`` to know whether more
-    follow), with the next page's link set on ``response`` if they do."""
-    if len(items) > limit:
-        query = request.url.include_query_params(limit=limit, offset=offset + limit).query
-        response.headers["Link"] = f'<{request.url.path}?{query}>; rel="next"'
-    return list(items[:limit])
+@dataclass(frozen=True)
+class Paging:
+    """One list request's page: ``limit`` items from ``offset``, and where to set the link."""
+
+    request: Request
+    response: Response
+    limit: int
+    offset: int
+
+    def of(self, items: Sequence[T]) -> list[T]:
+        """The first ``limit`` of ``items`` (fetched with ``limit + 1`` to know whether more
+        follow), with the next page's link set on the response if they do."""
+        if len(items) > self.limit:
+            next_page = {"limit": self.limit, "offset": self.offset + self.limit}
+            query = self.request.url.include_query_params(**next_page).query
+            self.response.headers["Link"] = f'<{self.request.url.path}?{query}>; rel="next"'
+        return list(items[: self.limit])
+
+    def of_list(self, items: Sequence[T]) -> list[T]:
+        """This page of all of ``items``."""
+        return self.of(items[self.offset : self.offset + self.limit + 1])
+
+    def of_query(self, session: Session, query: Select[T]) -> list[T]:
+        """This page of the rows of ``query`` (which must be ordered)."""
+        return self.of(session.scalars(query.offset(self.offset).limit(self.limit + 1)).all())
+
+
+def _paging(
+    request: Request, response: Response, limit: Limit = DEFAULT_PAGE, offset: Offset = 0
+) -> Paging:
+    return Paging(request, response, limit, offset)
+
+
+PageDep = Annotated[Paging, Depends(_paging)]
