@@ -99,6 +99,13 @@ class Pose(Strict):
 # The largest camera a mission may have (its frames are camera_px² px).
 MAX_CAMERA_PX = 4096
 
+# The label selection strategies service.labels.selection implements (its HUMAN_STRATEGIES
+# and PSEUDO_STRATEGIES are these); "dense" labels every pixel of the waypoint images.
+HumanStrategy = Literal[
+    "impurity_random", "impurity_top", "uncertainty_random", "random_uncertainty", "random", "dense"
+]
+PseudoStrategy = Literal["uncertainty_random", "random", "dist_align", "none"]
+
 
 class MissionCreate(Strict):
     planner: Literal["frontier", "coverage", "random"] = "frontier"
@@ -112,19 +119,10 @@ class MissionCreate(Strict):
     lane_spacing_m: float | None = Field(default=None, gt=0, le=100_000)
     step_px: int = Field(default=100, gt=0, le=MAX_CAMERA_PX)
     c_u: float = Field(default=0.2, ge=0, le=1e6)
-    human_strategy: Literal[
-        "impurity_random",
-        "impurity_top",
-        "uncertainty_random",
-        "random_uncertainty",
-        "random",
-        "dense",
-    ] = "impurity_random"
+    human_strategy: HumanStrategy = "impurity_random"
     human_alpha: int | None = Field(default=None, gt=0)
     human_beta: float = Field(default=0.05, gt=0, le=1)
-    pseudo_strategy: Literal["uncertainty_random", "random", "dist_align", "none"] = (
-        "uncertainty_random"
-    )
+    pseudo_strategy: PseudoStrategy = "uncertainty_random"
     pseudo_alpha: int | None = Field(default=None, gt=0)
     pseudo_beta: float = Field(default=0.05, gt=0, le=1)
     seed: int = Field(default=0, ge=0, le=INT32_MAX)

@@ -30,11 +30,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any, Final
+from typing import Any, Final, get_args
 
 import cv2
 import numpy as np
 import numpy.typing as npt
+
+from service.core.schemas import HumanStrategy, PseudoStrategy
 
 __all__ = [
     "DIST_ALIGN_BINS",
@@ -50,15 +52,8 @@ __all__ = [
     "uncertainty_histograms",
 ]
 
-HUMAN_STRATEGIES: Final[tuple[str, ...]] = (
-    "impurity_random",
-    "impurity_top",
-    "uncertainty_random",
-    "random_uncertainty",
-    "random",
-    "dense",
-)
-PSEUDO_STRATEGIES: Final[tuple[str, ...]] = ("uncertainty_random", "random", "dist_align", "none")
+HUMAN_STRATEGIES: Final[tuple[str, ...]] = get_args(HumanStrategy)
+PSEUDO_STRATEGIES: Final[tuple[str, ...]] = get_args(PseudoStrategy)
 
 Pixels = npt.NDArray[np.int64]
 
