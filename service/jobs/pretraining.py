@@ -12,13 +12,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy.orm import Session, sessionmaker
-
 from service.core.errors import Unprocessable
-from service.core.models import Environment, Job
+from service.core.models import Environment
 from service.core.settings import Settings
 from service.jobs.training_data import evaluation_images
-from service.jobs.versions import LabelsUsed, Progress, evaluate_and_promote
+from service.jobs.versions import JobRun, LabelsUsed, Progress, evaluate_and_promote
 from service.learning.datasets import DatasetError, LabelledDataset, read_dataset
 from service.learning.train import TrainConfig, fit
 from service.perception.registry import initial_model, save_checkpoint
@@ -153,15 +151,10 @@ def pretrained_checkpoint(
     return cached
 
 
-def run_pretrain(
-    settings: Settings,
-    profile: Profile,
-    sessions: sessionmaker[Session],
-    job: Job,
-    progress: Progress,
-) -> dict[str, Any]:
+def run_pretrain(run: JobRun) -> dict[str, Any]:
     """Model version 0 of an area: pretrained on a dataset (or random init). The payload
     names ``init`` and, for a dataset, its folder (default: the area's uploaded one)."""
+    settings, profile, sessions, job, progress = run
     init = str(job.payload.get("init", "dataset"))
     if init not in INITS:
         raise Unprocessable(f"pretraining init {init!r} is not one of {list(INITS)}")

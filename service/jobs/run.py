@@ -22,6 +22,7 @@ from service.core.processes import watch_parent
 from service.core.settings import Settings
 from service.jobs import queue
 from service.jobs.tasks import HANDLERS, JobCancelled
+from service.jobs.versions import JobRun
 from service.profiles import settings_profile
 
 log = logging.getLogger("service.jobs.run")
@@ -56,7 +57,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
             raise JobCancelled(f"job {job_id} was cancelled")
 
     try:
-        result = HANDLERS[job.kind](settings, profile, sessions, job, progress)
+        result = HANDLERS[job.kind](JobRun(settings, profile, sessions, job, progress))
     except JobCancelled:
         with unit_of_work(sessions) as session:
             queue.finish(session, job_id, worker, status="cancelled", error="cancelled by request")

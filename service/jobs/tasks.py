@@ -13,15 +13,20 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session
 
 from service.core.db import read_only, unit_of_work
-from service.core.models import Environment, Job, Mission, ModelVersion
+from service.core.models import Environment, Mission, ModelVersion
 from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
 from service.jobs.queue import enqueue
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
-from service.jobs.versions import LabelsUsed, Progress, evaluate_and_promote, init_checkpoint
+from service.jobs.versions import (
+    JobRun,
+    LabelsUsed,
+    evaluate_and_promote,
+    init_checkpoint,
+)
 from service.labels.after_flight import (
     pseudo_chunks,
     pseudo_spec,
@@ -89,15 +94,10 @@ def train_config(
 # --- the job kinds ------------------------------------------------------------------------
 
 
-def run_train(
-    settings: Settings,
-    profile: Profile,
-    sessions: sessionmaker[Session],
-    job: Job,
-    progress: Progress,
-) -> dict[str, Any]:
+def run_train(run: JobRun) -> dict[str, Any]:
     """Fit on every human label and the current pseudo labels, evaluate on the test images,
     promote the new version and queue the map rebuild — all results in one transaction."""
+    settings, profile, sessions, job, progress = run
     with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
@@ -182,15 +182,10 @@ def run_train(
     }
 
 
-def run_rebuild_maps(
-    settings: Settings,
-    profile: Profile,
-    sessions: sessionmaker[Session],
-    job: Job,
-    progress: Progress,
-) -> dict[str, Any]:
+def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
     """Recompute the maps from every stored frame with the new model (the informed prior for
     the next mission), re-render the pseudo labels from them, and finish the mission."""
+    _, profile, sessions, job, progress = run
     with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None

@@ -6,7 +6,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -19,6 +19,17 @@ from service.learning.train import EvalResult, evaluate
 from service.profiles import Profile
 
 Progress = Callable[[dict[str, Any]], None]
+
+
+class JobRun(NamedTuple):
+    """What every job handler is given: the service's settings, the run profile, the
+    database, its job row (detached) and the progress callback (raises when cancelled)."""
+
+    settings: Settings
+    profile: Profile
+    sessions: sessionmaker[Session]
+    job: Job
+    progress: Progress
 
 
 def store_model_version(
