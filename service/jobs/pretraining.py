@@ -169,10 +169,7 @@ def run_pretrain(run: JobRun) -> dict[str, Any]:
     # The starting point of the history: what the model scores before any mission.
     progress({"stage": "evaluating"})
     promoted = evaluate_and_promote(
-        sessions,
-        settings,
-        profile,
-        job,
+        run,
         env,
         checkpoint,
         test=test,

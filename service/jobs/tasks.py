@@ -157,10 +157,7 @@ def run_train(run: JobRun) -> dict[str, Any]:
 
     labels = LabelsUsed(human_pixels, pseudo_pixels, len(humans), len(pseudos))
     promoted = evaluate_and_promote(
-        sessions,
-        settings,
-        profile,
-        job,
+        run,
         env,
         result.checkpoint_path,
         test=test,

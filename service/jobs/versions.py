@@ -130,10 +130,7 @@ class Promoted:
 
 
 def evaluate_and_promote(
-    sessions: sessionmaker[Session],
-    settings: Settings,
-    profile: Profile,
-    job: Job,
+    run: JobRun,
     env: Environment,
     checkpoint: Path,
     *,
@@ -147,6 +144,7 @@ def evaluate_and_promote(
     """Evaluate a checkpoint on the test images, store it as the area's next model version,
     make it current (and the pretrained one, for version 0) and record its scores — all in
     one transaction, with ``then`` for the caller's own rows, so a crash changes nothing."""
+    settings, profile, sessions, job, _ = run
     scores = None
     if test:
         scores = evaluate(
