@@ -15,11 +15,11 @@ from service.core.images import sha256
 from service.core.lookup import get_environment
 from service.core.models import Environment, EvaluationImage, ModelVersion
 from service.core.schemas import (
-    ClassSpec,
     EnvironmentCreate,
     EnvironmentOut,
     EvaluationImageOut,
     HistoryRow,
+    from_row,
 )
 from service.learning import history
 from service.learning.datasets import labelled_pair
@@ -37,19 +37,13 @@ def environment_out(session: SessionDep, env: Environment, runtime: RuntimeDep) 
         version = session.scalar(
             select(ModelVersion.version).where(ModelVersion.id == env.current_model_id)
         )
-    return EnvironmentOut(
-        id=env.id,
-        name=env.name,
-        width_m=env.width_m,
-        height_m=env.height_m,
-        resolution_m=env.resolution_m,
+    return from_row(
+        EnvironmentOut,
+        env,
         rows=rows,
         cols=cols,
-        classes=[ClassSpec.model_validate(c) for c in env.classes],
-        void_id=env.void_id,
         current_model_version=version,
         model_error=runtime.model_errors.get(env.id),
-        created_at=env.created_at,
     )
 
 
@@ -129,14 +123,7 @@ def upload_evaluation_image(
     )
     session.add(row)
     session.flush()
-    return EvaluationImageOut(
-        id=row.id,
-        environment_id=env.id,
-        split=split,
-        width_px=row.width_px,
-        height_px=row.height_px,
-        sha256=row.sha256,
-    )
+    return from_row(EvaluationImageOut, row)
 
 
 @router.get(

@@ -10,28 +10,14 @@ from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.lookup import get_environment
 from service.core.models import Job
-from service.core.schemas import JobOut
+from service.core.schemas import JobOut, from_row
 from service.jobs import queue
 
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 
 
 def job_out(job: Job) -> JobOut:
-    return JobOut(
-        id=job.id,
-        kind=job.kind,
-        environment_id=job.environment_id,
-        mission_id=job.mission_id,
-        status=job.status,
-        attempts=job.attempts,
-        max_attempts=job.max_attempts,
-        progress=job.progress or {},
-        result=job.result or {},
-        error=job.error,
-        created_at=job.created_at,
-        started_at=job.started_at,
-        finished_at=job.finished_at,
-    )
+    return from_row(JobOut, job, progress=job.progress or {}, result=job.result or {})
 
 
 def _training_run(session: SessionDep, run_id: int) -> Job:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -23,6 +23,16 @@ INT32_MAX = 2**31 - 1  # integer columns are 32-bit on PostgreSQL
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+def from_row(model: type[ModelT], row: object, **values: Any) -> ModelT:
+    """A response ``model`` with each field read from the attribute of ``row`` (an ORM row)
+    of the same name, except those given in ``values`` (computed by the caller)."""
+    read = {name: getattr(row, name) for name in model.model_fields if name not in values}
+    return model.model_validate(read | values)
 
 
 class ClassSpec(Strict):

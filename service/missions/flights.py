@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from service.core.errors import Conflict, Forbidden, Unprocessable
 from service.core.images import PngInfo
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
-from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose
+from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, from_row
 from service.labels.selection import scale_alpha
 from service.maps.area import AreaMap, area_shape
 from service.maps.semantic_map import footprint_center_xy, footprint_window
@@ -133,35 +133,16 @@ def mission_out(session: Session, mission: Mission) -> MissionOut:
             func.count(LabelTask.id), func.count(LabelTask.id).filter(LabelTask.status == "done")
         ).where(LabelTask.mission_id == mission.id)
     ).one()
-    return MissionOut(
-        id=mission.id,
-        environment_id=mission.environment_id,
-        index=mission.index,
-        status=mission.status,
-        planner=mission.planner,
-        budget_s=mission.budget_s,
-        budget_used_s=mission.budget_used_s,
+    return from_row(
+        MissionOut,
+        mission,
         budget_left_s=max(0.0, mission.budget_s - mission.budget_used_s),
-        altitude_m=mission.altitude_m,
-        camera_px=mission.camera_px,
-        half_fov_deg=mission.half_fov_deg,
-        capture_spacing_m=mission.capture_spacing_m,
-        human_strategy=mission.human_strategy,
-        human_alpha=mission.human_alpha,
-        human_beta=mission.human_beta,
-        pseudo_strategy=mission.pseudo_strategy,
-        pseudo_alpha=mission.pseudo_alpha,
-        pseudo_beta=mission.pseudo_beta,
         start_pose=Pose(x=mission.start_x, y=mission.start_y, z=mission.altitude_m),
         waypoints=[Pose(x=w[0], y=w[1], z=mission.altitude_m) for w in mission.waypoints],
         frames=counts[0],
         waypoint_frames=counts[1],
         tasks=task_counts[0],
         tasks_done=task_counts[1],
-        created_at=mission.created_at,
-        completed_at=mission.completed_at,
-        vehicle_id=mission.vehicle_id,
-        error=mission.error,
     )
 
 
