@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, Query, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
@@ -22,10 +23,12 @@ from service.core.schemas import (
     from_row,
 )
 from service.learning import history
+from service.learning.data import LabelledImage
 from service.learning.datasets import labelled_pair
 from service.maps import view as maps_view
 from service.maps.area import area_shape
 from service.maps.cache import map_bytes
+from service.runtime import Runtime
 
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
 
@@ -91,35 +94,59 @@ def get_environment_endpoint(
     return environment_out(session, get_environment(session, env_id), runtime)
 
 
-@router.post("/environments/{env_id}/evaluation-images", status_code=201)
-def upload_evaluation_image(
+@dataclass(frozen=True)
+class LabelledUpload:
+    """An area's uploaded RGB PNG and its PNG of class ids (same size), as bytes."""
+
+    env: Environment
+    image_png: bytes
+    labels_png: bytes
+    runtime: Runtime
+
+    def checked(self, *, name: str) -> LabelledImage:
+        """The pair decoded and checked against the area's classes: 422 naming ``name``."""
+        return labelled_pair(
+            self.env,
+            self.image_png,
+            self.labels_png,
+            name=name,
+            max_pixels=self.runtime.settings.max_image_pixels,
+        )
+
+
+def _labelled_upload(
     env_id: IdPath,
     image: Annotated[UploadFile, File(description="RGB PNG")],
     labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
-    split: Annotated[Literal["test", "val"], Form()],
     session: SessionDep,
     runtime: RuntimeDep,
+) -> LabelledUpload:
+    env = get_environment(session, env_id)
+    return LabelledUpload(env, image.file.read(), labels.file.read(), runtime)
+
+
+# The caller is checked first (a dependency listed before it), then the area and the files.
+LabelledUploadDep = Annotated[LabelledUpload, Depends(_labelled_upload)]
+
+
+@router.post("/environments/{env_id}/evaluation-images", status_code=201)
+def upload_evaluation_image(
     _who: Operator,
+    upload: LabelledUploadDep,
+    split: Annotated[Literal["test", "val"], Form()],
+    session: SessionDep,
 ) -> EvaluationImageOut:
     """A dense image and its label mask for evaluation (`test`) or model selection (`val`).
     Operator only: these images decide which model is kept and what the history says."""
-    env = get_environment(session, env_id)
-    image_png, labels_png = image.file.read(), labels.file.read()
-    pair = labelled_pair(
-        env,
-        image_png,
-        labels_png,
-        name="evaluation image",
-        max_pixels=runtime.settings.max_image_pixels,
-    )
+    pair = upload.checked(name="evaluation image")
     row = EvaluationImage(
-        environment_id=env.id,
+        environment_id=upload.env.id,
         split=split,
         width_px=pair.size[1],
         height_px=pair.size[0],
-        image_png=image_png,
-        labels_png=labels_png,
-        sha256=sha256(image_png),
+        image_png=upload.image_png,
+        labels_png=upload.labels_png,
+        sha256=sha256(upload.image_png),
     )
     session.add(row)
     session.flush()

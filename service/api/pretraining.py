@@ -5,10 +5,11 @@ from __future__ import annotations
 import re
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, UploadFile
+from fastapi import APIRouter, Form
 from pydantic import BaseModel
 
 from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
+from service.api.environments import LabelledUploadDep
 from service.api.jobs import job_out
 from service.core.errors import ERROR_RESPONSES, Conflict, NotFound, Unprocessable
 from service.core.images import sha256
@@ -17,7 +18,7 @@ from service.core.models import Job
 from service.core.schemas import JobOut
 from service.jobs import queue
 from service.jobs.pretraining import uploaded_dataset_dir
-from service.learning.datasets import DatasetError, dataset_files, labelled_pair
+from service.learning.datasets import DatasetError, dataset_files
 
 router = APIRouter(tags=["pretraining"], responses=ERROR_RESPONSES)
 
@@ -39,25 +40,18 @@ class PretrainingRunCreate(BaseModel):
 
 @router.post("/environments/{env_id}/pretraining-images", status_code=201)
 def upload_pretraining_image(
-    env_id: IdPath,
-    image: Annotated[UploadFile, File(description="RGB PNG")],
-    labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
-    split: Annotated[Literal["train", "val"], Form()],
-    session: SessionDep,
-    runtime: RuntimeDep,
     _who: Operator,
+    upload: LabelledUploadDep,
+    split: Annotated[Literal["train", "val"], Form()],
     name: Annotated[str | None, Form(description="File name; default: the image's hash")] = None,
 ) -> PretrainingImageOut:
     """One densely labelled image of the area's pretraining dataset (`train` or `val`)."""
-    env = get_environment(session, env_id)
-    image_png, labels_png = image.file.read(), labels.file.read()
+    env, image_png, labels_png = upload.env, upload.image_png, upload.labels_png
     stem = name.removesuffix(".png") if name is not None else sha256(image_png)[:16]
     if not _NAME.match(stem):
         raise Unprocessable(f"name {name!r} is not a plain file name (letters, digits, _ . -)")
-    pair = labelled_pair(
-        env, image_png, labels_png, name=stem, max_pixels=runtime.settings.max_image_pixels
-    )
-    folder = uploaded_dataset_dir(runtime.settings, env.id) / split
+    pair = upload.checked(name=stem)
+    folder = uploaded_dataset_dir(upload.runtime.settings, env.id) / split
     targets = [folder / kind / f"{stem}.png" for kind in ("images", "labels")]
     if targets[0].exists():
         raise Conflict(f"pretraining image {stem!r} exists already in split {split!r}.")
