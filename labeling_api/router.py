@@ -27,6 +27,7 @@ from service.api.deps import MAX_ID, Annotator, IdPath, RuntimeDep, SessionDep, 
 from service.core.auth import Role
 from service.core.errors import ERROR_RESPONSES, NotFound
 from service.core.models import Principal
+from service.core.schemas import from_row
 
 labeling = APIRouter(prefix="/labeling", tags=["labeling"], responses=ERROR_RESPONSES)
 
@@ -83,15 +84,7 @@ def answer(
         answers=[Answer(query_id=a.query_id, class_id=a.class_id) for a in answers],
         ttl_s=runtime.settings.lease_ttl_s,
     )
-    return AnswerResult(
-        task_id=task_id,
-        total=outcome.total,
-        answered=outcome.answered,
-        open=outcome.open,
-        recorded=outcome.recorded,
-        done=outcome.done,
-        lease_expires_at=outcome.lease_expires_at,
-    )
+    return from_row(AnswerResult, outcome)
 
 
 @labeling.put("/tasks/{task_id}/mask")
@@ -117,9 +110,7 @@ def put_mask(
         png=png,
         ttl_s=runtime.settings.lease_ttl_s,
     )
-    return MaskResult(
-        task_id=outcome.task_id, done=True, width_px=outcome.width_px, height_px=outcome.height_px
-    )
+    return from_row(MaskResult, outcome, done=True)
 
 
 @labeling.post("/tasks/{task_id}/release")

@@ -6,7 +6,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.core.models import Environment, Evaluation, Frame, Mission, ModelVersion
-from service.core.schemas import HistoryRow
+from service.core.schemas import HistoryRow, from_row
 
 
 def rows(session: Session, env: Environment) -> list[HistoryRow]:
@@ -25,20 +25,11 @@ def rows(session: Session, env: Environment) -> list[HistoryRow]:
         .order_by(Evaluation.id)
     ).all()
     return [
-        HistoryRow(
-            mission_id=evaluation.mission_id,
+        from_row(
+            HistoryRow,
+            evaluation,
             mission_index=mission.index if mission else None,
             model_version=version,
-            miou=evaluation.miou,
-            miou_ci_low=evaluation.miou_ci_low,
-            miou_ci_high=evaluation.miou_ci_high,
-            test_images=evaluation.test_images,
-            accuracy=evaluation.accuracy,
-            per_class_iou=evaluation.per_class_iou,
-            human_pixels=evaluation.human_pixels,
-            pseudo_pixels=evaluation.pseudo_pixels,
-            human_images=evaluation.human_images,
-            pseudo_images=evaluation.pseudo_images,
             waypoint_frames=waypoint_counts.get(evaluation.mission_id, 0)
             if evaluation.mission_id
             else 0,
