@@ -474,7 +474,7 @@ def test_score_tables_updated_in_place_equal_a_fresh_build(
     known, unc, tc = (a.copy() for a in maps)
     h, w = known.shape
     rng = np.random.default_rng(seed)
-    tables = ScoreTables.build(known, unc, tc, 0.2)
+    tables = ScoreTables(known, unc, tc, 0.2)
     for _ in range(int(rng.integers(1, 4))):
         # A frame lands: its window becomes observed with new values (as SemanticMap.fuse does).
         r0, c0 = int(rng.integers(-10, h)), int(rng.integers(-10, w))
@@ -484,7 +484,7 @@ def test_score_tables_updated_in_place_equal_a_fresh_build(
         unc[rows, cols] = rng.random(unc[rows, cols].shape)
         tc[rows, cols] += 1
         tables.update(known, unc, tc, set(tables.tile_rows(r0, r1)))
-    fresh = ScoreTables.build(known, unc, tc, 0.2)
+    fresh = ScoreTables(known, unc, tc, 0.2)
     np.testing.assert_array_equal(tables.active, fresh.active)
     centers = np.stack([rng.integers(0, h, 50), rng.integers(0, w, 50)], axis=1)
     box = [centers[:, 0] - side // 2, centers[:, 0] - side // 2 + side]

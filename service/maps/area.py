@@ -92,7 +92,7 @@ class AreaMap:
         held = self._tables.get(c_u)
         m = self.map
         if held is None:
-            tables = ScoreTables.build(known, m.uncertainty, m.train_hits, c_u)
+            tables = ScoreTables(known, m.uncertainty, m.train_hits, c_u)
             self._tables[c_u] = (tables, set())
             return tables
         tables, dirty = held

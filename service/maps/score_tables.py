@@ -61,9 +61,13 @@ class ScoreTables:
         uncertainty: npt.NDArray[Any],
         train_count: npt.NDArray[Any],
         c_u: float,
-        active: BoolArray,
+        active: BoolArray | None = None,
         tile: int = TILE,
     ) -> None:
+        """The tables over the ``active`` tiles (default: every tile with an observed cell,
+        the whole map's tables)."""
+        if active is None:
+            active = active_tiles(known, tile)
         height, width = known.shape
         n_rows, n_cols = active.shape
         self.tile, self.c_u, self.shape = tile, c_u, (height, width)
@@ -75,17 +79,6 @@ class ScoreTables:
         for big_r in range(n_rows):
             self._build_row(big_r, known, uncertainty, train_count)
         self._finish()
-
-    @classmethod
-    def build(
-        cls,
-        known: BoolArray,
-        uncertainty: npt.NDArray[Any],
-        train_count: npt.NDArray[Any],
-        c_u: float,
-    ) -> ScoreTables:
-        """The tables of a whole map (one pass over its observed tiles)."""
-        return cls(known, uncertainty, train_count, c_u, active_tiles(known, TILE))
 
     def tile_rows(self, row0: int, row1: int) -> range:
         """The tile rows that map rows [row0, row1) fall in (clipped to the map)."""
