@@ -2,30 +2,33 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, Form, Query, Request, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
-from service.api.pages import DEFAULT_PAGE, PAGE_RESPONSES, Limit, Offset, page
+from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
 from service.core.images import sha256
 from service.core.lookup import get_environment
 from service.core.models import Environment, EvaluationImage, ModelVersion
 from service.core.schemas import (
-    ClassSpec,
     EnvironmentCreate,
     EnvironmentOut,
     EvaluationImageOut,
     HistoryRow,
+    from_row,
 )
 from service.learning import history
+from service.learning.data import LabelledImage
 from service.learning.datasets import labelled_pair
 from service.maps import view as maps_view
 from service.maps.area import area_shape
 from service.maps.cache import map_bytes
+from service.runtime import Runtime
 
 router = APIRouter(tags=["environments"], responses=ERROR_RESPONSES)
 
@@ -37,19 +40,13 @@ def environment_out(session: SessionDep, env: Environment, runtime: RuntimeDep) 
         version = session.scalar(
             select(ModelVersion.version).where(ModelVersion.id == env.current_model_id)
         )
-    return EnvironmentOut(
-        id=env.id,
-        name=env.name,
-        width_m=env.width_m,
-        height_m=env.height_m,
-        resolution_m=env.resolution_m,
+    return from_row(
+        EnvironmentOut,
+        env,
         rows=rows,
         cols=cols,
-        classes=[ClassSpec.model_validate(c) for c in env.classes],
-        void_id=env.void_id,
         current_model_version=version,
         model_error=runtime.model_errors.get(env.id),
-        created_at=env.created_at,
     )
 
 
@@ -83,21 +80,11 @@ def create_environment(
 
 @router.get("/environments", responses=PAGE_RESPONSES)
 def list_environments(
-    request: Request,
-    response: Response,
-    session: SessionDep,
-    runtime: RuntimeDep,
-    _who: AnyRole,
-    limit: Limit = DEFAULT_PAGE,
-    offset: Offset = 0,
+    paging: PageDep, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> list[EnvironmentOut]:
     """The areas, oldest first, one page at a time (`Link` names the next page)."""
-    envs = session.scalars(
-        select(Environment).order_by(Environment.id).offset(offset).limit(limit + 1)
-    ).all()
-    return [
-        environment_out(session, e, runtime) for e in page(request, response, envs, limit, offset)
-    ]
+    envs = paging.of_query(session, select(Environment).order_by(Environment.id))
+    return [environment_out(session, e, runtime) for e in envs]
 
 
 @router.get("/environments/{env_id}")
@@ -107,46 +94,63 @@ def get_environment_endpoint(
     return environment_out(session, get_environment(session, env_id), runtime)
 
 
-@router.post("/environments/{env_id}/evaluation-images", status_code=201)
-def upload_evaluation_image(
+@dataclass(frozen=True)
+class LabelledUpload:
+    """An area's uploaded RGB PNG and its PNG of class ids (same size), as bytes."""
+
+    env: Environment
+    image_png: bytes
+    labels_png: bytes
+    runtime: Runtime
+
+    def checked(self, *, name: str) -> LabelledImage:
+        """The pair decoded and checked against the area's classes: 422 naming ``name``."""
+        return labelled_pair(
+            self.env,
+            self.image_png,
+            self.labels_png,
+            name=name,
+            max_pixels=self.runtime.settings.max_image_pixels,
+        )
+
+
+def _labelled_upload(
     env_id: IdPath,
     image: Annotated[UploadFile, File(description="RGB PNG")],
     labels: Annotated[UploadFile, File(description="PNG of class ids, same size")],
-    split: Annotated[Literal["test", "val"], Form()],
     session: SessionDep,
     runtime: RuntimeDep,
+) -> LabelledUpload:
+    env = get_environment(session, env_id)
+    return LabelledUpload(env, image.file.read(), labels.file.read(), runtime)
+
+
+# The caller is checked first (a dependency listed before it), then the area and the files.
+LabelledUploadDep = Annotated[LabelledUpload, Depends(_labelled_upload)]
+
+
+@router.post("/environments/{env_id}/evaluation-images", status_code=201)
+def upload_evaluation_image(
     _who: Operator,
+    upload: LabelledUploadDep,
+    split: Annotated[Literal["test", "val"], Form()],
+    session: SessionDep,
 ) -> EvaluationImageOut:
     """A dense image and its label mask for evaluation (`test`) or model selection (`val`).
     Operator only: these images decide which model is kept and what the history says."""
-    env = get_environment(session, env_id)
-    image_png, labels_png = image.file.read(), labels.file.read()
-    pair = labelled_pair(
-        env,
-        image_png,
-        labels_png,
-        name="evaluation image",
-        max_pixels=runtime.settings.max_image_pixels,
-    )
+    pair = upload.checked(name="evaluation image")
     row = EvaluationImage(
-        environment_id=env.id,
+        environment_id=upload.env.id,
         split=split,
         width_px=pair.size[1],
         height_px=pair.size[0],
-        image_png=image_png,
-        labels_png=labels_png,
-        sha256=sha256(image_png),
+        image_png=upload.image_png,
+        labels_png=upload.labels_png,
+        sha256=sha256(upload.image_png),
     )
     session.add(row)
     session.flush()
-    return EvaluationImageOut(
-        id=row.id,
-        environment_id=env.id,
-        split=split,
-        width_px=row.width_px,
-        height_px=row.height_px,
-        sha256=row.sha256,
-    )
+    return from_row(EvaluationImageOut, row)
 
 
 @router.get(
@@ -178,16 +182,10 @@ def map_picture(
 
 @router.get("/environments/{env_id}/history", responses=PAGE_RESPONSES)
 def get_history(
-    env_id: IdPath,
-    request: Request,
-    response: Response,
-    session: SessionDep,
-    _who: AnyRole,
-    limit: Limit = DEFAULT_PAGE,
-    offset: Offset = 0,
+    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
 ) -> list[HistoryRow]:
     """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
     per-class IoU, human and pseudo pixels used, model version; one page at a time."""
     env = get_environment(session, env_id)
     rows = history.rows(session, env)  # one per evaluation: as many as re-trainings
-    return page(request, response, rows[offset : offset + limit + 1], limit, offset)
+    return paging.of_list(rows)

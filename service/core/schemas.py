@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -23,6 +23,16 @@ INT32_MAX = 2**31 - 1  # integer columns are 32-bit on PostgreSQL
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+def from_row(model: type[ModelT], row: object, **values: Any) -> ModelT:
+    """A response ``model`` with each field read from the attribute of ``row`` (an ORM row)
+    of the same name, except those given in ``values`` (computed by the caller)."""
+    read = {name: getattr(row, name) for name in model.model_fields if name not in values}
+    return model.model_validate(read | values)
 
 
 class ClassSpec(Strict):
@@ -99,6 +109,13 @@ class Pose(Strict):
 # The largest camera a mission may have (its frames are camera_px² px).
 MAX_CAMERA_PX = 4096
 
+# The label selection strategies service.labels.selection implements (its HUMAN_STRATEGIES
+# and PSEUDO_STRATEGIES are these); "dense" labels every pixel of the waypoint images.
+HumanStrategy = Literal[
+    "impurity_random", "impurity_top", "uncertainty_random", "random_uncertainty", "random", "dense"
+]
+PseudoStrategy = Literal["uncertainty_random", "random", "dist_align", "none"]
+
 
 def scale_alpha(alpha_ref: int, image_px: int, ref_px: int = 400) -> int:
     """The per-image pixel budget scaled with image area (α = 1000 for a 400² image, the
@@ -123,19 +140,10 @@ class MissionCreate(Strict):
     lane_spacing_m: float | None = Field(default=None, gt=0, le=100_000)
     step_px: int = Field(default=100, gt=0, le=MAX_CAMERA_PX)
     c_u: float = Field(default=0.2, ge=0, le=1e6)
-    human_strategy: Literal[
-        "impurity_random",
-        "impurity_top",
-        "uncertainty_random",
-        "random_uncertainty",
-        "random",
-        "dense",
-    ] = "impurity_random"
+    human_strategy: HumanStrategy = "impurity_random"
     human_alpha: int | None = Field(default=None, gt=0)
     human_beta: float = Field(default=0.05, gt=0, le=1)
-    pseudo_strategy: Literal["uncertainty_random", "random", "dist_align", "none"] = (
-        "uncertainty_random"
-    )
+    pseudo_strategy: PseudoStrategy = "uncertainty_random"
     pseudo_alpha: int | None = Field(default=None, gt=0)
     pseudo_beta: float = Field(default=0.05, gt=0, le=1)
     seed: int = Field(default=0, ge=0, le=INT32_MAX)
