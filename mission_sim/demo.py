@@ -14,9 +14,7 @@ import dataclasses
 import json
 import logging
 import shutil
-import statistics
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -29,57 +27,13 @@ from mission_sim.camera import Camera
 from mission_sim.campaign import CampaignRow, run_campaign
 from mission_sim.client import GroundStation, JSONObject, ServiceError
 from mission_sim.dataset import upload_dataset, world_crops, write_dataset
+from mission_sim.eta import MissionClock, estimate_remaining_s, format_duration
 from mission_sim.evalset import upload_evaluation_set
 from mission_sim.station import StationError, ipp, running_service
 from mission_sim.vehicle import MissionSpec, Planner
 from mission_sim.world import World, generate_world, save_world
 
 ROLES = ("operator", "vehicle", "annotator")
-
-# Before any mission has finished, one mission (flight, fusion, re-training, evaluation) is
-# priced in pretraining steps: 6 per re-training epoch plus 25, fitted to two runs (25 epochs:
-# a mission took about 180 pretraining steps' time, issue 12's first slow-machine run; 6
-# epochs: about 60, the machine-scaled run of 16 Dec 2026). Measured missions replace it.
-STEPS_PER_EPOCH_PRIOR = 6.0
-STEPS_PER_MISSION_PRIOR = 25.0
-
-
-def estimate_remaining_s(
-    *,
-    missions_left: int,
-    mission_seconds: Sequence[float] = (),
-    steps_done: int = 0,
-    max_steps: int = 0,
-    elapsed_s: float = 0.0,
-    retrain_epochs: int = 0,
-) -> float | None:
-    """Seconds the demo still needs: the pretraining steps left at the rate so far (an upper
-    bound: the plateau may stop it sooner) plus the missions left, each priced at the mean of
-    the missions done, or before any is done at the prior in pretraining steps. None while
-    neither a step rate nor a finished mission is known."""
-    per_step = elapsed_s / steps_done if steps_done > 0 and elapsed_s > 0 else None
-    per_mission: float
-    if mission_seconds:
-        per_mission = statistics.fmean(mission_seconds)
-    elif per_step is not None:
-        per_mission = per_step * (STEPS_PER_EPOCH_PRIOR * retrain_epochs + STEPS_PER_MISSION_PRIOR)
-    else:
-        return None if missions_left > 0 else 0.0
-    pretraining = 0.0
-    if max_steps > steps_done:
-        if per_step is None:
-            return None
-        pretraining = (max_steps - steps_done) * per_step
-    return pretraining + max(0, missions_left) * per_mission
-
-
-def format_duration(seconds: float | None) -> str:
-    """``about 4 min 10 s`` (``unknown`` for None)."""
-    if seconds is None:
-        return "unknown"
-    total = max(0, round(seconds))
-    minutes, secs = divmod(total, 60)
-    return f"about {minutes} min {secs:02d} s" if minutes else f"about {secs} s"
 
 
 @dataclass(frozen=True)
@@ -218,25 +172,6 @@ def _pretrain(
     if status != "succeeded":
         raise StationError(f"pretraining {status}: {run['error']}")
     return retrain_epochs
-
-
-class _MissionClock:
-    """Times the missions as the campaign reports them and estimates the time left."""
-
-    def __init__(self, missions: int, console: Console) -> None:
-        self.missions = missions
-        self.console = console
-        self.last = time.monotonic()
-        self.seconds: list[float] = []
-
-    def __call__(self, rows: Sequence[CampaignRow]) -> str:
-        now = time.monotonic()
-        self.seconds.append(now - self.last)
-        self.last = now
-        left = estimate_remaining_s(
-            missions_left=self.missions - len(rows), mission_seconds=self.seconds
-        )
-        return f"mission {len(rows)} took {self.seconds[-1]:.0f} s; {format_duration(left)} left"
 
 
 def _pct(value: float | None) -> str:
@@ -405,7 +340,7 @@ def run_demo(
             phases = {"setup": phase - started, "pretraining": time.monotonic() - phase}
             console.print(f"pretraining took {phases['pretraining']:.0f} s")
             phase = time.monotonic()
-            clock = _MissionClock(profile.missions, console)
+            clock = MissionClock(profile.missions, console)
             rows = run_campaign(
                 base_url=url,
                 operator_token=tokens["operator"],

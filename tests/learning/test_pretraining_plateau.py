@@ -13,7 +13,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mission_sim.demo import (
+from mission_sim.eta import (
     STEPS_PER_EPOCH_PRIOR,
     STEPS_PER_MISSION_PRIOR,
     estimate_remaining_s,
