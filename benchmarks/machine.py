@@ -6,29 +6,10 @@ from __future__ import annotations
 
 import os
 import platform
-import time
 
 import torch
 
-from service.perception.hardware import bf16_supported
-
-
-def matmul_gflops(threads: int, n: int = 1024, seconds: float = 0.5) -> float:
-    """Sustained fp32 GEMM rate with ``threads`` torch threads (best of repeated n x n matmuls)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        a, b = torch.randn(n, n), torch.randn(n, n)
-        torch.mm(a, b)  # warm-up
-        best = float("inf")
-        end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
-            t0 = time.perf_counter()
-            torch.mm(a, b)
-            best = min(best, time.perf_counter() - t0)
-        return 2 * n**3 / best / 1e9
-    finally:
-        torch.set_num_threads(before)
+from service.perception.hardware import bf16_supported, matmul_gflops
 
 
 def load_average() -> str:
