@@ -31,12 +31,13 @@ import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
+from benchmarks.live import wait_for_health
 from benchmarks.machine import print_machine
-from tests.seed import seed_labelling_mission, truth_class
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.models import Frame
+from tests.seed import seed_labelling_mission, truth_class
 
 TARGET_ANSWERS_PER_S = 2000.0
 TARGET_P99_S = 0.200
@@ -85,18 +86,7 @@ def server(database_url: str, data_dir: Path) -> Iterator[str]:
     process = subprocess.Popen(command, env=env)
     base_url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if process.poll() is not None:
-                raise RuntimeError(f"the server exited with {process.returncode} during startup")
-            try:
-                if httpx.get(f"{base_url}/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("the server did not answer /health within 120 s")
-            time.sleep(0.1)
+        wait_for_health(process, base_url)
         yield base_url
     finally:
         process.terminate()

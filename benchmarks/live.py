@@ -24,6 +24,22 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def wait_for_health(process: subprocess.Popen[bytes], url: str, timeout_s: float = 120) -> None:
+    """Until ``url``/health answers 200; a clear error if the server exits or stays silent."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if process.poll() is not None:
+            raise RuntimeError(f"the server exited with {process.returncode} during startup")
+        try:
+            if httpx.get(f"{url}/health", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the server did not answer /health within {timeout_s:.0f} s")
+        time.sleep(0.1)
+
+
 @contextmanager
 def live_server(settings: Settings) -> Iterator[str]:
     port = free_port()
@@ -33,15 +49,7 @@ def live_server(settings: Settings) -> Iterator[str]:
                             stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{url}/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        else:
-            raise RuntimeError("server did not start")
+        wait_for_health(proc, url)
         yield url
     finally:
         proc.terminate()

@@ -35,14 +35,15 @@ import numpy as np
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
-from tests.seed import seed_labelling_mission, truth_class
+from benchmarks.live import wait_for_health
+from benchmarks.machine import describe
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade
 from service.core.models import Frame, PixelAnswer, Principal
 from service.core.processes import stop_process
-from service.perception.hardware import bf16_supported
+from tests.seed import seed_labelling_mission, truth_class
 
 ENV = {"width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
 MISSION = {"budget_s": 100_000.0, "altitude_m": 14.4, "camera_px": 48, "step_px": 24}
@@ -75,19 +76,6 @@ class Record:
         return response
 
 
-def machine_line() -> str:
-    a = np.random.default_rng(0).random((1024, 1024), dtype=np.float32)
-    a @ a  # warm-up
-    start = time.perf_counter()
-    for _ in range(5):
-        a @ a
-    gflops = 5 * 2 * 1024**3 / (time.perf_counter() - start) / 1e9
-    return (
-        f"machine: {os.cpu_count()} CPUs, fp32 matmul {gflops:.0f} GFLOP/s, "
-        f"native bf16: {bf16_supported('cpu')}, load average {os.getloadavg()[0]:.1f}"
-    )
-
-
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -109,18 +97,7 @@ def service(url: str, data_dir: Path) -> Iterator[str]:
     process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if process.poll() is not None:
-                raise RuntimeError(f"the service exited with {process.returncode}")
-            try:
-                if httpx.get(f"{base}/health", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("the service did not start within 120 s")
-            time.sleep(0.1)
+        wait_for_health(process, base)
         yield base
     finally:
         stop_process(process, timeout_s=30)
@@ -331,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queries", type=int, default=20, help="queries per task")
     args = parser.parse_args(argv)
 
-    print(machine_line(), flush=True)
+    print(describe(), flush=True)
     with tempfile.TemporaryDirectory(prefix="ipp-load-") as tmp:
         data_dir = Path(tmp) / "data"
         data_dir.mkdir(parents=True)
