@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from labeling_api.counters import Change, count_answers, count_mask, count_task_done
 from labeling_api.queue import HeldTask, hold_lease
 from service.core.errors import Unprocessable
+from service.core.events import record_event
 from service.core.images import decode_label_png
 from service.core.models import (
     Base,
@@ -114,6 +115,28 @@ def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     mission_labels_done(session, mission)
 
 
+def record_progress(session: Session, env_id: int, mission_id: int) -> None:
+    """``labeling.progress`` of the mission, from the task counters (one row per task)."""
+    answered, total, tasks, done = session.execute(
+        select(
+            func.coalesce(func.sum(LabelTask.answered_count), 0),
+            func.coalesce(func.sum(LabelTask.query_count), 0),
+            func.count(LabelTask.id),
+            func.count(LabelTask.id).filter(LabelTask.status == "done"),
+        ).where(LabelTask.mission_id == mission_id)
+    ).one()
+    record_event(
+        session,
+        kind="labeling.progress",
+        environment_id=env_id,
+        mission_id=mission_id,
+        answered=int(answered),
+        total=int(total),
+        tasks=int(tasks),
+        tasks_done=int(done),
+    )
+
+
 def _counts(session: Session, task_id: int) -> tuple[int, int]:
     total, answered = session.execute(
         select(
@@ -197,6 +220,8 @@ def submit_answers(
     if done:
         _complete(session, task)
         count_task_done(session, task_id=task_id, mission_id=task.mission_id)  # progress
+    if changed or done:
+        record_progress(session, env_id, task.mission_id)
     return AnswerOutcome(
         task_id=task_id,
         total=total,
@@ -241,4 +266,5 @@ def submit_mask(
         )
     _complete(session, task, mask_png=png, mask_by_id=annotator.id)
     count_mask(session, mission_id=task.mission_id, annotator_id=annotator.id)  # progress
+    record_progress(session, env_id, task.mission_id)
     return MaskOutcome(task_id=task_id, width_px=width_px, height_px=height_px)

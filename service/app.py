@@ -8,14 +8,17 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib.metadata import entry_points
 
+import uvicorn
 from fastapi import APIRouter, FastAPI
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.events import EventStreams
 from service.core.db import engine_from_settings, make_sessionmaker
 from service.core.errors import error_body, install_error_handlers
 from service.core.migrate import upgrade
@@ -83,6 +86,20 @@ class _TooLarge(Exception):
         self.seen = seen
 
 
+class Server(uvicorn.Server):
+    """uvicorn's server that ends the app's open event streams as its shutdown begins:
+    uvicorn waits for open connections before the lifespan ends, so an endless stream would
+    otherwise hold a SIGTERM'd server forever. Serve :func:`create_app`'s apps with it."""
+
+    def __init__(self, config: uvicorn.Config, streams: EventStreams) -> None:
+        super().__init__(config)
+        self.streams = streams
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        self.streams.close()
+        await super().shutdown(sockets)
+
+
 def plugin_routers() -> list[APIRouter]:
     """Routers other packages contribute through the ``ipp.routers`` entry-point group (the
     annotators' ``/labeling`` API): they import the service, the service names none of them.
@@ -122,6 +139,7 @@ def create_app(
         try:
             yield
         finally:
+            app.state.event_streams.close()
             runtime.stop_pipeline()  # joins the perception threads before the engine goes
             if engine is not None:
                 engine.dispose()
@@ -135,9 +153,11 @@ def create_app(
         lifespan=lifespan,
     )
     install_error_handlers(app)
-    from service.api import environments, jobs, missions, pretraining
+    app.state.event_streams = EventStreams()
+    from service.api import environments, events, jobs, missions, pretraining
 
     app.include_router(environments.router)
+    app.include_router(events.router)
     app.include_router(missions.router)
     app.include_router(jobs.router)
     app.include_router(pretraining.router)

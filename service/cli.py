@@ -49,7 +49,7 @@ def serve(
     shut the server down and stop the worker and its jobs."""
     import uvicorn
 
-    from service.app import create_app
+    from service.app import Server, create_app
     from service.core.processes import watch_parent
     from service.jobs.supervisor import WorkerSupervisor
 
@@ -57,10 +57,10 @@ def serve(
     updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
     settings = settings.model_copy(update=updates)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(settings), host=settings.host, port=settings.port, log_level="info"
-        )
+    application = create_app(settings)
+    server = Server(
+        uvicorn.Config(application, host=settings.host, port=settings.port, log_level="info"),
+        streams=application.state.event_streams,
     )
 
     def shut_down(*_args: object) -> None:

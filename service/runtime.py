@@ -7,10 +7,12 @@ import threading
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
 from service.core.db import read_sessions, unit_of_work
+from service.core.events import record_event
 from service.core.models import Environment, ModelVersion
 from service.core.settings import Settings
 from service.maps.area import (
@@ -77,6 +79,7 @@ class Runtime:
             self.profile.mc_samples,
             batch=self.settings.perception_batch,
             nice=self.settings.perception_nice,
+            fused_frames=self.frames_fused,
         )
         self.pipeline.start()
 
@@ -150,5 +153,33 @@ class Runtime:
         with self.sessions() as session:
             area = self.area(session, env)
             _version, model = self.model(session, env)
-        fuse_stored_frames(self.sessions, env, area, model, self.profile.mc_samples)
+        fuse_stored_frames(
+            self.sessions,
+            env,
+            area,
+            model,
+            self.profile.mc_samples,
+            fused_frames=self.frames_fused,
+        )
         return area
+
+    def frames_fused(self, area: AreaMap, frames: list[tuple[int, int]]) -> None:
+        """Record ``frame.fused`` (one event per mission) for frames just fused into the live
+        map of an area, in a short transaction of its own (the map is memory, not a row). A
+        busy database loses the event, never the fusion."""
+        by_mission: dict[int, list[int]] = {}
+        for mission_id, frame_id in frames:
+            by_mission.setdefault(mission_id, []).append(frame_id)
+        try:
+            with self.unit_of_work() as session:
+                for mission_id, frame_ids in by_mission.items():
+                    record_event(
+                        session,
+                        kind="frame.fused",
+                        environment_id=area.env_id,
+                        mission_id=mission_id,
+                        frame_ids=frame_ids,
+                        map_version=area.model_id,
+                    )
+        except OperationalError as exc:
+            log.warning("frame.fused of area %s not recorded: %s", area.env_id, exc)

@@ -19,7 +19,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 from starlette.types import ASGIApp
 
-from service.app import create_app
+from service.app import Server, create_app
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.settings import Settings
@@ -56,12 +56,13 @@ def live_server(
     """Serve a fresh 'tiny' service on 127.0.0.1; ``wrap`` puts ASGI middleware in front
     (to inject faults). Stops the server when the block ends."""
     settings = Settings(data_dir=data_dir, profile="tiny", embedded_worker=False)
-    app: ASGIApp = create_app(settings)
-    if wrap is not None:
-        app = wrap(app)
+    service = create_app(settings)
+    app: ASGIApp = service if wrap is None else wrap(service)
     port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
+    # The service's Server ends open /events streams when it stops (uvicorn would wait).
+    server = Server(
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on"),
+        streams=service.state.event_streams,
     )
     thread = threading.Thread(target=server.run, name=f"uvicorn-{port}", daemon=True)
     thread.start()

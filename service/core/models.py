@@ -327,3 +327,16 @@ class MapSnapshot(Base):
     last_frame_id: Mapped[int] = mapped_column(Integer)  # every frame up to it is fused
     data_npz: Mapped[bytes] = mapped_column(LargeBinary)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
+class Event(Base):
+    """Something that changed, for live clients (``GET /events``): written in the transaction
+    of the change it reports, so an event exists exactly when its change was committed. The id
+    orders them (the SSE id a client resumes from)."""
+
+    __tablename__ = "event"
+    id: Mapped[int] = mapped_column(primary_key=True, autoincrement=True)
+    environment_id: Mapped[int | None] = mapped_column(ForeignKey("environment.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    data: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

@@ -9,6 +9,7 @@ from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
 from service.core.errors import Conflict
+from service.core.events import JOB_FINAL, record_job, record_job_by_id, record_mission_status
 from service.core.models import Job, LabelTask, Mission, utcnow
 
 ACTIVE = ("queued", "running")
@@ -35,6 +36,7 @@ def enqueue(
     )
     session.add(job)
     session.flush()
+    record_job(session, "job.queued", job, mission_id=mission_id)
     return job
 
 
@@ -81,6 +83,7 @@ def mission_labels_done(session: Session, mission: Mission, *, max_attempts: int
     if open_task is not None:
         return None
     mission.status = "training"
+    record_mission_status(session, mission)
     if active_training(session, mission.environment_id) is not None:
         return None  # a hand-queued run will include these labels
     return enqueue(
@@ -119,6 +122,8 @@ def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None
     if claimed.rowcount != 1:  # type: ignore[attr-defined]
         return None
     job = session.get(Job, job_id, populate_existing=True)
+    assert job is not None
+    record_job(session, "job.started", job, attempt=job.attempts)
     return job
 
 
@@ -156,7 +161,17 @@ def finish(
     values: dict[str, Any] = {"status": status, "finished_at": utcnow(), "error": error}
     if result is not None:
         values["result"] = result
-    return _update_if_held(session, job_id, worker, values)
+    held = _update_if_held(session, job_id, worker, values)
+    if held and status in JOB_FINAL:
+        record_job_by_id(session, JOB_FINAL[status], job_id, error=_short(error))
+    return held
+
+
+def _short(error: str | None) -> str | None:
+    """An error's first line, for an event (the job row keeps all of it)."""
+    if error is None or not error.strip():
+        return error
+    return error.strip().splitlines()[0][:300]
 
 
 def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
@@ -166,7 +181,10 @@ def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
         .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
         .values(status="queued", worker=None, error=error)
     )
-    return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
+    if done.rowcount != 1:  # type: ignore[attr-defined]
+        return False
+    record_job_by_id(session, "job.queued", job_id, retry=True, error=_short(error))
+    return True
 
 
 def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
@@ -185,8 +203,10 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
                 (f"worker {job.worker!r} stopped heartbeating; {job.attempts} attempts used"),
             )
             job.finished_at = utcnow()
+            record_job(session, "job.failed", job, error=job.error)
         else:
             job.status, job.worker = "queued", None
+            record_job(session, "job.queued", job, retry=True, error="stale heartbeat")
         moved.append(job.id)
     session.flush()
     return moved
@@ -195,6 +215,7 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
 def cancel(session: Session, job: Job) -> Job:
     if job.status == "queued":
         job.status, job.finished_at = "cancelled", utcnow()
+        record_job(session, "job.cancelled", job, error="cancelled while queued")
     elif job.status == "running":
         job.cancel_requested = True
     else:

@@ -18,6 +18,7 @@ from service.core.db import (
     retry_transaction,
     unit_of_work,
 )
+from service.core.events import record_job, record_mission_status
 from service.core.models import Job, Mission
 from service.core.processes import watch_parent
 from service.core.settings import Settings
@@ -43,14 +44,29 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
         int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
     )
     cancelled = threading.Event()
+    epochs_told: set[int] = set()
 
     def progress(values: dict[str, Any]) -> None:
         if not rank_zero:
             return
+        epoch = values.get("epoch")
+        new_epoch = isinstance(epoch, int) and epoch not in epochs_told
         try:
             with unit_of_work(sessions) as session:
                 if not queue.heartbeat(session, job_id, worker, progress=values):
                     cancelled.set()
+                elif new_epoch:
+                    # One job.epoch per epoch, in the transaction that stores the progress.
+                    record_job(
+                        session,
+                        "job.epoch",
+                        job,
+                        epoch=epoch,
+                        epochs=values.get("max_epochs"),
+                        val_miou=values.get("val_miou"),
+                    )
+            if new_epoch and isinstance(epoch, int):
+                epochs_told.add(epoch)
         except OperationalError as exc:  # a busy database is no reason to stop a fit
             log.warning("progress of job %s not stored, the database is busy (%s)", job_id, exc)
         if cancelled.is_set():
@@ -74,6 +90,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
                         mission = session.get(Mission, job.mission_id)
                         if mission is not None and mission.status == "training":
                             mission.status, mission.error = "failed", detail[:2000]
+                            record_mission_status(session, mission)
                 else:
                     queue.requeue(session, job_id, worker, error=detail)
         return 1

@@ -16,6 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.core.db import read_only, unit_of_work
+from service.core.events import record_event, record_mission_status
 from service.core.models import Environment, Mission, ModelVersion
 from service.core.queue import enqueue
 from service.core.settings import Settings
@@ -229,8 +230,18 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
         with unit_of_work(sessions) as session:
             live = session.get(Mission, mission.id, with_for_update=True)
             session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
+            record_event(
+                session,
+                kind="maps.rebuilt",
+                environment_id=env.id,
+                job_id=job.id,
+                model_version_id=model_id,
+                mission_id=mission.id,
+                frames=fused,
+            )
             if live is not None and live.status == "training":
                 live.status = "done"
+                record_mission_status(session, live)
     return {"frames": fused, "pseudo_frames": len(pseudo)}
 
 

@@ -12,6 +12,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import retry_transaction
+from service.core.events import record_event
 from service.core.models import Environment, Evaluation, Job, ModelVersion
 from service.core.settings import Settings
 from service.learning.data import LabelledImage
@@ -183,6 +184,15 @@ def evaluate_and_promote(
                     **vars(labels),
                 )
             )
+        record_event(
+            session,
+            kind="model.promoted",
+            environment_id=locked.id,
+            model_version_id=row.id,
+            version=row.version,
+            val_miou=val_miou,
+            job_id=job.id,
+        )
         if then is not None:
             then(session, row)
         return Promoted(row.version, row.id, scores)

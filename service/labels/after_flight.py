@@ -14,12 +14,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import delete, insert, select, update
+from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
 from service.core.db import read_only
 from service.core.errors import Conflict
+from service.core.events import record_event, record_mission_status
 from service.core.images import decode_label_png, decode_rgb_png
 from service.core.lookup import get_environment, get_mission
 from service.core.models import (
@@ -272,6 +273,21 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
         session.add(snap)
         mission.status, mission.completed_at = "labelling", utcnow()
         session.flush()
+        n_tasks, n_queries = session.execute(
+            select(
+                func.count(LabelTask.id), func.coalesce(func.sum(LabelTask.query_count), 0)
+            ).where(LabelTask.mission_id == mission_id)
+        ).one()
+        record_mission_status(session, mission)
+        record_event(
+            session,
+            kind="tasks.created",
+            environment_id=mission.environment_id,
+            mission_id=mission_id,
+            tasks=int(n_tasks),
+            queries=int(n_queries),
+        )
+        # Records mission.status 'training' itself when no task is open (all empty).
         mission_labels_done(session, mission, max_attempts=runtime.settings.job_max_attempts)
 
 
@@ -292,6 +308,7 @@ def _claim(runtime: Runtime, mission_id: int) -> _Claim:
         else:
             _check_flying(mission)
         mission.status, mission.completed_at = "completing", now
+        record_mission_status(session, mission)
     return _Claim(mission_id, now, time.monotonic())
 
 
@@ -423,6 +440,9 @@ def _release(runtime: Runtime, claim: _Claim) -> None:
                 .where(Mission.id == claim.mission_id)
                 .values(status="flying", completed_at=None)
             )
+            mission = session.get(Mission, claim.mission_id, populate_existing=True)
+            if mission is not None:
+                record_mission_status(session, mission)
     except Exception:  # taken over, or the database is gone: the claim goes stale instead
         log.exception("mission %s: could not undo a failed completion", claim.mission_id)
 

@@ -59,10 +59,11 @@ class AreaMap:
         *,
         training: bool,
         frame_id: int,
-    ) -> None:
+    ) -> bool:
+        """Fuse one frame's prediction; False when the frame was in already."""
         with self.lock:
             if frame_id <= self.last_frame_id:
-                return  # already in (a retried upload, or a rebuild that got there first)
+                return False  # already in (a retried upload, or a rebuild that got there first)
             self.map.fuse(window, probs, uncertainty, training=training)
             self.last_frame_id = frame_id
             if self._known is not None:
@@ -71,6 +72,7 @@ class AreaMap:
                 self._known[r0:r1, c0:c1] = self.map.hits[r0:r1, c0:c1] > 0
             for tables, dirty in self._tables.values():
                 dirty.update(tables.tile_rows(window.row0, window.row0 + window.rows))
+            return True
 
     def observed(self) -> npt.NDArray[np.bool_]:
         """``map.observed``, kept up to date as frames are fused (call with ``lock`` held; the
@@ -101,6 +103,10 @@ class AreaMap:
         return tables
 
 
+# Told (mission id, frame id) of the frames one batch fused into an area's map.
+FusedFrames = Callable[["AreaMap", list[tuple[int, int]]], None]
+
+
 def new_area_map(env: Environment, model_id: int | None) -> AreaMap:
     rows, cols = area_shape(env)
     return AreaMap(env.id, model_id, SemanticMap(rows, cols, len(env.classes)))
@@ -120,12 +126,15 @@ def fuse_stored_frames(
     *,
     progress: Callable[[int], None] | None = None,
     batch: int = BATCH,
+    fused_frames: FusedFrames | None = None,
 ) -> int:
     """Fuse every stored frame of the area newer than ``area.last_frame_id``, in arrival
     order (the paper's informed prior after re-training). Returns how many were fused."""
     fused = 0
     while True:
-        n = fuse_next_batch(sessions, env, area, model, samples, batch=batch)
+        n = fuse_next_batch(
+            sessions, env, area, model, samples, batch=batch, fused_frames=fused_frames
+        )
         if n == 0:
             return fused
         fused += n
@@ -141,17 +150,37 @@ def fuse_next_batch(
     samples: int,
     *,
     batch: int = BATCH,
+    fused_frames: FusedFrames | None = None,
 ) -> int:
     """Fuse the next (up to) ``batch`` stored frames after ``area.last_frame_id`` with one
     MC-dropout call, in frame id order; returns how many (0: the area is up to date).
+    ``fused_frames`` is told (mission id, frame id) of the frames this call fused, after
+    ``area.ingest`` is released (the live service records ``frame.fused`` events with it).
 
     Holds ``area.ingest`` throughout, so concurrent fusers (the perception pipeline, a request
     that fuses what is left itself) take turns and none skips a frame."""
+    fused: list[tuple[int, int]] = []
+    n = _fuse_next_batch(sessions, env, area, model, samples, batch, fused)
+    if fused and fused_frames is not None:
+        fused_frames(area, fused)
+    return n
+
+
+def _fuse_next_batch(
+    sessions: sessionmaker[Session],
+    env: Environment,
+    area: AreaMap,
+    model: nn.Module,
+    samples: int,
+    batch: int,
+    fused: list[tuple[int, int]],
+) -> int:
     with area.ingest:
         with sessions() as session:
             rows = session.execute(
                 select(
                     Frame.id,
+                    Frame.mission_id,
                     Frame.kind,
                     Frame.x,
                     Frame.y,
@@ -171,11 +200,12 @@ def fuse_next_batch(
         predictions = predict_images(
             model, [decode_rgb_png(row.image_png) for row in rows], samples, [r.id for r in rows]
         )
-        for (frame_id, kind, x, y, z, _png, half_fov), (probs, unc) in zip(
+        for (frame_id, mission_id, kind, x, y, z, _png, half_fov), (probs, unc) in zip(
             rows, predictions, strict=True
         ):
             window = footprint_window(x, y, z, half_fov, env.resolution_m)
-            area.fuse(window, probs, unc, training=kind == "waypoint", frame_id=frame_id)
+            if area.fuse(window, probs, unc, training=kind == "waypoint", frame_id=frame_id):
+                fused.append((mission_id, frame_id))
         with area.lock:
             area.refresh_tables()  # the planner's tables follow the map, off the request path
         return len(rows)

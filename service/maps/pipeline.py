@@ -33,7 +33,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
 from service.core.models import Environment, Mission
-from service.maps.area import AreaMap, fuse_next_batch
+from service.maps.area import AreaMap, FusedFrames, fuse_next_batch
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +87,10 @@ class PerceptionPipeline:
         *,
         batch: int,
         nice: int = 0,
+        fused_frames: FusedFrames | None = None,
     ) -> None:
         self._nice = nice
+        self._fused_frames = fused_frames  # told what each batch fused (frame.fused events)
         self._sessions = sessions
         self._area = area
         self._model = model
@@ -202,7 +204,15 @@ class PerceptionPipeline:
             session.commit()
             area = self._area(session, env)
             _version, model = self._model(session, env)
-        n = fuse_next_batch(self._sessions, env, area, model, self._samples, batch=self._batch)
+        n = fuse_next_batch(
+            self._sessions,
+            env,
+            area,
+            model,
+            self._samples,
+            batch=self._batch,
+            fused_frames=self._fused_frames,
+        )
         if n:
             with self._lock:  # several area threads count into one FusionStats
                 self.stats.frames += n

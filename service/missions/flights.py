@@ -11,6 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.core.errors import Conflict, Forbidden, Unprocessable
+from service.core.events import record_event, record_mission_status, waypoints_done_recorded
 from service.core.images import PngInfo
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, from_row, scale_alpha
@@ -118,6 +119,7 @@ def create_mission(
     )
     session.add(mission)
     session.flush()
+    record_mission_status(session, mission)
     return mission
 
 
@@ -217,6 +219,15 @@ def store_frame(
         )
         assert existing is not None
         return _same_or_conflict(existing, digest, meta), False
+    record_event(
+        session,
+        kind="frame.stored",
+        environment_id=env.id,
+        mission_id=mission.id,
+        frame_id=frame.id,
+        seq=frame.seq,
+        frame_kind=frame.kind,
+    )
     return frame, True
 
 
@@ -318,11 +329,29 @@ def next_waypoint(
                 rng,
             )
     if result is None:
+        if not waypoints_done_recorded(session, mission):
+            record_event(
+                session,
+                kind="waypoint.planned",
+                environment_id=env.id,
+                mission_id=mission.id,
+                done=True,
+                budget_left_s=max(0.0, budget_left),
+            )
         return None, 0.0, "no candidate pose is reachable within the remaining budget"
     x, y = rc_to_xy(env, result.row, result.col, side)
     mission.budget_used_s += result.eta_s
     mission.pose_x, mission.pose_y = x, y
     mission.waypoints = [*mission.waypoints, [x, y, result.eta_s]]
+    record_event(
+        session,
+        kind="waypoint.planned",
+        environment_id=env.id,
+        mission_id=mission.id,
+        pose={"x": x, "y": y, "z": mission.altitude_m},
+        eta_s=result.eta_s,
+        budget_left_s=max(0.0, mission.budget_s - mission.budget_used_s),
+    )
     return (x, y), result.eta_s, None
 
 
