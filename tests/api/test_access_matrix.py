@@ -55,7 +55,10 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/labeling/tasks/{task_id}/image"): frozenset({"annotator", "operator"}),
     ("GET", "/labeling/progress"): frozenset({"annotator", "operator"}),
     ("GET", "/missions/{mission_id}/labels"): OP,
+    ("GET", "/events"): ANY,
 }
+# Query parameters a route is called with here (the event stream: its JSON page, which ends).
+QUERY: dict[str, dict[str, str]] = {"/events": {"format": "json"}}
 
 # Columns without a role: (name, make the Authorization header from a valid token).
 BAD_HEADERS: dict[str, Callable[[str], Headers]] = {
@@ -102,7 +105,7 @@ def ids(client: TestClient, operator: Headers, db_sessions: sessionmaker[Session
 
 def call(client: TestClient, method: str, path: str, ids: dict[str, Any], headers: Headers) -> Any:
     url = re.sub(r"\{(\w+)\}", lambda m: str(ids[m.group(1)]), path)
-    return client.request(method, url, headers=headers)
+    return client.request(method, url, headers=headers, params=QUERY.get(path))
 
 
 def revoked_token(make_token: Callable[[str], str], db_sessions: sessionmaker[Session],

@@ -86,6 +86,9 @@ def test_no_5xx_and_every_response_matches_the_schema(
     headers = dict(case.headers or {})
     headers.pop("Authorization", None)
     headers.update(tokens[role])
+    if case.path == "/events":
+        # The stream never ends by itself; its JSON page (the same reads) is fuzzed instead.
+        case.query["format"] = "json"
     response = case.call(base_url=server.base_url, headers=headers, timeout=120)
     SENT["requests"] += 1
     SENT[str(response.status_code)] += 1
