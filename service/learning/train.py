@@ -233,6 +233,76 @@ def _callbacks(
     return checkpoint, callbacks
 
 
+def build_module(
+    config: TrainConfig, *, n_train: int, max_lr_steps: int | None = None
+) -> SegmentationModule:
+    """The module a fit trains: the configured ERFNet, Eq. 3 loss and one-cycle schedule (over
+    ``max_lr_steps``, default the trainer's estimate), weight decay the MC-dropout prior of
+    ``n_train`` images unless configured."""
+    weight_decay = config.weight_decay
+    if weight_decay is None:
+        weight_decay = mc_dropout_weight_decay(config.dropout_p, n_train)
+    warmup = warmup_epochs(config)
+    return SegmentationModule(
+        width=config.width,
+        num_classes=config.num_classes,
+        dropout_p=config.dropout_p,
+        void_id=config.void_id,
+        lr=config.lr,
+        weight_decay=weight_decay,
+        lr_initial=config.lr_initial,
+        lr_final=config.lr_final,
+        warmup_share=min(warmup / config.max_epochs, 0.99),
+        loss=config.loss,
+        val_smoothing=config.val_smoothing,
+        max_lr_steps=max_lr_steps,
+    )
+
+
+def build_data(
+    config: TrainConfig, train: Sequence[LabelledImage], val: Sequence[LabelledImage] = ()
+) -> SegmentationDataModule:
+    """The data module a fit draws from: mixed human/pseudo batches, dihedral augmentation."""
+    return SegmentationDataModule(
+        train,
+        val,
+        batch_size=config.batch_size,
+        num_workers=config.num_workers,
+        n_pseudo=config.n_pseudo,
+        seed=config.seed,
+        epoch=config.epoch,
+    )
+
+
+def trainer_flags(config: TrainConfig, *, n_batches: int, has_val: bool) -> dict[str, Any]:
+    """Every ``Trainer`` argument of a fit but its loggers, callbacks and directory (what
+    ``benchmarks/lightning_overhead.py`` times against a plain loop): the configured devices
+    and limits; no progress bar, model summary or sanity validation; validation every N steps
+    across epoch boundaries (pretraining's plateau check) or else after each epoch."""
+    val_schedule: dict[str, Any] = (
+        {"val_check_interval": config.val_every_steps, "check_val_every_n_epoch": None}
+        if config.val_every_steps is not None and has_val
+        else {}
+    )
+    return {
+        "accelerator": config.accelerator,
+        "devices": config.devices,
+        "strategy": config.strategy,
+        "precision": config.precision,
+        "max_epochs": config.max_epochs,
+        "min_epochs": min(config.min_epochs, config.max_epochs),
+        "max_steps": config.max_steps,
+        "limit_train_batches": config.limit_train_batches,
+        "limit_val_batches": config.limit_val_batches if has_val else 0,
+        "enable_progress_bar": False,
+        "enable_model_summary": False,
+        "num_sanity_val_steps": 0,
+        "log_every_n_steps": max(1, min(50, n_batches)),
+        "use_distributed_sampler": False,  # MixedBatchSampler shards itself
+        **val_schedule,
+    }
+
+
 def fit(
     *,
     config: TrainConfig,
@@ -253,63 +323,18 @@ def fit(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(config.seed, workers=True, verbose=False)
-    weight_decay = config.weight_decay
-    if weight_decay is None:
-        weight_decay = mc_dropout_weight_decay(config.dropout_p, len(train))
-    warmup = warmup_epochs(config)
-    module = SegmentationModule(
-        width=config.width,
-        num_classes=config.num_classes,
-        dropout_p=config.dropout_p,
-        void_id=config.void_id,
-        lr=config.lr,
-        weight_decay=weight_decay,
-        lr_initial=config.lr_initial,
-        lr_final=config.lr_final,
-        warmup_share=min(warmup / config.max_epochs, 0.99),
-        loss=config.loss,
-        val_smoothing=config.val_smoothing,
-    )
+    module = build_module(config, n_train=len(train))
     if init_checkpoint is not None:
         _load_net_weights(module, Path(init_checkpoint))
-    data = SegmentationDataModule(
-        train,
-        val,
-        batch_size=config.batch_size,
-        num_workers=config.num_workers,
-        n_pseudo=config.n_pseudo,
-        seed=config.seed,
-        epoch=config.epoch,
-    )
+    data = build_data(config, train, val)
     has_val = len(val) > 0
-    checkpoint, callbacks = _callbacks(config, out_dir, has_val, warmup, progress)
+    checkpoint, callbacks = _callbacks(config, out_dir, has_val, warmup_epochs(config), progress)
     n_batches = len(data.train_dataloader())
-    # Validation every N steps across epoch boundaries (pretraining's plateau check), else
-    # after each epoch (Lightning's defaults, the re-training fit).
-    val_schedule: dict[str, Any] = (
-        {"val_check_interval": config.val_every_steps, "check_val_every_n_epoch": None}
-        if config.val_every_steps is not None and has_val
-        else {}
-    )
     trainer = L.Trainer(
-        accelerator=config.accelerator,
-        devices=config.devices,
-        strategy=config.strategy,
-        precision=config.precision,  # type: ignore[arg-type]
-        max_epochs=config.max_epochs,
-        min_epochs=min(config.min_epochs, config.max_epochs),
-        max_steps=config.max_steps,
-        limit_train_batches=config.limit_train_batches,
-        limit_val_batches=config.limit_val_batches if has_val else 0,
+        **trainer_flags(config, n_batches=n_batches, has_val=has_val),
         logger=_loggers(config.log_dir or out_dir / "logs"),
         callbacks=callbacks,
         default_root_dir=out_dir,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        log_every_n_steps=max(1, min(50, n_batches)),
-        use_distributed_sampler=False,  # MixedBatchSampler shards itself
-        **val_schedule,
     )
     trainer.fit(module, datamodule=data)
     if not checkpoint.best_model_path:

@@ -1,0 +1,312 @@
+"""Lightning's overhead as whole fits: ``Trainer.fit`` against a plain PyTorch loop (issue 12).
+
+For each ERFNet width, crop size and batch size, the same in-memory images (3/4 human, 1/4
+pseudo, sparse masks) are fitted for the same number of optimizer steps, from the same initial
+weights, by
+
+* **lightning**: ``Trainer(**trainer_flags(...)).fit(module, datamodule=data)`` with the
+  service's own flags (``service.learning.train.trainer_flags``: no progress bar, no model
+  summary, no sanity validation, ``log_every_n_steps`` as in a fit), the service's
+  ``SegmentationModule`` and ``SegmentationDataModule`` (``build_module``, ``build_data``);
+  timed from building the ``Trainer`` to the end of ``fit``. Included: Lightning's loop,
+  fetching, hooks, ``self.log`` of the step loss and the epoch-end metric logging. Left out
+  (the plain loop has no counterpart): validation (no val images), checkpointing and loggers
+  (``--service-extras`` adds the fit's CSV logger and its last-weights checkpoint, which the
+  service writes; the plain loop then saves its state dict once at the end too).
+* **plain**: the same module's ``model_step`` (forward, Eq. 3 loss, labelled-pixel
+  predictions), its train metric updates each step and their compute/reset each epoch, the
+  module's own ``configure_optimizers`` (AdamW + one-cycle, stepped each step), over the same
+  data module's loader; timed from building the loader to the last step.
+
+Rounds alternate plain, lightning, plain, lightning, … (a warm-up fit of each first, untimed),
+so drifting load hits both alike. Printed per configuration: median, min and max seconds per
+fit of each, the ratio of the medians and the min/median/max of the per-round ratios. Target:
+Lightning ≤ 1.05 × plain.
+
+    PYTHONPATH=. .venv/bin/python -m benchmarks.lightning_overhead [--steps 200] [--rounds 3]
+        [--configs lite:200:8,lite:400:4,full:200:4,full:400:2] [--threads N] [--service-extras]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import statistics
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import lightning as L
+import numpy as np
+import torch
+
+from benchmarks.machine import print_machine
+from service.learning.data import LabelledImage, SegmentationDataModule, pseudo_share
+from service.learning.module import SegmentationModule
+from service.learning.train import TrainConfig, build_data, build_module, trainer_flags
+
+TARGET = 1.05
+DEFAULT_CONFIGS = "lite:200:4,lite:400:2,full:200:2,full:400:1"
+
+Width = Literal["full", "lite", "tiny"]
+
+
+@dataclass(frozen=True)
+class Setup:
+    width: Width
+    size: int
+    batch_size: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.width} {self.size}² b{self.batch_size}"
+
+
+def parse_configs(text: str) -> list[Setup]:
+    setups = []
+    for item in text.split(","):
+        width, size, batch = item.split(":")
+        if width not in ("full", "lite", "tiny"):
+            raise SystemExit(f"width {width!r} in --configs is unknown; full, lite or tiny")
+        setups.append(Setup(width, int(size), int(batch)))  # type: ignore[arg-type]
+    return setups
+
+
+def make_images(setup: Setup, batches_per_epoch: int, seed: int = 0) -> list[LabelledImage]:
+    """Enough human images for ``batches_per_epoch`` mixed batches, and pseudo images beside
+    them (2 of 8 per batch, as the service mixes); ~1 % of each mask labelled (α ≈ 0.6 %)."""
+    rng = np.random.default_rng(seed)
+    if setup.batch_size >= 2:
+        n_pseudo = pseudo_share(setup.batch_size)
+        counts = {"human": batches_per_epoch * (setup.batch_size - n_pseudo)}
+        counts["pseudo"] = batches_per_epoch * n_pseudo
+    else:  # one image per batch: the sampler shuffles both sources together
+        counts = {"pseudo": batches_per_epoch // 4}
+        counts["human"] = batches_per_epoch - counts["pseudo"]
+    images = []
+    for source, count in counts.items():
+        for _ in range(count):
+            rgb = rng.integers(0, 256, (setup.size, setup.size, 3), dtype=np.uint8)
+            mask = rng.integers(1, 7, (setup.size, setup.size), dtype=np.uint8)
+            mask[rng.random(mask.shape) > 0.01] = 0
+            images.append(LabelledImage(rgb, mask, source))  # type: ignore[arg-type]
+    return images
+
+
+def make_config(setup: Setup, steps: int, batches_per_epoch: int) -> TrainConfig:
+    return TrainConfig(
+        width=setup.width,
+        batch_size=setup.batch_size,
+        max_epochs=math.ceil(steps / batches_per_epoch),
+        max_steps=steps,
+        accelerator="cpu",
+        devices=1,
+    )
+
+
+def fresh(config: TrainConfig, images: list[LabelledImage], steps: int) -> SegmentationModule:
+    torch.manual_seed(0)  # same initial weights (and dropout draws) for both
+    return build_module(config, n_train=len(images), max_lr_steps=steps)
+
+
+def plain_fit(
+    module: SegmentationModule, data: SegmentationDataModule, steps: int, save_to: Path | None
+) -> float:
+    """The module's training work without Lightning; returns the wall time in seconds."""
+    start = time.perf_counter()
+    loader = data.train_dataloader()
+    optimizers = module.configure_optimizers()
+    optimizer = optimizers["optimizer"]
+    scheduler = optimizers["lr_scheduler"]["scheduler"]
+    module.train()
+    done = 0
+    while done < steps:
+        for batch in loader:
+            loss, preds, target = module.model_step(batch)
+            module.train_iou.update(preds, target)
+            module.train_acc.update(preds, target)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimizer.step()
+            scheduler.step()
+            done += 1
+            if done == steps:
+                break
+        # The module's epoch end: train mIoU and accuracy computed, states reset.
+        module.train_iou.compute()
+        module.train_acc.compute()
+        module.train_iou.reset()
+        module.train_acc.reset()
+    if save_to is not None:
+        torch.save(
+            {"state_dict": module.state_dict(), "optimizer": optimizer.state_dict()}, save_to
+        )
+    return time.perf_counter() - start
+
+
+def lightning_fit(
+    module: SegmentationModule,
+    data: SegmentationDataModule,
+    config: TrainConfig,
+    batches_per_epoch: int,
+    extras_dir: Path | None,
+) -> float:
+    """``Trainer.fit`` with the service's flags; returns the wall time in seconds."""
+    start = time.perf_counter()
+    extras: dict[str, Any] = {"logger": False, "enable_checkpointing": False}
+    if extras_dir is not None:
+        from lightning.pytorch.callbacks import ModelCheckpoint
+        from lightning.pytorch.loggers import CSVLogger
+
+        extras = {
+            "logger": CSVLogger(extras_dir, name="csv"),
+            "callbacks": [ModelCheckpoint(dirpath=extras_dir / "checkpoints", save_top_k=1)],
+            "default_root_dir": extras_dir,
+        }
+    trainer = L.Trainer(
+        **trainer_flags(config, n_batches=batches_per_epoch, has_val=False), **extras
+    )
+    trainer.fit(module, datamodule=data)
+    elapsed = time.perf_counter() - start
+    if trainer.global_step != config.max_steps:
+        raise RuntimeError(f"Lightning ran {trainer.global_step} steps, not {config.max_steps}")
+    return elapsed
+
+
+def spread(values: list[float]) -> str:
+    return f"{statistics.median(values):7.2f} [{min(values):.2f}, {max(values):.2f}]"
+
+
+@dataclass
+class Bench:
+    """One configuration's data, warmed up, with its plain step time probed."""
+
+    setup: Setup
+    images: list[LabelledImage]
+    config: TrainConfig
+    step_s: float
+
+    @classmethod
+    def prepare(cls, setup: Setup, steps: int, batches_per_epoch: int) -> Bench:
+        images = make_images(setup, batches_per_epoch)
+        config = make_config(setup, steps, batches_per_epoch)
+        # Warm-up (untimed): oneDNN primitives, allocator, Lightning's first-use imports.
+        warm = make_config(setup, 2, batches_per_epoch)
+        plain_fit(fresh(warm, images, 2), build_data(warm, images), 2, None)
+        data = build_data(warm, images)
+        lightning_fit(fresh(warm, images, 2), data, warm, batches_per_epoch, None)
+        probe = make_config(setup, 3, batches_per_epoch)
+        seconds = plain_fit(fresh(probe, images, 3), build_data(probe, images), 3, None)
+        return cls(setup, images, config, seconds / 3)
+
+    def run(self, steps: int, rounds: int, batches_per_epoch: int, service_extras: bool) -> float:
+        """Interleaved rounds of whole fits; prints the line and returns the median ratio."""
+        config, images = self.config, self.images
+        wall: dict[str, list[float]] = {"plain": [], "lightning": []}
+        cpu: dict[str, list[float]] = {"plain": [], "lightning": []}
+        trained: dict[str, SegmentationModule] = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            root = Path(tmp)
+            for r in range(rounds):
+                for mode in ("plain", "lightning"):
+                    module = fresh(config, images, steps)
+                    data = build_data(config, images)
+                    extras = root / f"{mode}{r}" if service_extras else None
+                    c0 = time.process_time()
+                    if mode == "plain":
+                        save = root / "plain.pt" if extras else None
+                        wall[mode].append(plain_fit(module, data, steps, save))
+                    else:
+                        wall[mode].append(
+                            lightning_fit(module, data, config, batches_per_epoch, extras)
+                        )
+                    cpu[mode].append(time.process_time() - c0)
+                    trained.setdefault(mode, module)
+        # Same work: from the same seed both must end with the same weights.
+        delta = max(
+            float((a - b).detach().abs().max())
+            for a, b in zip(
+                trained["plain"].parameters(), trained["lightning"].parameters(), strict=True
+            )
+        )
+        p, lt = wall["plain"], wall["lightning"]
+        ratios = [b / a for a, b in zip(p, lt, strict=True)]
+        ratio = statistics.median(lt) / statistics.median(p)
+        cpu_ratio = statistics.median(cpu["lightning"]) / statistics.median(cpu["plain"])
+        verdict = "met" if ratio <= TARGET else "MISSED"
+        print(
+            f"{self.setup.name:>16}  plain {spread(p)} s  lightning {spread(lt)} s  "
+            f"({steps / statistics.median(p):5.2f} steps/s plain)  ratio {ratio:.3f}, per "
+            f"round {statistics.median(ratios):.3f} [{min(ratios):.3f}, {max(ratios):.3f}], "
+            f"CPU-time ratio {cpu_ratio:.3f}: overhead {100 * (ratio - 1):+.1f} % ({verdict}); "
+            f"final weights differ by {delta:.1e}",
+            flush=True,
+        )
+        return ratio
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=200, help="optimizer steps per fit")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=0,
+        help="plain/lightning alternations; 0: as many as --minutes allows (2 to 5)",
+    )
+    parser.add_argument("--minutes", type=float, default=12.0, help="budget for --rounds 0")
+    parser.add_argument(
+        "--configs", default=DEFAULT_CONFIGS, help="width:crop:batch, comma separated"
+    )
+    parser.add_argument(
+        "--batches-per-epoch", type=int, default=10, help="training images = this x batch"
+    )
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument(
+        "--service-extras",
+        action="store_true",
+        help="Lightning with the fit's CSV logger and last-weights checkpoint (plain saves once)",
+    )
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    logging.getLogger("lightning").setLevel(logging.ERROR)
+    logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    warnings.filterwarnings("ignore", module="lightning")
+    warnings.filterwarnings("ignore", module="torch.utils.data")
+    start = time.perf_counter()
+    print_machine()
+    print(
+        f"torch {torch.__version__}, lightning {L.__version__}, {torch.get_num_threads()} "
+        f"threads; {args.steps} optimizer steps per fit, {args.batches_per_epoch} batches per "
+        f"epoch; configs (width:crop:batch) {args.configs}; "
+        f"{'with' if args.service_extras else 'without'} the fit's logger and checkpoint",
+        flush=True,
+    )
+    benches = [
+        Bench.prepare(setup, args.steps, args.batches_per_epoch)
+        for setup in parse_configs(args.configs)
+    ]
+    per_round = sum(2 * args.steps * b.step_s for b in benches)
+    rounds = args.rounds
+    if rounds <= 0:
+        left = args.minutes * 60 - (time.perf_counter() - start)
+        rounds = max(2, min(5, int(left // max(per_round, 1e-9))))
+    steps_line = ", ".join(f"{b.setup.name} {b.step_s:.2f}" for b in benches)
+    print(
+        f"plain s/step (probed after warm-up): {steps_line}; {rounds} interleaved rounds "
+        f"(plain, lightning, ...), estimated {rounds * per_round / 60:.1f} min",
+        flush=True,
+    )
+    print("seconds per whole fit: median [min, max]; ratio = lightning / plain (target <= 1.05)")
+    for bench in benches:
+        bench.run(args.steps, rounds, args.batches_per_epoch, args.service_extras)
+    print(f"total {time.perf_counter() - start:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
