@@ -33,9 +33,9 @@ from service.perception.mc_dropout import bf16_supported, mc_predict
 from service.perception.mc_fast import (
     _dropout_mask,
     _get_plan,
-    _merge,
     _NonBottleneck,
     _run_step,
+    merge_samples,
 )
 from service.perception.registry import initial_model
 
@@ -125,9 +125,8 @@ def floor_pass(model: ERFNet, x: torch.Tensor, samples: int, bf16: bool) -> torc
         split = plan.steps[first]
         assert isinstance(split, _NonBottleneck)
         branch = split.branch(h)
-        skip = h.repeat(samples, 1, 1, 1)
         mask = _dropout_mask(n * samples, split.channels, split.p, x.device, None)
-        h = _merge(branch.repeat(samples, 1, 1, 1), skip, mask.to(plan.dtype))
+        h = merge_samples(branch, h, mask.to(plan.dtype))  # channels-last, batch T
         for step in plan.steps[first + 1 :]:
             h = _run_step(step, h, None, stochastic=True)
         return plan.head(h)

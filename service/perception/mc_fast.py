@@ -135,11 +135,27 @@ class _NonBottleneck:
         return self.c4(out)
 
 
-def _merge(branch: torch.Tensor, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    # Out of place: the first block's branch is cached and reused across samples.
-    if mask is None:
-        return torch.add(branch, x).relu_()
-    return torch.addcmul(x, branch, mask).relu_()
+def merge_samples(branch: torch.Tensor, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The first dropout block's output for ``c = len(mask) // n`` samples at once: ``relu(x +
+    branch * mask)`` with ``x`` and ``branch`` [n,C,H,W] broadcast over the samples (never
+    copied per sample) and ``mask`` [c·n,C,1,1], written sample-major into one channels-last
+    [c·n,C,H,W] tensor. (``Tensor.repeat`` would copy both inputs and return NCHW, so the first
+    layers after the split ran on the wrong memory format.)"""
+    n, channels, height, width = (int(v) for v in x.shape)
+    c = int(mask.shape[0]) // n
+    out = torch.empty(
+        (c * n, channels, height, width),
+        dtype=x.dtype,
+        device=x.device,
+        memory_format=torch.channels_last,
+    )
+    torch.addcmul(
+        x.unsqueeze(0),
+        branch.unsqueeze(0),
+        mask.view(c, n, channels, 1, 1),
+        out=out.view(c, n, channels, height, width),
+    )
+    return out.relu_()
 
 
 @dataclass(frozen=True)
@@ -292,7 +308,7 @@ def fast_predict(
             group = masks[s0 : s0 + chunk]
             c = len(group)
             layer_masks = [torch.cat([m[i] for m in group]) for i in range(len(dropped))]
-            h = _merge(cached_branch.repeat(c, 1, 1, 1), skip.repeat(c, 1, 1, 1), layer_masks[0])
+            h = merge_samples(cached_branch, skip, layer_masks[0])
             k = 1
             for step in suffix:
                 if isinstance(step, _NonBottleneck) and step.p > 0:

@@ -32,9 +32,11 @@ class Accumulator:
         self.count = 0
 
     def add(self, logits: torch.Tensor) -> None:
-        logp = F.log_softmax(logits.float(), dim=1)
+        # NCHW first: log_softmax over dim 1 of channels-last logits (the fast path's head) is
+        # ~1.6x slower than the copy plus the NCHW kernel; logp is then reused in place.
+        logp = F.log_softmax(logits.float().contiguous(), dim=1)
         p = logp.exp()
-        neg_entropy = (p * logp).sum(dim=1)
+        neg_entropy = logp.mul_(p).sum(dim=1)
         if self.prob_sum is None or self.neg_entropy_sum is None:
             self.prob_sum = p.contiguous()
             self.neg_entropy_sum = neg_entropy

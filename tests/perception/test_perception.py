@@ -168,6 +168,27 @@ def test_fast_path_in_sample_chunks_equals_plain_path(
         torch.testing.assert_close(fast.uncertainty, plain.uncertainty, atol=1e-5, rtol=1e-4)
 
 
+def test_samples_merge_channels_last_without_copying_per_sample() -> None:
+    # The first dropout block's output for c samples of n images, sample-major: equal to the
+    # repeat-based formula, and channels-last (repeat returned NCHW, so the layers after the
+    # split converted formats on every call).
+    from service.perception.mc_fast import merge_samples
+
+    gen = torch.Generator().manual_seed(0)
+    n, c, channels = 2, 3, 5
+    skip = torch.randn(n, channels, 6, 7, generator=gen).contiguous(
+        memory_format=torch.channels_last
+    )
+    branch = torch.randn(n, channels, 6, 7, generator=gen).contiguous(
+        memory_format=torch.channels_last
+    )
+    mask = (torch.rand(c * n, channels, 1, 1, generator=gen) > 0.5).float() * 2.0
+    merged = merge_samples(branch, skip, mask)
+    expected = torch.relu(skip.repeat(c, 1, 1, 1) + branch.repeat(c, 1, 1, 1) * mask)
+    torch.testing.assert_close(merged, expected, rtol=0, atol=0)
+    assert merged.is_contiguous(memory_format=torch.channels_last)
+
+
 def test_seeded_runs_repeat_and_seeds_differ(tiny: ERFNet) -> None:
     x = _images()
     a = mc_predict(tiny, x, 4, bf16=False, seed=7)
