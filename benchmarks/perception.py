@@ -28,6 +28,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.machine import print_machine
+from service.perception import mc_fast
 from service.perception.erfnet import ERFNet, Width
 from service.perception.mc_dropout import bf16_supported, mc_predict
 from service.perception.mc_fast import (
@@ -233,13 +234,42 @@ def bench(width: Width, size: int, samples: int, runs: int, fit_steps: int) -> N
             print(f"  {name}: {value:.4f}; target >= {target} {verdict}")
 
 
-def floor_only(samples: int, runs: int) -> None:
+def split_cells(model: ERFNet, x: torch.Tensor) -> int:
+    """Cells per image at the first dropout's resolution (what the fast path chunks by)."""
+    plan = _get_plan(model, torch.float32)
+    assert plan.first_dropout is not None
+    with torch.inference_mode():
+        h = ERFNet.pad_input(x).to(memory_format=torch.channels_last)
+        for step in plan.steps[: plan.first_dropout]:
+            h = _run_step(step, h, None, stochastic=False)
+    return int(h.shape[-2] * h.shape[-1])
+
+
+def floor_only(samples: int, runs: int, sweep: bool, size: int = 400) -> None:
     model = initial_model("full", 7, 0.5, seed=0).eval()
-    x, _ = blob_batch(1, 400, seed=1)
+    x, _ = blob_batch(1, size, seed=1)
     variants: dict[str, Callable[[], object]] = {
         "fast fp32": lambda: mc_predict(model, x, samples, fast=True, bf16=False),
         "floor fp32": lambda: floor_pass(model, x, samples, bf16=False),
     }
+    threads = torch.get_num_threads()
+    if sweep and threads > 1:  # (one thread always runs one sample per call)
+        cells = split_cells(model, x)
+
+        def per_call(k: int) -> Callable[[], object]:
+            def run() -> object:
+                saved = mc_fast._SAMPLE_PIXELS
+                mc_fast._SAMPLE_PIXELS = k * cells
+                try:
+                    return mc_predict(model, x, samples, fast=True, bf16=False)
+                finally:
+                    mc_fast._SAMPLE_PIXELS = saved
+
+            return run
+
+        for k in sorted({1, 2, 4, samples}):
+            if k <= samples:
+                variants[f"fast, {k}/call"] = per_call(k)
     for fn in variants.values():
         fn()
     times: dict[str, list[float]] = {k: [] for k in variants}
@@ -249,11 +279,16 @@ def floor_only(samples: int, runs: int) -> None:
             fn()
             times[key].append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
+    floor = med["floor fp32"]
+    print(f"  full ERFNet {size}², T = {samples}, {threads} threads, {runs} interleaved rounds")
     for key, v in times.items():
-        print(f"  {key:<11} median {med[key]:.3f} s (min {min(v):.3f}, max {max(v):.3f})")
-    ratio = med["fast fp32"] / med["floor fp32"]
-    threads = torch.get_num_threads()
-    print(f"  fast fp32 = {ratio:.2f} x its floor (target <= 1.25), {threads} threads")
+        print(
+            f"  {key:<14} median {med[key]:.3f} s (min {min(v):.3f}, max {max(v):.3f}) "
+            f"= {med[key] / floor:.2f} x floor"
+        )
+    ratio = med["fast fp32"] / floor
+    verdict = "met" if ratio <= 1.25 else "MISSED"
+    print(f"  fast fp32 = {ratio:.2f} x its floor (target <= 1.25: {verdict}), {threads} threads")
 
 
 def main() -> None:
@@ -267,12 +302,18 @@ def main() -> None:
         action="store_true",
         help="only fast fp32 against its floor, full ERFNet 400^2 (no fit, no bf16)",
     )
+    parser.add_argument("--size", type=int, default=400, help="with --floor-only: image side")
+    parser.add_argument(
+        "--sweep",
+        action="store_true",
+        help="with --floor-only: also the fast path at 1, 2, 4 and T samples per batched call",
+    )
     args = parser.parse_args()
     threads = args.threads
     torch.set_num_threads(threads)
     if args.floor_only:
         print_machine()
-        floor_only(args.samples, args.runs)
+        floor_only(args.samples, args.runs, args.sweep, args.size)
         return
     print(
         f"torch {torch.__version__}, {threads} threads, CPU capability "
