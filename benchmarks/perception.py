@@ -253,17 +253,20 @@ def floor_only(samples: int, runs: int, sweep: bool, size: int = 400) -> None:
         "floor fp32": lambda: floor_pass(model, x, samples, bf16=False),
     }
     threads = torch.get_num_threads()
-    if sweep and threads > 1:  # (one thread always runs one sample per call)
+    if sweep:
         cells = split_cells(model, x)
+        names = ("_SAMPLE_PIXELS", "_SAMPLE_PIXELS_ONE_THREAD")
 
         def per_call(k: int) -> Callable[[], object]:
             def run() -> object:
-                saved = mc_fast._SAMPLE_PIXELS
-                mc_fast._SAMPLE_PIXELS = k * cells
+                saved = [getattr(mc_fast, name) for name in names]
+                for name in names:
+                    setattr(mc_fast, name, k * cells)
                 try:
                     return mc_predict(model, x, samples, fast=True, bf16=False)
                 finally:
-                    mc_fast._SAMPLE_PIXELS = saved
+                    for name, value in zip(names, saved, strict=True):
+                        setattr(mc_fast, name, value)
 
             return run
 
@@ -280,7 +283,11 @@ def floor_only(samples: int, runs: int, sweep: bool, size: int = 400) -> None:
             times[key].append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
     floor = med["floor fp32"]
-    print(f"  full ERFNet {size}², T = {samples}, {threads} threads, {runs} interleaved rounds")
+    per_call_now = mc_fast.samples_per_call(samples, split_cells(model, x))
+    print(
+        f"  full ERFNet {size}², T = {samples}, {threads} threads, {runs} interleaved rounds; "
+        f"the service's fast path runs {per_call_now} samples per call here"
+    )
     for key, v in times.items():
         print(
             f"  {key:<14} median {med[key]:.3f} s (min {min(v):.3f}, max {max(v):.3f}) "

@@ -11,8 +11,8 @@ the chain end to end in a few minutes, its figures mean nothing):
    the storage path alone with the same frames and clients as its baseline;
 2. ``labeling``: the labelling tail, 1 and 16 annotators (item 2);
 3. ``planning``: fusion and the planner step on the 6000² map (item 3);
-4. ``mc``: MC dropout against its floor in the same rounds, 2 threads with the samples-per-call
-   sweep, then 1 thread (item 4);
+4. ``mc``: MC dropout against its floor in the same rounds, with the samples-per-call sweep, on
+   2 threads and then 1 (item 4);
 5. ``lightning``: Lightning's overhead as whole fits (item 6), 12-minute budget;
 6. ``progress``: ``/labeling/progress`` at 5 M queries (issue 11); with ``--progress-db FILE``
    the file is seeded once (``--keep``) and timed again on later runs.
@@ -85,13 +85,14 @@ def steps(progress_db: Path | None) -> list[Step]:
             [
                 [py, "benchmarks/perception.py", "--floor-only", "--sweep", "--runs", "5",
                  "--threads", "2"],
-                [py, "benchmarks/perception.py", "--floor-only", "--runs", "5", "--threads", "1"],
+                [py, "benchmarks/perception.py", "--floor-only", "--sweep", "--runs", "5",
+                 "--threads", "1"],
             ],
             [
                 [py, "benchmarks/perception.py", "--floor-only", "--sweep", "--runs", "1",
                  "--threads", "2", "--size", "64"],
-                [py, "benchmarks/perception.py", "--floor-only", "--runs", "1", "--threads", "1",
-                 "--size", "64"],
+                [py, "benchmarks/perception.py", "--floor-only", "--sweep", "--runs", "1",
+                 "--threads", "1", "--size", "64"],
             ],
         ),
         Step(

@@ -244,6 +244,17 @@ Generators = torch.Generator | list[torch.Generator] | None
 # Samples per batched call: as many as keep (samples x images x cells at the first dropout's
 # resolution) under this, e.g. all 8 samples of one 400 x 400 frame (100 x 100 cells there).
 _SAMPLE_PIXELS = 8 * 100 * 100
+# On one thread a smaller working set: 4 samples of a 400² frame a call (the 8-sample batch
+# spills the caches, 1.1x the loop), every sample of a smaller frame at once (a loop of small
+# calls cost 2.3x the batch at 64², 1.4x at 200²; full ERFNet, CPU time, 2026-12-16).
+_SAMPLE_PIXELS_ONE_THREAD = 4 * 100 * 100
+
+
+def samples_per_call(samples: int, cells: int) -> int:
+    """How many MC samples one batched call of the layers after the first dropout runs, for
+    ``cells`` = images x cells at that layer's resolution (bounds memory and working set)."""
+    budget = _SAMPLE_PIXELS_ONE_THREAD if torch.get_num_threads() == 1 else _SAMPLE_PIXELS
+    return max(1, min(samples, budget // max(1, cells)))
 
 
 def _dropout_mask(
@@ -296,14 +307,10 @@ def fast_predict(
         ]
         skip = h
         cached_branch = split.branch(skip)
-        # With several threads the samples run as one batch (chunked to bound memory): the
-        # layers after the first dropout at batch T are the floor of MC dropout, and a loop of
-        # small calls costs 4x it on a busy 2-core machine (each op's thread sync). On one
-        # thread the loop's small working set wins (0.74x the batched floor): one at a time.
-        cells = n * int(h.shape[-2] * h.shape[-1])
-        chunk = max(1, min(samples, _SAMPLE_PIXELS // max(1, cells)))
-        if torch.get_num_threads() == 1:
-            chunk = 1
+        # The samples run batched (chunked to bound memory): the layers after the first
+        # dropout at batch T are the floor of MC dropout, and a loop of small calls costs 4x
+        # it on a busy 2-core machine (each op's thread sync); see samples_per_call.
+        chunk = samples_per_call(samples, n * int(h.shape[-2] * h.shape[-1]))
         for s0 in range(0, samples, chunk):
             group = masks[s0 : s0 + chunk]
             c = len(group)
