@@ -18,13 +18,18 @@ weights, by
   module's own ``configure_optimizers`` (AdamW + one-cycle, stepped each step), over the same
   data module's loader; timed from building the loader to the last step.
 
-Rounds alternate plain, lightning, plain, lightning, … (a warm-up fit of each first, untimed),
-so drifting load hits both alike. Printed per configuration: median, min and max seconds per
-fit of each, the ratio of the medians and the min/median/max of the per-round ratios. Target:
-Lightning ≤ 1.05 × plain.
+Rounds alternate plain, lightning, plain, lightning, … after an untimed warm-up fit of each
+and a 3-step probe of the plain step time; with ``--rounds 0`` (default) as many rounds as the
+probe says fit in ``--minutes`` (2 to 5). Printed per configuration: median [min, max] seconds
+per fit of each, the ratio of the medians, the median [min, max] of the per-round ratios, the
+CPU-time ratio (a check when the machine is busy) and how far the two final weights differ
+(0: the same work). Target: Lightning ≤ 1.05 × plain. The default batches (lite 200² b4, lite
+400² b2, full 200² b2, full 400² b1) are smaller than training's 8 to keep the run near 12
+minutes on 2 cores; a cheaper step makes the same per-step overhead count for more.
 
-    PYTHONPATH=. .venv/bin/python -m benchmarks.lightning_overhead [--steps 200] [--rounds 3]
-        [--configs lite:200:8,lite:400:4,full:200:4,full:400:2] [--threads N] [--service-extras]
+    PYTHONPATH=. .venv/bin/python -m benchmarks.lightning_overhead [--steps 200] [--rounds 0]
+        [--minutes 12] [--configs lite:200:4,lite:400:2,full:200:2,full:400:1] [--threads N]
+        [--batches-per-epoch 10] [--service-extras]
 """
 
 from __future__ import annotations
