@@ -135,11 +135,27 @@ class _NonBottleneck:
         return self.c4(out)
 
 
-def _merge(branch: torch.Tensor, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    # Out of place: the first block's branch is cached and reused across samples.
-    if mask is None:
-        return torch.add(branch, x).relu_()
-    return torch.addcmul(x, branch, mask).relu_()
+def merge_samples(branch: torch.Tensor, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The first dropout block's output for ``c = len(mask) // n`` samples at once: ``relu(x +
+    branch * mask)`` with ``x`` and ``branch`` [n,C,H,W] broadcast over the samples (never
+    copied per sample) and ``mask`` [c·n,C,1,1], written sample-major into one channels-last
+    [c·n,C,H,W] tensor. (``Tensor.repeat`` would copy both inputs and return NCHW, so the first
+    layers after the split ran on the wrong memory format.)"""
+    n, channels, height, width = (int(v) for v in x.shape)
+    c = int(mask.shape[0]) // n
+    out = torch.empty(
+        (c * n, channels, height, width),
+        dtype=x.dtype,
+        device=x.device,
+        memory_format=torch.channels_last,
+    )
+    torch.addcmul(
+        x.unsqueeze(0),
+        branch.unsqueeze(0),
+        mask.view(c, n, channels, 1, 1),
+        out=out.view(c, n, channels, height, width),
+    )
+    return out.relu_()
 
 
 @dataclass(frozen=True)
@@ -228,6 +244,17 @@ Generators = torch.Generator | list[torch.Generator] | None
 # Samples per batched call: as many as keep (samples x images x cells at the first dropout's
 # resolution) under this, e.g. all 8 samples of one 400 x 400 frame (100 x 100 cells there).
 _SAMPLE_PIXELS = 8 * 100 * 100
+# On one thread a smaller working set: 4 samples of a 400² frame a call (the 8-sample batch
+# spills the caches, 1.1x the loop), every sample of a smaller frame at once (a loop of small
+# calls cost 2.3x the batch at 64², 1.4x at 200²; full ERFNet, CPU time, 2026-12-16).
+_SAMPLE_PIXELS_ONE_THREAD = 4 * 100 * 100
+
+
+def samples_per_call(samples: int, cells: int) -> int:
+    """How many MC samples one batched call of the layers after the first dropout runs, for
+    ``cells`` = images x cells at that layer's resolution (bounds memory and working set)."""
+    budget = _SAMPLE_PIXELS_ONE_THREAD if torch.get_num_threads() == 1 else _SAMPLE_PIXELS
+    return max(1, min(samples, budget // max(1, cells)))
 
 
 def _dropout_mask(
@@ -280,19 +307,15 @@ def fast_predict(
         ]
         skip = h
         cached_branch = split.branch(skip)
-        # With several threads the samples run as one batch (chunked to bound memory): the
-        # layers after the first dropout at batch T are the floor of MC dropout, and a loop of
-        # small calls costs 4x it on a busy 2-core machine (each op's thread sync). On one
-        # thread the loop's small working set wins (0.74x the batched floor): one at a time.
-        cells = n * int(h.shape[-2] * h.shape[-1])
-        chunk = max(1, min(samples, _SAMPLE_PIXELS // max(1, cells)))
-        if torch.get_num_threads() == 1:
-            chunk = 1
+        # The samples run batched (chunked to bound memory): the layers after the first
+        # dropout at batch T are the floor of MC dropout, and a loop of small calls costs 4x
+        # it on a busy 2-core machine (each op's thread sync); see samples_per_call.
+        chunk = samples_per_call(samples, n * int(h.shape[-2] * h.shape[-1]))
         for s0 in range(0, samples, chunk):
             group = masks[s0 : s0 + chunk]
             c = len(group)
             layer_masks = [torch.cat([m[i] for m in group]) for i in range(len(dropped))]
-            h = _merge(cached_branch.repeat(c, 1, 1, 1), skip.repeat(c, 1, 1, 1), layer_masks[0])
+            h = merge_samples(cached_branch, skip, layer_masks[0])
             k = 1
             for step in suffix:
                 if isinstance(step, _NonBottleneck) and step.p > 0:
