@@ -1,5 +1,6 @@
-"""The operator CLI: ``ipp serve | worker | db upgrade | token create|list|revoke | pretrain |
-history | profile show``, plus the commands of installed plugins (``ipp.commands`` entry points)."""
+"""The operator CLI: ``ipp serve | watch | worker | db upgrade | token create|list|revoke |
+pretrain | history | profile show``, plus the commands of installed plugins (``ipp.commands``
+entry points)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Annotated
 
+import httpx
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -87,6 +89,45 @@ def serve(
     finally:
         if supervisor is not None:
             supervisor.stop()
+
+
+@app.command()
+def watch(
+    env: Annotated[int, typer.Argument(help="Environment (area) id")],
+    url: Annotated[
+        str | None, typer.Option(help="The service (default: http://IPP_HOST:IPP_PORT)")
+    ] = None,
+    token: Annotated[
+        str | None, typer.Option(envvar="IPP_TOKEN", help="Bearer token (IPP_TOKEN)")
+    ] = None,
+    after: Annotated[int, typer.Option(help="Start after this event id (0: from the first)")] = 0,
+    once: Annotated[bool, typer.Option(help="Print what is there and exit")] = False,
+) -> None:
+    """Follow an area's live events: one line each, progress bars for labelling and training;
+    a dropped connection is resumed where it left off. Ctrl-C exits (status 130)."""
+    from service.watch import Watcher, WatchError
+
+    if not token:
+        console.print("[red]a token is needed: --token or IPP_TOKEN[/red]")
+        raise typer.Exit(2)
+    settings = _settings()
+    base = url or f"http://{settings.host}:{settings.port}"
+    watcher = Watcher(url=base, token=token, environment_id=env, console=console, after=after)
+    try:
+        if once:
+            watcher.once()
+        else:
+            watcher.follow()
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
+    except WatchError as exc:
+        console.print(f"[red]{exc}[/red]", markup=True, highlight=False)
+        raise typer.Exit(1) from None
+    except httpx.HTTPError as exc:
+        console.print(f"[red]{base}: {type(exc).__name__}: {exc}[/red]", highlight=False)
+        raise typer.Exit(1) from None
+    finally:
+        watcher.close()
 
 
 @app.command("worker")

@@ -21,9 +21,10 @@ Kinds (dotted, stable) and their data (ids included, so a client can fetch more)
 
 Ids come from the table's autoincrement key. On SQLite writers are serialised, so ids become
 visible in order. On PostgreSQL a transaction that took id 10 may commit after the one that
-took id 11; a reader therefore never passes a gap in the ids until the row after it is
-``GAP_GRACE_S`` old (a gap that old is a rolled-back transaction's), so a client resuming from
-the last id it saw loses nothing.
+took id 11; a reader therefore passes a gap in the ids only when it is final: no other
+transaction holds a write lock on the table (so each missing id was rolled back), or the
+row after the gap is ``GAP_GRACE_S`` old. A client resuming from the last id it saw loses
+nothing.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from service.core.models import Event, Job, Mission, utcnow
@@ -144,6 +145,25 @@ def last_event_id(session: Session) -> int:
     return int(session.scalar(select(Event.id).order_by(Event.id.desc()).limit(1)) or 0)
 
 
+def _settled_up_to(session: Session) -> int | None:
+    """An id up to which every missing id is final (rolled back), or None when unknown.
+
+    PostgreSQL: when no other transaction holds a write lock on the table (one that inserted
+    an event holds it until it ends), every id allocated so far is committed or gone, so the
+    gaps below the newest visible id are final. SQLite has one writer and reuses a rolled-back
+    rowid, so its ids have no gaps: the answer is None there (the grace rule never bites)."""
+    if session.get_bind().dialect.name != "postgresql":
+        return None
+    quiet, newest = session.execute(
+        text(
+            "SELECT NOT EXISTS (SELECT 1 FROM pg_locks WHERE locktype = 'relation' "
+            "AND relation = 'event'::regclass AND mode = 'RowExclusiveLock' "
+            "AND pid <> pg_backend_pid()), (SELECT max(id) FROM event)"
+        )
+    ).one()
+    return int(newest or 0) if quiet else None
+
+
 def events_after(
     session: Session,
     after_id: int,
@@ -155,6 +175,7 @@ def events_after(
     """Up to ``limit`` events with an id above ``after_id`` (of one area, if given), in id
     order, stopping before a gap in the ids that may still fill (see the module docstring)."""
     now = now or utcnow()
+    settled = _settled_up_to(session)  # asked before the rows are read (see its docstring)
     cursor, found = after_id, list[Event]()
     while len(found) < limit:
         rows = session.scalars(
@@ -162,7 +183,9 @@ def events_after(
         ).all()
         stopped = False
         for row in rows:
-            if row.id != cursor + 1 and (now - row.created_at).total_seconds() < GAP_GRACE_S:
+            gap = row.id != cursor + 1
+            final = settled is not None and row.id - 1 <= settled
+            if gap and not final and (now - row.created_at).total_seconds() < GAP_GRACE_S:
                 stopped = True  # a transaction with a lower id may not have committed yet
                 break
             cursor = row.id

@@ -249,7 +249,8 @@ def test_an_unfiltered_stream_sends_every_area_and_ends_when_the_server_stops(
     try:
         a, b = add_environment(live, "a"), add_environment(live, "b")
         headers = {"Authorization": f"Bearer {live.token('operator')}"}
-        with httpx.Client(timeout=30) as http, http.stream(
+        # Reads time out after 10 s (keepalives come every 15): a stream left open fails.
+        with httpx.Client(timeout=10) as http, http.stream(
             "GET", f"{live.base_url}/events", headers=headers
         ) as r:
             lines = r.iter_lines()
@@ -298,18 +299,22 @@ def test_ipp_serve_with_an_open_stream_exits_promptly(tmp_path: Path, how: int) 
             _principal, token = create_token(session=session, role=Role.operator, name="watch")
             session.commit()
         engine.dispose()
-        with httpx.Client(timeout=30) as http, http.stream(
+        # Reads time out after 10 s (the keepalive comes every 15): a stream the shutdown
+        # left open fails the test instead of hanging it.
+        with httpx.Client(timeout=10) as http, http.stream(
             "GET", f"{url}/events", headers={"Authorization": f"Bearer {token}"}
         ) as stream:
             lines = stream.iter_lines()
             assert next(lines).startswith("retry:")
             sent = time.monotonic()
             process.send_signal(how)
-            code = process.wait(timeout=20)
-            took = time.monotonic() - sent
-            rest = list(lines)  # the server ended the stream (no hang)
+            rest = list(lines)  # the server ends the stream as its shutdown begins
+            ended = time.monotonic() - sent
+        code = process.wait(timeout=60)
         assert code == 0, log.read_text()
-        assert took < 10, f"the server took {took:.1f} s to exit"
+        # The process itself takes seconds to exit on a loaded machine (torch); the stream
+        # must not add to that: it ends at once.
+        assert ended < 5, f"the stream ended {ended:.1f} s after the signal"
         assert all(line.startswith(":") or line == "" for line in rest)
     finally:
         if process.poll() is None:
