@@ -187,9 +187,11 @@ class Watcher:
             if done:
                 return printed
 
-    def follow(self, *, max_reconnects: int | None = None) -> None:
-        """Print events as they come, with progress bars, until interrupted; a dropped
-        connection is resumed from the last event seen."""
+    def follow(self, *, max_reconnects: int | None = None, max_events: int | None = None) -> None:
+        """Print events as they come, with progress bars, until interrupted (or
+        ``max_events`` were printed); a dropped connection is resumed from the last event
+        seen."""
+        printed = 0
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn())
         with Progress(*columns, console=self.console, transient=True) as progress:
             bars = Bars(progress)
@@ -200,6 +202,9 @@ class Watcher:
                         failures = 0
                         progress.console.print(line(event), highlight=False, markup=False)
                         bars.update(event)
+                        printed += 1
+                        if max_events is not None and printed >= max_events:
+                            return
                 except httpx.TransportError as exc:
                     reason = f"{type(exc).__name__}: {exc}"
                 else:
