@@ -144,3 +144,31 @@ def test_postgres_never_passes_an_id_still_in_flight_and_passes_a_rolled_back_on
     finally:
         with engine.begin() as conn:
             conn.execute(delete(Event).where(Event.environment_id.is_(None)))
+
+
+def test_the_queue_tells_each_job_transition(db_session: Session) -> None:
+    env_id = area(db_session, "a")
+    stale = queue.enqueue(db_session, kind="train", environment_id=env_id, max_attempts=2)
+    for attempt in (1, 2):
+        claimed = queue.claim(db_session, worker=f"w{attempt}")
+        assert claimed is not None
+        claimed.heartbeat_at = claimed.heartbeat_at - dt.timedelta(seconds=120)
+        db_session.flush()
+        queue.requeue_stale(db_session, stale_after_s=60)
+    waiting = queue.enqueue(db_session, kind="rebuild_maps", environment_id=env_id)
+    queue.cancel(db_session, waiting)
+    done = queue.enqueue(db_session, kind="pretrain", environment_id=env_id)
+    assert queue.claim(db_session, worker="w3") is not None
+    assert queue.finish(db_session, done.id, "w3", status="succeeded", result={})
+    assert not queue.finish(db_session, done.id, "w3", status="failed")  # not held: no event
+    db_session.flush()
+    later = utcnow() + dt.timedelta(seconds=GAP_GRACE_S)
+    told = [(e.kind, e.data.get("job_id"), e.data.get("attempt"), e.data.get("retry"))
+            for e in events_after(db_session, 0, env_id, 100, now=later).events]
+    s, w, d = stale.id, waiting.id, done.id
+    assert told == [
+        ("job.queued", s, None, None), ("job.started", s, 1, None), ("job.queued", s, None, True),
+        ("job.started", s, 2, None), ("job.failed", s, None, None),
+        ("job.queued", w, None, None), ("job.cancelled", w, None, None),
+        ("job.queued", d, None, None), ("job.started", d, 1, None), ("job.finished", d, None, None),
+    ]

@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+from service.core.events import events_after
 from service.core.migrate import upgrade
 from service.core.models import Environment, Evaluation, Job, MapSnapshot, Mission, ModelVersion
 from service.core.settings import Settings
@@ -127,6 +128,28 @@ def test_train_evaluate_promote_rebuild(file_settings: Settings,
         assert mission is not None and mission.status == "done"
         (row,) = history_rows(session, env)
         assert row.miou == evaluation.miou and row.mission_index == 1
+        # The live events of it all, in order, each from the transaction of its change.
+        told = [(e.kind, e.data) for e in events_after(session, 0, env.id, 1000).events]
+    kinds = [k for k, _ in told]
+    assert kinds[:2] == ["job.queued", "job.started"]
+    epochs = [d for k, d in told if k == "job.epoch"]
+    assert [d["epoch"] for d in epochs] == list(range(len(epochs))) and epochs
+    assert all(d["job_id"] == job.id and d["epochs"] == train.progress.get("max_epochs", d["epochs"])
+               for d in epochs)
+    assert epochs[-1]["val_miou"] is None or 0.0 <= epochs[-1]["val_miou"] <= 1.0
+    (promoted,) = [d for k, d in told if k == "model.promoted"]
+    assert promoted == {"model_version_id": version.id, "version": version.version,
+                        "val_miou": version.val_miou, "job_id": job.id}
+    queued = [d for k, d in told if k == "job.queued"]
+    assert [d["job_kind"] for d in queued] == ["train", "rebuild_maps"]
+    assert ("job.finished", {"job_id": job.id, "job_kind": "train", "error": None}) in told
+    (rebuilt,) = [d for k, d in told if k == "maps.rebuilt"]
+    assert rebuilt["job_id"] == rebuild.id and rebuilt["model_version_id"] == version.id
+    assert kinds[-2:] == ["mission.status", "job.finished"]  # done, then the rebuild ends
+    assert told[-2][1] == {"mission_id": seeded.mission_id, "status": "done"}
+    order = [kinds.index(k) for k in ("job.started", "job.epoch", "model.promoted",
+                                      "maps.rebuilt")]
+    assert order == sorted(order)
 
 
 @pytest.mark.slow
@@ -146,6 +169,10 @@ def test_failing_job_records_error_and_keeps_the_model(
         assert env is not None and env.current_model_id is None
         mission = session.get(Mission, seeded.mission_id)
         assert mission is not None and mission.status == "failed"
+        told = [(e.kind, e.data) for e in events_after(session, 0, env.id, 100).events]
+    assert [k for k, _ in told] == ["job.queued", "job.started", "job.failed", "mission.status"]
+    assert told[2][1]["error"].startswith("ValueError: environment")
+    assert told[3][1] == {"mission_id": seeded.mission_id, "status": "failed"}
 
 
 @pytest.mark.slow
