@@ -135,12 +135,14 @@ def create_app(
         lifespan=lifespan,
     )
     install_error_handlers(app)
-    from service.api import environments, jobs, missions, pretraining
+    from service.api import console, environments, jobs, missions, models, pretraining
 
     app.include_router(environments.router)
     app.include_router(missions.router)
     app.include_router(jobs.router)
     app.include_router(pretraining.router)
+    app.include_router(models.router)
+    app.include_router(console.router)
     for router in plugin_routers():
         app.include_router(router)
 

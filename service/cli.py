@@ -3,6 +3,7 @@ history | profile show``, plus the commands of installed plugins (``ipp.commands
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
 import os
@@ -11,7 +12,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
@@ -20,6 +21,9 @@ from sqlalchemy.orm import Session
 
 from service.core.errors import AppError
 from service.core.settings import Settings
+
+if TYPE_CHECKING:
+    from service.core.schemas import HistoryRow, ModelActivationOut
 
 app = typer.Typer(
     help="IPP ground station: semi-supervised active learning for UAV missions.",
@@ -272,13 +276,15 @@ def history(
     """The per-mission mIoU history of an area as a table (and a plot)."""
     from service.core.db import engine_from_settings, make_sessionmaker
     from service.core.lookup import get_environment
-    from service.learning.history import rows
+    from service.learning.history import activation_rows, rows
 
     settings = _settings()
     engine = engine_from_settings(settings)
     try:
         with make_sessionmaker(engine)() as session:
             history_rows = rows(session, get_environment(session, env))
+            # Promotions are the rows themselves; rollbacks and activations go between them.
+            changes = [a for a in activation_rows(session, env) if a.reason != "promoted"]
     except AppError as exc:
         console.print(f"[red]{exc.detail}[/red]")
         raise typer.Exit(2) from None
@@ -295,7 +301,20 @@ def history(
         "accuracy",
     ):
         table.add_column(column, justify="right")
-    for r in history_rows:
+    for r, change in _between(history_rows, changes):
+        if change is not None:
+            table.add_row(
+                "-",
+                f"v{change.version}",
+                f"[yellow]{change.reason} from v{change.previous_version} "
+                f"by {change.principal} at {change.created_at:%Y-%m-%d %H:%M:%S}[/yellow]",
+                "",
+                "",
+                "",
+                "",
+            )
+            continue
+        assert r is not None
         table.add_row(
             str(r.mission_index or "-"),
             f"v{r.model_version}",
@@ -314,6 +333,17 @@ def history(
 
         plot_history(history_rows, plot)
         console.print(f"plot written to {plot}")
+
+
+def _between(
+    history_rows: list[HistoryRow], changes: list[ModelActivationOut]
+) -> list[tuple[HistoryRow | None, ModelActivationOut | None]]:
+    """History rows and model changes in the order they happened (by time)."""
+    merged: list[tuple[dt.datetime, int, HistoryRow | None, ModelActivationOut | None]] = [
+        (r.evaluated_at, 0, r, None) for r in history_rows
+    ] + [(c.created_at, 1, None, c) for c in changes]
+    merged.sort(key=lambda item: (item[0], item[1]))
+    return [(r, c) for _, _, r, c in merged]
 
 
 @profile_app.command("show")

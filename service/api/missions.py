@@ -9,12 +9,15 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Response, UploadFile
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
+from sqlalchemy import select
+from sqlalchemy.orm import defer
 
 from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core import lookup
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
 from service.core.images import inspect_png, sha256
-from service.core.models import Frame
+from service.core.models import Frame, Mission
 from service.core.schemas import (
     MAX_CAMERA_PX,
     FrameMeta,
@@ -59,6 +62,33 @@ def create_mission(
     vehicle_id = who.id if who.role == "vehicle" else None
     mission = missions.create_mission(session=session, env=env, spec=spec, vehicle_id=vehicle_id)
     return missions.mission_out(session, mission)
+
+
+@router.get("/environments/{env_id}/missions", responses=PAGE_RESPONSES)
+def list_missions(
+    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+) -> list[MissionOut]:
+    """The area's missions, oldest first: status, budget used, frames, labelling progress
+    (`tasks_done` of `tasks`); one page at a time."""
+    env = lookup.get_environment(session, env_id)
+    query = select(Mission).where(Mission.environment_id == env.id).order_by(Mission.id)
+    return [missions.mission_out(session, m) for m in paging.of_query(session, query)]
+
+
+@router.get("/missions/{mission_id}/frames", responses=PAGE_RESPONSES)
+def list_frames(
+    mission_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+) -> list[FrameOut]:
+    """The mission's frames in the order they were stored, with their poses (the flown
+    path); one page at a time."""
+    mission = lookup.get_mission(session, mission_id)
+    query = (
+        select(Frame)
+        .options(defer(Frame.image_png))  # the poses, not the pictures
+        .where(Frame.mission_id == mission.id)
+        .order_by(Frame.id)
+    )
+    return [frame_out(f) for f in paging.of_query(session, query)]
 
 
 @router.get("/missions/{mission_id}")

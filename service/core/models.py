@@ -169,6 +169,23 @@ class ModelVersion(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
+class ModelActivation(Base):
+    """A change of an area's current model: a promotion after training, or an operator's
+    activation of a stored version (``rollback`` to an earlier one, ``activate`` a later)."""
+
+    __tablename__ = "model_activation"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    environment_id: Mapped[int] = mapped_column(ForeignKey("environment.id"), index=True)
+    model_version_id: Mapped[int] = mapped_column(ForeignKey("model_version.id"))
+    previous_model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_version.id"))
+    reason: Mapped[str] = mapped_column(String(20))  # promoted | rollback | activate
+    # Who made it current: the operator; None for a promotion by a worker's training job.
+    principal_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
+    # The job that made the version (promotion) or rebuilds the maps with it (activation).
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("job.id"))
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+
 class LabelTask(Base):
     """One per waypoint frame: sparse pixel queries, or one dense mask."""
 

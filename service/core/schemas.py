@@ -274,3 +274,30 @@ class HistoryRow(BaseModel):
     mission_started_at: dt.datetime | None
     mission_completed_at: dt.datetime | None
     evaluated_at: dt.datetime
+
+
+class ModelVersionOut(BaseModel):
+    id: int
+    environment_id: int
+    version: int
+    parent_id: int | None
+    job_id: int | None
+    val_miou: float | None
+    width: str
+    created_at: dt.datetime
+    current: bool = Field(description="whether this is the area's current model")
+
+
+class ModelActivationOut(BaseModel):
+    id: int
+    environment_id: int
+    model_version_id: int
+    version: int = Field(description="the activated model's version number")
+    previous_model_version_id: int | None
+    previous_version: int | None
+    reason: Literal["promoted", "rollback", "activate"]
+    principal: str | None = Field(description="who activated it; null for a promotion")
+    job_id: int | None = Field(
+        description="the training that made it (promoted) or the map rebuild it queued"
+    )
+    created_at: dt.datetime

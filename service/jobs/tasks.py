@@ -229,7 +229,11 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
         with unit_of_work(sessions) as session:
             live = session.get(Mission, mission.id, with_for_update=True)
             session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
-            if live is not None and live.status == "training":
+            # A rebuild after a training finishes the mission it trained on (a hand-queued
+            # run's: the newest); one queued by an operator's activation must not end a
+            # training still under way.
+            after_training = not (job.payload or {}).get("activation_id")
+            if after_training and live is not None and live.status == "training":
                 live.status = "done"
     return {"frames": fused, "pseudo_frames": len(pseudo)}
 

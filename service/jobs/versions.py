@@ -12,7 +12,9 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import retry_transaction
-from service.core.models import Environment, Evaluation, Job, ModelVersion
+from service.core.errors import Conflict, NotFound, Unprocessable
+from service.core.models import Environment, Evaluation, Job, ModelActivation, ModelVersion
+from service.core.queue import enqueue
 from service.core.settings import Settings
 from service.learning.data import LabelledImage
 from service.learning.train import EvalResult, evaluate
@@ -65,6 +67,65 @@ def store_model_version(
     session.add(row)
     session.flush()
     return row
+
+
+def activate_version(
+    session: Session,
+    env: Environment,
+    model_version_id: int,
+    *,
+    principal_id: int,
+    max_attempts: int,
+) -> ModelActivation:
+    """Make a stored version of ``env`` (locked by the caller) its current model: an
+    earlier one is a rollback, a later one is ``activate``. Queues the ``rebuild_maps`` job
+    the promotion after a training queues, so the maps (and the pseudo labels the next
+    training reads) are made with it; the activation row is written in the same transaction.
+    404: unknown id; 422: a version of another area; 409: it is current already, or its
+    checkpoint is gone (the runtime could not load it)."""
+    version = session.get(ModelVersion, model_version_id)
+    if version is None:
+        raise NotFound(f"Model version {model_version_id} does not exist.")
+    if version.environment_id != env.id:
+        raise Unprocessable(
+            f"Model version {model_version_id} belongs to environment "
+            f"{version.environment_id}, not to environment {env.id}."
+        )
+    if env.current_model_id == version.id:
+        raise Conflict(
+            f"Model version {model_version_id} (v{version.version}) is the current model "
+            f"of environment {env.id} already."
+        )
+    if not Path(version.checkpoint_path).is_file():
+        raise Conflict(
+            f"The checkpoint of model version {model_version_id} (v{version.version}) is "
+            f"missing ({version.checkpoint_path}); it can't be served."
+        )
+    previous = session.get(ModelVersion, env.current_model_id) if env.current_model_id else None
+    reason = (
+        "rollback" if previous is not None and version.version < previous.version else "activate"
+    )
+    activation = ModelActivation(
+        environment_id=env.id,
+        model_version_id=version.id,
+        previous_model_version_id=env.current_model_id,
+        reason=reason,
+        principal_id=principal_id,
+    )
+    session.add(activation)
+    session.flush()
+    rebuild = enqueue(
+        session,
+        kind="rebuild_maps",
+        environment_id=env.id,
+        mission_id=None,
+        payload={"model_version_id": version.id, "activation_id": activation.id},
+        max_attempts=max_attempts,
+    )
+    activation.job_id = rebuild.id
+    env.current_model_id = version.id
+    session.flush()
+    return activation
 
 
 def init_checkpoint(session: Session, settings: Settings, env: Environment) -> Path | None:
@@ -168,6 +229,15 @@ def evaluate_and_promote(
             job_id=job.id,
             val_miou=val_miou,
             parent_id=parent_id,
+        )
+        session.add(
+            ModelActivation(
+                environment_id=locked.id,
+                model_version_id=row.id,
+                previous_model_version_id=locked.current_model_id,
+                reason="promoted",
+                job_id=job.id,
+            )
         )
         locked.current_model_id = row.id
         if pretrained:

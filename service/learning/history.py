@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, aliased
 
-from service.core.models import Environment, Evaluation, Frame, Mission, ModelVersion
-from service.core.schemas import HistoryRow, from_row
+from service.core.models import (
+    Environment,
+    Evaluation,
+    Frame,
+    Mission,
+    ModelActivation,
+    ModelVersion,
+    Principal,
+)
+from service.core.schemas import HistoryRow, ModelActivationOut, from_row
 
 
 def rows(session: Session, env: Environment) -> list[HistoryRow]:
@@ -38,4 +46,39 @@ def rows(session: Session, env: Environment) -> list[HistoryRow]:
             evaluated_at=evaluation.created_at,
         )
         for evaluation, version, mission in result
+    ]
+
+
+def activation_rows(
+    session: Session,
+    env_id: int,
+    *,
+    offset: int = 0,
+    limit: int | None = None,
+    activation_id: int | None = None,
+) -> list[ModelActivationOut]:
+    """The area's activations, oldest first (promotions after training included)."""
+    current, previous = aliased(ModelVersion), aliased(ModelVersion)
+    query = (
+        select(ModelActivation, current.version, previous.version, Principal.name)
+        .join(current, ModelActivation.model_version_id == current.id)
+        .outerjoin(previous, ModelActivation.previous_model_version_id == previous.id)
+        .outerjoin(Principal, ModelActivation.principal_id == Principal.id)
+        .where(ModelActivation.environment_id == env_id)
+        .order_by(ModelActivation.id)
+        .offset(offset)
+    )
+    if limit is not None:
+        query = query.limit(limit)
+    if activation_id is not None:
+        query = query.where(ModelActivation.id == activation_id)
+    return [
+        from_row(
+            ModelActivationOut,
+            row,
+            version=version,
+            previous_version=previous_version,
+            principal=name,
+        )
+        for row, version, previous_version, name in session.execute(query).all()
     ]

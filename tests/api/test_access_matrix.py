@@ -55,6 +55,14 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/labeling/tasks/{task_id}/image"): frozenset({"annotator", "operator"}),
     ("GET", "/labeling/progress"): frozenset({"annotator", "operator"}),
     ("GET", "/missions/{mission_id}/labels"): OP,
+    ("GET", "/environments/{env_id}/missions"): ANY,
+    ("GET", "/missions/{mission_id}/frames"): ANY,
+    ("GET", "/environments/{env_id}/model-versions"): ANY,
+    ("POST", "/environments/{env_id}/model-versions/{model_version_id}/activate"): OP,
+    ("GET", "/environments/{env_id}/model-activations"): ANY,
+    ("GET", "/console"): PUBLIC,
+    ("GET", "/console/"): PUBLIC,
+    ("GET", "/console/static/{name}"): PUBLIC,
 }
 
 # Columns without a role: (name, make the Authorization header from a valid token).
@@ -68,7 +76,8 @@ BAD_HEADERS: dict[str, Callable[[str], Headers]] = {
 
 
 # Routes left out of the OpenAPI schema (the annotator page and its files).
-HIDDEN = [("GET", "/labeling"), ("GET", "/labeling/"), ("GET", "/labeling/static/{name}")]
+HIDDEN = [("GET", "/labeling"), ("GET", "/labeling/"), ("GET", "/labeling/static/{name}"),
+          ("GET", "/console"), ("GET", "/console/"), ("GET", "/console/static/{name}")]
 
 
 def routes(client: TestClient) -> list[tuple[str, str]]:
@@ -97,7 +106,7 @@ def ids(client: TestClient, operator: Headers, db_sessions: sessionmaker[Session
         session.commit()
     return {"env_id": env["id"], "mission_id": mission["id"], "frame_id": frame["id"],
             "run_id": run["id"], "task_id": seeded.task_ids[0], "layer": "semantics",
-            "name": "app.js"}
+            "name": "app.js", "model_version_id": 1}
 
 
 def call(client: TestClient, method: str, path: str, ids: dict[str, Any], headers: Headers) -> Any:

@@ -1,0 +1,36 @@
+"""The operator's console: one static page (plain HTML, JS and CSS, no build step) that
+signs in with a bearer token and drives the REST API and the live events from the browser."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import APIRouter
+from fastapi.responses import FileResponse, RedirectResponse
+
+from service.core.errors import NotFound
+
+router = APIRouter(include_in_schema=False)
+
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static" / "console"
+STATIC_TYPES = {"console.js": "text/javascript", "console.css": "text/css"}
+
+
+@router.get("/console")
+def console_redirect() -> RedirectResponse:
+    return RedirectResponse("/console/")
+
+
+@router.get("/console/")
+def console_page() -> FileResponse:
+    """The page; it asks for an operator token and talks to the API."""
+    return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+
+@router.get("/console/static/{name}")
+def console_static(name: str) -> FileResponse:
+    # Only the page's own files, by name: no path from the URL ever reaches the filesystem.
+    media_type = STATIC_TYPES.get(name)
+    if media_type is None:
+        raise NotFound(f"No console file {name!r}; there are {sorted(STATIC_TYPES)}.")
+    return FileResponse(STATIC_DIR / name, media_type=media_type)

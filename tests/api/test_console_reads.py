@@ -1,0 +1,59 @@
+"""The reads the operator's console adds: an area's missions, a mission's frame poses (the
+flown path), and the console page with its files, served by the service itself."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+
+pytestmark = pytest.mark.postgres
+
+
+def test_missions_and_frame_poses_are_listed_in_order(
+    client: TestClient, operator: dict[str, str], vehicle: dict[str, str]
+) -> None:
+    env = client.post("/environments", json=TINY_ENV, headers=operator).json()
+    first = client.post(f"/environments/{env['id']}/missions", json=TINY_MISSION,
+                        headers=vehicle).json()
+    poses = [(14.4, 14.4), (30.0, 20.5), (41.0, 60.0)]
+    for seq, (x, y) in enumerate(poses):
+        kind = "waypoint" if seq != 1 else "in_between"
+        stored = client.post(f"/missions/{first['id']}/frames", headers=vehicle,
+                             files={"image": ("f.png", png(seed=seq), "image/png")},
+                             data={"meta": meta(seq, x=x, y=y, kind=kind)})
+        assert stored.status_code == 201, stored.text
+    client.post(f"/missions/{first['id']}/complete", headers=vehicle)
+
+    listed = client.get(f"/environments/{env['id']}/missions", headers=operator)
+    assert listed.status_code == 200
+    (mission,) = listed.json()
+    assert mission["id"] == first["id"] and mission["frames"] == 3
+    assert mission["waypoint_frames"] == 2 and mission["status"] != "flying"
+
+    frames = client.get(f"/missions/{first['id']}/frames", headers=operator)
+    assert frames.status_code == 200
+    assert [(f["pose"]["x"], f["pose"]["y"]) for f in frames.json()] == poses
+    assert [f["kind"] for f in frames.json()] == ["waypoint", "in_between", "waypoint"]
+    page = client.get(f"/missions/{first['id']}/frames", params={"limit": 2},
+                      headers=operator)
+    assert len(page.json()) == 2 and "offset=2" in page.headers["link"]
+
+    assert client.get("/missions/999999/frames", headers=operator).status_code == 404
+    missing = client.get("/environments/999999/missions", headers=operator)
+    assert missing.status_code == 404 and "Environment 999999" in missing.json()["detail"]
+
+
+def test_the_console_page_and_its_files_are_served(client: TestClient) -> None:
+    page = client.get("/console/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "/console/static/console.js" in page.text
+    assert client.get("/console", follow_redirects=False).status_code == 307
+    script = client.get("/console/static/console.js")
+    assert script.status_code == 200 and "text/javascript" in script.headers["content-type"]
+    assert "Authorization" in script.text  # every call the page makes carries the token
+    style = client.get("/console/static/console.css")
+    assert style.status_code == 200 and "text/css" in style.headers["content-type"]
+    unknown = client.get("/console/static/..%2Fconsole.py")
+    assert unknown.status_code == 404 and unknown.json()["error"] == "NotFound"

@@ -1,0 +1,226 @@
+"""Model versions and rollback: list an area's versions, make an earlier (or later) one
+current, which queues the map rebuild with it and is recorded; promotions are recorded too;
+the refusals name what was wrong and change nothing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.core.models import Environment, Job, ModelActivation, ModelVersion
+from service.core.settings import Settings
+from service.jobs.versions import JobRun, LabelsUsed, evaluate_and_promote
+from service.perception.registry import initial_model, save_checkpoint
+from service.profiles import settings_profile
+from tests.helpers import TINY_ENV, db_state
+
+pytestmark = pytest.mark.postgres
+
+
+def _area(client: TestClient, operator: dict[str, str], name: str = "field") -> int:
+    response = client.post("/environments", json={**TINY_ENV, "name": name}, headers=operator)
+    assert response.status_code == 201, response.text
+    return int(response.json()["id"])
+
+
+def _versions(
+    sessions: sessionmaker[Session], settings: Settings, env_id: int, count: int
+) -> list[int]:
+    """``count`` stored versions of the area (real checkpoints of distinct fresh models, as
+    a training stores them), the last one current; their ids, oldest first."""
+    ids = []
+    with sessions() as session:
+        parent = None
+        for version in range(count):
+            path = settings.checkpoints_dir / f"env{env_id}-v{version}.ckpt"
+            save_checkpoint(initial_model("tiny", 7, seed=100 + version), path)
+            row = ModelVersion(
+                environment_id=env_id,
+                version=version,
+                parent_id=parent,
+                checkpoint_path=str(path),
+                width="tiny",
+                val_miou=0.1 * (version + 1),
+            )
+            session.add(row)
+            session.flush()
+            parent = row.id
+            ids.append(row.id)
+        env = session.get(Environment, env_id)
+        assert env is not None
+        env.current_model_id = ids[-1]
+        session.commit()
+    return ids
+
+
+def test_versions_are_listed_with_the_current_one_marked_and_paged(
+    client: TestClient, operator: dict[str, str], db_sessions: sessionmaker[Session],
+    settings: Settings,
+) -> None:
+    env_id = _area(client, operator)
+    ids = _versions(db_sessions, settings, env_id, 3)
+    listed = client.get(f"/environments/{env_id}/model-versions", headers=operator)
+    assert listed.status_code == 200
+    body = listed.json()
+    assert [v["id"] for v in body] == ids
+    assert [v["version"] for v in body] == [0, 1, 2]
+    assert [v["current"] for v in body] == [False, False, True]
+    assert [v["parent_id"] for v in body] == [None, ids[0], ids[1]]
+    assert body[1]["val_miou"] == pytest.approx(0.2) and body[1]["width"] == "tiny"
+    page = client.get(
+        f"/environments/{env_id}/model-versions", params={"limit": 2}, headers=operator
+    )
+    assert [v["id"] for v in page.json()] == ids[:2]
+    assert 'rel="next"' in page.headers["link"] and "offset=2" in page.headers["link"]
+
+
+def test_rollback_makes_the_earlier_version_current_and_queues_the_rebuild(
+    client: TestClient, operator: dict[str, str], db_sessions: sessionmaker[Session],
+    settings: Settings,
+) -> None:
+    env_id = _area(client, operator)
+    ids = _versions(db_sessions, settings, env_id, 3)
+    runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    with db_sessions() as session:
+        env = session.get(Environment, env_id)
+        assert env is not None
+        assert runtime.model(session, env)[0] == ids[2]  # serving v2 before
+
+    response = client.post(
+        f"/environments/{env_id}/model-versions/{ids[0]}/activate", headers=operator
+    )
+    assert response.status_code == 200, response.text
+    activation = response.json()
+    assert activation["reason"] == "rollback"
+    assert (activation["model_version_id"], activation["version"]) == (ids[0], 0)
+    assert (activation["previous_model_version_id"], activation["previous_version"]) == (
+        ids[2], 2,
+    )
+    assert activation["principal"].startswith("operator-")
+
+    got = client.get(f"/environments/{env_id}", headers=operator).json()
+    assert got["current_model_version"] == 0
+    listed = client.get(f"/environments/{env_id}/model-versions", headers=operator).json()
+    assert [v["current"] for v in listed] == [True, False, False]
+    with db_sessions() as session:
+        job = session.get(Job, activation["job_id"])
+        assert job is not None and (job.kind, job.status) == ("rebuild_maps", "queued")
+        assert job.environment_id == env_id and job.mission_id is None
+        assert job.payload == {"model_version_id": ids[0], "activation_id": activation["id"]}
+        env = session.get(Environment, env_id)
+        assert env is not None
+        # the process's registry serves the activated version from the next request on
+        version, model = runtime.model(session, env)
+        assert version == ids[0]
+        expected = initial_model("tiny", 7, seed=100)
+        for mine, theirs in zip(model.parameters(), expected.parameters(), strict=True):
+            assert bool((mine.detach().cpu() == theirs.detach()).all())
+
+    # roll forward again: "activate", recorded after the rollback
+    forward = client.post(
+        f"/environments/{env_id}/model-versions/{ids[1]}/activate", headers=operator
+    )
+    assert forward.status_code == 200 and forward.json()["reason"] == "activate"
+    record = client.get(f"/environments/{env_id}/model-activations", headers=operator)
+    assert record.status_code == 200
+    assert [(a["reason"], a["previous_version"], a["version"]) for a in record.json()] == [
+        ("rollback", 2, 0),
+        ("activate", 0, 1),
+    ]
+    page = client.get(
+        f"/environments/{env_id}/model-activations", params={"limit": 1, "offset": 1},
+        headers=operator,
+    )
+    assert [a["version"] for a in page.json()] == [1] and "link" not in page.headers
+
+
+def _refused(client: TestClient, path: str, headers: dict[str, str],
+             sessions: sessionmaker[Session]) -> tuple[int, dict[str, Any]]:
+    with sessions() as session:
+        before = db_state(session)
+    response = client.post(path, headers=headers)
+    with sessions() as session:
+        assert db_state(session) == before  # a refusal changes nothing
+    return response.status_code, response.json()
+
+
+def test_refusals_name_the_version_and_change_nothing(
+    client: TestClient, operator: dict[str, str], annotator: dict[str, str],
+    vehicle: dict[str, str], db_sessions: sessionmaker[Session], settings: Settings,
+) -> None:
+    env_id = _area(client, operator)
+    other_id = _area(client, operator, name="other")
+    ids = _versions(db_sessions, settings, env_id, 2)
+    other = _versions(db_sessions, settings, other_id, 1)
+
+    status, body = _refused(
+        client, f"/environments/{env_id}/model-versions/{ids[1]}/activate", operator, db_sessions
+    )
+    assert status == 409 and body["error"] == "Conflict"
+    assert f"Model version {ids[1]} (v1) is the current model" in body["detail"]
+
+    status, body = _refused(
+        client, f"/environments/{env_id}/model-versions/{other[0]}/activate", operator,
+        db_sessions,
+    )
+    assert status == 422 and body["error"] == "Unprocessable"
+    assert f"Model version {other[0]} belongs to environment {other_id}" in body["detail"]
+
+    status, body = _refused(
+        client, f"/environments/{env_id}/model-versions/999999/activate", operator, db_sessions
+    )
+    assert status == 404 and "Model version 999999 does not exist" in body["detail"]
+
+    status, body = _refused(
+        client, f"/environments/999999/model-versions/{ids[0]}/activate", operator, db_sessions
+    )
+    assert status == 404 and "Environment 999999" in body["detail"]
+
+    for who in (annotator, vehicle):
+        status, body = _refused(
+            client, f"/environments/{env_id}/model-versions/{ids[0]}/activate", who,
+            db_sessions,
+        )
+        assert status == 403 and body["error"] == "Forbidden"
+
+    (settings.checkpoints_dir / f"env{env_id}-v0.ckpt").unlink()  # v0's file is gone
+    status, body = _refused(
+        client, f"/environments/{env_id}/model-versions/{ids[0]}/activate", operator, db_sessions
+    )
+    assert status == 409 and "checkpoint of model version" in body["detail"]
+
+
+def test_a_promotion_after_training_is_recorded(
+    client: TestClient, operator: dict[str, str], db_sessions: sessionmaker[Session],
+    settings: Settings, tmp_path: Path,
+) -> None:
+    env_id = _area(client, operator)
+    ids = _versions(db_sessions, settings, env_id, 1)
+    with db_sessions() as session:
+        job = Job(kind="train", environment_id=env_id, status="running", payload={},
+                  progress={}, result={})
+        session.add(job)
+        session.commit()
+        env = session.get(Environment, env_id)
+        assert env is not None
+        session.expunge_all()
+    checkpoint = tmp_path / "fitted.ckpt"
+    save_checkpoint(initial_model("tiny", 7, seed=7), checkpoint)
+    run = JobRun(settings, settings_profile(settings), db_sessions, job, lambda _p: None)
+    promoted = evaluate_and_promote(
+        run, env, checkpoint, test=[], val_miou=0.5, parent_id=ids[0], labels=LabelsUsed()
+    )
+    with db_sessions() as session:
+        (row,) = session.scalars(select(ModelActivation)).all()
+        assert (row.model_version_id, row.previous_model_version_id) == (
+            promoted.model_version_id, ids[0],
+        )
+        assert (row.reason, row.principal_id, row.job_id) == ("promoted", None, job.id)
+    record = client.get(f"/environments/{env_id}/model-activations", headers=operator).json()
+    assert [(a["reason"], a["previous_version"], a["version"], a["principal"])
+            for a in record] == [("promoted", 0, 1, None)]
