@@ -1,0 +1,616 @@
+// The operator's console: areas, live maps with the flown path, missions, training runs
+// with their val-mIoU curve, the mIoU history and model versions (with rollback), all
+// through the same REST API the CLI and the simulator use. Every call sends the bearer
+// token; pictures are fetched into blob URLs (an <img> can't send a header), and the live
+// events are read with fetch() and parsed here (an EventSource can't send one either).
+"use strict";
+
+const TOKEN_KEY = "ipp.console.token";
+const PAGE = 1000;            // list endpoints page at most this many items
+const MAP_MIN_MS = 1000;      // maps are fetched at most this often
+const POLL_MS = 3000;         // without a live event stream, everything is re-read this often
+const RECONNECT_MS = [1000, 2000, 5000, 10000];
+const SVG = "http://www.w3.org/2000/svg";
+
+const $ = (id) => document.getElementById(id);
+
+const state = {
+  token: sessionStorage.getItem(TOKEN_KEY),
+  envs: [],
+  env: null,          // the selected area
+  missions: [],
+  runs: [],
+  versions: [],
+  epochs: new Map(),  // training run id -> Map(epoch -> val mIoU)
+  lastEventId: null,  // resume the stream from here
+  stream: null,       // AbortController of the open event stream
+  poller: null,
+  live: false,
+  timers: new Map(),  // debounced refreshes by name
+  mapUrls: new Map(), // layer -> blob URL shown
+  mapBusy: false,
+  mapLast: 0,
+};
+
+class ApiError extends Error {
+  constructor(status, body) {
+    super((body && body.detail) || `HTTP ${status}`);
+    this.status = status;
+    this.kind = body && body.error;
+  }
+}
+
+async function api(method, path, { json, signal, headers = {} } = {}) {
+  const init = { method, signal, headers: { Authorization: `Bearer ${state.token}`, ...headers } };
+  if (json !== undefined) {
+    init.body = JSON.stringify(json);
+    init.headers["Content-Type"] = "application/json";
+  }
+  const response = await fetch(path, init);
+  if (response.ok) return response;
+  let body = null;
+  try { body = await response.json(); } catch (_) { /* not JSON: keep the status */ }
+  const error = new ApiError(response.status, body);
+  if (response.status === 401) signOut(error.message);
+  throw error;
+}
+
+const getJson = async (path) => (await api("GET", path)).json();
+const postJson = async (path, json) => (await api("POST", path, { json })).json();
+
+function setStatus(text, isError = false) {
+  const el = $("status");
+  el.textContent = text;
+  el.classList.toggle("error", isError);
+}
+
+function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") node.className = v;
+    else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
+    else if (k === "dataset") Object.assign(node.dataset, v);
+    else node.setAttribute(k, v);
+  }
+  for (const child of children) node.append(child instanceof Node ? child : String(child));
+  return node;
+}
+
+const pct = (v) => (v === null || v === undefined ? "–" : `${(100 * v).toFixed(1)} %`);
+const when = (iso) => (iso ? new Date(iso).toLocaleTimeString() : "–");
+
+// ---- signing in and out ----
+
+function signOut(reason) {
+  sessionStorage.removeItem(TOKEN_KEY);
+  state.token = null;
+  stopLive();
+  $("app").hidden = true;
+  $("signout").hidden = true;
+  $("login").hidden = false;
+  $("login-error").textContent = reason || "";
+  $("token").focus();
+}
+
+async function signIn(token) {
+  state.token = token;
+  try {
+    await loadAreas();
+  } catch (error) {
+    if (error.status !== 401) $("login-error").textContent = error.message;
+    return;
+  }
+  sessionStorage.setItem(TOKEN_KEY, token);
+  $("login").hidden = true;
+  $("app").hidden = false;
+  $("signout").hidden = false;
+  const wanted = Number(new URLSearchParams(location.hash.slice(1)).get("env"));
+  const first = state.envs.find((e) => e.id === wanted) || state.envs[0];
+  if (first) await selectArea(first.id);
+}
+
+$("login-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const token = $("token").value.trim();
+  if (token) signIn(token);
+});
+$("signout").addEventListener("click", () => signOut(""));
+
+// ---- areas ----
+
+async function loadAreas() {
+  state.envs = await getJson(`/environments?limit=${PAGE}`);
+  const list = $("areas");
+  list.replaceChildren(...state.envs.map((env) => el("li", {},
+    el("button", {
+      type: "button",
+      class: state.env && state.env.id === env.id ? "area current" : "area",
+      dataset: { envId: env.id },
+      onclick: () => selectArea(env.id),
+    }, env.name, el("small", {}, ` #${env.id}`)))));
+}
+
+$("area-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  $("area-error").textContent = "";
+  try {
+    const env = await postJson("/environments", {
+      name: $("area-name").value.trim(),
+      width_m: Number($("area-width").value),
+      height_m: Number($("area-height").value),
+      resolution_m: Number($("area-res").value),
+    });
+    $("area-name").value = "";
+    await loadAreas();
+    await selectArea(env.id);
+    setStatus(`Created area ${env.name} (#${env.id}).`);
+  } catch (error) {
+    $("area-error").textContent = error.message;
+  }
+});
+
+async function selectArea(envId) {
+  stopLive();
+  state.env = state.envs.find((e) => e.id === envId) || (await getJson(`/environments/${envId}`));
+  state.epochs = new Map();
+  state.lastEventId = null;
+  history.replaceState(null, "", `#env=${envId}`);
+  $("area").hidden = false;
+  await loadAreas();
+  await refreshAll();
+  startLive();
+}
+
+async function refreshArea() {
+  const env = await getJson(`/environments/${state.env.id}`);
+  state.env = env;
+  $("area-title").textContent = `${env.name} (#${env.id})`;
+  const model = env.current_model_version === null ? "no model yet" : `model v${env.current_model_version}`;
+  $("area-info").textContent = `${env.width_m} × ${env.height_m} m, ${env.rows} × ${env.cols} cells ` +
+    `of ${env.resolution_m} m, ${env.classes.length} classes; ${model}` +
+    (env.model_error ? ` — ${env.model_error}` : "");
+  $("area-info").dataset.modelVersion = env.current_model_version ?? "";
+}
+
+async function refreshAll() {
+  if (!state.env) return;
+  try {
+    await Promise.all([refreshArea(), refreshMissions(), refreshRuns(), refreshHistory(),
+      refreshVersions()]);
+    await refreshMaps(true);
+  } catch (error) {
+    if (error.name !== "AbortError") setStatus(error.message, true);
+  }
+}
+
+// ---- maps with the flown path ----
+
+async function refreshMaps(force = false) {
+  if (!state.env) return;
+  const wait = MAP_MIN_MS - (Date.now() - state.mapLast);
+  if (state.mapBusy || (!force && wait > 0)) {
+    schedule("maps", () => refreshMaps(), Math.max(wait, 200));
+    return;
+  }
+  state.mapBusy = true;
+  state.mapLast = Date.now();
+  const env = state.env;
+  try {
+    const newest = state.missions[state.missions.length - 1];
+    const [frames, ...blobs] = await Promise.all([
+      newest ? getJson(`/missions/${newest.id}/frames?limit=${PAGE}`) : Promise.resolve([]),
+      ...["semantics", "uncertainty", "coverage"].map(async (layer) =>
+        (await api("GET", `/environments/${env.id}/maps/${layer}.png?paths=false`)).blob()),
+    ]);
+    if (!state.env || state.env.id !== env.id) return;
+    ["semantics", "uncertainty", "coverage"].forEach((layer, i) => {
+      const figure = document.querySelector(`figure[data-layer="${layer}"]`);
+      const img = figure.querySelector("img");
+      const url = URL.createObjectURL(blobs[i]);
+      const old = state.mapUrls.get(layer);
+      img.onload = () => {
+        if (old) URL.revokeObjectURL(old);
+        drawPath(figure.querySelector("canvas"), env, newest, frames);
+      };
+      img.src = url;
+      state.mapUrls.set(layer, url);
+      figure.dataset.frames = frames.length;
+      figure.dataset.updated = String(Date.now());
+    });
+  } finally {
+    state.mapBusy = false;
+  }
+}
+
+function drawPath(canvas, env, mission, frames) {
+  const scale = Math.max(1, Math.floor(480 / Math.max(env.cols, env.rows)));
+  canvas.width = env.cols * scale;
+  canvas.height = env.rows * scale;
+  canvas.parentElement.style.aspectRatio = `${env.cols} / ${env.rows}`;
+  const ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  if (!mission) return;
+  const px = (pose) => [pose.x / env.width_m * canvas.width, pose.y / env.height_m * canvas.height];
+  ctx.lineWidth = 2;
+  ctx.strokeStyle = "#ff00ff";
+  ctx.beginPath();
+  frames.forEach((f, i) => (i ? ctx.lineTo(...px(f.pose)) : ctx.moveTo(...px(f.pose))));
+  ctx.stroke();
+  for (const f of frames) {
+    const [x, y] = px(f.pose);
+    ctx.fillStyle = f.kind === "waypoint" ? "#ff00ff" : "#ffffff";
+    ctx.beginPath();
+    ctx.arc(x, y, f.kind === "waypoint" ? 4 : 2, 0, 2 * Math.PI);
+    ctx.fill();
+  }
+  // The next waypoint: granted to the vehicle, not reached yet (no frame there).
+  const granted = mission.waypoints[mission.waypoints.length - 1];
+  const last = frames[frames.length - 1];
+  if (mission.status === "flying" && granted &&
+      (!last || Math.hypot(granted.x - last.pose.x, granted.y - last.pose.y) > 1e-6)) {
+    const [x, y] = px(granted);
+    ctx.strokeStyle = "#ffea00";
+    ctx.lineWidth = 3;
+    ctx.beginPath();
+    ctx.arc(x, y, 9, 0, 2 * Math.PI);
+    ctx.moveTo(x - 13, y); ctx.lineTo(x + 13, y);
+    ctx.moveTo(x, y - 13); ctx.lineTo(x, y + 13);
+    ctx.stroke();
+    canvas.dataset.next = `${granted.x.toFixed(1)},${granted.y.toFixed(1)}`;
+  } else {
+    delete canvas.dataset.next;
+  }
+}
+
+// ---- missions ----
+
+async function refreshMissions() {
+  state.missions = await getJson(`/environments/${state.env.id}/missions?limit=${PAGE}`);
+  $("missions").tBodies[0].replaceChildren(...[...state.missions].reverse().map((m) => {
+    const done = m.tasks ? m.tasks_done / m.tasks : 0;
+    return el("tr", { dataset: { missionId: m.id, status: m.status } },
+      el("td", {}, m.index), el("td", {}, m.id),
+      el("td", {}, el("span", { class: `badge ${m.status}` }, m.status)),
+      el("td", {}, m.planner),
+      el("td", {}, `${m.budget_used_s.toFixed(0)} / ${m.budget_s.toFixed(0)} s`),
+      el("td", {}, `${m.frames} (${m.waypoint_frames} waypoint)`),
+      el("td", {}, el("progress", { max: "1", value: String(done) }),
+        ` ${m.tasks_done} / ${m.tasks} tasks`),
+      el("td", {}, `${m.human_strategy} (${m.human_alpha}, ${m.human_beta}), ` +
+        `${m.pseudo_strategy} (${m.pseudo_alpha}, ${m.pseudo_beta})`));
+  }));
+}
+
+$("mission-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  $("mission-error").textContent = "";
+  const alpha = $("m-alpha").value ? Number($("m-alpha").value) : null;
+  const beta = Number($("m-beta").value);
+  const spec = {
+    budget_s: Number($("m-budget").value),
+    altitude_m: Number($("m-altitude").value),
+    camera_px: Number($("m-camera").value),
+    planner: $("m-planner").value,
+    human_strategy: $("m-human").value,
+    pseudo_strategy: $("m-pseudo").value,
+    human_beta: beta,
+    pseudo_beta: beta,
+  };
+  if (alpha !== null) Object.assign(spec, { human_alpha: alpha, pseudo_alpha: alpha });
+  try {
+    const mission = await postJson(`/environments/${state.env.id}/missions`, spec);
+    setStatus(`Mission ${mission.index} (#${mission.id}) created; a vehicle can fly it now.`);
+    await refreshMissions();
+    refreshMaps(true);
+  } catch (error) {
+    $("mission-error").textContent = error.message;
+  }
+});
+
+// ---- training runs and their val-mIoU line ----
+
+function noteEpoch(runId, epoch, valMiou) {
+  if (epoch === undefined || epoch === null) return;
+  if (!state.epochs.has(runId)) state.epochs.set(runId, new Map());
+  state.epochs.get(runId).set(epoch, valMiou);
+}
+
+async function refreshRuns() {
+  state.runs = await getJson(`/environments/${state.env.id}/training-runs?limit=${PAGE}`);
+  for (const run of state.runs) noteEpoch(run.id, run.progress.epoch, run.progress.val_miou);
+  $("runs").tBodies[0].replaceChildren(...[...state.runs].reverse().slice(0, 12).map((run) => {
+    const active = run.status === "queued" || run.status === "running";
+    const p = run.progress || {};
+    const epoch = p.epoch !== undefined ? `${p.epoch}${p.max_epochs ? ` / ${p.max_epochs}` : ""}`
+      : (run.result && run.result.epochs) || "–";
+    return el("tr", { dataset: { runId: run.id, status: run.status } },
+      el("td", {}, run.id), el("td", {}, run.mission_id ?? "by hand"),
+      el("td", {}, el("span", { class: `badge ${run.status}` }, run.status), run.error ? ` ${run.error.slice(0, 80)}` : ""),
+      el("td", {}, epoch),
+      el("td", {}, pct(p.val_miou ?? (run.result && run.result.best_val_miou))),
+      el("td", {}, active ? el("button", {
+        type: "button", class: "small secondary cancel", onclick: () => cancelRun(run.id),
+      }, "Cancel") : ""));
+  }));
+  drawEpochChart();
+}
+
+$("train-queue").addEventListener("click", async () => {
+  $("train-error").textContent = "";
+  try {
+    const run = await postJson(`/environments/${state.env.id}/training-runs`);
+    setStatus(`Training run ${run.id} queued.`);
+    await refreshRuns();
+  } catch (error) {
+    $("train-error").textContent = error.message;
+  }
+});
+
+async function cancelRun(runId) {
+  try {
+    const run = await postJson(`/training-runs/${runId}/cancel`);
+    setStatus(`Training run ${runId}: ${run.status}.`);
+  } catch (error) {
+    $("train-error").textContent = error.message;
+  }
+  await refreshRuns();
+}
+
+function svg(tag, attrs = {}, text) {
+  const node = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
+  if (text !== undefined) node.textContent = text;
+  return node;
+}
+
+function drawEpochChart() {
+  const chart = $("epoch-chart");
+  const [W, H, L, B] = [360, 180, 36, 22];
+  const withEpochs = state.runs.filter((r) => state.epochs.has(r.id));
+  const run = withEpochs[withEpochs.length - 1];
+  chart.replaceChildren(svg("line", { x1: L, y1: H - B, x2: W - 6, y2: H - B, class: "axis" }),
+    svg("line", { x1: L, y1: 6, x2: L, y2: H - B, class: "axis" }));
+  if (!run) {
+    $("epoch-caption").textContent = "val mIoU per epoch (no training run yet)";
+    return;
+  }
+  const points = [...state.epochs.get(run.id)].filter(([, v]) => v !== null).sort((a, b) => a[0] - b[0]);
+  const maxEpoch = Math.max(run.progress.max_epochs || 0, ...points.map(([e]) => e), 1);
+  const top = Math.max(0.1, ...points.map(([, v]) => v));
+  const x = (e) => L + (e / maxEpoch) * (W - L - 10);
+  const y = (v) => H - B - (v / top) * (H - B - 10);
+  for (const frac of [0, 0.5, 1]) {
+    chart.append(svg("text", { x: L - 4, y: y(top * frac) + 4, class: "tick", "text-anchor": "end" },
+      `${(100 * top * frac).toFixed(0)}`));
+  }
+  chart.append(svg("text", { x: W - 6, y: H - 6, class: "tick", "text-anchor": "end" }, `epoch ${maxEpoch}`));
+  chart.append(svg("polyline", {
+    class: "line", points: points.map(([e, v]) => `${x(e)},${y(v)}`).join(" "),
+  }));
+  for (const [e, v] of points) {
+    chart.append(svg("circle", { cx: x(e), cy: y(v), r: 3, class: "dot epoch" }));
+  }
+  const best = points.length ? Math.max(...points.map(([, v]) => v)) : null;
+  $("epoch-caption").textContent = `run ${run.id} (${run.status}): ${points.length} epoch(s), ` +
+    `best val mIoU ${pct(best)}`;
+  chart.dataset.runId = run.id;
+  chart.dataset.epochs = points.length;
+}
+
+// ---- the mIoU history per mission ----
+
+async function refreshHistory() {
+  const rows = await getJson(`/environments/${state.env.id}/history?limit=${PAGE}`);
+  const chart = $("history-chart");
+  const [W, H, L, R, B] = [720, 220, 40, 60, 34];
+  chart.replaceChildren(svg("line", { x1: L, y1: H - B, x2: W - R, y2: H - B, class: "axis" }),
+    svg("line", { x1: L, y1: 8, x2: L, y2: H - B, class: "axis" }),
+    svg("line", { x1: W - R, y1: 8, x2: W - R, y2: H - B, class: "axis" }));
+  chart.dataset.rows = rows.length;
+  if (!rows.length) {
+    chart.append(svg("text", { x: W / 2, y: H / 2, class: "tick", "text-anchor": "middle" },
+      "no evaluations yet: fly a mission and label it"));
+    return;
+  }
+  const slot = (W - L - R) / rows.length;
+  const topPx = Math.max(1, ...rows.map((r) => Math.max(r.human_pixels, r.pseudo_pixels)));
+  const topMiou = Math.max(0.1, ...rows.map((r) => r.miou));
+  const yPx = (v) => H - B - (v / topPx) * (H - B - 14);
+  const yMiou = (v) => H - B - (v / topMiou) * (H - B - 14);
+  const cx = (i) => L + slot * (i + 0.5);
+  rows.forEach((r, i) => {
+    const bw = Math.min(18, slot / 3);
+    chart.append(svg("rect", { x: cx(i) - bw - 1, y: yPx(r.human_pixels), width: bw,
+      height: H - B - yPx(r.human_pixels), class: "bar human" }),
+    svg("rect", { x: cx(i) + 1, y: yPx(r.pseudo_pixels), width: bw,
+      height: H - B - yPx(r.pseudo_pixels), class: "bar pseudo" }),
+    svg("text", { x: cx(i), y: H - B + 14, class: "tick", "text-anchor": "middle" },
+      r.mission_index === null ? "pre" : `m${r.mission_index}`),
+    svg("text", { x: cx(i), y: H - B + 27, class: "tick", "text-anchor": "middle" }, `v${r.model_version}`));
+  });
+  chart.append(svg("polyline", { class: "line", points: rows.map((r, i) => `${cx(i)},${yMiou(r.miou)}`).join(" ") }));
+  rows.forEach((r, i) => {
+    const dot = svg("circle", { cx: cx(i), cy: yMiou(r.miou), r: 4, class: "dot miou" });
+    dot.append(svg("title", {}, `mission ${r.mission_index ?? "–"}, v${r.model_version}: mIoU ${pct(r.miou)}, ` +
+      `${r.human_pixels} human px, ${r.pseudo_pixels} pseudo px`));
+    chart.append(dot, svg("text", { x: cx(i), y: yMiou(r.miou) - 8, class: "tick", "text-anchor": "middle" },
+      (100 * r.miou).toFixed(1)));
+  });
+  for (const frac of [0, 0.5, 1]) {
+    chart.append(svg("text", { x: L - 4, y: yMiou(topMiou * frac) + 4, class: "tick", "text-anchor": "end" },
+      `${(100 * topMiou * frac).toFixed(0)} %`),
+    svg("text", { x: W - R + 4, y: yPx(topPx * frac) + 4, class: "tick" },
+      `${Math.round(topPx * frac)} px`));
+  }
+}
+
+// ---- model versions and rollback ----
+
+async function refreshVersions() {
+  const [versions, activations] = await Promise.all([
+    getJson(`/environments/${state.env.id}/model-versions?limit=${PAGE}`),
+    getJson(`/environments/${state.env.id}/model-activations?limit=${PAGE}`),
+  ]);
+  state.versions = versions;
+  const current = versions.find((v) => v.current);
+  $("versions").tBodies[0].replaceChildren(...[...versions].reverse().map((v) => {
+    const label = current && v.version < current.version ? "Roll back" : "Activate";
+    return el("tr", { dataset: { versionId: v.id, version: v.version, current: v.current } },
+      el("td", {}, `v${v.version}`), el("td", {}, v.id), el("td", {}, v.parent_id ?? "–"),
+      el("td", {}, v.job_id ?? "–"), el("td", {}, pct(v.val_miou)), el("td", {}, when(v.created_at)),
+      el("td", {}, v.current ? el("span", { class: "badge current" }, "current")
+        : el("button", { type: "button", class: "small activate", onclick: () => activate(v) }, label)));
+  }));
+  $("activations").replaceChildren(...[...activations].reverse().slice(0, 20).map((a) =>
+    el("li", { dataset: { reason: a.reason } },
+      `${when(a.created_at)}: v${a.version} ${a.reason}` +
+      (a.previous_version !== null ? ` (was v${a.previous_version})` : "") +
+      (a.principal ? ` by ${a.principal}` : "") + (a.job_id ? `, job ${a.job_id}` : ""))));
+}
+
+async function activate(version) {
+  try {
+    const a = await postJson(`/environments/${state.env.id}/model-versions/${version.id}/activate`);
+    setStatus(`v${a.version} is current (${a.reason} from v${a.previous_version}); ` +
+      `maps are rebuilt by job ${a.job_id}.`);
+  } catch (error) {
+    setStatus(error.message, true);
+  }
+  await Promise.all([refreshArea(), refreshVersions()]);
+  refreshMaps(true);
+}
+
+// ---- live events (fetch + ReadableStream: the request carries the token) ----
+
+function schedule(name, fn, ms = 150) {
+  if (state.timers.has(name)) return;
+  state.timers.set(name, setTimeout(() => {
+    state.timers.delete(name);
+    Promise.resolve(fn()).catch((error) => setStatus(error.message, true));
+  }, ms));
+}
+
+const REFRESH_ON = {
+  "frame.stored": ["missions"],
+  "frame.fused": ["maps"],
+  "waypoint.planned": ["missions", "maps"],
+  "mission.status": ["missions", "maps"],
+  "tasks.created": ["missions"],
+  "labeling.progress": ["missions"],
+  "job.queued": ["runs"],
+  "job.started": ["runs"],
+  "job.epoch": ["runs"],
+  "job.finished": ["runs", "history", "versions", "area"],
+  "job.failed": ["runs"],
+  "job.cancelled": ["runs"],
+  "model.promoted": ["versions", "history", "area"],
+  "model.activated": ["versions", "area", "maps"],
+  "maps.rebuilt": ["maps", "missions"],
+};
+const REFRESHERS = {
+  missions: refreshMissions, maps: () => refreshMaps(), runs: refreshRuns,
+  history: refreshHistory, versions: refreshVersions, area: refreshArea,
+};
+
+function onEvent(kind, event) {
+  if (kind === "job.epoch" && event.data) {
+    noteEpoch(event.data.job_id, event.data.epoch, event.data.val_miou);
+  }
+  for (const name of REFRESH_ON[kind] || []) schedule(name, REFRESHERS[name], name === "maps" ? 300 : 150);
+}
+
+function setLive(text, live) {
+  $("live").textContent = text;
+  $("live").classList.toggle("on", live);
+  state.live = live;
+}
+
+function stopLive() {
+  if (state.stream) state.stream.abort();
+  state.stream = null;
+  clearInterval(state.poller);
+  state.poller = null;
+  for (const timer of state.timers.values()) clearTimeout(timer);
+  state.timers.clear();
+  setLive("offline", false);
+}
+
+function startPolling() {
+  setLive("polling", false);
+  clearInterval(state.poller);
+  state.poller = setInterval(() => refreshAll(), POLL_MS);
+}
+
+function startLive() {
+  const controller = new AbortController();
+  state.stream = controller;
+  const envId = state.env.id;
+  (async () => {
+    let attempt = 0;
+    while (!controller.signal.aborted) {
+      try {
+        const headers = { Accept: "text/event-stream" };
+        if (state.lastEventId !== null) headers["Last-Event-ID"] = state.lastEventId;
+        const response = await api("GET", `/events?environment_id=${envId}`, { signal: controller.signal, headers });
+        attempt = 0;
+        setLive("live", true);
+        clearInterval(state.poller);
+        await readStream(response.body, controller.signal);
+      } catch (error) {
+        if (controller.signal.aborted) return;
+        if (error.status === 404 || error.status === 405) {
+          startPolling(); // a service without the event stream: re-read every few seconds
+          return;
+        }
+        if (error.status === 401 || error.status === 403) return;
+      }
+      if (controller.signal.aborted) return;
+      setLive("reconnecting", false);
+      refreshAll(); // what changed while the stream was down
+      await new Promise((r) => setTimeout(r, RECONNECT_MS[Math.min(attempt++, RECONNECT_MS.length - 1)]));
+    }
+  })();
+}
+
+async function readStream(body, signal) {
+  const reader = body.getReader();
+  const decoder = new TextDecoder();
+  let buffer = "";
+  signal.addEventListener("abort", () => reader.cancel().catch(() => {}));
+  for (;;) {
+    const { value, done } = await reader.read();
+    if (done) return;
+    buffer += decoder.decode(value, { stream: true }).replace(/\r\n?/g, "\n");
+    let end;
+    while ((end = buffer.indexOf("\n\n")) >= 0) {
+      const block = buffer.slice(0, end);
+      buffer = buffer.slice(end + 2);
+      dispatchBlock(block);
+    }
+  }
+}
+
+function dispatchBlock(block) {
+  let id = null, kind = "message";
+  const data = [];
+  for (const line of block.split("\n")) {
+    if (!line || line.startsWith(":")) continue;
+    const colon = line.indexOf(":");
+    const field = colon < 0 ? line : line.slice(0, colon);
+    let value = colon < 0 ? "" : line.slice(colon + 1);
+    if (value.startsWith(" ")) value = value.slice(1);
+    if (field === "id") id = value;
+    else if (field === "event") kind = value;
+    else if (field === "data") data.push(value);
+  }
+  if (id !== null) state.lastEventId = id;
+  if (!data.length) return;
+  let event;
+  try { event = JSON.parse(data.join("\n")); } catch (_) { return; }
+  onEvent(kind, event);
+}
+
+// ---- start ----
+
+if (state.token) signIn(state.token);
+else signOut("");

@@ -1,0 +1,262 @@
+"""The operator's console in a real headless Chromium against a real uvicorn server and a
+real worker: sign in, create an area in the form, watch a tiny two-mission campaign (flown
+by the simulator over REST in a thread) update the map and the history chart, roll back to
+the first model with the button and see the current version change and its map rebuild
+run, queue and cancel a training, start a mission from the form; no page errors.
+
+Screenshots go to the test's tmp dir, and to ``IPP_SCREENSHOT_DIR`` when it is set (the
+README's docs/img/console.png is made this way)."""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import shutil
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from rich.console import Console
+from sqlalchemy import select
+
+from mission_sim.camera import Camera
+from mission_sim.campaign import CampaignRow, run_campaign
+from mission_sim.client import GroundStation
+from mission_sim.evalset import upload_evaluation_set
+from mission_sim.vehicle import MissionSpec
+from mission_sim.world import generate_world
+from service.core.models import Environment, Job, ModelActivation, ModelVersion
+from service.jobs.worker import Worker
+from tests.live_server import LiveServer, live_server
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+CHROMIUM = shutil.which("chromium")
+RES, CAMERA_PX = 0.6, 48
+ALTITUDE = CAMERA_PX * RES / (2 * math.tan(math.radians(45)))  # one image px = one cell
+SPEC = MissionSpec(budget_s=60.0, altitude_m=ALTITUDE, camera_px=CAMERA_PX,
+                   capture_spacing_m=10.0, step_px=24, human_alpha=40, seed=5)
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[LiveServer]:
+    with live_server(tmp_path / "data") as live:
+        yield live
+
+
+class Background(threading.Thread):
+    """Runs ``target`` and keeps its result or exception for the test to check."""
+
+    def __init__(self, name: str, target: Any) -> None:
+        super().__init__(name=name, daemon=True)
+        self._target_fn = target
+        self.result: Any = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            self.result = self._target_fn()
+        except BaseException as exc:  # reported by the test
+            self.error = exc
+
+
+def _shoot(page: Any, tmp_path: Path, name: str) -> None:
+    page.screenshot(path=str(tmp_path / name), full_page=True)
+    target = os.environ.get("IPP_SCREENSHOT_DIR")
+    if target:
+        Path(target).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(tmp_path / name, Path(target) / name)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_an_operator_watches_a_campaign_and_rolls_back(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    world = generate_world(size=192, seed=3, resolution_m=RES)
+    operator = server.token("operator", name="console-operator")
+    vehicle, annotator = server.token("vehicle"), server.token("annotator")
+    worker = Worker(server.settings)
+    worker_thread = Background("worker", worker.run)
+    worker_thread.start()
+
+    errors: list[str] = []
+    campaign: Background | None = None
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM,
+                args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+            )
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.on("pageerror", lambda exc: errors.append(str(exc)))
+                page.goto(f"{server.base_url}/console/")
+
+                # 1. sign in (a wrong token is refused and named), then create the area
+                expect(page.locator("#login")).to_be_visible()
+                page.fill("#token", "not-a-token")
+                page.click("#signin")
+                expect(page.locator("#login-error")).not_to_be_empty()
+                page.fill("#token", operator)
+                page.click("#signin")
+                expect(page.locator("#app")).to_be_visible()
+                page.fill("#area-name", "console-field")
+                page.fill("#area-width", str(world.width_m))
+                page.fill("#area-height", str(world.height_m))
+                page.fill("#area-res", str(world.resolution_m))
+                page.click("#area-create")
+                expect(page.locator("#area-title")).to_contain_text("console-field")
+                expect(page.locator("#history-chart")).to_have_attribute("data-rows", "0")
+                with server.session() as session:
+                    env = session.scalar(
+                        select(Environment).where(Environment.name == "console-field")
+                    )
+                    assert env is not None and (env.width_m, env.resolution_m) == (
+                        world.width_m, world.resolution_m,
+                    )
+                    env_id = env.id
+                semantics_img = page.locator('figure[data-layer="semantics"] img')
+                expect(semantics_img).to_have_attribute("src", re.compile(r"^blob:"))
+                blank = semantics_img.get_attribute("src")
+
+                # 2. a tiny campaign of two missions, flown over REST beside the page
+                with GroundStation(server.base_url, operator) as client:
+                    upload_evaluation_set(client, env_id, world,
+                                          Camera(CAMERA_PX, 45.0), ALTITUDE, 2, 1, 0)
+
+                def fly() -> list[CampaignRow]:
+                    return run_campaign(
+                        base_url=server.base_url, operator_token=operator,
+                        vehicle_token=vehicle, annotator_tokens=annotator, world=world,
+                        mission_spec=SPEC, missions=2, env_id=env_id, poll_s=0.5,
+                        label_timeout_s=120, training_timeout_s=240,
+                        console=Console(file=io.StringIO()),
+                    )
+
+                campaign = Background("campaign", fly)
+                campaign.start()
+
+                # the map fills in while the first mission flies (frames, path drawn)
+                semantics = page.locator('figure[data-layer="semantics"]')
+                expect(semantics).not_to_have_attribute("data-frames", "0", timeout=60_000)
+                expect(page.locator("#missions tbody tr")).to_have_count(1)
+                # the history chart gets a point per mission, the epoch chart a line
+                expect(page.locator("#history-chart circle.miou")).to_have_count(
+                    1, timeout=120_000)
+                expect(page.locator("#epoch-chart circle.epoch").first).to_be_visible()
+                _shoot(page, tmp_path, "console-after-mission-1.png")
+                expect(page.locator("#history-chart circle.miou")).to_have_count(
+                    2, timeout=120_000)
+                campaign.join(timeout=120)
+                assert not campaign.is_alive() and campaign.error is None, campaign.error
+                assert [r.status for r in campaign.result] == ["done", "done"]
+                assert semantics_img.get_attribute("src") != blank
+                expect(page.locator('#missions tbody tr[data-status="done"]')).to_have_count(2)
+
+                # 3. roll back to the first trained model with its button
+                with server.session() as session:
+                    versions = session.scalars(
+                        select(ModelVersion).where(ModelVersion.environment_id == env_id)
+                        .order_by(ModelVersion.version)
+                    ).all()
+                    first, newest = versions[0], versions[-1]
+                assert len(versions) == 2
+                expect(page.locator("#versions tbody tr")).to_have_count(2)
+                row = page.locator(f'#versions tr[data-version="{first.version}"]')
+                expect(row.locator("button.activate")).to_have_text("Roll back")
+                row.locator("button.activate").click()
+                expect(row).to_have_attribute("data-current", "true")
+                expect(page.locator("#area-info")).to_have_attribute(
+                    "data-model-version", str(first.version))
+                expect(page.locator('#activations li[data-reason="rollback"]')).to_contain_text(
+                    f"v{first.version} rollback (was v{newest.version}) by console-operator")
+                with server.session() as session:
+                    activation = session.scalars(
+                        select(ModelActivation).where(ModelActivation.reason == "rollback")
+                    ).one()
+                    assert activation.model_version_id == first.id
+                    assert activation.previous_model_version_id == newest.id
+                    rebuild_id = activation.job_id
+                    assert rebuild_id is not None
+                deadline_ms = 120_000
+                page.wait_for_function(
+                    "async ([id, token]) => { const r = await fetch('/training-runs/' + id, "
+                    "{headers: {Authorization: 'Bearer ' + token}}); return r.status === 404; }",
+                    arg=[rebuild_id, operator], timeout=5_000,
+                )  # a rebuild is no training run: the page's list never shows it
+                _wait_job(server, rebuild_id, deadline_ms)
+                page.reload()  # the token is kept for the tab: straight back to the area
+                expect(page.locator("#app")).to_be_visible()
+                expect(page.locator(f'#versions tr[data-version="{first.version}"]')
+                       ).to_have_attribute("data-current", "true")
+                _shoot(page, tmp_path, "console.png")
+
+                # 4. queue a training and cancel it (the worker is stopped: it stays queued)
+                worker.stop()
+                worker_thread.join(timeout=60)
+                page.click("#train-queue")
+                queued = page.locator('#runs tbody tr[data-status="queued"]')
+                expect(queued).to_have_count(1)
+                queued.locator("button.cancel").click()
+                expect(page.locator("#runs tbody tr").first).to_have_attribute(
+                    "data-status", "cancelled")
+
+                # 5. start a mission from the form
+                page.click("#mission-details summary")
+                page.fill("#m-budget", "90")
+                page.select_option("#m-planner", "coverage")
+                page.select_option("#m-human", "random")
+                page.fill("#m-alpha", "30")
+                page.fill("#m-beta", "0.1")
+                page.click("#mission-start")
+                expect(page.locator('#missions tbody tr[data-status="flying"]')).to_have_count(1)
+                expect(page.locator("#mission-error")).to_be_empty()
+            finally:
+                browser.close()
+    finally:
+        worker.stop()
+        worker_thread.join(timeout=60)
+        if campaign is not None:
+            campaign.join(timeout=60)
+    assert errors == []
+
+    with server.session() as session:
+        rebuild = session.get(Job, rebuild_id)
+        assert rebuild is not None and rebuild.status == "succeeded", rebuild.error
+        env = session.get(Environment, env_id)
+        assert env is not None and env.current_model_id == first.id
+        cancelled = session.scalars(select(Job).where(Job.status == "cancelled")).one()
+        assert cancelled.kind == "train"
+        flying = session.execute(
+            select(Job.id).where(Job.status.in_(("queued", "running")))
+        ).all()
+        assert flying == []
+    from service.core.models import Mission
+
+    with server.session() as session:
+        made = session.scalars(
+            select(Mission).where(Mission.status == "flying")
+        ).one()
+        assert (made.budget_s, made.planner, made.human_strategy) == (90.0, "coverage", "random")
+        assert (made.human_alpha, made.human_beta, made.pseudo_beta) == (30, 0.1, 0.1)
+
+
+def _wait_job(server: LiveServer, job_id: int, timeout_ms: int) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout_ms / 1000
+    while time.monotonic() < deadline:
+        with server.session() as session:
+            job = session.get(Job, job_id)
+            assert job is not None
+            if job.status in ("succeeded", "failed", "cancelled"):
+                assert job.status == "succeeded", job.error
+                return
+        time.sleep(0.3)
+    raise AssertionError(f"job {job_id} did not finish in {timeout_ms} ms")
