@@ -195,6 +195,11 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
                 expect(page.locator("#app")).to_be_visible()
                 expect(page.locator(f'#versions tr[data-version="{first.version}"]')
                        ).to_have_attribute("data-current", "true")
+                for layer in ("semantics", "uncertainty", "coverage"):
+                    img = page.locator(f'figure[data-layer="{layer}"] img')
+                    expect(img).to_have_attribute("src", re.compile(r"^blob:"))
+                    page.wait_for_function("img => img.complete && img.naturalWidth > 0",
+                                           arg=img.element_handle())
                 _shoot(page, tmp_path, "console.png")
 
                 # 4. queue a training and cancel it (the worker is stopped: it stays queued)

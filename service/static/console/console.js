@@ -166,8 +166,9 @@ async function refreshArea() {
   state.env = env;
   $("area-title").textContent = `${env.name} (#${env.id})`;
   const model = env.current_model_version === null ? "no model yet" : `model v${env.current_model_version}`;
-  $("area-info").textContent = `${env.width_m} × ${env.height_m} m, ${env.rows} × ${env.cols} cells ` +
-    `of ${env.resolution_m} m, ${env.classes.length} classes; ${model}` +
+  const m = (v) => Number(v.toFixed(3));
+  $("area-info").textContent = `${m(env.width_m)} × ${m(env.height_m)} m, ${env.rows} × ${env.cols} cells ` +
+    `of ${m(env.resolution_m)} m, ${env.classes.length} classes; ${model}` +
     (env.model_error ? ` — ${env.model_error}` : "");
   $("area-info").dataset.modelVersion = env.current_model_version ?? "";
 }
