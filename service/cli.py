@@ -303,13 +303,13 @@ def history(
         table.add_column(column, justify="right")
     for r, change in _between(history_rows, changes):
         if change is not None:
+            before = "-" if change.previous_version is None else f"v{change.previous_version}"
             table.add_row(
-                "-",
-                f"v{change.version}",
-                f"[yellow]{change.reason} from v{change.previous_version} "
-                f"by {change.principal} at {change.created_at:%Y-%m-%d %H:%M:%S}[/yellow]",
-                "",
-                "",
+                f"[yellow]{change.reason}[/yellow]",
+                f"[yellow]{before}→v{change.version}[/yellow]",
+                f"by {change.principal}",
+                f"{change.created_at:%Y-%m-%d}",  # a separator row: the date and time
+                f"{change.created_at:%H:%M} UTC",
                 "",
                 "",
             )

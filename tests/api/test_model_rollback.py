@@ -224,3 +224,61 @@ def test_a_promotion_after_training_is_recorded(
     record = client.get(f"/environments/{env_id}/model-activations", headers=operator).json()
     assert [(a["reason"], a["previous_version"], a["version"], a["principal"])
             for a in record] == [("promoted", 0, 1, None)]
+
+
+def test_ipp_history_lists_rollbacks_between_the_missions(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import datetime as dt
+
+    from typer.testing import CliRunner
+
+    from service.cli import app
+    from service.core.db import make_engine
+    from service.core.migrate import upgrade
+    from service.core.models import Evaluation, Principal
+    from tests.seed import new_mission
+
+    monkeypatch.setenv("IPP_DATA_DIR", str(tmp_path / "data"))
+    settings = Settings()
+    settings.data_dir.mkdir(parents=True)
+    upgrade(settings.effective_database_url)
+    engine = make_engine(settings.effective_database_url)
+    t0 = dt.datetime(2026, 12, 16, 12, 0, tzinfo=dt.UTC)
+    with Session(engine) as session:
+        env = Environment(name="h", width_m=10, height_m=10, resolution_m=1, classes=[],
+                          void_id=0)
+        alice = Principal(name="alice", role="operator", token_hash="a" * 64)
+        session.add_all([env, alice])
+        session.flush()
+        versions = []
+        for k in range(2):
+            mission = new_mission(session, env.id, index=k + 1, status="done")
+            version = ModelVersion(environment_id=env.id, version=k, checkpoint_path="x",
+                                   width="tiny")
+            session.add(version)
+            session.flush()
+            versions.append(version)
+            session.add(Evaluation(environment_id=env.id, mission_id=mission.id,
+                                   model_version_id=version.id, miou=0.25 + k / 10,
+                                   accuracy=0.5, per_class_iou={}, human_pixels=10 * (k + 1),
+                                   pseudo_pixels=0, created_at=t0 + dt.timedelta(hours=2 * k)))
+            session.add(ModelActivation(environment_id=env.id, model_version_id=version.id,
+                                        reason="promoted", created_at=t0 + dt.timedelta(hours=2 * k)))
+        # between the missions' evaluations: a rollback to v0 and forward again to v1
+        session.add(ModelActivation(environment_id=env.id, model_version_id=versions[0].id,
+                                    previous_model_version_id=versions[1].id, reason="rollback",
+                                    principal_id=alice.id, created_at=t0 + dt.timedelta(hours=3)))
+        session.commit()
+        env_id = env.id
+    engine.dispose()
+    # evaluation 2 was at t0+2h, the rollback at t0+3h: it is listed after both missions
+    result = CliRunner().invoke(app, ["history", str(env_id)], terminal_width=200)
+    assert result.exit_code == 0, result.output
+    rows = [[cell.strip() for cell in line.split("│")[1:-1]]
+            for line in result.output.splitlines() if "│" in line]
+    assert [r[:3] for r in rows] == [
+        ["1", "v0", "0"], ["2", "v1", "0"], ["rollback", "v1→v0", "by alice"],
+    ], result.output
+    assert rows[2][3:5] == ["2026-12-16", "15:00 UTC"]
+    assert "promoted" not in result.output  # promotions are the mission rows themselves
