@@ -282,3 +282,52 @@ def test_ipp_history_lists_rollbacks_between_the_missions(
     ], result.output
     assert rows[2][3:5] == ["2026-12-16", "15:00 UTC"]
     assert "promoted" not in result.output  # promotions are the mission rows themselves
+
+
+def test_the_rebuild_of_an_activation_leaves_a_training_mission_training(
+    db_sessions: sessionmaker[Session], settings: Settings
+) -> None:
+    """The rebuild a rollback queues fuses every frame with the activated model and writes
+    its snapshot, but does not end the newest mission's training (only the rebuild after a
+    training finishes the mission it trained on)."""
+    from service.core.models import MapSnapshot, Mission, Principal
+    from service.jobs.tasks import run_rebuild_maps
+    from service.jobs.versions import activate_version
+    from tests.seed import seed_labelled_area
+
+    with db_sessions() as session:
+        seeded = seed_labelled_area(session, frames=2, queries=5, status="training")
+        session.commit()
+    ids = _versions(db_sessions, settings, seeded.env_id, 2)
+    with db_sessions() as session:
+        env = session.get(Environment, seeded.env_id, with_for_update=True)
+        assert env is not None
+        who = session.scalars(select(Principal)).first()
+        assert who is not None
+        activation = activate_version(session, env, ids[0], principal_id=who.id, max_attempts=1)
+        session.commit()
+        job = session.get(Job, activation.job_id)
+        assert job is not None
+        session.expunge(job)
+
+    def run(job: Job) -> dict[str, Any]:
+        return run_rebuild_maps(
+            JobRun(settings, settings_profile(settings), db_sessions, job, lambda _p: None)
+        )
+
+    assert run(job)["frames"] == 2
+    with db_sessions() as session:
+        mission = session.get(Mission, seeded.mission_id)
+        assert mission is not None and mission.status == "training"
+        snap = session.scalars(select(MapSnapshot).where(MapSnapshot.kind == "rebuild")).one()
+        assert snap.model_version_id == ids[0]
+        after_training = Job(kind="rebuild_maps", environment_id=seeded.env_id,
+                             mission_id=seeded.mission_id, status="running",
+                             payload={"model_version_id": ids[0]}, progress={}, result={})
+        session.add(after_training)
+        session.commit()
+        session.expunge(after_training)
+    run(after_training)
+    with db_sessions() as session:
+        mission = session.get(Mission, seeded.mission_id)
+        assert mission is not None and mission.status == "done"
