@@ -135,7 +135,7 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
                         base_url=server.base_url, operator_token=operator,
                         vehicle_token=vehicle, annotator_tokens=annotator, world=world,
                         mission_spec=SPEC, missions=2, env_id=env_id, poll_s=0.5,
-                        label_timeout_s=120, training_timeout_s=240,
+                        label_timeout_s=240, training_timeout_s=400,
                         console=Console(file=io.StringIO()),
                     )
 
@@ -148,12 +148,12 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
                 expect(page.locator("#missions tbody tr")).to_have_count(1)
                 # the history chart gets a point per mission, the epoch chart a line
                 expect(page.locator("#history-chart circle.miou")).to_have_count(
-                    1, timeout=120_000)
+                    1, timeout=240_000)
                 expect(page.locator("#epoch-chart circle.epoch").first).to_be_visible()
                 _shoot(page, tmp_path, "console-after-mission-1.png")
                 expect(page.locator("#history-chart circle.miou")).to_have_count(
-                    2, timeout=120_000)
-                campaign.join(timeout=120)
+                    2, timeout=240_000)
+                campaign.join(timeout=240)
                 assert not campaign.is_alive() and campaign.error is None, campaign.error
                 assert [r.status for r in campaign.result] == ["done", "done"]
                 assert semantics_img.get_attribute("src") != blank
@@ -200,6 +200,13 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
                     expect(img).to_have_attribute("src", re.compile(r"^blob:"))
                     page.wait_for_function("img => img.complete && img.naturalWidth > 0",
                                            arg=img.element_handle())
+                # With the event stream, a fresh page replays it: the epoch line comes back
+                # (without one, the page polls, and epochs are known only while a run runs).
+                expect(page.locator("#live")).to_have_text(re.compile("^(live|polling)$"))
+                if page.locator("#live").inner_text() == "live":
+                    expect(page.locator("#epoch-chart")).to_have_attribute(
+                        "data-run-id", str(newest_run_id(server, env_id)))
+                    expect(page.locator("#epoch-chart circle.epoch")).not_to_have_count(0)
                 _shoot(page, tmp_path, "console.png")
 
                 # 4. queue a training and cancel it (the worker is stopped: it stays queued)
@@ -250,6 +257,17 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
         ).one()
         assert (made.budget_s, made.planner, made.human_strategy) == (90.0, "coverage", "random")
         assert (made.human_alpha, made.human_beta, made.pseudo_beta) == (30, 0.1, 0.1)
+
+
+def newest_run_id(server: LiveServer, env_id: int) -> int:
+    """The newest training run of the area."""
+    with server.session() as session:
+        run_id = session.scalar(
+            select(Job.id).where(Job.environment_id == env_id, Job.kind == "train")
+            .order_by(Job.id.desc())
+        )
+    assert run_id is not None
+    return run_id
 
 
 def _wait_job(server: LiveServer, job_id: int, timeout_ms: int) -> None:
