@@ -1,7 +1,7 @@
 """model_activation: every change of an area's current model (promotion, rollback, activate)
 
 Revision ID: h14_console
-Revises: h10_miou_ci
+Revises: h14_events
 Create Date: 2026-12-16 18:40:00
 """
 
@@ -13,7 +13,7 @@ from alembic import op
 from service.core.models import UTCDateTime
 
 revision: str = "h14_console"
-down_revision: str | None = "h10_miou_ci"
+down_revision: str | None = "h14_events"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import retry_transaction
 from service.core.errors import Conflict, NotFound, Unprocessable
+from service.core.events import record_event
 from service.core.models import Environment, Evaluation, Job, ModelActivation, ModelVersion
 from service.core.queue import enqueue
 from service.core.settings import Settings
@@ -124,6 +125,16 @@ def activate_version(
     )
     activation.job_id = rebuild.id
     env.current_model_id = version.id
+    record_event(
+        session,
+        kind="model.activated",
+        environment_id=env.id,
+        model_version_id=version.id,
+        version=version.version,
+        previous_model_version_id=activation.previous_model_version_id,
+        reason=reason,
+        job_id=rebuild.id,
+    )
     session.flush()
     return activation
 
@@ -253,6 +264,15 @@ def evaluate_and_promote(
                     **vars(labels),
                 )
             )
+        record_event(
+            session,
+            kind="model.promoted",
+            environment_id=locked.id,
+            model_version_id=row.id,
+            version=row.version,
+            val_miou=val_miou,
+            job_id=job.id,
+        )
         if then is not None:
             then(session, row)
         return Promoted(row.version, row.id, scores)

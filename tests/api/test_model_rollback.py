@@ -105,6 +105,15 @@ def test_rollback_makes_the_earlier_version_current_and_queues_the_rebuild(
 
     got = client.get(f"/environments/{env_id}", headers=operator).json()
     assert got["current_model_version"] == 0
+    # live clients hear of it: the activation and the rebuild it queued, as events
+    page = client.get("/events", params={"format": "json", "environment_id": env_id},
+                      headers=operator).json()
+    kinds = {e["kind"]: e["data"] for e in page["events"]}
+    assert kinds["model.activated"] == {
+        "model_version_id": ids[0], "version": 0, "previous_model_version_id": ids[2],
+        "reason": "rollback", "job_id": activation["job_id"],
+    }
+    assert kinds["job.queued"]["job_id"] == activation["job_id"]
     listed = client.get(f"/environments/{env_id}/model-versions", headers=operator).json()
     assert [v["current"] for v in listed] == [True, False, False]
     with db_sessions() as session:
