@@ -154,13 +154,15 @@ def create_app(
     )
     install_error_handlers(app)
     app.state.event_streams = EventStreams()
-    from service.api import environments, events, jobs, missions, pretraining
+    from service.api import console, environments, events, jobs, missions, models, pretraining
 
     app.include_router(environments.router)
     app.include_router(events.router)
     app.include_router(missions.router)
     app.include_router(jobs.router)
     app.include_router(pretraining.router)
+    app.include_router(models.router)
+    app.include_router(console.router)
     for router in plugin_routers():
         app.include_router(router)
 

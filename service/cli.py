@@ -4,6 +4,7 @@ entry points)."""
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
 import os
@@ -12,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import httpx
 import typer
@@ -22,6 +23,9 @@ from sqlalchemy.orm import Session
 
 from service.core.errors import AppError
 from service.core.settings import Settings
+
+if TYPE_CHECKING:
+    from service.core.schemas import HistoryRow, ModelActivationOut
 
 app = typer.Typer(
     help="IPP ground station: semi-supervised active learning for UAV missions.",
@@ -313,13 +317,15 @@ def history(
     """The per-mission mIoU history of an area as a table (and a plot)."""
     from service.core.db import engine_from_settings, make_sessionmaker
     from service.core.lookup import get_environment
-    from service.learning.history import rows
+    from service.learning.history import activation_rows, rows
 
     settings = _settings()
     engine = engine_from_settings(settings)
     try:
         with make_sessionmaker(engine)() as session:
             history_rows = rows(session, get_environment(session, env))
+            # Promotions are the rows themselves; rollbacks and activations go between them.
+            changes = [a for a in activation_rows(session, env) if a.reason != "promoted"]
     except AppError as exc:
         console.print(f"[red]{exc.detail}[/red]")
         raise typer.Exit(2) from None
@@ -336,7 +342,20 @@ def history(
         "accuracy",
     ):
         table.add_column(column, justify="right")
-    for r in history_rows:
+    for r, change in _between(history_rows, changes):
+        if change is not None:
+            before = "-" if change.previous_version is None else f"v{change.previous_version}"
+            table.add_row(
+                f"[yellow]{change.reason}[/yellow]",
+                f"[yellow]{before}→v{change.version}[/yellow]",
+                f"by {change.principal}",
+                f"{change.created_at:%Y-%m-%d}",  # a separator row: the date and time
+                f"{change.created_at:%H:%M} UTC",
+                "",
+                "",
+            )
+            continue
+        assert r is not None
         table.add_row(
             str(r.mission_index or "-"),
             f"v{r.model_version}",
@@ -355,6 +374,17 @@ def history(
 
         plot_history(history_rows, plot)
         console.print(f"plot written to {plot}")
+
+
+def _between(
+    history_rows: list[HistoryRow], changes: list[ModelActivationOut]
+) -> list[tuple[HistoryRow | None, ModelActivationOut | None]]:
+    """History rows and model changes in the order they happened (by time)."""
+    merged: list[tuple[dt.datetime, int, HistoryRow | None, ModelActivationOut | None]] = [
+        (r.evaluated_at, 0, r, None) for r in history_rows
+    ] + [(c.created_at, 1, None, c) for c in changes]
+    merged.sort(key=lambda item: (item[0], item[1]))
+    return [(r, c) for _, _, r, c in merged]
 
 
 @profile_app.command("show")

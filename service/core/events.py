@@ -18,6 +18,7 @@ Kinds (dotted, stable) and their data (ids included, so a client can fetch more)
     job.cancelled      job_id, job_kind, error
     model.promoted     model_version_id, version, val_miou
     maps.rebuilt       job_id, model_version_id
+    model.activated    model_version_id, version, previous_model_version_id, reason, job_id
 
 Ids come from the table's autoincrement key. On SQLite writers are serialised, so ids become
 visible in order. On PostgreSQL a transaction that took id 10 may commit after the one that
@@ -53,6 +54,7 @@ KINDS = (
     "job.cancelled",
     "model.promoted",
     "maps.rebuilt",
+    "model.activated",
 )
 # A job's final status and the event that reports it.
 JOB_FINAL = {"succeeded": "job.finished", "failed": "job.failed", "cancelled": "job.cancelled"}

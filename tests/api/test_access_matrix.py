@@ -55,6 +55,14 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/labeling/tasks/{task_id}/image"): frozenset({"annotator", "operator"}),
     ("GET", "/labeling/progress"): frozenset({"annotator", "operator"}),
     ("GET", "/missions/{mission_id}/labels"): OP,
+    ("GET", "/environments/{env_id}/missions"): ANY,
+    ("GET", "/missions/{mission_id}/frames"): ANY,
+    ("GET", "/environments/{env_id}/model-versions"): ANY,
+    ("POST", "/environments/{env_id}/model-versions/{model_version_id}/activate"): OP,
+    ("GET", "/environments/{env_id}/model-activations"): ANY,
+    ("GET", "/console"): PUBLIC,
+    ("GET", "/console/"): PUBLIC,
+    ("GET", "/console/static/{name}"): PUBLIC,
     ("GET", "/events"): ANY,
 }
 # Query parameters a route is called with here (the event stream: its JSON page, which ends).
@@ -71,7 +79,8 @@ BAD_HEADERS: dict[str, Callable[[str], Headers]] = {
 
 
 # Routes left out of the OpenAPI schema (the annotator page and its files).
-HIDDEN = [("GET", "/labeling"), ("GET", "/labeling/"), ("GET", "/labeling/static/{name}")]
+HIDDEN = [("GET", "/labeling"), ("GET", "/labeling/"), ("GET", "/labeling/static/{name}"),
+          ("GET", "/console"), ("GET", "/console/"), ("GET", "/console/static/{name}")]
 
 
 def routes(client: TestClient) -> list[tuple[str, str]]:
@@ -100,7 +109,7 @@ def ids(client: TestClient, operator: Headers, db_sessions: sessionmaker[Session
         session.commit()
     return {"env_id": env["id"], "mission_id": mission["id"], "frame_id": frame["id"],
             "run_id": run["id"], "task_id": seeded.task_ids[0], "layer": "semantics",
-            "name": "app.js"}
+            "name": "app.js", "model_version_id": 1}
 
 
 def call(client: TestClient, method: str, path: str, ids: dict[str, Any], headers: Headers) -> Any:
