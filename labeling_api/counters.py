@@ -6,6 +6,10 @@ annotator, the current answers that are theirs (unsure of those) and every answe
 answer or mask of theirs (and how many of those are done), which is what progress reads:
 its rows grow with missions x annotators, not with queries or tasks. A changed answer moves
 a current answer from its old author to the new one.
+
+A repeated query counts as answered for its task once it is decided (unsure when it was
+decided for no class: a tie, or a majority of unsure); each annotator's answer to it counts
+as theirs.
 """
 
 from __future__ import annotations
@@ -110,6 +114,53 @@ def count_answers(
             given=n_given,
             tasks=int(holds) - int(held),
         )
+
+
+def count_votes(
+    session: Session,
+    *,
+    task_id: int,
+    mission_id: int,
+    annotator_id: int,
+    new_unsure: list[bool],
+    changed_unsure: list[tuple[bool, bool]],
+    closed: int,
+    closed_unsure: int,
+) -> None:
+    """Add the annotator's answers to repeated queries: ``new_unsure`` per new answer whether
+    it is unsure, ``changed_unsure`` per changed one (was, is) unsure; ``closed`` queries
+    (``closed_unsure`` of them without a class) were decided by them."""
+    if closed:
+        session.execute(
+            update(LabelTask)
+            .where(LabelTask.id == task_id)
+            .values(
+                answered_count=LabelTask.answered_count + closed,
+                unsure_count=LabelTask.unsure_count + closed_unsure,
+            )
+            .execution_options(synchronize_session=False)
+        )
+    n_new = len(new_unsure)
+    n_unsure = sum(new_unsure) + sum(int(now) - int(was) for was, now in changed_unsure)
+    n_given = n_new + len(changed_unsure)
+    if not n_given:
+        return
+    row = _upsert(
+        session,
+        LabelCount,
+        {"task_id": task_id, "principal_id": annotator_id},
+        {"answered": n_new, "unsure": n_unsure, "given": n_given},
+    )
+    holds, held = row.answered > 0, row.answered - n_new > 0
+    _add(
+        session,
+        mission_id,
+        annotator_id,
+        answered=n_new,
+        unsure=n_unsure,
+        given=n_given,
+        tasks=int(holds) - int(held),
+    )
 
 
 def count_task_done(session: Session, *, task_id: int, mission_id: int) -> None:

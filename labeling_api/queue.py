@@ -1,5 +1,11 @@
 """The labelling queue: leases on tasks, handed out oldest first, one holder at a time.
 
+A task with repeated queries (``repeat_count`` > 0) is leased only to an annotator it has
+work for: an open query that takes one answer, or a repeated one they have not answered.
+Once they have answered all of those their lease ends (``answers.submit_answers``), and the
+task goes back to the queue for the next annotator; the same annotator never answers one
+query twice.
+
 A lease is two columns of ``label_task`` (holder, expiry). Every change to them is a
 conditional UPDATE whose WHERE clause restates what the caller saw, so two annotators racing
 for one task cannot both win: on SQLite the write transaction (``BEGIN IMMEDIATE``)
@@ -13,7 +19,7 @@ from __future__ import annotations
 import datetime as dt
 from dataclasses import dataclass
 
-from sqlalchemy import ColumnElement, and_, case, false, func, or_, select, update
+from sqlalchemy import ColumnElement, and_, case, exists, false, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from labeling_api.schemas import ClassOut, LeasedTask, QueryOut
@@ -25,6 +31,7 @@ from service.core.models import (
     Mission,
     PixelQuery,
     Principal,
+    QueryVote,
     utcnow,
 )
 
@@ -49,6 +56,21 @@ def _is_held_by(principal_id: int, now: dt.datetime) -> ColumnElement[bool]:
     )
 
 
+def _open_for(principal_id: int) -> ColumnElement[bool]:
+    """The query is open and ``principal_id`` may answer it: one answer is all it takes, or
+    it is repeated and they have not answered it."""
+    voted = exists().where(
+        QueryVote.query_id == PixelQuery.id, QueryVote.principal_id == principal_id
+    )
+    return and_(PixelQuery.answered == false(), or_(PixelQuery.votes_needed <= 1, ~voted))
+
+
+def has_work_for(principal_id: int) -> ColumnElement[bool]:
+    """The task has something for ``principal_id``: always, unless it repeats queries."""
+    work = exists().where(PixelQuery.task_id == LabelTask.id, _open_for(principal_id))
+    return or_(LabelTask.repeat_count == 0, work)
+
+
 def _set_lease(
     session: Session, task_id: int, condition: ColumnElement[bool], values: dict[str, object]
 ) -> bool:
@@ -68,7 +90,7 @@ def lease_next_task(*, session: Session, annotator: Principal, ttl_s: float) -> 
     expires = now + dt.timedelta(seconds=ttl_s)
     held = session.scalar(
         select(LabelTask.id)
-        .where(_is_held_by(annotator.id, now))
+        .where(_is_held_by(annotator.id, now), has_work_for(annotator.id))
         .order_by(LabelTask.created_at, LabelTask.id)
         .limit(1)
     )
@@ -79,7 +101,7 @@ def lease_next_task(*, session: Session, annotator: Principal, ttl_s: float) -> 
 
     candidates = (
         select(LabelTask.id)
-        .where(LabelTask.status == "open", _is_free(now))
+        .where(LabelTask.status == "open", _is_free(now), has_work_for(annotator.id))
         .order_by(LabelTask.created_at, LabelTask.id)
         .limit(1)
     )
@@ -131,6 +153,7 @@ class HeldTask:
     frame_id: int
     kind: str
     lease_expires_at: dt.datetime
+    repeat_count: int = 0
 
 
 def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: float) -> HeldTask:
@@ -144,7 +167,7 @@ def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: f
         update(LabelTask)
         .where(LabelTask.id == task_id, _is_held_by(annotator.id, now))
         .values(lease_expires_at=expires)
-        .returning(LabelTask.mission_id, LabelTask.frame_id, LabelTask.kind)
+        .returning(LabelTask.mission_id, LabelTask.frame_id, LabelTask.kind, LabelTask.repeat_count)
         .execution_options(synchronize_session=False)
     ).first()
     if row is None:
@@ -156,6 +179,7 @@ def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: f
         frame_id=row.frame_id,
         kind=row.kind,
         lease_expires_at=expires,
+        repeat_count=row.repeat_count,
     )
 
 
@@ -189,7 +213,7 @@ def release_task(*, session: Session, task_id: int, annotator: Principal) -> boo
 
 def task_view(session: Session, task: LabelTask, *, limit: int | None = None) -> LeasedTask:
     """The leased task as the annotator sees it: its oldest ``limit`` open queries (all
-    when None), classes, image URL."""
+    when None) that the lease holder may answer, classes, image URL."""
     context = session.execute(
         select(Frame.width_px, Frame.height_px, Environment.classes, Environment.void_id)
         .select_from(LabelTask)
@@ -205,9 +229,12 @@ def task_view(session: Session, task: LabelTask, *, limit: int | None = None) ->
             func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
         ).where(PixelQuery.task_id == task.id)
     ).one()
+    is_open: ColumnElement[bool] = PixelQuery.answered == false()
+    if task.repeat_count and task.lease_holder_id is not None:
+        is_open = _open_for(task.lease_holder_id)
     open_queries = session.execute(
         select(PixelQuery.id, PixelQuery.row, PixelQuery.col)
-        .where(PixelQuery.task_id == task.id, PixelQuery.answered == false())
+        .where(PixelQuery.task_id == task.id, is_open)
         .order_by(PixelQuery.id)
         .limit(limit)
     ).all()

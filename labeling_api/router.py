@@ -9,13 +9,16 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Depends, Query, Response
 from fastapi.responses import FileResponse, RedirectResponse
+from sqlalchemy import exists, select
 
 from labeling_api.answers import Answer, submit_answers, submit_mask
 from labeling_api.export import export_router
 from labeling_api.progress import progress
+from labeling_api.quality import annotator_quality
 from labeling_api.queue import lease_next_task, release_task, task_image, task_view
 from labeling_api.schemas import (
     MAX_ANSWERS_PER_REQUEST,
+    AnnotatorQuality,
     AnswerIn,
     AnswerResult,
     LeasedTask,
@@ -23,10 +26,19 @@ from labeling_api.schemas import (
     Progress,
     ReleaseResult,
 )
-from service.api.deps import MAX_ID, Annotator, IdPath, RuntimeDep, SessionDep, require
+from service.api.deps import (
+    MAX_ID,
+    Annotator,
+    IdPath,
+    Operator,
+    RuntimeDep,
+    SessionDep,
+    require,
+)
+from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.auth import Role
 from service.core.errors import ERROR_RESPONSES, NotFound
-from service.core.models import Principal
+from service.core.models import PixelAnswer, Principal
 from service.core.schemas import from_row
 
 labeling = APIRouter(prefix="/labeling", tags=["labeling"], responses=ERROR_RESPONSES)
@@ -145,6 +157,18 @@ def get_progress(
 ) -> Progress:
     """Tasks and queries per mission, and each annotator's share."""
     return progress(session=session, mission_id=mission_id)
+
+
+@labeling.get("/annotators", responses=PAGE_RESPONSES)
+def get_annotators(
+    paging: PageDep, session: SessionDep, _operator: Operator
+) -> list[AnnotatorQuality]:
+    """Per annotator who has answered (oldest token first, a page at a time): answers,
+    answers per minute of active time, unsure share, and agreement with the majority on the
+    decided repeated queries they answered (missions with `repeat_share` > 0)."""
+    answered = exists().where(PixelAnswer.principal_id == Principal.id)
+    page = paging.of_query(session, select(Principal).where(answered).order_by(Principal.id))
+    return annotator_quality(session, page)
 
 
 @labeling.get("", include_in_schema=False)

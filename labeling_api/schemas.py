@@ -58,7 +58,11 @@ class AnswerResult(BaseModel):
     open: int
     recorded: int = Field(description="answers that were new or changed (history rows written)")
     done: bool
-    lease_expires_at: dt.datetime | None = Field(description="null once the task is done")
+    lease_expires_at: dt.datetime | None = Field(
+        description="null once the task is done; null with done false: you have answered "
+        "everything of it open to you, its repeated queries wait for other annotators and "
+        "your lease ended (lease the next task)"
+    )
 
 
 class MaskResult(BaseModel):
@@ -98,3 +102,24 @@ class AnnotatorProgress(BaseModel):
 class Progress(BaseModel):
     missions: list[MissionProgress]
     annotators: list[AnnotatorProgress]
+
+
+class AnnotatorQuality(BaseModel):
+    principal_id: int
+    name: str
+    answers: int = Field(description="every pixel answer given, changes included")
+    unsure: int = Field(description="of those, unsure")
+    unsure_share: float
+    active_s: float = Field(
+        description="seconds between consecutive answer batches of theirs, gaps over "
+        "`idle_gap_s` left out"
+    )
+    answers_per_minute: float | None = Field(
+        description="answers given in active time per active minute (null: no active time yet)"
+    )
+    repeated_queries: int = Field(
+        description="decided repeated queries they answered that have a majority answer"
+    )
+    agreed: int = Field(description="of those, where their answer is the majority's")
+    agreement: float | None = Field(description="agreed / repeated_queries (null when 0)")
+    ties: int = Field(description="decided repeated queries of theirs without a majority")

@@ -147,10 +147,12 @@ def seed_labelling_mission(
     size: int = 64,
     kind: str = "sparse",
     rng_seed: int = 0,
+    repeated: int = 0,
 ) -> SeededMission:
     """A new environment with one mission in 'labelling' and ``tasks`` open tasks, each on
     its own ``size``² waypoint frame with ``queries_per_task`` distinct pixel queries
-    (none for dense tasks). Flushed, not committed."""
+    (none for dense tasks), the first ``repeated`` of each asked of two annotators.
+    Flushed, not committed."""
     if kind not in ("sparse", "dense"):
         raise ValueError(f"kind must be 'sparse' or 'dense', got {kind!r}")
     if queries_per_task > size * size:
@@ -195,6 +197,7 @@ def seed_labelling_mission(
             kind=kind,
             status="open",
             query_count=queries_per_task if kind == "sparse" else 0,
+            repeat_count=min(repeated, queries_per_task) if kind == "sparse" else 0,
         )
         session.add(task)
         session.flush()
@@ -204,7 +207,8 @@ def seed_labelling_mission(
             cells = rng.choice(size * size, queries_per_task, replace=False)
             session.execute(
                 insert(PixelQuery),
-                [{"task_id": task.id, "row": int(c) // size, "col": int(c) % size} for c in cells],
+                [{"task_id": task.id, "row": int(c) // size, "col": int(c) % size,
+                  "votes_needed": 2 if i < repeated else 1} for i, c in enumerate(cells)],
             )
     session.flush()
     return SeededMission(

@@ -49,7 +49,11 @@ def frame_out(frame: Frame) -> FrameOut:
 
 @router.post("/environments/{env_id}/missions", status_code=201)
 def create_mission(
-    env_id: IdPath, spec: MissionCreate, session: SessionDep, who: OperatorOrVehicle
+    env_id: IdPath,
+    spec: MissionCreate,
+    session: SessionDep,
+    runtime: RuntimeDep,
+    who: OperatorOrVehicle,
 ) -> MissionOut:
     """Start a mission; the response's `start_pose` is where the vehicle takes its first
     (waypoint) frame before it asks for the next waypoint. A vehicle that creates a mission
@@ -57,7 +61,13 @@ def create_mission(
     # The area's row lock orders concurrent creations (index numbering, one flying mission).
     env = lookup.get_environment(session, env_id, for_update=True)
     vehicle_id = who.id if who.role == "vehicle" else None
-    mission = missions.create_mission(session=session, env=env, spec=spec, vehicle_id=vehicle_id)
+    mission = missions.create_mission(
+        session=session,
+        env=env,
+        spec=spec,
+        vehicle_id=vehicle_id,
+        repeat_share=runtime.profile.repeat_share,
+    )
     return missions.mission_out(session, mission)
 
 

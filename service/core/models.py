@@ -125,6 +125,8 @@ class Mission(Base):
     pseudo_alpha: Mapped[int] = mapped_column(Integer)
     pseudo_beta: Mapped[float] = mapped_column(Float)
     seed: Mapped[int] = mapped_column(Integer, default=0)
+    # The share of pixel queries asked of two annotators (a third when they disagree).
+    repeat_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     start_x: Mapped[float] = mapped_column(Float)
     start_y: Mapped[float] = mapped_column(Float)
     # Where the vehicle is, as far as the budget account knows (the last waypoint granted).
@@ -189,10 +191,16 @@ class LabelTask(Base):
     query_count: Mapped[int | None] = mapped_column(Integer)
     answered_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     unsure_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # Queries asked of several annotators (0: every query takes one answer, leases as before).
+    repeat_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
 
 class PixelQuery(Base):
-    """A pixel to label; its current answer is kept here, every answer in PixelAnswer."""
+    """A pixel to label; its current answer is kept here, every answer in PixelAnswer.
+
+    A repeated query (``votes_needed`` 2, or 3 once two annotators disagreed) keeps one
+    answer per annotator in QueryVote; ``answered`` then means it has the answers it needs
+    and ``class_id`` is their majority (None: unsure, or a three-way tie)."""
 
     __tablename__ = "pixel_query"
     __table_args__ = (Index("ix_pixel_query_task_open", "task_id", "answered"),)
@@ -204,6 +212,17 @@ class PixelQuery(Base):
     class_id: Mapped[int | None] = mapped_column(Integer)  # None with answered = unsure
     answered_by_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     answered_at: Mapped[dt.datetime | None] = mapped_column()
+    votes_needed: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+
+
+class QueryVote(Base):
+    """One annotator's current answer to a repeated query (None: unsure)."""
+
+    __tablename__ = "query_vote"
+    query_id: Mapped[int] = mapped_column(ForeignKey("pixel_query.id"), primary_key=True)
+    principal_id: Mapped[int] = mapped_column(ForeignKey("principal.id"), primary_key=True)
+    class_id: Mapped[int | None] = mapped_column(Integer)
+    answered_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
 class LabelCount(Base):

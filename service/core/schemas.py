@@ -147,6 +147,21 @@ class MissionCreate(Strict):
     pseudo_alpha: int | None = Field(default=None, gt=0)
     pseudo_beta: float = Field(default=0.05, gt=0, le=1)
     seed: int = Field(default=0, ge=0, le=INT32_MAX)
+    repeat_share: float | None = Field(
+        default=None,
+        ge=0,
+        le=1,
+        description="share of pixel queries asked of two annotators (a third when they "
+        "disagree), drawn per query with the mission's seed; null: the profile's (0: one "
+        "answer per query)",
+    )
+
+    @field_validator("repeat_share", mode="before")
+    @classmethod
+    def _share_is_a_number(cls, value: object) -> object:
+        if isinstance(value, bool):  # JSON true would pass as 1.0
+            raise ValueError(f"repeat_share must be a number in [0, 1], got {value!r}")
+        return value
 
     @model_validator(mode="after")
     def _alpha_within_image(self) -> MissionCreate:
@@ -181,6 +196,7 @@ class MissionOut(BaseModel):
     pseudo_strategy: str
     pseudo_alpha: int
     pseudo_beta: float
+    repeat_share: float
     start_pose: Pose
     waypoints: list[Pose]
     frames: int

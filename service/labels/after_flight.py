@@ -247,7 +247,7 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
             env = get_environment(session, mission.environment_id)
         _discard_partial(runtime, claim)
         queries, pseudo, snap, version = _select(runtime, env, mission, claim)
-        _insert_tasks(runtime, claim, queries)
+        _insert_tasks(runtime, claim, queries, repeat_draws(mission, queries))
         for chunk in pseudo_chunks(pseudo):
             with runtime.unit_of_work() as session:
                 claim.renew(session)
@@ -340,12 +340,31 @@ def _select(
     return queries, pseudo, snap, version
 
 
+def repeat_draws(
+    mission: Mission, queries: list[tuple[int, npt.NDArray[np.int64] | None]]
+) -> list[npt.NDArray[np.bool_] | None]:
+    """Per task, which of its queries are asked of two annotators: each with probability
+    ``mission.repeat_share``, drawn from the mission's seed (its own stream, so the pixel
+    selection draws stay as they were). None where nothing is repeated (share 0, dense)."""
+    if mission.repeat_share <= 0:
+        return [None] * len(queries)
+    rng = np.random.default_rng([mission.seed, mission.id, 0x52455054])  # "REPT"
+    return [
+        None if pixels is None else rng.random(len(pixels)) < mission.repeat_share
+        for _frame_id, pixels in queries
+    ]
+
+
 def _insert_tasks(
-    runtime: Runtime, claim: _Claim, queries: list[tuple[int, npt.NDArray[np.int64] | None]]
+    runtime: Runtime,
+    claim: _Claim,
+    queries: list[tuple[int, npt.NDArray[np.int64] | None]],
+    repeats: list[npt.NDArray[np.bool_] | None],
 ) -> None:
     """One ``pending`` task per waypoint frame (not leasable until the mission opens them),
-    its queries inserted ``WRITE_CHUNK_ROWS`` at a time, one executemany per chunk."""
-    for frame_id, pixels in queries:
+    its queries inserted ``WRITE_CHUNK_ROWS`` at a time, one executemany per chunk; the
+    queries ``repeats`` marks take two answers (``votes_needed`` 2)."""
+    for (frame_id, pixels), repeat in zip(queries, repeats, strict=True):
         with runtime.unit_of_work() as session:
             claim.renew(session)
             empty = pixels is not None and len(pixels) == 0
@@ -356,6 +375,7 @@ def _insert_tasks(
                 kind="dense" if pixels is None else "sparse",
                 completed_at=utcnow() if empty else None,
                 query_count=0 if pixels is None else len(pixels),  # the progress counter
+                repeat_count=0 if repeat is None else int(np.count_nonzero(repeat)),
             )
             session.add(task)
             session.flush()
@@ -364,15 +384,17 @@ def _insert_tasks(
             continue
         for start in range(0, len(pixels), WRITE_CHUNK_ROWS):
             rows = pixels[start : start + WRITE_CHUNK_ROWS]
+            values = [
+                {"task_id": task_id, "row": int(r), "col": int(c), "answered": False}
+                for r, c in rows.tolist()
+            ]
+            if repeat is not None:
+                chunk = repeat[start : start + WRITE_CHUNK_ROWS].tolist()
+                for value, repeated in zip(values, chunk, strict=True):
+                    value["votes_needed"] = 2 if repeated else 1
             with runtime.unit_of_work() as session:
                 claim.renew(session)
-                session.execute(
-                    insert(PixelQuery),
-                    [
-                        {"task_id": task_id, "row": int(r), "col": int(c), "answered": False}
-                        for r, c in rows.tolist()
-                    ],
-                )
+                session.execute(insert(PixelQuery), values)
 
 
 def pseudo_chunks(pseudo: list[FramePseudo]) -> list[list[FramePseudo]]:

@@ -56,7 +56,12 @@ def pose_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
 
 
 def create_mission(
-    *, session: Session, env: Environment, spec: MissionCreate, vehicle_id: int | None = None
+    *,
+    session: Session,
+    env: Environment,
+    spec: MissionCreate,
+    vehicle_id: int | None = None,
+    repeat_share: float = 0.0,
 ) -> Mission:
     flying = session.scalar(
         select(Mission.id).where(
@@ -109,6 +114,7 @@ def create_mission(
         pseudo_alpha=spec.pseudo_alpha or alpha,
         pseudo_beta=spec.pseudo_beta,
         seed=spec.seed,
+        repeat_share=repeat_share if spec.repeat_share is None else spec.repeat_share,
         start_x=x,
         start_y=y,
         pose_x=x,
