@@ -35,6 +35,7 @@ __all__ = [
     "CampaignRow",
     "create_environment_for",
     "progress_bars",
+    "render_annotators",
     "render_table",
     "run_campaign",
     "wait_for_training",
@@ -127,7 +128,7 @@ def run_campaign(
     env_name: str | None = None,
     n_test: int = 0,
     n_val: int = 0,
-    noise_rate: float = 0.0,
+    noise_rate: float | Sequence[float] = 0.0,
     annotators: int = 1,
     seed: int = 0,
     label_timeout_s: float = 3600.0,
@@ -143,7 +144,9 @@ def run_campaign(
     ``n_test``/``n_val`` dense evaluation images are uploaded to it first. Mission k gets
     seed ``mission_spec.seed + k`` so repeated missions do not replay the same draws.
     ``on_mission_done`` gets the rows so far after each mission; what it returns is shown
-    beside the campaign bar (the demo's remaining-time estimate)."""
+    beside the campaign bar (the demo's remaining-time estimate). ``noise_rate``: one rate
+    for every annotator or one per annotator; with ``mission_spec.repeat_share`` > 0 the
+    annotators' quality figures (``GET /labeling/annotators``) are printed at the end."""
     if missions < 1:
         raise ValueError(f"missions must be at least 1, got {missions}")
     console = console or Console()
@@ -194,10 +197,13 @@ def run_campaign(
                 extra = on_mission_done(rows) if on_mission_done is not None else None
                 info = f"last mIoU {miou}" + (f"; {extra}" if extra else "")
                 bars.update(overall, advance=1, info=info)
+        quality = operator.annotators() if annotators > 1 else []
     finally:
         operator.close()
         vehicle.close()
     console.print(render_table(rows, title=f"Campaign on environment {env_id}"))
+    if quality:
+        console.print(render_annotators(quality))
     return rows
 
 
@@ -240,7 +246,7 @@ def _one_mission(
     *,
     number: int,
     of: int,
-    noise_rate: float,
+    noise_rate: float | Sequence[float],
     annotators: int,
     seed: int,
     label_timeout_s: float,
@@ -368,5 +374,24 @@ def render_table(rows: Sequence[CampaignRow], *, title: str = "Campaign") -> Tab
             pct(r.accuracy),
             "–" if r.model_version is None else f"v{r.model_version}",
             status,
+        )
+    return table
+
+
+def render_annotators(quality: Sequence[JSONObject]) -> Table:
+    """``GET /labeling/annotators`` as a table: who answered how much, how fast, how often
+    unsure, and how often with the majority where a query was asked of several."""
+    table = Table(title="Annotators")
+    for name in ("annotator", "answers", "per min", "unsure", "repeated", "agreement"):
+        table.add_column(name, justify="left" if name == "annotator" else "right")
+    for q in quality:
+        rate, agreement = q.get("answers_per_minute"), q.get("agreement")
+        table.add_row(
+            f"{q['name']} ({q['principal_id']})",
+            f"{q['answers']:,}",
+            "–" if rate is None else f"{rate:,.0f}",
+            f"{100 * q['unsure_share']:.1f} %",
+            f"{q['repeated_queries']:,}",
+            "–" if agreement is None else f"{100 * agreement:.1f} %",
         )
     return table

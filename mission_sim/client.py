@@ -258,6 +258,10 @@ class GroundStation:
     def history(self, env_id: int) -> list[JSONObject]:
         return self._json_list("GET", f"/environments/{env_id}/history")
 
+    def annotators(self) -> list[JSONObject]:
+        """Every annotator's quality figures (operator token): ``GET /labeling/annotators``."""
+        return self._json_list("GET", "/labeling/annotators")
+
     def get_training_run(self, run_id: int) -> JSONObject:
         return self._json("GET", f"/training-runs/{run_id}")
 

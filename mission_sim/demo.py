@@ -15,6 +15,7 @@ import json
 import logging
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -29,6 +30,7 @@ from mission_sim.client import GroundStation, JSONObject, ServiceError
 from mission_sim.dataset import upload_dataset, world_crops, write_dataset
 from mission_sim.eta import MissionClock, estimate_remaining_s, format_duration
 from mission_sim.evalset import upload_evaluation_set
+from mission_sim.oracle import noise_rates
 from mission_sim.station import StationError, ipp, running_service
 from mission_sim.vehicle import MissionSpec, Planner
 from mission_sim.world import World, generate_world, save_world
@@ -286,14 +288,19 @@ def _station_env(profile: DemoProfile, out: Path, keep_data: bool) -> dict[str, 
     }
 
 
-def _tokens(station_env: dict[str, str]) -> dict[str, str]:
+def _token(station_env: dict[str, str], role: str, name: str) -> str:
+    made = ipp(["token", "create", "--role", role, "--name", name], station_env)
+    return made.strip().splitlines()[-1]
+
+
+def _tokens(station_env: dict[str, str], annotators: int = 1) -> dict[str, list[str]]:
+    """One operator and one vehicle token, and one token per annotator."""
     ipp(["db", "upgrade"], station_env)
-    return {
-        role: ipp(["token", "create", "--role", role, "--name", f"demo-{role}"], station_env)
-        .strip()
-        .splitlines()[-1]
-        for role in ROLES
-    }
+    tokens = {role: [_token(station_env, role, f"demo-{role}")] for role in ROLES}
+    tokens["annotator"] += [
+        _token(station_env, "annotator", f"demo-annotator-{i + 1}") for i in range(1, annotators)
+    ]
+    return tokens
 
 
 def run_demo(
@@ -303,14 +310,21 @@ def run_demo(
     console: Console | None = None,
     keep_data: bool = False,
     mission_seed: int = 0,
+    annotators: int = 1,
+    noise: float | Sequence[float] = 0.0,
+    repeat_share: float | None = None,
 ) -> DemoResult:
+    """The demo; ``annotators`` oracle annotators (one token each) with ``noise`` (one rate,
+    or one per annotator), on missions with ``repeat_share`` (None: the profile's). With
+    several annotators their quality figures are written to ``annotators.json``."""
     console = console or Console()
     started = time.monotonic()
     profile = resolve_profile(profile) if isinstance(profile, str) else profile
     out = out.resolve()
     station_env = _station_env(profile, out, keep_data)
     world, dataset = _prepare(profile, out, console)
-    tokens = _tokens(station_env)
+    all_tokens = _tokens(station_env, annotators)
+    tokens = {role: made[0] for role, made in all_tokens.items()}
     console.print(
         f"service data in {station_env['IPP_DATA_DIR']}; operator token {tokens['operator']}"
     )
@@ -345,11 +359,15 @@ def run_demo(
                 base_url=url,
                 operator_token=tokens["operator"],
                 vehicle_token=tokens["vehicle"],
-                annotator_tokens=tokens["annotator"],
+                annotator_tokens=all_tokens["annotator"],
                 world=world,
-                mission_spec=dataclasses.replace(profile.mission_spec(), seed=mission_seed),
+                mission_spec=dataclasses.replace(
+                    profile.mission_spec(), seed=mission_seed, repeat_share=repeat_share
+                ),
                 missions=profile.missions,
                 env_id=env_id,
+                noise_rate=noise,
+                annotators=annotators,
                 console=console,
                 training_timeout_s=3600.0,
                 poll_s=1.0,
@@ -360,6 +378,9 @@ def run_demo(
             seconds = time.monotonic() - started
             report = _write_report(out, operator, env_id, rows, station_env, profile, seconds)
             history = operator.history(env_id)
+            if annotators > 1:
+                quality = operator.annotators()
+                (out / "annotators.json").write_text(json.dumps(quality, indent=2))
             class_names = {
                 str(c["id"]): str(c["name"]) for c in env["classes"] if c["id"] != env["void_id"]
             }
@@ -377,6 +398,25 @@ def demo_command(
     missions: Annotated[int | None, typer.Option(help="Missions to fly")] = None,
     out: Annotated[Path, typer.Option(help="Report folder")] = Path("demo-out"),
     config: Annotated[Path | None, typer.Option(help="YAML/TOML file of profile fields")] = None,
+    annotators: Annotated[
+        int, typer.Option(min=1, help="Simulated annotators (one token each)")
+    ] = 1,
+    noise: Annotated[
+        str,
+        typer.Option(
+            help="Their probability of a wrong answer: one for all, or one per annotator, "
+            "comma-separated (--annotators 3 --noise 0,0,0.3)"
+        ),
+    ] = "0",
+    repeat_share: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Share of pixel queries asked of two annotators, a third when they "
+            "disagree (default: the profile's)",
+        ),
+    ] = None,
 ) -> None:
     """The whole loop on the embedded default (SQLite, synthetic world, simulated annotator):
     pretrain, fly, label, re-train; prints the per-mission table and writes a report."""
@@ -387,7 +427,19 @@ def demo_command(
     except StationError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None
-    result = run_demo(chosen, out, console=console)
+    try:
+        rates = noise_rates([float(v) for v in noise.split(",")], annotators)
+    except ValueError as exc:
+        console.print(f"[red]--noise {noise!r}: {exc}[/red]")
+        raise typer.Exit(2) from None
+    result = run_demo(
+        chosen,
+        out,
+        console=console,
+        annotators=annotators,
+        noise=rates,
+        repeat_share=repeat_share,
+    )
     failed = [r for r in result.rows if r.status != "done"]
     if failed:
         console.print(

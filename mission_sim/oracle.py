@@ -3,7 +3,8 @@
 A person would look at the frame; the oracle looks the frame's pose up instead
 (``GET /frames/{id}``, camera from ``GET /missions/{id}``), re-renders the ground-truth
 labels of that footprint with the same camera model the vehicle used, and reads the
-queried pixels. Several annotators run as threads, each with its own token and client.
+queried pixels. Several annotators run as threads, each with its own token and client,
+and each with its own noise rate (one noisy annotator among clean ones, say).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from mission_sim.client import GroundStation, Lease, Pose, ServiceError
 from mission_sim.vehicle import encode_png
 from mission_sim.world import REAL_CLASSES, World
 
-__all__ = ["OracleStats", "answer_labels", "run_oracle"]
+__all__ = ["OracleStats", "answer_labels", "noise_rates", "run_oracle"]
 
 U8 = npt.NDArray[np.uint8]
 
@@ -253,13 +254,32 @@ class _MissionWatch:
         self.client.close()
 
 
-def _checked_tokens(
-    tokens: str | Sequence[str], noise_rate: float, annotators: int, batch_size: int
-) -> list[str]:
-    if not 0.0 <= noise_rate <= 1.0:
-        raise ValueError(f"noise_rate must be in [0, 1], got {noise_rate}")
+def noise_rates(noise_rate: float | Sequence[float], annotators: int) -> list[float]:
+    """One noise rate per annotator: ``noise_rate`` for all, or one each (as many as there
+    are annotators). ValueError naming the bad value otherwise."""
     if annotators < 1:
         raise ValueError(f"annotators must be at least 1, got {annotators}")
+    rates = [float(noise_rate)] if isinstance(noise_rate, int | float) else list(noise_rate)
+    if len(rates) == 1:
+        rates = rates * annotators
+    if len(rates) != annotators:
+        raise ValueError(
+            f"{len(rates)} noise rates {rates} for {annotators} annotators: give one for "
+            "all, or one per annotator"
+        )
+    for rate in rates:
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"noise_rate must be in [0, 1], got {rate}")
+    return rates
+
+
+def _checked_tokens(
+    tokens: str | Sequence[str],
+    noise_rate: float | Sequence[float],
+    annotators: int,
+    batch_size: int,
+) -> list[str]:
+    noise_rates(noise_rate, annotators)
     if batch_size < 1:
         raise ValueError(f"batch_size must be at least 1, got {batch_size}")
     token_list = [tokens] if isinstance(tokens, str) else list(tokens)
@@ -305,7 +325,7 @@ def run_oracle(
     tokens: str | Sequence[str],
     world: World,
     *,
-    noise_rate: float = 0.0,
+    noise_rate: float | Sequence[float] = 0.0,
     annotators: int = 1,
     rng_seed: int = 0,
     stop_when_idle: bool = True,
@@ -323,8 +343,14 @@ def run_oracle(
     robin when there are fewer than ``annotators``); threads sharing a token take turns, so
     real parallelism needs one token per annotator. ``progress`` is called after each
     finished task with that task's counts (from the annotator's thread). Raises the first
-    error any annotator hit; the others stop at their next request."""
+    error any annotator hit; the others stop at their next request. ``noise_rate``: one
+    rate for every annotator, or one per annotator (thread i uses rate i).
+
+    With repeated queries (a mission's ``repeat_share``) an annotator finds nothing to do
+    while another holds the task it must answer next: give ``mission_id`` and
+    ``stop_when_idle=False`` then, so idle annotators wait for the mission, not quit."""
     token_list = _checked_tokens(tokens, noise_rate, annotators, batch_size)
+    rates = noise_rates(noise_rate, annotators)
 
     stop = threading.Event()
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -349,7 +375,7 @@ def run_oracle(
             number=i,
             client=GroundStation(base_url, token, transport=transport),
             world=world,
-            noise_rate=noise_rate,
+            noise_rate=rates[i],
             rng=np.random.default_rng(seeds[i]),
             batch_size=batch_size,
             stop=stop,

@@ -16,6 +16,7 @@ from mission_sim.cli.common import (
     console,
     errors,
     load_world_verbose,
+    parse_noise,
     reports_errors,
     with_mission_spec,
 )
@@ -56,7 +57,7 @@ def campaign(
     n_val: Annotated[
         int, typer.Option("--val", min=0, help="Validation images (new environment only).")
     ] = 10,
-    noise: Noise = 0.0,
+    noise: Noise = "0",
     annotators: Annotators = 1,
     training_timeout: Annotated[
         float, typer.Option("--training-timeout", help="Seconds to wait for each training.")
@@ -64,6 +65,7 @@ def campaign(
 ) -> None:
     """Fly N missions, annotate each with the oracle, wait for each re-training, and print
     the mIoU history."""
+    rates = parse_noise(noise)
     loaded = load_world_verbose(world_dir)
     rows = run_campaign(
         base_url=url,
@@ -77,7 +79,7 @@ def campaign(
         env_name=name or f"{world_dir.name}-{spec.seed}",
         n_test=n_test,
         n_val=n_val,
-        noise_rate=noise,
+        noise_rate=rates,
         annotators=annotators,
         seed=spec.seed,
         training_timeout_s=training_timeout,

@@ -74,7 +74,22 @@ PseudoAlpha = Annotated[
 ]
 Seed = Annotated[int, typer.Option("--seed", help="Seed of the mission's random draws.")]
 Noise = Annotated[
-    float, typer.Option("--noise", min=0.0, max=1.0, help="Probability of a wrong answer.")
+    str,
+    typer.Option(
+        "--noise",
+        help="Probability of a wrong answer, 0..1: one for every annotator, or one per "
+        "annotator, comma-separated (--annotators 3 --noise 0,0,0.3).",
+    ),
+]
+RepeatShare = Annotated[
+    float | None,
+    typer.Option(
+        "--repeat-share",
+        min=0.0,
+        max=1.0,
+        help="Share of pixel queries asked of two annotators, a third when they disagree "
+        "(service default: the profile's).",
+    ),
 ]
 Annotators = Annotated[int, typer.Option("--annotators", min=1, help="Concurrent annotators.")]
 
@@ -93,6 +108,7 @@ def _flight_options(
     human_alpha: HumanAlpha = None,
     pseudo_alpha: PseudoAlpha = None,
     seed: Seed = 0,
+    repeat_share: RepeatShare = None,
 ) -> None:
     """The options of one mission (never called: its signature is the template)."""
 
@@ -123,6 +139,17 @@ def with_mission_spec(command: Callable[..., R]) -> Callable[..., R]:
     wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
     wrapper.__annotations__ = {p.name: p.annotation for p in params}
     return wrapper
+
+
+def parse_noise(text: str) -> list[float]:
+    """``--noise``: one rate, or comma-separated rates (their range and count are checked by
+    the oracle, against the number of annotators)."""
+    try:
+        return [float(part) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(
+            f"--noise {text!r} is not a number or a comma-separated list of numbers"
+        ) from None
 
 
 def load_world_verbose(world_dir: Path) -> World:

@@ -16,6 +16,7 @@ from mission_sim.cli.common import (
     console,
     errors,
     load_world_verbose,
+    parse_noise,
     reports_errors,
 )
 from mission_sim.oracle import OracleStats, run_oracle
@@ -37,7 +38,7 @@ def annotate(
     oracle: Annotated[
         bool, typer.Option("--oracle", help="Answer from the world's ground truth.")
     ] = False,
-    noise: Noise = 0.0,
+    noise: Noise = "0",
     annotators: Annotators = 1,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the label noise.")] = 0,
     mission: Annotated[
@@ -54,6 +55,7 @@ def annotate(
     """Lease labelling tasks and answer them (annotator tokens)."""
     if not oracle:
         raise typer.BadParameter("only the ground-truth oracle exists; pass --oracle")
+    rates = parse_noise(noise)
     if annotators > len(set(token)):
         errors.print(
             f"[yellow]{annotators} annotators share {len(set(token))} token(s); threads with "
@@ -73,7 +75,7 @@ def annotate(
             url,
             token,
             loaded,
-            noise_rate=noise,
+            noise_rate=rates,
             annotators=annotators,
             rng_seed=seed,
             stop_when_idle=not wait and mission is None,

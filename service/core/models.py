@@ -126,7 +126,7 @@ class Mission(Base):
     pseudo_beta: Mapped[float] = mapped_column(Float)
     seed: Mapped[int] = mapped_column(Integer, default=0)
     # The share of pixel queries asked of two annotators (a third when they disagree).
-    repeat_share: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    repeat_share: Mapped[float] = mapped_column(Float, server_default="0")
     start_x: Mapped[float] = mapped_column(Float)
     start_y: Mapped[float] = mapped_column(Float)
     # Where the vehicle is, as far as the budget account knows (the last waypoint granted).
@@ -192,7 +192,7 @@ class LabelTask(Base):
     answered_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     unsure_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Queries asked of several annotators (0: every query takes one answer, leases as before).
-    repeat_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    repeat_count: Mapped[int] = mapped_column(Integer, server_default="0")
 
 
 class PixelQuery(Base):
@@ -212,7 +212,7 @@ class PixelQuery(Base):
     class_id: Mapped[int | None] = mapped_column(Integer)  # None with answered = unsure
     answered_by_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     answered_at: Mapped[dt.datetime | None] = mapped_column()
-    votes_needed: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+    votes_needed: Mapped[int] = mapped_column(Integer, server_default="1")
 
 
 class QueryVote(Base):

@@ -54,6 +54,7 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("POST", "/labeling/tasks/{task_id}/release"): ANNOTATOR,
     ("GET", "/labeling/tasks/{task_id}/image"): frozenset({"annotator", "operator"}),
     ("GET", "/labeling/progress"): frozenset({"annotator", "operator"}),
+    ("GET", "/labeling/annotators"): OP,
     ("GET", "/missions/{mission_id}/labels"): OP,
 }
 

@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from sqlalchemy import Engine, delete, event, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -201,3 +202,33 @@ def test_a_read_only_session_never_blocks_a_writer(engine: Engine, file_settings
         session.scalar(select(func.count()).select_from(Mission))
         with pytest.raises(sqlite3.OperationalError, match="locked"):
             write()
+
+
+def test_the_repeated_queries_are_a_seeded_draw_of_the_missions_share(
+    runtime: Runtime, mission_id: int
+) -> None:
+    """repeat_share 0.5: about half of each task's queries take two answers, the draw is the
+    mission's own (repeat_draws, from its seed) and each task counts its repeated queries."""
+    with unit_of_work(runtime.sessions) as session:
+        session.execute(update(Mission).where(Mission.id == mission_id).values(repeat_share=0.5))
+    after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    with runtime.sessions() as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        needed = session.execute(
+            select(LabelTask.id, LabelTask.repeat_count, PixelQuery.votes_needed)
+            .join(PixelQuery, PixelQuery.task_id == LabelTask.id)
+            .where(LabelTask.mission_id == mission_id)
+            .order_by(LabelTask.id, PixelQuery.id)
+        ).all()
+        expected = after_flight.repeat_draws(
+            mission, [(0, np.zeros((ALPHA, 2), np.int64)) for _ in range(FRAMES)]
+        )
+    assert [n for _t, _c, n in needed] == np.where(np.concatenate(expected), 2, 1).tolist()
+    per_task: dict[int, tuple[int, int]] = {}
+    for task_id, count, n in needed:
+        seen = per_task.get(task_id, (count, 0))
+        per_task[task_id] = (count, seen[1] + (n == 2))
+    assert len(per_task) == FRAMES and all(c == twice for c, twice in per_task.values())
+    share = sum(twice for _c, twice in per_task.values()) / (FRAMES * ALPHA)
+    assert 0.45 < share < 0.55

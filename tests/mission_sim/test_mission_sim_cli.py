@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mission_sim.cli import app
-from mission_sim.cli.common import FLIGHT_OPTIONS, _mission_spec
+from mission_sim.cli.common import FLIGHT_OPTIONS, _mission_spec, parse_noise
 from mission_sim.world import NUM_CLASSES
 from service.learning.datasets import read_dataset
 
@@ -45,3 +45,24 @@ def test_dataset_command_writes_a_readable_dataset(tmp_path: Path) -> None:
     assert (len(data.train), len(data.val)) == (4, 2)
     too_big = CliRunner().invoke(app, [*args[:3], "--size", "16", "--crop-px", "32"])
     assert too_big.exit_code == 2
+
+
+def test_repeat_share_and_per_annotator_noise_reach_the_commands(tmp_path: Path) -> None:
+    values = {p.name: p.default for p in FLIGHT_OPTIONS}
+    assert _mission_spec(values).to_json().get("repeat_share") is None  # the service's default
+    values.update(repeat_share=0.5)
+    assert _mission_spec(values).to_json()["repeat_share"] == 0.5
+    assert parse_noise("0.2") == [0.2] and parse_noise("0,0,0.3") == [0.0, 0.0, 0.3]
+    for command in ("annotate", "campaign"):
+        shown = CliRunner().invoke(app, [command, "--help"], terminal_width=200).output
+        assert "--noise" in shown
+    # A malformed list is refused before anything is contacted (exit 2, naming it).
+    world = tmp_path / "world"
+    world.mkdir()  # no world in it: a refusal for the noise must come first
+    refused = CliRunner().invoke(
+        app,
+        ["annotate", "--oracle", "--url", "http://127.0.0.1:9", "--world", str(world),
+         "--token", "t", "--noise", "0,x"],
+    )
+    assert refused.exit_code == 2
+    assert "'0,x' is not a number" in refused.output

@@ -9,13 +9,13 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 import pytest
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from mission_sim.client import GroundStation
-from mission_sim.oracle import answer_labels, run_oracle
+from mission_sim.oracle import answer_labels, noise_rates, run_oracle
 from mission_sim.vehicle import FlightLog, MissionSpec, fly_mission
 from mission_sim.world import REAL_CLASSES, VOID, World, generate_world
-from service.core.models import Frame, LabelTask, PixelAnswer, PixelQuery
+from service.core.models import Frame, Job, LabelTask, PixelAnswer, PixelQuery, QueryVote
 from tests.live_server import LiveServer, live_server
 
 RES = 0.6
@@ -158,3 +158,62 @@ def test_answer_labels_noise_is_uniform_over_other_classes() -> None:
     half, flipped = answer_labels(truth, noise_rate=0.5, rng=rng)
     assert 0.45 < flipped[10_000:].mean() < 0.55
     assert np.all((half == truth) | flipped)
+
+
+def test_three_annotators_with_repeats_outvote_the_one_always_wrong(
+    server: LiveServer, world: World
+) -> None:
+    """Every query asked of two (repeat_share 1), a third on disagreement, three oracle
+    threads at once over HTTP, annotator 2 always wrong: every decided label is still the
+    ground truth, nobody answered a query twice, training was queued once, and
+    GET /labeling/annotators shows annotator 2 as the one who disagrees."""
+    spec = MissionSpec(**{**SPEC.__dict__, "repeat_share": 1.0})
+    log = flown(server, world, "repeats", spec)
+    names = [f"repeat-{i}" for i in range(3)]
+    tokens = [server.token("annotator", name=n) for n in names]
+    stats = run_oracle(
+        server.base_url,
+        tokens,
+        world,
+        annotators=3,
+        noise_rate=[0.0, 0.0, 1.0],
+        rng_seed=3,
+        stop_when_idle=False,
+        mission_id=log.mission_id,
+        idle_poll_s=0.05,
+        timeout_s=120,
+        batch_size=15,
+    )
+
+    rows = answered_queries(server, log.mission_id)
+    truth = np.array([truth_under(world, f)[q.row, q.col] for q, f in rows])
+    assert all(q.answered and q.votes_needed >= 2 for q, _f in rows)
+    assert [q.class_id for q, _f in rows] == [None if t == VOID else int(t) for t in truth]
+    with server.session() as session:
+        votes = session.execute(
+            select(QueryVote.query_id, func.count(), func.count(func.distinct(QueryVote.principal_id)))
+            .where(QueryVote.query_id.in_([q.id for q, _ in rows]))
+            .group_by(QueryVote.query_id)
+        ).all()
+        jobs = session.execute(select(Job.kind).where(Job.mission_id == log.mission_id)).all()
+    assert len(votes) == len(rows)
+    assert all(2 <= n == distinct <= 3 for _q, n, distinct in votes)
+    assert stats.answers == sum(n for _q, n, _d in votes)
+    assert [j.kind for j in jobs] == ["train"]
+    with GroundStation(server.base_url, server.token("operator")) as operator:
+        quality = {q["name"]: q for q in operator.annotators() if q["name"] in names}
+        assert operator.get_mission(log.mission_id)["status"] == "training"
+    clean, noisy = [quality[n] for n in names[:2]], quality[names[2]]
+    assert all(q["agreement"] == 1.0 for q in clean)
+    real = int((truth != VOID).sum())
+    assert noisy["repeated_queries"] > 0 and noisy["agreement"] < 0.5, (noisy, real)
+
+
+def test_noise_rates_are_one_for_all_or_one_per_annotator() -> None:
+    assert noise_rates(0.3, 3) == [0.3, 0.3, 0.3]
+    assert noise_rates([0.0, 0.0, 0.3], 3) == [0.0, 0.0, 0.3]
+    assert noise_rates([0.1], 2) == [0.1, 0.1]
+    with pytest.raises(ValueError, match="2 noise rates"):
+        noise_rates([0.0, 0.3], 3)
+    with pytest.raises(ValueError, match="got 1.5"):
+        noise_rates([0.0, 1.5], 2)
