@@ -33,6 +33,7 @@ U8 = npt.NDArray[np.uint8]
 @dataclass
 class OracleStats:
     tasks: int = 0  # tasks finished by the oracle (sparse or dense)
+    shares: int = 0  # tasks answered in part: their repeated queries went on to others
     answers: int = 0  # pixel answers sent, unsure included
     unsure: int = 0  # ground-truth void pixels, answered null
     noisy: int = 0  # answers deliberately wrong (label noise)
@@ -42,6 +43,7 @@ class OracleStats:
 
     def add(self, other: OracleStats, annotator: int) -> None:
         self.tasks += other.tasks
+        self.shares += other.shares
         self.answers += other.answers
         self.unsure += other.unsure
         self.noisy += other.noisy
@@ -169,12 +171,16 @@ class _Annotator:
             (q.id, None if t == lease.void_id else g)
             for q, t, g in zip(lease.queries, true_ids.tolist(), given.tolist(), strict=True)
         ]
+        result: dict[str, object] = {}
         for start in range(0, len(answers), self.batch_size):
             if self.stop.is_set():
                 raise _Stopped
-            self.client.answer(lease.task_id, answers[start : start + self.batch_size])
+            result = self.client.answer(lease.task_id, answers[start : start + self.batch_size])
+        # Not done after all its open queries: the rest waits for other annotators (repeats).
+        finished = bool(result.get("done", True))
         return OracleStats(
-            tasks=1,
+            tasks=int(finished),
+            shares=int(not finished),
             answers=len(answers),
             unsure=int(np.count_nonzero(true_ids == lease.void_id)),
             noisy=int(np.count_nonzero(flipped)),
