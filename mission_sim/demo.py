@@ -414,7 +414,7 @@ def demo_command(
             min=0.0,
             max=1.0,
             help="Share of pixel queries asked of two annotators, a third when they "
-            "disagree (default: the profile's)",
+            "disagree (default: the service's IPP_REPEAT_SHARE, 0)",
         ),
     ] = None,
 ) -> None:

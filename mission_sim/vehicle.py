@@ -61,7 +61,7 @@ class MissionSpec:
     lane_spacing_m: float | None = None
     step_px: int | None = None
     c_u: float | None = None
-    repeat_share: float | None = None  # None: the service's default (the profile's)
+    repeat_share: float | None = None  # None: the service's default (IPP_REPEAT_SHARE, 0)
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> JSONObject:

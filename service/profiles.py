@@ -52,9 +52,6 @@ class Profile(BaseModel):
     pseudo_strategy: str = "uncertainty_random"
     alpha_per_400: int = Field(default=1000, gt=0)
     beta: float = Field(default=0.05, gt=0, le=1)
-    # Annotator quality: the share of pixel queries asked of two annotators (a third when
-    # they disagree); a mission that names no repeat_share gets this. 0: one answer each.
-    repeat_share: float = Field(default=0.0, ge=0, le=1)
     # Training (Eq. 3)
     batch_size: int = Field(default=8, gt=0)
     max_epochs: int = Field(gt=0)

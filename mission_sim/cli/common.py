@@ -88,7 +88,7 @@ RepeatShare = Annotated[
         min=0.0,
         max=1.0,
         help="Share of pixel queries asked of two annotators, a third when they disagree "
-        "(service default: the profile's).",
+        "(default: the service's IPP_REPEAT_SHARE, 0).",
     ),
 ]
 Annotators = Annotated[int, typer.Option("--annotators", min=1, help="Concurrent annotators.")]

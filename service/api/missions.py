@@ -66,7 +66,7 @@ def create_mission(
         env=env,
         spec=spec,
         vehicle_id=vehicle_id,
-        repeat_share=runtime.profile.repeat_share,
+        repeat_share=runtime.settings.repeat_share,
     )
     return missions.mission_out(session, mission)
 

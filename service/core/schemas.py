@@ -152,8 +152,8 @@ class MissionCreate(Strict):
         ge=0,
         le=1,
         description="share of pixel queries asked of two annotators (a third when they "
-        "disagree), drawn per query with the mission's seed; null: the profile's (0: one "
-        "answer per query)",
+        "disagree), drawn per query with the mission's seed; null: the service's "
+        "IPP_REPEAT_SHARE (default 0: one answer per query)",
     )
 
     @field_validator("repeat_share", mode="before")

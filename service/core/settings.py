@@ -91,6 +91,14 @@ class Settings(BaseSettings):
         "died mid-way) may be completed again.",
     )
 
+    repeat_share: float = Field(
+        default=0.0,
+        ge=0,
+        le=1,
+        description="The share of pixel queries asked of two annotators (a third when they "
+        "disagree) for a mission that names no repeat_share; 0: one answer per query.",
+    )
+
     train_accelerator: str = "auto"
     train_devices: str = "auto"
     train_strategy: str = "auto"

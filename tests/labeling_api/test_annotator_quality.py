@@ -15,6 +15,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.app import create_app
 from service.core.images import decode_label_png
 from service.core.models import (
     Environment,
@@ -25,6 +26,7 @@ from service.core.models import (
     PixelQuery,
     QueryVote,
 )
+from service.core.settings import Settings
 from service.jobs.training_data import human_images
 from tests.labeling_api.test_labeling_api import error_of, principal_id, truth
 from tests.seed import SeededMission, seed_labelling_mission
@@ -425,23 +427,29 @@ def test_a_bad_repeat_share_is_refused_naming_it(
     assert "repeat_share" in error_of(response, 422)
 
 
-def test_repeat_share_is_stored_and_defaults_to_the_profile(
-    client: TestClient, operator: Headers, db_sessions: Sessions
+def test_repeat_share_is_stored_and_defaults_to_the_setting(
+    settings: Settings, db_sessions: Sessions, make_token: Callable[[str], str]
 ) -> None:
-    env = client.post(
-        "/environments",
-        json={"name": "repeats-ok", "width_m": 60.0, "height_m": 60.0, "resolution_m": 0.6},
-        headers=operator,
-    ).json()
-    spec = {"budget_s": 100, "altitude_m": 14.4, "camera_px": 48}
-    made = client.post(
-        f"/environments/{env['id']}/missions", json={**spec, "repeat_share": 0.25}, headers=operator
-    )
-    assert made.status_code == 201, made.text
-    assert made.json()["repeat_share"] == 0.25
-    with db_sessions() as session:
-        session.execute(update(Mission).values(status="done"))
-        session.commit()
-    default = client.post(f"/environments/{env['id']}/missions", json=spec, headers=operator)
-    assert default.status_code == 201, default.text
-    assert default.json()["repeat_share"] == 0.0  # the tiny profile's
+    operator = {"Authorization": f"Bearer {make_token('operator')}"}
+    app = create_app(settings.model_copy(update={"repeat_share": 0.4}), sessions=db_sessions)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        env = client.post(
+            "/environments",
+            json={"name": "repeats-ok", "width_m": 60.0, "height_m": 60.0, "resolution_m": 0.6},
+            headers=operator,
+        ).json()
+        spec = {"budget_s": 100, "altitude_m": 14.4, "camera_px": 48}
+        made = client.post(
+            f"/environments/{env['id']}/missions",
+            json={**spec, "repeat_share": 0.0},
+            headers=operator,
+        )
+        assert made.status_code == 201, made.text
+        assert made.json()["repeat_share"] == 0.0  # named: kept, even where it is 0
+        with db_sessions() as session:
+            session.execute(update(Mission).values(status="done"))
+            session.commit()
+        default = client.post(f"/environments/{env['id']}/missions", json=spec, headers=operator)
+        assert default.status_code == 201, default.text
+        assert default.json()["repeat_share"] == 0.4  # IPP_REPEAT_SHARE
+    assert Settings().repeat_share == 0.0
