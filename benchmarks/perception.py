@@ -255,7 +255,7 @@ def floor_only(samples: int, runs: int, sweep: bool, size: int = 400) -> None:
     threads = torch.get_num_threads()
     if sweep:
         cells = split_cells(model, x)
-        names = ("_SAMPLE_PIXELS", "_SAMPLE_PIXELS_ONE_THREAD")
+        names = ("_SAMPLE_PIXELS",)
 
         def per_call(k: int) -> Callable[[], object]:
             def run() -> object:

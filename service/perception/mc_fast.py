@@ -242,19 +242,19 @@ def _get_plan(model: ERFNet, dtype: torch.dtype) -> _Plan:
 Generators = torch.Generator | list[torch.Generator] | None
 
 # Samples per batched call: as many as keep (samples x images x cells at the first dropout's
-# resolution) under this, e.g. all 8 samples of one 400 x 400 frame (100 x 100 cells there).
-_SAMPLE_PIXELS = 8 * 100 * 100
-# On one thread a smaller working set: 4 samples of a 400² frame a call (the 8-sample batch
-# spills the caches, 1.1x the loop), every sample of a smaller frame at once (a loop of small
-# calls cost 2.3x the batch at 64², 1.4x at 200²; full ERFNet, CPU time, 2026-12-16).
-_SAMPLE_PIXELS_ONE_THREAD = 4 * 100 * 100
+# resolution) under this. Measured on a quiet 2-core machine (full ERFNet 400², T = 8,
+# `benchmarks/perception.py --floor-only --sweep`, 2026-12-16), against the batch-8 floor:
+# 1 / 2 / 4 / 8 samples per call 0.81 / 0.78 / 0.85 / 0.98x on 2 threads and
+# 0.82 / 0.80 / 0.89 / 1.00x on 1 — so 2 samples of a 400² frame (100 x 100 cells there) a
+# call on both; every sample of a frame up to 200² at once (a loop of small calls cost 2.3x
+# the batch at 64², 1.4x at 200²).
+_SAMPLE_PIXELS = 2 * 100 * 100
 
 
 def samples_per_call(samples: int, cells: int) -> int:
     """How many MC samples one batched call of the layers after the first dropout runs, for
     ``cells`` = images x cells at that layer's resolution (bounds memory and working set)."""
-    budget = _SAMPLE_PIXELS_ONE_THREAD if torch.get_num_threads() == 1 else _SAMPLE_PIXELS
-    return max(1, min(samples, budget // max(1, cells)))
+    return max(1, min(samples, _SAMPLE_PIXELS // max(1, cells)))
 
 
 def _dropout_mask(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import threading
 from pathlib import Path
 
@@ -164,30 +163,22 @@ def test_fast_path_in_sample_chunks_equals_plain_path(
     for per_call in (1, 2, 3):
         cells = 2 * 4 * 5  # images x cells at the first dropout (1/8 of 27 x 35, padded)
         monkeypatch.setattr(mc_fast, "_SAMPLE_PIXELS", per_call * cells)
-        monkeypatch.setattr(mc_fast, "_SAMPLE_PIXELS_ONE_THREAD", per_call * cells)
         fast = mc_predict(tiny, x, 7, fast=True, bf16=False, seed=5)
         torch.testing.assert_close(fast.probs, plain.probs, atol=1e-5, rtol=1e-4)
         torch.testing.assert_close(fast.uncertainty, plain.uncertainty, atol=1e-5, rtol=1e-4)
 
 
-def test_one_thread_batches_the_samples_of_small_frames() -> None:
+def test_small_frames_batch_all_samples_and_400_squared_two_a_call() -> None:
     # One thread once looped sample by sample whatever the frame: 2.3x the batched floor for a
     # 64² frame, 1.4x at 200². Small frames now run all samples in one call, a 400² frame
-    # (100² cells at the first dropout) a few at a time, and several threads all 8 of it.
+    # (100² cells at the first dropout) two at a time (the quiet sweep's best on 1 and 2
+    # threads: 0.78-0.80x the batch-8 floor).
     from service.perception.mc_fast import samples_per_call
 
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        assert samples_per_call(8, 16 * 16) == 8
-        assert samples_per_call(8, 50 * 50) == 8
-        assert 1 < samples_per_call(8, 100 * 100) < 8
-        if (os.cpu_count() or 1) > 1:
-            torch.set_num_threads(2)
-            assert samples_per_call(8, 100 * 100) == 8
-            assert samples_per_call(8, 4 * 100 * 100) == 2  # bounded memory for 4 frames
-    finally:
-        torch.set_num_threads(before)
+    assert samples_per_call(8, 16 * 16) == 8
+    assert samples_per_call(8, 50 * 50) == 8
+    assert samples_per_call(8, 100 * 100) == 2  # the best per call at 400² (1 and 2 threads)
+    assert samples_per_call(8, 4 * 100 * 100) == 1  # bounded memory for 4 frames
 
 
 def test_samples_merge_channels_last_without_copying_per_sample() -> None:
