@@ -120,6 +120,15 @@ def test_hostile_uploads_are_4xx_store_nothing_and_cost_no_memory(service: Servi
                        files={"image": ("f.png", png(size), "image/png")},
                        data={"meta": meta(0)})
         assert ok.status_code == 201, ok.text
+        # The pipeline fuses it in the background and records `frame.fused`: wait for that
+        # event, so no write of the good frame lands between the two database snapshots.
+        deadline = time.monotonic() + 120
+        while not any(
+            e["kind"] == "frame.fused"
+            for e in http.get("/events", params={"format": "json"}, headers=op).json()["events"]
+        ):
+            assert time.monotonic() < deadline, "the warm-up frame was not fused in 120 s"
+            time.sleep(0.2)
         engine = make_engine(service.engine_url)
         with Session(engine) as session:
             seed_labelling_mission(session, tasks=1, size=size, kind="dense")
