@@ -9,6 +9,8 @@ import json
 import logging
 import os
 import signal
+import sys
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib.metadata import entry_points
@@ -95,6 +97,25 @@ def serve(
             supervisor.stop()
 
 
+def _interrupt_then_exit(signum: int, frame: object) -> None:
+    """Ctrl-C: unwind as a KeyboardInterrupt (status 130), and exit with 130 regardless if
+    that has not ended the process in 2 s (CI once saw a watch still running 30 s after
+    SIGINT; not pinned down, one candidate is an interrupt landing inside the progress bar's
+    console lock, which its refresh thread then waits on forever).
+    Set explicitly, so a parent that ignores SIGINT does not make Ctrl-C a no-op either."""
+
+    def force() -> None:
+        if sys.stdout.isatty():
+            sys.stdout.write("\x1b[?25h\n")  # the progress bar hid the cursor
+            sys.stdout.flush()
+        os._exit(130)
+
+    timer = threading.Timer(2.0, force)
+    timer.daemon = True  # a normal unwind ends the process without waiting for it
+    timer.start()
+    raise KeyboardInterrupt
+
+
 @app.command()
 def watch(
     env: Annotated[int, typer.Argument(help="Environment (area) id")],
@@ -117,6 +138,7 @@ def watch(
     settings = _settings()
     base = url or f"http://{settings.host}:{settings.port}"
     watcher = Watcher(url=base, token=token, environment_id=env, console=console, after=after)
+    signal.signal(signal.SIGINT, _interrupt_then_exit)
     try:
         if once:
             watcher.once()
