@@ -28,12 +28,8 @@ from service.jobs.versions import (
     evaluate_and_promote,
     init_checkpoint,
 )
-from service.labels.after_flight import (
-    pseudo_chunks,
-    pseudo_spec,
-    render_pseudo_labels,
-    store_pseudo_labels,
-)
+from service.labels.after_flight import pseudo_chunks
+from service.labels.pseudo import pseudo_spec, render_pseudo_labels, store_pseudo_labels
 from service.learning.data import resize_labelled
 from service.learning.train import TrainConfig, fit
 from service.maps.area import fuse_stored_frames, new_area_map, snapshot

@@ -6,26 +6,23 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 from sqlalchemy import delete, func, insert, select, update
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session
 from torch import nn
 
 from service.core.db import read_only
 from service.core.errors import Conflict
 from service.core.events import record_event, record_mission_status
-from service.core.images import decode_label_png, decode_rgb_png
+from service.core.images import decode_rgb_png
 from service.core.lookup import get_environment, get_mission
 from service.core.models import (
     Environment,
-    EvaluationImage,
     Frame,
     LabelTask,
     MapSnapshot,
@@ -35,36 +32,20 @@ from service.core.models import (
     utcnow,
 )
 from service.core.queue import mission_labels_done
-from service.labels.selection import (
-    DIST_ALIGN_BINS,
-    class_frequencies,
-    dist_align_thresholds,
-    select_human_pixels,
-    select_pseudo_pixels,
-    uncertainty_histograms,
+from service.labels.pseudo import (
+    FramePseudo,
+    pseudo_spec,
+    render_pseudo_labels,
+    store_pseudo_labels,
 )
-from service.maps.area import AreaMap, snapshot
-from service.maps.semantic_map import footprint_window
+from service.labels.selection import select_human_pixels
+from service.maps.area import snapshot
 from service.perception.mc_dropout import predict_image
 
 if TYPE_CHECKING:  # the runtime holds these rooms; only its type is needed here
     from service.runtime import Runtime
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class PseudoSpec:
-    strategy: str
-    alpha: int
-    beta: float
-    seed: int
-
-
-@dataclass(frozen=True)
-class FramePseudo:
-    frame_id: int
-    pixels: npt.NDArray[np.int64]  # (n, 3): row, col, class id
 
 
 def human_queries(
@@ -84,118 +65,6 @@ def human_queries(
         return None
     probs, uncertainty = predict_image(model, decode_rgb_png(png), samples, seed=seed)
     return select_human_pixels(strategy, probs, uncertainty, alpha, beta, rng, void_id=void_id)
-
-
-def validation_class_frequencies(session: Session, env: Environment) -> npt.NDArray[np.float64]:
-    """Class frequencies of the area's dense validation labels (Dist-Align's target), void 0."""
-    masks = session.scalars(
-        select(EvaluationImage.labels_png).where(
-            EvaluationImage.environment_id == env.id, EvaluationImage.split == "val"
-        )
-    ).all()
-    return class_frequencies(
-        [decode_label_png(m) for m in masks], len(env.classes), void_id=env.void_id
-    )
-
-
-def _dist_align_thresholds(
-    env: Environment, area: AreaMap, frames: Sequence[Any], alpha: int, freq: npt.NDArray[Any]
-) -> npt.NDArray[np.float64]:
-    """Global per-class thresholds over every pseudo-label image (a first rendering pass)."""
-    k = len(env.classes)
-    u_max = math.log(k)  # mutual information in nats is at most log K
-    hist = np.zeros((k, DIST_ALIGN_BINS), np.int64)
-    for _frame_id, x, y, z, width_px, half_fov in frames:
-        window = footprint_window(x, y, z, half_fov, env.resolution_m)
-        with area.lock:
-            labels, uncertainty, _observed = area.map.render(
-                window, width_px, real_classes_only=True
-            )
-        hist += uncertainty_histograms(labels, uncertainty, k, u_max, void_id=env.void_id)
-    return dist_align_thresholds(hist, u_max, freq, n_images=len(frames), alpha=alpha)
-
-
-def render_pseudo_labels(
-    sessions: sessionmaker[Session], env: Environment, area: AreaMap, spec: PseudoSpec
-) -> list[FramePseudo]:
-    """For every in-between frame of the area: render the map's argmax and uncertainty over
-    its footprint at image resolution, then pick α pixels from the β lowest uncertainty (or,
-    for Dist-Align, those below global per-class thresholds; without validation labels it
-    falls back to the β lowest uncertainty)."""
-    if spec.strategy == "none":
-        return []
-    with read_only(sessions) as session:
-        frames = session.execute(
-            select(Frame.id, Frame.x, Frame.y, Frame.z, Frame.width_px, Mission.half_fov_deg)
-            .join(Mission, Frame.mission_id == Mission.id)
-            .where(Mission.environment_id == env.id, Frame.kind == "in_between")
-            .order_by(Frame.id)
-        ).all()
-        freq = validation_class_frequencies(session, env) if spec.strategy == "dist_align" else None
-    strategy, thresholds = spec.strategy, None
-    if freq is not None:
-        if freq.any():
-            thresholds = _dist_align_thresholds(env, area, frames, spec.alpha, freq)
-        else:
-            strategy = "uncertainty_random"
-    rng = np.random.default_rng(spec.seed)
-    out = []
-    for frame_id, x, y, z, width_px, half_fov in frames:
-        window = footprint_window(x, y, z, half_fov, env.resolution_m)
-        with area.lock:
-            labels, uncertainty, _observed = area.map.render(
-                window, width_px, real_classes_only=True
-            )
-        pixels = select_pseudo_pixels(
-            strategy,
-            labels,
-            uncertainty,
-            spec.alpha,
-            spec.beta,
-            rng,
-            thresholds,
-            void_id=env.void_id,
-        )
-        classes = labels[pixels[:, 0], pixels[:, 1]].astype(np.int64)
-        out.append(FramePseudo(frame_id, np.column_stack([pixels, classes])))
-    return out
-
-
-def store_pseudo_labels(
-    session: Session,
-    labels: list[FramePseudo],
-    *,
-    model_version_id: int | None,
-    after_mission_id: int,
-    strategy: str,
-) -> int:
-    if not labels:
-        return 0
-    session.execute(
-        insert(PseudoLabel),
-        [
-            {
-                "frame_id": p.frame_id,
-                "model_version_id": model_version_id,
-                "after_mission_id": after_mission_id,
-                "strategy": strategy,
-                "pixels": p.pixels.tolist(),
-                "count": len(p.pixels),
-                "created_at": utcnow(),
-            }
-            for p in labels
-        ],
-    )
-    return sum(len(p.pixels) for p in labels)
-
-
-def pseudo_spec(mission: Mission) -> PseudoSpec:
-    return PseudoSpec(
-        mission.pseudo_strategy,
-        mission.pseudo_alpha,
-        mission.pseudo_beta,
-        seed=mission.seed * 7919 + mission.id,
-    )
 
 
 # Rows per write transaction while a flight is completed: bounded, so no transaction holds

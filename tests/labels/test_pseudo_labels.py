@@ -9,7 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.core.models import Environment, Frame
-from service.labels.after_flight import PseudoSpec, render_pseudo_labels
+from service.labels.pseudo import PseudoSpec, render_pseudo_labels
 from service.maps.semantic_map import _P_MAX, _P_MIN, footprint_window
 from tests.helpers import TINY_ENV, TINY_MISSION, fuse_independently, meta, png, readme_window
 
