@@ -6,12 +6,12 @@ import hashlib
 import io
 import struct
 import warnings
-import zlib
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import numpy.typing as npt
+from isal import isal_zlib
 from PIL import Image, UnidentifiedImageError
 
 from service.core.errors import Unprocessable
@@ -125,7 +125,7 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
         if len(body) != length or pos + 12 + length > len(data):
             raise Unprocessable(f"{what} is a truncated PNG (chunk {kind!r} cut short).")
         (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
-        if zlib.crc32(kind + body) != crc:
+        if isal_zlib.crc32(kind + body) != crc:
             raise Unprocessable(f"{what} is a corrupt PNG (bad CRC in chunk {kind!r}).")
         if kind == b"IDAT":
             idat.append(body)
@@ -136,7 +136,9 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
         raise Unprocessable(f"{what} is a PNG without IDAT.")
     starts = _row_starts(info)
     expected = int(starts[-1])
-    inflater, produced = zlib.decompressobj(), 0
+    # ISA-L inflates the same DEFLATE stream 2.4x faster than zlib (the frame store's
+    # largest cost: benchmarks/ingest.py), with the same bounded-piece interface.
+    inflater, produced = isal_zlib.decompressobj(), 0
     try:
         for piece in idat:
             pending = piece
@@ -156,7 +158,7 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
                 produced += len(out)
                 if inflater.eof:
                     break
-    except zlib.error as exc:
+    except isal_zlib.error as exc:
         raise Unprocessable(f"{what} has corrupt PNG image data ({exc}).") from exc
     if produced != expected or not inflater.eof:
         raise Unprocessable(

@@ -5,6 +5,7 @@ their header before anything is inflated."""
 from __future__ import annotations
 
 import re
+import struct
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -299,6 +300,49 @@ def test_inspect_refuses_pixel_data_of_the_wrong_size_or_filter() -> None:
                          (bad_filter, "row filter"), (cut, "52")]:
         with pytest.raises(Unprocessable, match=needle):
             inspect_png(data, max_pixels=100)
+
+
+def _idat_stream(data: bytes) -> tuple[int, bytes]:
+    """(offset of the one IDAT chunk's body, the body) of a PNG written by ``cv2``."""
+    at = data.index(b"IDAT")
+    (length,) = struct.unpack(">I", data[at - 4 : at])
+    return at + 4, data[at + 4 : at + 4 + length]
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 10**6), st.integers(1, 255)), min_size=0, max_size=4),
+       st.integers(0, 10**6))
+def test_inspect_agrees_with_zlib_on_damaged_pixel_data(
+    flips: list[tuple[int, int]], cut: int
+) -> None:
+    """The frame store inflates with ISA-L; whatever a damaged DEFLATE stream does, it is
+    refused with a 422 (never another exception) exactly when zlib cannot inflate it to the
+    size the header promises."""
+    import zlib
+
+    from tests.pngs import chunk
+
+    good = random_png(24, 17, seed=3)
+    start, body = _idat_stream(good)
+    damaged = bytearray(body)
+    for where, xor in flips:
+        damaged[where % len(damaged)] ^= xor
+    stream = bytes(damaged[: len(damaged) - cut % 3])  # sometimes cut short as well
+    ihdr_end = good.index(b"IDAT") - 4
+    data = good[:ihdr_end] + chunk(b"IDAT", stream) + chunk(b"IEND", b"")
+    expected = 17 * (1 + 24 * 3)
+    try:
+        inflater = zlib.decompressobj()
+        raw = inflater.decompress(stream, expected + 1)
+        zlib_ok = inflater.eof and len(raw) == expected and max(raw[:: 1 + 24 * 3]) <= 4
+    except zlib.error:
+        zlib_ok = False
+    try:
+        inspect_png(data, max_pixels=10_000)
+        accepted = True
+    except Unprocessable:
+        accepted = False
+    assert accepted == zlib_ok
 
 
 # --- roles: evaluation images are the operator's; a mission is its vehicle's -----------------
