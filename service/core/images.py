@@ -47,6 +47,8 @@ class PngInfo:
 _CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # PNG colour type -> samples per pixel
 # Inflate in pieces of this size, so checking a PNG holds at most this much pixel data.
 _INFLATE_PIECE = 1 << 20
+# isal's stubs declare its error as an instance; at run time it is the exception class.
+_InflateError: type[Exception] = isal_zlib.error  # type: ignore[assignment]
 # Adam7 passes: (first row, first column, row step, column step).
 _ADAM7 = (
     (0, 0, 8, 8),
@@ -158,7 +160,7 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
                 produced += len(out)
                 if inflater.eof:
                     break
-    except isal_zlib.error as exc:
+    except _InflateError as exc:
         raise Unprocessable(f"{what} has corrupt PNG image data ({exc}).") from exc
     if produced != expected or not inflater.eof:
         raise Unprocessable(
