@@ -2,12 +2,21 @@
 400x400 PNG frames (validation, sha256, SQLite insert).
 
     .venv/bin/python benchmarks/ingest.py [--frames 400] [--clients 4] [--perception off|pipeline]
+                                          [--rate R]
 
 ``--perception off`` (default): the storage path alone (target >= 100 frames/s on 2 cores).
 ``--perception pipeline``: what the service runs: uploads answer once stored while the perception
 pipeline fuses behind them (quick profile's model, MC dropout); prints upload p50/p99 (target
 p99 <= 50 ms at 4 vehicles), frames fused per second per core, and the delay from an upload's
-answer to its frame being fused (polled from the live map)."""
+answer to its frame being fused (polled from the live map).
+
+Without ``--rate`` each client posts its next frame as soon as the last is answered (closed
+loop, no pause): the store's saturation throughput, where the latency is about clients /
+throughput by Little's law. ``--rate R``: each client is a vehicle sending R frames/s on a fixed
+schedule (open loop, clients staggered), whatever the answers do; a frame's latency counts from
+its scheduled send time, so a server that falls behind is charged for the queue too (no
+coordinated omission). A flying vehicle sends about 0.1 frames/s (a waypoint image every 20 m
+at 2 m/s, in-between frames on the way)."""
 
 from __future__ import annotations
 
@@ -36,6 +45,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=400)
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--perception", choices=["off", "pipeline"], default="off")
+    parser.add_argument("--rate", type=float, default=0.0,
+                        help="frames/s per client on a fixed schedule (0: closed loop)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     # Smooth-ish images compress like real ones (pure noise would be 480 kB per PNG).
@@ -59,12 +70,19 @@ def main() -> None:
                     "budget_s": 1800, "altitude_m": 30, "camera_px": 400}).json()
             mid = mission["id"]
 
+            start = [0.0]  # the paced schedule's origin, set when the timed part begins
+
             def post(seq: int) -> float:
                 x = 30 + (seq % 20) * 40.0
                 y = 30 + (seq // 20 % 20) * 40.0
                 meta = json.dumps({"seq": seq, "kind": "waypoint" if seq == 0 else "in_between",
                                    "pose": {"x": x, "y": y, "z": 30}})
                 t0 = time.perf_counter()
+                if args.rate > 0 and seq < args.frames:
+                    # Frame seq is client seq % clients's (seq // clients)-th send.
+                    t0 = start[0] + (seq // args.clients + (seq % args.clients) / args.clients) \
+                        / args.rate
+                    time.sleep(max(0.0, t0 - time.perf_counter()))
                 r = client.post(f"/missions/{mid}/frames", data={"meta": meta},
                                 files={"image": ("f.png", images[seq % 16], "image/png")})
                 assert r.status_code == 201, r.text
@@ -74,9 +92,12 @@ def main() -> None:
                               limits=httpx.Limits(max_connections=args.clients)) as client:
                 for seq in range(args.frames, args.frames + 8):  # warm-up: connections, caches
                     post(seq)
-                t0 = time.perf_counter()
+                t0 = start[0] = time.perf_counter()
                 with ThreadPoolExecutor(args.clients) as pool:
-                    latencies = list(pool.map(post, range(args.frames)))
+                    # Client i sends frames i, i + clients, ... in order (its own thread).
+                    per_client = [range(i, args.frames, args.clients) for i in range(args.clients)]
+                    runs = pool.map(lambda seqs: [post(q) for q in seqs], per_client)
+                    latencies = [lat for run in runs for lat in run]
                 elapsed = time.perf_counter() - t0
                 answered = time.perf_counter()
                 drained = None
@@ -91,8 +112,11 @@ def main() -> None:
     lat = np.asarray(latencies) * 1000
     size_kb = np.mean([len(i) for i in images]) / 1024
     print_machine()
+    pacing = (f"each paced at {args.rate:g} frames/s ({args.rate * args.clients:g} frames/s "
+              f"offered)" if args.rate > 0 else "closed loop, no pause")
     print(f"ingest ({'storage, perception pipeline behind it' if drained else 'storage path'}): "
-          f"{args.frames} frames of 400x400 PNG (~{size_kb:.0f} KiB) with {args.clients} clients")
+          f"{args.frames} frames of 400x400 PNG (~{size_kb:.0f} KiB) with {args.clients} clients, "
+          f"{pacing}")
     print(f"  {args.frames / elapsed:.1f} frames/s   p50 {np.percentile(lat, 50):.1f} ms   "
           f"p99 {np.percentile(lat, 99):.1f} ms   (targets: >= 100 frames/s storage path; "
           f"p99 <= 50 ms with the pipeline)")

@@ -8,7 +8,9 @@ Steps (about 30 minutes on a quiet 2-core machine; ``--smoke`` shrinks every siz
 the chain end to end in a few minutes, its figures mean nothing):
 
 1. ``ingest``: upload with the perception pipeline fusing behind it, 4 vehicles (item 1), then
-   the storage path alone with the same frames and clients as its baseline;
+   the storage path alone with the same frames and clients as its baseline, both closed loop
+   (saturation); then 4 vehicles paced at 2.5 frames/s each (25x a flying vehicle's rate) with
+   the pipeline fusing behind them, and the same paced storage path alone;
 2. ``labeling``: the labelling tail, 1 and 16 annotators (item 2);
 3. ``planning``: fusion and the planner step on the 6000² map (item 3);
 4. ``mc``: MC dropout against its floor in the same rounds, with the samples-per-call sweep, on
@@ -53,18 +55,25 @@ def steps(progress_db: Path | None) -> list[Step]:
     return [
         Step(
             "ingest",
-            "item 1: upload p50/p99 with fusion on at 4 vehicles, then the storage path alone",
+            "item 1: upload p50/p99 with fusion on at 4 vehicles, then the storage path alone; "
+            "closed loop, then paced",
             [
                 [py, "benchmarks/ingest.py", "--frames", "60", "--clients", "4",
                  "--perception", "pipeline"],
                 [py, "benchmarks/ingest.py", "--frames", "60", "--clients", "4",
                  "--perception", "off"],
+                [py, "benchmarks/ingest.py", "--frames", "200", "--clients", "4",
+                 "--rate", "2.5", "--perception", "pipeline"],
+                [py, "benchmarks/ingest.py", "--frames", "200", "--clients", "4",
+                 "--rate", "2.5", "--perception", "off"],
             ],
             [
                 [py, "benchmarks/ingest.py", "--frames", "4", "--clients", "4",
                  "--perception", "pipeline"],
                 [py, "benchmarks/ingest.py", "--frames", "4", "--clients", "4",
                  "--perception", "off"],
+                [py, "benchmarks/ingest.py", "--frames", "8", "--clients", "4",
+                 "--rate", "2.5", "--perception", "pipeline"],
             ],
         ),
         Step(
