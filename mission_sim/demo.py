@@ -129,14 +129,16 @@ def _retrain_epochs(profile: DemoProfile, max_steps: int) -> int:
 
 def _pretrain(
     client: GroundStation, env_id: int, dataset: Path, console: Console, profile: DemoProfile
-) -> int:
+) -> tuple[int | None, int]:
     """Upload the pretraining dataset, queue version 0 and follow it, with the time left;
     the service's worker runs it, from its cache when this dataset was pretrained on before.
-    Returns the re-training epoch cap the service runs at."""
+    Returns the pretraining step cap (None when it came from the cache) and the re-training
+    epoch cap the service runs at: both scaled to the machine by the service."""
     with console.status("uploading the pretraining dataset"):
         upload_dataset(client, env_id, dataset)
     run_id = int(client.queue_pretraining(env_id)["id"])
     retrain_epochs = int(profile.fields.get("max_epochs") or 0)
+    step_cap: int | None = None
     with Progress(
         TextColumn("[bold]pretraining[/bold] {task.description}"),
         BarColumn(),
@@ -152,7 +154,8 @@ def _pretrain(
             text = status
             step, max_steps = info.get("step"), info.get("max_steps")
             if step is not None and max_steps:
-                retrain_epochs = _retrain_epochs(profile, int(max_steps))
+                step_cap = int(max_steps)
+                retrain_epochs = _retrain_epochs(profile, step_cap)
                 miou = info.get("val_miou")
                 left = estimate_remaining_s(
                     missions_left=profile.missions,
@@ -173,7 +176,23 @@ def _pretrain(
             time.sleep(0.5)
     if status != "succeeded":
         raise StationError(f"pretraining {status}: {run['error']}")
-    return retrain_epochs
+    return step_cap, retrain_epochs
+
+
+def _budget_line(profile: DemoProfile, step_cap: int | None, retrain_epochs: int) -> str:
+    """What the service's machine scaling left of the profile's training budgets."""
+    full_steps = int(profile.fields.get("pretrain_steps") or 0)
+    full_epochs = int(profile.fields.get("max_epochs") or 0)
+    steps = (
+        f"pretraining at most {step_cap} of the profile's {full_steps} steps"
+        if step_cap is not None
+        else "pretraining from the cache"
+    )
+    scaled = retrain_epochs < full_epochs or (step_cap is not None and step_cap < full_steps)
+    return (
+        f"Budgets {'scaled to this machine' if scaled else 'in full'}: {steps}, re-training "
+        f"at most {retrain_epochs} of {full_epochs} epochs per mission."
+    )
 
 
 def _pct(value: float | None) -> str:
@@ -225,6 +244,7 @@ def _write_report(
     station_env: dict[str, str],
     profile: DemoProfile,
     seconds: float,
+    budgets: str,
 ) -> Path:
     pictures = out / "maps"
     pictures.mkdir(parents=True, exist_ok=True)
@@ -236,7 +256,7 @@ def _write_report(
         f"{profile.resolution_m} m; camera {profile.camera_px}² px at {profile.altitude_m:.1f} m; "
         f"budget {profile.budget_s:.0f} s per mission; ERFNet `{profile.model_width}`, "
         f"T = {profile.mc_samples}; α = {profile.alpha}, β = {profile.beta:.0%}. "
-        f"Wall time {seconds / 60:.1f} min. Every number below comes from this run.",
+        f"{budgets} Wall time {seconds / 60:.1f} min. Every number below comes from this run.",
         "",
         *_report_table(client.history(env_id), rows),
         "",
@@ -350,9 +370,9 @@ def run_demo(
                     seed=profile.world_seed,
                 )
             phase = time.monotonic()
-            _pretrain(operator, env_id, dataset, console, profile)
+            budgets = _budget_line(profile, *_pretrain(operator, env_id, dataset, console, profile))
             phases = {"setup": phase - started, "pretraining": time.monotonic() - phase}
-            console.print(f"pretraining took {phases['pretraining']:.0f} s")
+            console.print(f"pretraining took {phases['pretraining']:.0f} s. {budgets}")
             phase = time.monotonic()
             clock = MissionClock(profile.missions, console)
             rows = run_campaign(
@@ -376,7 +396,9 @@ def run_demo(
             phases["missions"] = time.monotonic() - phase
             phases.update({f"mission {i + 1}": s for i, s in enumerate(clock.seconds)})
             seconds = time.monotonic() - started
-            report = _write_report(out, operator, env_id, rows, station_env, profile, seconds)
+            report = _write_report(
+                out, operator, env_id, rows, station_env, profile, seconds, budgets
+            )
             history = operator.history(env_id)
             if annotators > 1:
                 quality = operator.annotators()

@@ -142,12 +142,13 @@ PROFILES: dict[str, Profile] = {
         pretrain_eval_every=50,
         pretrain_patience=6,
         pretrain_min_steps=200,
-        # Budgets can scale with the machine (reference_gflops: see scaled_to_machine), but
-        # quick keeps fixed budgets: the GFLOP/s measured at start moves with the load, so
-        # one machine would train different budgets from run to run, and at the 1/4 floor
-        # (300 steps, 6 epochs) the demo's pretrained model fell from 38 % to 29 % mIoU and
-        # mission 3 to 40 % (26.6 min on a loaded 49 GFLOP/s machine; issue 12). A slow
-        # machine can opt in with a config file: `reference_gflops: 400`.
+        # The budgets scale with the machine (see scaled_to_machine): full on a machine of
+        # >= 200 fp32 GFLOP/s over its threads (this project's 2-core AMX machine measures
+        # 290-320 when quiet), half on the issue-12 machine (2 x 53 GFLOP/s, no bf16), where
+        # the full budgets took 14.9 min in an emulation of it (benchmarks/slow_machine.py)
+        # against the demo's 10. Studies pin fixed budgets (reference_gflops: null), so
+        # their runs compare configurations, not machines.
+        reference_gflops=200.0,
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
         # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
         # images picks lucky spikes.

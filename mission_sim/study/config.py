@@ -117,8 +117,10 @@ class StudyConfig(BaseModel):
         return self
 
     def profile_values(self) -> dict[str, Any]:
-        """The profile fields every run sets: the overrides and the mission count."""
-        values = dict(self.overrides)
+        """The profile fields every run sets: the overrides and the mission count. Budgets
+        are fixed (``reference_gflops`` null) unless the overrides set a reference: a study
+        compares configurations, and a machine-scaled budget would move with the load."""
+        values = {"reference_gflops": None, **self.overrides}
         if self.missions is not None:
             values["missions"] = self.missions
         return values

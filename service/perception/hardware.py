@@ -29,8 +29,18 @@ def _cpu_flags() -> frozenset[str]:
     return frozenset()
 
 
+# oneDNN ISA caps (ONEDNN_MAX_CPU_ISA) under which it has no native bf16 instructions: a process
+# capped like this (e.g. to emulate an older CPU) would run bf16 emulated, slower than fp32.
+_ONEDNN_ISAS_WITHOUT_BF16 = frozenset(
+    {"SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI"}
+)
+
+
 @functools.cache
 def _cpu_has_native_bf16() -> bool:
+    cap = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "").upper()
+    if cap in _ONEDNN_ISAS_WITHOUT_BF16:
+        return False
     # get_cpu_capability() reports "AMX" only for AMX parts (AVX512-BF16 shows as plain
     # "AVX512"), so the kernel's flag list is the authoritative source on Linux.
     capability = torch.backends.cpu.get_cpu_capability().upper()

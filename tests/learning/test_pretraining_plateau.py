@@ -113,15 +113,24 @@ def test_without_a_plateau_the_cap_ends_the_fit(tmp_path: Path) -> None:
     assert all(m is not None for s, m in reported if s >= 5)
 
 
-# quick with the machine scaling a slow machine opts into (`reference_gflops: 400`).
-SCALED_QUICK = PROFILES["quick"].model_copy(update={"reference_gflops": 400.0})
+SCALED_QUICK = PROFILES["quick"]  # the demo's profile scales its budgets with the machine
 
 
-def test_budgets_are_fixed_unless_a_profile_opts_into_scaling() -> None:
-    assert scaled_to_machine(PROFILES["quick"], 1.0) == PROFILES["quick"]
+def test_quick_scales_with_the_machine_and_the_others_keep_fixed_budgets() -> None:
+    assert PROFILES["quick"].reference_gflops is not None
     assert budget_share(PROFILES["tiny"], 1.0) == 1.0  # no reference: fixed budgets
+    assert budget_share(PROFILES["paper"], 1.0) == 1.0
     assert scaled_to_machine(SCALED_QUICK, 4000.0) == SCALED_QUICK  # a fast machine loses nothing
-    assert scaled_to_machine(SCALED_QUICK, 100.0).pretrain_steps < SCALED_QUICK.pretrain_steps
+    # This project's 2-core AMX machine measures 290-320 GFLOP/s: the full budgets.
+    assert scaled_to_machine(SCALED_QUICK, 290.0) == SCALED_QUICK
+    # The issue-12 machine (2 x 53 GFLOP/s) runs half of them, whatever the probe's noise.
+    for gflops in (100.0, 106.0, 112.0):
+        slow = scaled_to_machine(SCALED_QUICK, gflops)
+        assert budget_share(SCALED_QUICK, gflops) == 0.5
+        assert slow.pretrain_steps == SCALED_QUICK.pretrain_steps // 2
+        assert slow.max_epochs == round(SCALED_QUICK.max_epochs / 2)
+    fixed = SCALED_QUICK.model_copy(update={"reference_gflops": None})
+    assert scaled_to_machine(fixed, 1.0) == fixed
 
 
 @given(st.floats(1.0, 5000.0), st.floats(1.0, 5000.0))

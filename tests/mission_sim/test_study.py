@@ -62,6 +62,21 @@ def test_shipped_studies_load_and_expand() -> None:
         assert {r.world_seed for r in runs} == set(config.world_seeds)
 
 
+def test_study_runs_train_fixed_budgets_whatever_the_machine() -> None:
+    """The quick preset scales its budgets with the machine (the demo); a study's runs pin
+    them, so the committed runs still match the configuration they were flown with."""
+    config = load_study_config(REPO / "studies" / "quick.yaml")
+    runs = expand(config)
+    assert all(r.fields["reference_gflops"] is None for r in runs)
+    assert run_profile(config, runs[0]).fields["reference_gflops"] is None
+    done = [r for r in runs if read_done(REPO / "results" / "quick", r) is not None]
+    assert len(done) == len(runs) == 20  # read_done raises for a run of another configuration
+    scaled = load_study_config(REPO / "studies" / "quick.yaml").model_copy(
+        update={"overrides": {"reference_gflops": 400.0}}
+    )
+    assert {r.fields["reference_gflops"] for r in expand(scaled)} == {400.0}
+
+
 def test_quick_study_covers_the_three_claims_on_two_worlds() -> None:
     runs = expand(load_study_config(REPO / "studies" / "quick.yaml"))
     points = {
@@ -412,3 +427,14 @@ def test_ipp_study_refuses_a_bad_file_with_exit_2(tmp_path: Path) -> None:
     done = _ipp("study", str(bad), cwd=tmp_path)
     assert done.returncode == 2
     assert "'up'" in done.stdout and "planner" in done.stdout
+
+
+def test_the_demo_report_says_how_far_the_budgets_were_scaled() -> None:
+    from mission_sim.demo import _budget_line, resolve_profile
+
+    quick = resolve_profile("quick")
+    assert _budget_line(quick, 1200, 25).startswith("Budgets in full: pretraining at most 1200")
+    half = _budget_line(quick, 600, 12)
+    assert half.startswith("Budgets scaled to this machine:")
+    assert "600 of the profile's 1200 steps" in half and "at most 12 of 25 epochs" in half
+    assert "from the cache" in _budget_line(quick, None, 25)
