@@ -69,8 +69,26 @@ def free_port() -> int:
         return port
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux /proc; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclass(frozen=True)
+class Server:
+    base_url: str
+    pid: int
+
+    def cpu_s(self) -> float:
+        return cpu_seconds(self.pid)
+
+
 @contextmanager
-def server(database_url: str, data_dir: Path) -> Iterator[str]:
+def server(database_url: str, data_dir: Path) -> Iterator[Server]:
     """``uvicorn service.app:create_app --factory`` in a child process, configured through
     the IPP_ environment like a deployment."""
     port = free_port()
@@ -87,7 +105,7 @@ def server(database_url: str, data_dir: Path) -> Iterator[str]:
     base_url = f"http://127.0.0.1:{port}"
     try:
         wait_for_health(process, base_url)
-        yield base_url
+        yield Server(base_url, process.pid)
     finally:
         process.terminate()
         process.wait(timeout=30)
@@ -140,25 +158,29 @@ def percentile_ms(values: list[float], q: float) -> float:
 
 
 def run_level(
-    base_url: str, engine: Engine, tokens: list[str], level: int, queries: int, batch: int
+    live: Server, engine: Engine, tokens: list[str], level: int, queries: int, batch: int
 ) -> tuple[float, float, int]:
     seqs = seed_level(engine, tasks=max(4, 2 * level), queries=queries, seed=level)
     samples = Samples()
     threads = [
-        threading.Thread(target=annotate, args=(base_url, token, seqs, batch, samples))
+        threading.Thread(target=annotate, args=(live.base_url, token, seqs, batch, samples))
         for token in tokens[:level]
     ]
+    cpu_start = live.cpu_s()
     start = time.perf_counter()
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
     elapsed = time.perf_counter() - start
+    # The server's CPU per request (all its threads): what a request costs it, whatever the load.
+    cpu_ms = (live.cpu_s() - cpu_start) * 1000 / max(samples.requests, 1)
     rate = samples.recorded / elapsed
     p99 = percentile_ms(samples.answer_s, 99)
     print(
         f"{level:>3} annotators  {samples.recorded:>6} answers in {elapsed:6.2f} s  "
         f"{rate:7.0f} answers/s  {samples.requests / elapsed:6.0f} requests/s  "
+        f"server CPU {cpu_ms:5.2f} ms/request  "
         f"{samples.failures} non-2xx  "
         f"answers POST p50 {percentile_ms(samples.answer_s, 50):6.1f} ms "
         f"p99 {p99:6.1f} ms  lease p50 {percentile_ms(samples.lease_s, 50):6.1f} ms "
@@ -198,10 +220,10 @@ def main(argv: list[str] | None = None) -> None:
         )
         results = {}
         try:
-            with server(url, data_dir) as base_url:
+            with server(url, data_dir) as live:
                 for level in args.levels:
                     results[level] = run_level(
-                        base_url, engine, tokens, level, args.queries, args.batch
+                        live, engine, tokens, level, args.queries, args.batch
                     )
         finally:
             engine.dispose()
