@@ -34,11 +34,10 @@ from labeling_api.counters import (
 from labeling_api.queue import HeldTask, hold_lease
 from labeling_api.votes import release_when_through, submit_votes
 from service.core.errors import Unprocessable
-from service.core.events import record_event
+from service.core.events import insert_event
 from service.core.images import decode_label_png
 from service.core.models import (
     Base,
-    Environment,
     Frame,
     LabelTask,
     Mission,
@@ -60,6 +59,33 @@ _SET_ANSWER = (
     )
 )
 _RECORD_ANSWER = insert(Base.metadata.tables["pixel_answer"])
+_tasks = Base.metadata.tables["label_task"]
+_CURRENT = select(
+    _queries.c.id,
+    _queries.c.answered,
+    _queries.c.class_id,
+    _queries.c.answered_by_id,
+    _queries.c.votes_needed,
+).where(
+    _queries.c.task_id == bindparam("task"), _queries.c.id.in_(bindparam("ids", expanding=True))
+)
+# The task's counters (labeling_api.counters), kept in this transaction: no count of queries.
+_TASK_COUNTS = select(_tasks.c.query_count, _tasks.c.answered_count).where(
+    _tasks.c.id == bindparam("task")
+)
+_environments = Base.metadata.tables["environment"]
+_missions = Base.metadata.tables["mission"]
+_ENVIRONMENT = (
+    select(_environments.c.id, _environments.c.classes, _environments.c.void_id)
+    .join(_missions, _missions.c.environment_id == _environments.c.id)
+    .where(_missions.c.id == bindparam("mission"))
+)
+_PROGRESS = select(
+    func.coalesce(func.sum(_tasks.c.answered_count), 0),
+    func.coalesce(func.sum(_tasks.c.query_count), 0),
+    func.count(_tasks.c.id),
+    func.count(_tasks.c.id).filter(_tasks.c.status == "done"),
+).where(_tasks.c.mission_id == bindparam("mission"))
 
 
 @dataclass(frozen=True)
@@ -92,11 +118,9 @@ class MaskOutcome:
 
 def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]:
     """(environment id, its class ids, its void id) for the mission."""
-    env_id, classes, void_id = session.execute(
-        select(Environment.id, Environment.classes, Environment.void_id)
-        .join(Mission, Mission.environment_id == Environment.id)
-        .where(Mission.id == mission_id)
-    ).one()
+    env_id, classes, void_id = (
+        session.connection().execute(_ENVIRONMENT, {"mission": mission_id}).one()
+    )
     return env_id, {int(c["id"]) for c in classes}, void_id
 
 
@@ -130,15 +154,10 @@ def _complete(session: Session, task: HeldTask, **values: Any) -> None:
 
 def record_progress(session: Session, env_id: int, mission_id: int) -> None:
     """``labeling.progress`` of the mission, from the task counters (one row per task)."""
-    answered, total, tasks, done = session.execute(
-        select(
-            func.coalesce(func.sum(LabelTask.answered_count), 0),
-            func.coalesce(func.sum(LabelTask.query_count), 0),
-            func.count(LabelTask.id),
-            func.count(LabelTask.id).filter(LabelTask.status == "done"),
-        ).where(LabelTask.mission_id == mission_id)
-    ).one()
-    record_event(
+    answered, total, tasks, done = (
+        session.connection().execute(_PROGRESS, {"mission": mission_id}).one()
+    )
+    insert_event(
         session,
         kind="labeling.progress",
         environment_id=env_id,
@@ -151,6 +170,11 @@ def record_progress(session: Session, env_id: int, mission_id: int) -> None:
 
 
 def _counts(session: Session, task_id: int) -> tuple[int, int]:
+    """(queries, answered queries) of the task, from its counters; counted from its queries
+    for a task made without a query count (by older code)."""
+    counted = session.connection().execute(_TASK_COUNTS, {"task": task_id}).one()
+    if counted.query_count is not None:
+        return int(counted.query_count), int(counted.answered_count)
     total, answered = session.execute(
         select(
             func.count(PixelQuery.id),
@@ -188,15 +212,8 @@ def submit_answers(
             f"class ids {sorted(answerable)} (void {void_id} is not one), or null for unsure."
         )
 
-    current = session.execute(
-        select(
-            _queries.c.id,
-            _queries.c.answered,
-            _queries.c.class_id,
-            _queries.c.answered_by_id,
-            _queries.c.votes_needed,
-        ).where(_queries.c.task_id == task_id, _queries.c.id.in_(latest))
-    ).all()
+    connection = session.connection()
+    current = connection.execute(_CURRENT, {"task": task_id, "ids": list(latest)}).all()
     unknown = sorted(set(latest) - {row.id for row in current})
     if unknown:
         shown = ", ".join(str(q) for q in unknown[:10]) + (" ..." if len(unknown) > 10 else "")
@@ -212,11 +229,11 @@ def submit_answers(
     changed_rows = [r for r in single if not r.answered or r.class_id != latest[r.id]]
     changed = [row.id for row in changed_rows]
     if changed:
-        session.execute(
+        connection.execute(
             _SET_ANSWER,
             [{"query": q, "class_": latest[q], "by": annotator.id, "at": now} for q in changed],
         )
-        session.execute(
+        connection.execute(
             _RECORD_ANSWER,
             [
                 {

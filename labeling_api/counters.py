@@ -19,11 +19,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import Table, bindparam, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from service.core.models import AnnotatorCount, LabelCount, LabelTask
+from service.core.models import Base, LabelCount
 
 
 @dataclass(frozen=True)
@@ -36,26 +36,61 @@ class Change:
     new_class: int | None
 
 
-def _upsert(session: Session, model: Any, keys: dict[str, int], add: dict[str, int]) -> Any:
-    """INSERT the row or add ``add`` to its columns; returns the row's new values."""
-    make = postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
-    table = model.__table__.c
-    statement = make(model).values(**keys, **add)
-    return session.execute(
-        statement.on_conflict_do_update(
-            index_elements=[table[k] for k in keys],
-            set_={k: table[k] + v for k, v in add.items()},
-        ).returning(*(table[k] for k in add))
+def _upserts(table: Table, keys: tuple[str, ...], adds: tuple[str, ...]) -> dict[str, Any]:
+    """Per dialect: INSERT the row (``v_<column>`` parameters) or add the values to its
+    ``adds`` columns, returning their new values. Built once: constructing an upsert per call
+    cost more than running it."""
+    statements: dict[str, Any] = {}
+    for dialect, make in (("sqlite", sqlite.insert), ("postgresql", postgresql.insert)):
+        statement = make(table).values({c: bindparam(f"v_{c}") for c in (*keys, *adds)})
+        statements[dialect] = statement.on_conflict_do_update(
+            index_elements=[table.c[k] for k in keys],
+            set_={k: table.c[k] + statement.excluded[k] for k in adds},
+        ).returning(*(table.c[k] for k in adds))
+    return statements
+
+
+_ANNOTATOR_COLUMNS = ("answered", "unsure", "given", "tasks", "tasks_done", "masks")
+_ADD_LABEL_COUNT = _upserts(
+    Base.metadata.tables["label_count"],
+    ("task_id", "principal_id"),
+    ("answered", "unsure", "given"),
+)
+_ADD_ANNOTATOR_COUNT = _upserts(
+    Base.metadata.tables["annotator_count"], ("mission_id", "principal_id"), _ANNOTATOR_COLUMNS
+)
+_tasks = Base.metadata.tables["label_task"]
+_COUNT_TASK = (
+    update(_tasks)
+    .where(_tasks.c.id == bindparam("task"))
+    .values(
+        answered_count=_tasks.c.answered_count + bindparam("d_answered"),
+        unsure_count=_tasks.c.unsure_count + bindparam("d_unsure"),
+    )
+)
+
+
+def _upsert(session: Session, statements: dict[str, Any], **values: int) -> Any:
+    """Run the dialect's upsert of ``statements``; returns the row's new values."""
+    connection = session.connection()
+    return connection.execute(
+        statements[connection.dialect.name], {f"v_{k}": v for k, v in values.items()}
     ).one()
 
 
+def _count_task(session: Session, task_id: int, answered: int, unsure: int) -> None:
+    session.connection().execute(
+        _COUNT_TASK, {"task": task_id, "d_answered": answered, "d_unsure": unsure}
+    )
+
+
 def _add(session: Session, mission_id: int, who: int, **add: int) -> None:
-    defaults = dict.fromkeys(("answered", "unsure", "given", "tasks", "tasks_done", "masks"), 0)
     _upsert(
         session,
-        AnnotatorCount,
-        {"mission_id": mission_id, "principal_id": who},
-        {**defaults, **add},
+        _ADD_ANNOTATOR_COUNT,
+        mission_id=mission_id,
+        principal_id=who,
+        **{**dict.fromkeys(_ANNOTATOR_COLUMNS, 0), **add},
     )
 
 
@@ -87,21 +122,16 @@ def count_answers(
             answered += 1
     if not per:
         return
-    session.execute(
-        update(LabelTask)
-        .where(LabelTask.id == task_id)
-        .values(
-            answered_count=LabelTask.answered_count + answered,
-            unsure_count=LabelTask.unsure_count + unsure,
-        )
-        .execution_options(synchronize_session=False)
-    )
+    _count_task(session, task_id, answered, unsure)
     for who, (n_answered, n_unsure, n_given) in sorted(per.items()):
         row = _upsert(
             session,
-            LabelCount,
-            {"task_id": task_id, "principal_id": who},
-            {"answered": n_answered, "unsure": n_unsure, "given": n_given},
+            _ADD_LABEL_COUNT,
+            task_id=task_id,
+            principal_id=who,
+            answered=n_answered,
+            unsure=n_unsure,
+            given=n_given,
         )
         # The task counts for an annotator while it holds a current answer of theirs.
         holds, held = row.answered > 0, row.answered - n_answered > 0
@@ -131,15 +161,7 @@ def count_votes(
     it is unsure, ``changed_unsure`` per changed one (was, is) unsure; ``closed`` queries
     (``closed_unsure`` of them without a class) were decided by them."""
     if closed:
-        session.execute(
-            update(LabelTask)
-            .where(LabelTask.id == task_id)
-            .values(
-                answered_count=LabelTask.answered_count + closed,
-                unsure_count=LabelTask.unsure_count + closed_unsure,
-            )
-            .execution_options(synchronize_session=False)
-        )
+        _count_task(session, task_id, closed, closed_unsure)
     n_new = len(new_unsure)
     n_unsure = sum(new_unsure) + sum(int(now) - int(was) for was, now in changed_unsure)
     n_given = n_new + len(changed_unsure)
@@ -147,9 +169,12 @@ def count_votes(
         return
     row = _upsert(
         session,
-        LabelCount,
-        {"task_id": task_id, "principal_id": annotator_id},
-        {"answered": n_new, "unsure": n_unsure, "given": n_given},
+        _ADD_LABEL_COUNT,
+        task_id=task_id,
+        principal_id=annotator_id,
+        answered=n_new,
+        unsure=n_unsure,
+        given=n_given,
     )
     holds, held = row.answered > 0, row.answered - n_new > 0
     _add(

@@ -19,12 +19,24 @@ from __future__ import annotations
 import datetime as dt
 from dataclasses import dataclass
 
-from sqlalchemy import ColumnElement, and_, case, exists, false, func, or_, select, update
+from sqlalchemy import (
+    ColumnElement,
+    and_,
+    bindparam,
+    case,
+    exists,
+    false,
+    func,
+    or_,
+    select,
+    update,
+)
 from sqlalchemy.orm import Session
 
 from labeling_api.schemas import ClassOut, LeasedTask, QueryOut
 from service.core.errors import Conflict, NotFound
 from service.core.models import (
+    Base,
     Environment,
     Frame,
     LabelTask,
@@ -156,6 +168,21 @@ class HeldTask:
     repeat_count: int = 0
 
 
+_tasks = Base.metadata.tables["label_task"]
+# Built once (the hot path of every answers batch): _is_held_by, with parameters.
+_RENEW = (
+    update(_tasks)
+    .where(
+        _tasks.c.id == bindparam("task"),
+        _tasks.c.lease_holder_id == bindparam("holder"),
+        _tasks.c.lease_expires_at > bindparam("now"),
+        _tasks.c.status == "open",
+    )
+    .values(lease_expires_at=bindparam("expires"))
+    .returning(_tasks.c.mission_id, _tasks.c.frame_id, _tasks.c.kind, _tasks.c.repeat_count)
+)
+
+
 def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: float) -> HeldTask:
     """Renew the caller's lease on ``task_id``; 404 for an unknown task, 409 when the caller
     does not hold an unexpired lease on it (or it is done). The UPDATE also takes the task's
@@ -163,13 +190,11 @@ def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: f
     now = utcnow()
     expires = now + dt.timedelta(seconds=ttl_s)
     # One statement on the hot path: renew and read back (RETURNING: SQLite >= 3.35, PG).
-    row = session.execute(
-        update(LabelTask)
-        .where(LabelTask.id == task_id, _is_held_by(annotator.id, now))
-        .values(lease_expires_at=expires)
-        .returning(LabelTask.mission_id, LabelTask.frame_id, LabelTask.kind, LabelTask.repeat_count)
-        .execution_options(synchronize_session=False)
-    ).first()
+    row = (
+        session.connection()
+        .execute(_RENEW, {"task": task_id, "holder": annotator.id, "now": now, "expires": expires})
+        .first()
+    )
     if row is None:
         _refusal(session.get(LabelTask, task_id), task_id, annotator, now)
         raise AssertionError("unreachable")  # _refusal always raises

@@ -67,13 +67,15 @@ class Runtime:
     model_errors: dict[int, str] = field(default_factory=dict)
     pipeline: PerceptionPipeline | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    # Sessions that only read (read_sessions): on SQLite they never take the write lock.
+    readers: sessionmaker[Session] = field(init=False)
 
     def start_pipeline(self) -> None:
         """Start the perception pipeline (``settings.perception == 'pipeline'``)."""
         if self.settings.perception != "pipeline" or self.pipeline is not None:
             return
         self.pipeline = PerceptionPipeline(
-            read_sessions(self.sessions),  # it only reads: never queues an upload's write
+            self.readers,  # it only reads: never queues an upload's write
             self.area,
             self.model,
             self.profile.mc_samples,
@@ -96,6 +98,7 @@ class Runtime:
 
     def __post_init__(self) -> None:
         self.areas = LruBytes(self.settings.map_cache_bytes, area_bytes)
+        self.readers = read_sessions(self.sessions)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)

@@ -40,9 +40,9 @@ def current_principal(
     runtime: RuntimeDep,
     authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> Principal:
-    # A session of its own, closed at once: on SQLite every transaction holds the write lock,
-    # so the caller check must not stay open while the endpoint runs its own units of work.
-    with runtime.sessions() as session:
+    # A session of its own that only reads, closed at once: on SQLite it takes no write lock,
+    # so checking the caller never queues behind (or holds up) another request's writes.
+    with runtime.readers() as session:
         return authenticate(session=session, authorization=authorization)
 
 

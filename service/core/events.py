@@ -34,10 +34,10 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select, text
+from sqlalchemy import insert, select, text
 from sqlalchemy.orm import Session
 
-from service.core.models import Event, Job, Mission, utcnow
+from service.core.models import Base, Event, Job, Mission, utcnow
 
 KINDS = (
     "frame.stored",
@@ -68,6 +68,23 @@ def record_event(session: Session, *, kind: str, environment_id: int | None, **d
     if kind not in KINDS:
         raise ValueError(f"unknown event kind {kind!r}; the kinds are {', '.join(KINDS)}")
     session.add(Event(environment_id=environment_id, kind=kind, created_at=utcnow(), data=data))
+
+
+_INSERT_EVENT = insert(Base.metadata.tables["event"])
+
+
+def insert_event(session: Session, *, kind: str, environment_id: int | None, **data: Any) -> None:
+    """:func:`record_event` as one Core INSERT, run now rather than at the flush: for the hot
+    paths (an answers batch), where building and flushing an ORM object costs more than the
+    row. Events added before it are flushed first, so ids keep the order they were recorded."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown event kind {kind!r}; the kinds are {', '.join(KINDS)}")
+    if session.new:
+        session.flush()
+    session.connection().execute(
+        _INSERT_EVENT,
+        {"environment_id": environment_id, "kind": kind, "created_at": utcnow(), "data": data},
+    )
 
 
 def record_mission_status(session: Session, mission: Mission) -> None:
