@@ -10,8 +10,9 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Depends, Query, Response
 from fastapi.responses import FileResponse, RedirectResponse
 from sqlalchemy import exists, select
+from starlette.concurrency import run_in_threadpool
 
-from labeling_api.answers import Answer, submit_answers, submit_mask
+from labeling_api.answers import Answer, AnswerOutcome, submit_answers, submit_mask
 from labeling_api.export import export_router
 from labeling_api.progress import progress
 from labeling_api.quality import annotator_quality
@@ -43,6 +44,11 @@ from service.core.schemas import from_row
 
 labeling = APIRouter(prefix="/labeling", tags=["labeling"], responses=ERROR_RESPONSES)
 
+# The two hot endpoints (every annotator cycle is a lease and its answers batches) are async
+# and run their one unit of work, committed before the response, on one worker thread: a
+# plain def endpoint with a session dependency costs four thread hops (session in, endpoint,
+# response check, session out), each a GIL handoff under load.
+
 # Operators look over annotators' shoulders (progress, images); only annotators label.
 AnnotatorOrOperator = Annotated[Principal, Depends(require(Role.annotator, Role.operator))]
 
@@ -55,8 +61,7 @@ STATIC_TYPES = {"app.js": "text/javascript", "app.css": "text/css"}
     response_model=LeasedTask,
     responses={204: {"description": "Nothing is open to label."}},
 )
-def lease(
-    session: SessionDep,
+async def lease(
     runtime: RuntimeDep,
     annotator: Annotator,
     queries_limit: Annotated[
@@ -72,31 +77,40 @@ def lease(
     """Lease the oldest open task (or get back the one you hold), for
     `lease_ttl_s` seconds; every answer renews the lease. 204 when nothing is open. The
     open queries come a page at a time: `total - answered` says how many are open."""
-    task = lease_next_task(session=session, annotator=annotator, ttl_s=runtime.settings.lease_ttl_s)
-    if task is None:
-        return Response(status_code=204)
-    return task_view(session, task, limit=queries_limit)
+
+    def work() -> LeasedTask | None:
+        with runtime.unit_of_work() as session:
+            task = lease_next_task(
+                session=session, annotator=annotator, ttl_s=runtime.settings.lease_ttl_s
+            )
+            return None if task is None else task_view(session, task, limit=queries_limit)
+
+    view = await run_in_threadpool(work)
+    return Response(status_code=204) if view is None else view
 
 
 @labeling.post("/tasks/{task_id}/answers")
-def answer(
+async def answer(
     task_id: IdPath,
     answers: Annotated[list[AnswerIn], Body(max_length=MAX_ANSWERS_PER_REQUEST)],
-    session: SessionDep,
     runtime: RuntimeDep,
     annotator: Annotator,
 ) -> AnswerResult:
     """Answer some or all of a leased sparse task's queries: `class_id` a class of the area
     (not void) or null for unsure. Unchanged answers are no-ops; changed ones are kept in
     the history. The task is done when no query is left open."""
-    outcome = submit_answers(
-        session=session,
-        task_id=task_id,
-        annotator=annotator,
-        answers=[Answer(query_id=a.query_id, class_id=a.class_id) for a in answers],
-        ttl_s=runtime.settings.lease_ttl_s,
-    )
-    return from_row(AnswerResult, outcome)
+
+    def work() -> AnswerOutcome:
+        with runtime.unit_of_work() as session:
+            return submit_answers(
+                session=session,
+                task_id=task_id,
+                annotator=annotator,
+                answers=[Answer(query_id=a.query_id, class_id=a.class_id) for a in answers],
+                ttl_s=runtime.settings.lease_ttl_s,
+            )
+
+    return from_row(AnswerResult, await run_in_threadpool(work))
 
 
 @labeling.put("/tasks/{task_id}/mask")

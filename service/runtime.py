@@ -6,6 +6,7 @@ import logging
 import threading
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from functools import cached_property
 
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -67,8 +68,6 @@ class Runtime:
     model_errors: dict[int, str] = field(default_factory=dict)
     pipeline: PerceptionPipeline | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
-    # Sessions that only read (read_sessions): on SQLite they never take the write lock.
-    readers: sessionmaker[Session] = field(init=False)
 
     def start_pipeline(self) -> None:
         """Start the perception pipeline (``settings.perception == 'pipeline'``)."""
@@ -98,7 +97,11 @@ class Runtime:
 
     def __post_init__(self) -> None:
         self.areas = LruBytes(self.settings.map_cache_bytes, area_bytes)
-        self.readers = read_sessions(self.sessions)
+
+    @cached_property
+    def readers(self) -> sessionmaker[Session]:
+        """Sessions that only read (read_sessions): on SQLite they never take the write lock."""
+        return read_sessions(self.sessions)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)

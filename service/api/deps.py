@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Annotated
 
 from fastapi import Depends, Header, Path, Request
@@ -15,15 +15,21 @@ from service.core.models import Principal
 from service.runtime import Runtime
 
 
-def get_runtime(request: Request) -> Runtime:
+def _runtime(request: Request) -> Runtime:
     runtime: Runtime = request.app.state.runtime
     return runtime
+
+
+async def get_runtime(request: Request) -> Runtime:
+    # async (it does no I/O): FastAPI runs a plain def dependency on a worker thread, a
+    # thread hop per request for an attribute read.
+    return _runtime(request)
 
 
 def get_session(request: Request) -> Iterator[Session]:
     # Commits when the endpoint returns and before the response is sent (scope="function"),
     # so a client never sees a 2xx for something that was not stored.
-    with unit_of_work(get_runtime(request).sessions) as session:
+    with unit_of_work(_runtime(request).sessions) as session:
         yield session
 
 
@@ -46,10 +52,11 @@ def current_principal(
         return authenticate(session=session, authorization=authorization)
 
 
-def require(*roles: Role) -> Callable[[Principal], Principal]:
+def require(*roles: Role) -> Callable[[Principal], Awaitable[Principal]]:
     allowed = {r.value for r in roles}
 
-    def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+    async def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+        # async: no I/O here (current_principal read the token on a worker thread).
         if principal.role not in allowed:
             raise Forbidden(
                 f"Role {principal.role!r} may not do this; needs one of {sorted(allowed)}."
