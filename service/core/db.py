@@ -13,6 +13,7 @@ import random
 import sqlite3
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,6 +36,42 @@ def is_sqlite(url: str) -> bool:
 
 
 _HOLDS_WRITER = "ipp_holds_writer"
+
+
+class WriterQueue:
+    """A lock that hands itself to the writers in the order they asked (FIFO). A plain
+    ``threading.Lock`` lets a thread that releases it and asks again (or one just arriving)
+    take it before those already waiting, so under load some writers wait many turns: the
+    tail of the request latency."""
+
+    def __init__(self) -> None:
+        self._mutex = threading.Lock()
+        self._waiting: deque[threading.Lock] = deque()
+        self._held = False
+
+    def acquire(self, timeout: float) -> bool:
+        with self._mutex:
+            if not self._held:
+                self._held = True
+                return True
+            turn = threading.Lock()
+            turn.acquire()
+            self._waiting.append(turn)
+        if turn.acquire(timeout=timeout):
+            return True  # release() handed the lock over
+        with self._mutex:
+            try:
+                self._waiting.remove(turn)
+            except ValueError:
+                return True  # handed over just as the wait timed out: it is ours
+            return False
+
+    def release(self) -> None:
+        with self._mutex:
+            if self._waiting:
+                self._waiting.popleft().release()  # still held: now by the oldest waiter
+            else:
+                self._held = False
 
 
 def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
@@ -62,11 +99,11 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
         cursor.execute("PRAGMA synchronous=NORMAL")
         cursor.close()
 
-    # One writer at a time inside this process, queued on a lock rather than on SQLite's busy
-    # handler: that one polls with growing sleeps (up to 100 ms), so with a dozen writers some
-    # wait seconds while others go through (the labelling API's p99). Other processes (the
-    # worker) still meet the busy timeout.
-    writer = threading.Lock()
+    # One writer at a time inside this process, queued in arrival order rather than on SQLite's
+    # busy handler: that one polls with growing sleeps (up to 100 ms), so with a dozen writers
+    # some wait seconds while others go through (the labelling API's p99). Other processes
+    # (the worker) still meet the busy timeout.
+    writer = WriterQueue()
     wait_s = busy_timeout_ms / 1000
 
     @event.listens_for(engine, "begin")
