@@ -86,3 +86,32 @@ def test_sqlite_writers_through_the_engine_are_serialised_and_all_commit(tmp_pat
         assert connection.execute(text("SELECT count(*) FROM t")).scalar() == 160
     assert most == 1
     engine.dispose()
+
+
+def test_checking_a_token_takes_no_write_lock(tmp_path: Path) -> None:
+    """The caller check reads in a session of its own that never queues on the writer: a
+    request is authenticated while another holds the SQLite write lock (it used to wait)."""
+    from service.api.deps import current_principal
+    from service.core.auth import Role, create_token
+    from service.core.db import make_sessionmaker
+    from service.core.migrate import upgrade
+    from service.core.settings import Settings
+    from service.runtime import Runtime
+
+    url = f"sqlite:///{tmp_path / 'auth.sqlite3'}"
+    upgrade(url)
+    engine = make_engine(url, busy_timeout_ms=2000)
+    sessions = make_sessionmaker(engine)
+    with sessions() as session:
+        principal, token = create_token(session=session, role=Role.annotator, name="a")
+        session.commit()
+    settings = Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False)
+    runtime = Runtime(settings=settings, profile=None, sessions=sessions)  # type: ignore[arg-type]
+    with sessions() as writer:
+        writer.execute(text("UPDATE principal SET name = 'b'"))  # holds the write lock
+        start = time.monotonic()
+        who = current_principal(runtime, f"Bearer {token}")
+        assert time.monotonic() - start < 1.0
+        assert who.id == principal.id and who.name == "a"  # the committed row
+        writer.rollback()
+    engine.dispose()
