@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import bindparam, case, func, insert, select, update
+from sqlalchemy import bindparam, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from labeling_api.counters import (
@@ -31,7 +31,7 @@ from labeling_api.counters import (
     count_mask,
     count_task_done,
 )
-from labeling_api.queue import HeldTask, hold_lease
+from labeling_api.queue import HeldTask, hold_lease, task_counts
 from labeling_api.votes import release_when_through, submit_votes
 from service.core.errors import Unprocessable
 from service.core.events import insert_event
@@ -41,7 +41,6 @@ from service.core.models import (
     Frame,
     LabelTask,
     Mission,
-    PixelQuery,
     Principal,
     utcnow,
 )
@@ -68,10 +67,6 @@ _CURRENT = select(
     _queries.c.votes_needed,
 ).where(
     _queries.c.task_id == bindparam("task"), _queries.c.id.in_(bindparam("ids", expanding=True))
-)
-# The task's counters (labeling_api.counters), kept in this transaction: no count of queries.
-_TASK_COUNTS = select(_tasks.c.query_count, _tasks.c.answered_count).where(
-    _tasks.c.id == bindparam("task")
 )
 _environments = Base.metadata.tables["environment"]
 _missions = Base.metadata.tables["mission"]
@@ -169,21 +164,6 @@ def record_progress(session: Session, env_id: int, mission_id: int) -> None:
     )
 
 
-def _counts(session: Session, task_id: int) -> tuple[int, int]:
-    """(queries, answered queries) of the task, from its counters; counted from its queries
-    for a task made without a query count (by older code)."""
-    counted = session.connection().execute(_TASK_COUNTS, {"task": task_id}).one()
-    if counted.query_count is not None:
-        return int(counted.query_count), int(counted.answered_count)
-    total, answered = session.execute(
-        select(
-            func.count(PixelQuery.id),
-            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
-        ).where(PixelQuery.task_id == task_id)
-    ).one()
-    return int(total), int(answered)
-
-
 def submit_answers(
     *,
     session: Session,
@@ -255,7 +235,7 @@ def submit_answers(
                 Change(r.answered, r.class_id, r.answered_by_id, latest[r.id]) for r in changed_rows
             ],
         )
-    total, answered = _counts(session, task_id)
+    total, answered = task_counts(session, task_id)
     done = answered == total and total > 0
     released = False
     if done:

@@ -236,6 +236,27 @@ def release_task(*, session: Session, task_id: int, annotator: Principal) -> boo
     return False
 
 
+# The task's counters (labeling_api.counters), kept with the answers: no count of queries.
+_TASK_COUNTS = select(_tasks.c.query_count, _tasks.c.answered_count).where(
+    _tasks.c.id == bindparam("task")
+)
+
+
+def task_counts(session: Session, task_id: int) -> tuple[int, int]:
+    """(queries, answered queries) of the task, from its counters; counted from its queries
+    for a task made without a query count (by older code)."""
+    counted = session.connection().execute(_TASK_COUNTS, {"task": task_id}).one()
+    if counted.query_count is not None:
+        return int(counted.query_count), int(counted.answered_count)
+    total, answered = session.execute(
+        select(
+            func.count(PixelQuery.id),
+            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
+        ).where(PixelQuery.task_id == task_id)
+    ).one()
+    return int(total), int(answered)
+
+
 def task_view(session: Session, task: LabelTask, *, limit: int | None = None) -> LeasedTask:
     """The leased task as the annotator sees it: its oldest ``limit`` open queries (all
     when None) that the lease holder may answer, classes, image URL."""
@@ -248,12 +269,7 @@ def task_view(session: Session, task: LabelTask, *, limit: int | None = None) ->
         .where(LabelTask.id == task.id)
     ).one()
     assert task.lease_expires_at is not None
-    total, answered = session.execute(
-        select(
-            func.count(PixelQuery.id),
-            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
-        ).where(PixelQuery.task_id == task.id)
-    ).one()
+    total, answered = task_counts(session, task.id)
     is_open: ColumnElement[bool] = PixelQuery.answered == false()
     if task.repeat_count and task.lease_holder_id is not None:
         is_open = _open_for(task.lease_holder_id)

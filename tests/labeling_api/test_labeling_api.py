@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.core.auth import hash_token
 from service.core.images import decode_label_png, encode_png
 from service.core.models import (
+    Event,
     Frame,
     Job,
     LabelTask,
@@ -477,6 +478,56 @@ def test_finishing_the_last_task_queues_training_exactly_once(
         )
         assert "done" in error_of(response, 409)
         assert client.post("/labeling/tasks/lease", headers=annotator).status_code == 204
+
+
+def test_the_events_of_the_last_answers_keep_the_order_they_were_recorded_in(
+    client: TestClient,
+    annotator: Headers,
+    seed: Callable[..., SeededMission],
+    db_sessions: Sessions,
+) -> None:
+    # The progress event is one Core INSERT run at once; the mission's status and the training
+    # job's events are ORM rows flushed at commit. Ids must still follow the order of the code:
+    # the mission moves on, then the progress that made it move.
+    seeded = seed(tasks=1, queries_per_task=3)
+    task = lease(client, annotator)
+    with db_sessions() as session:
+        first = session.scalar(select(func.max(Event.id))) or 0
+    assert answer_all(client, annotator, task["id"], truth(db_sessions, task["id"]))["done"]
+    with db_sessions() as session:
+        events = session.execute(
+            select(Event.kind, Event.data).where(Event.id > first).order_by(Event.id)
+        ).all()
+    kinds = [kind for kind, _data in events]
+    assert kinds[-1] == "labeling.progress" and kinds.count("labeling.progress") == 1
+    assert "mission.status" in kinds and "job.queued" in kinds
+    assert events[-1].data == {
+        "mission_id": seeded.mission_id,
+        "answered": 3,
+        "total": 3,
+        "tasks": 1,
+        "tasks_done": 1,
+    }
+
+
+def test_a_task_made_without_a_query_count_is_counted_from_its_queries(
+    client: TestClient,
+    annotator: Headers,
+    seed: Callable[..., SeededMission],
+    db_sessions: Sessions,
+) -> None:
+    # Lease and answers read a task's size from its counters; a task of older code has none.
+    seed(tasks=1, queries_per_task=4)
+    with db_sessions() as session:
+        session.execute(update(LabelTask).values(query_count=None))
+        session.commit()
+    task = lease(client, annotator)
+    assert (task["total"], task["answered"]) == (4, 0)
+    answers = list(truth(db_sessions, task["id"]).items())
+    result = answer_all(client, annotator, task["id"], dict(answers[:3]))
+    assert (result["total"], result["answered"], result["done"]) == (4, 3, False)
+    result = answer_all(client, annotator, task["id"], dict(answers[3:]))
+    assert (result["total"], result["answered"], result["done"]) == (4, 4, True)
 
 
 def test_unsure_answers_complete_a_task_too(
