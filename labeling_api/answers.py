@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import bindparam, case, func, insert, select, update
+from sqlalchemy import bindparam, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from labeling_api.counters import (
@@ -31,18 +31,16 @@ from labeling_api.counters import (
     count_mask,
     count_task_done,
 )
-from labeling_api.queue import HeldTask, hold_lease
+from labeling_api.queue import HeldTask, hold_lease, task_counts
 from labeling_api.votes import release_when_through, submit_votes
 from service.core.errors import Unprocessable
-from service.core.events import record_event
+from service.core.events import insert_event
 from service.core.images import decode_label_png
 from service.core.models import (
     Base,
-    Environment,
     Frame,
     LabelTask,
     Mission,
-    PixelQuery,
     Principal,
     utcnow,
 )
@@ -60,6 +58,29 @@ _SET_ANSWER = (
     )
 )
 _RECORD_ANSWER = insert(Base.metadata.tables["pixel_answer"])
+_tasks = Base.metadata.tables["label_task"]
+_CURRENT = select(
+    _queries.c.id,
+    _queries.c.answered,
+    _queries.c.class_id,
+    _queries.c.answered_by_id,
+    _queries.c.votes_needed,
+).where(
+    _queries.c.task_id == bindparam("task"), _queries.c.id.in_(bindparam("ids", expanding=True))
+)
+_environments = Base.metadata.tables["environment"]
+_missions = Base.metadata.tables["mission"]
+_ENVIRONMENT = (
+    select(_environments.c.id, _environments.c.classes, _environments.c.void_id)
+    .join(_missions, _missions.c.environment_id == _environments.c.id)
+    .where(_missions.c.id == bindparam("mission"))
+)
+_PROGRESS = select(
+    func.coalesce(func.sum(_tasks.c.answered_count), 0),
+    func.coalesce(func.sum(_tasks.c.query_count), 0),
+    func.count(_tasks.c.id),
+    func.count(_tasks.c.id).filter(_tasks.c.status == "done"),
+).where(_tasks.c.mission_id == bindparam("mission"))
 
 
 @dataclass(frozen=True)
@@ -92,11 +113,9 @@ class MaskOutcome:
 
 def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]:
     """(environment id, its class ids, its void id) for the mission."""
-    env_id, classes, void_id = session.execute(
-        select(Environment.id, Environment.classes, Environment.void_id)
-        .join(Mission, Mission.environment_id == Environment.id)
-        .where(Mission.id == mission_id)
-    ).one()
+    env_id, classes, void_id = (
+        session.connection().execute(_ENVIRONMENT, {"mission": mission_id}).one()
+    )
     return env_id, {int(c["id"]) for c in classes}, void_id
 
 
@@ -130,15 +149,10 @@ def _complete(session: Session, task: HeldTask, **values: Any) -> None:
 
 def record_progress(session: Session, env_id: int, mission_id: int) -> None:
     """``labeling.progress`` of the mission, from the task counters (one row per task)."""
-    answered, total, tasks, done = session.execute(
-        select(
-            func.coalesce(func.sum(LabelTask.answered_count), 0),
-            func.coalesce(func.sum(LabelTask.query_count), 0),
-            func.count(LabelTask.id),
-            func.count(LabelTask.id).filter(LabelTask.status == "done"),
-        ).where(LabelTask.mission_id == mission_id)
-    ).one()
-    record_event(
+    answered, total, tasks, done = (
+        session.connection().execute(_PROGRESS, {"mission": mission_id}).one()
+    )
+    insert_event(
         session,
         kind="labeling.progress",
         environment_id=env_id,
@@ -148,16 +162,6 @@ def record_progress(session: Session, env_id: int, mission_id: int) -> None:
         tasks=int(tasks),
         tasks_done=int(done),
     )
-
-
-def _counts(session: Session, task_id: int) -> tuple[int, int]:
-    total, answered = session.execute(
-        select(
-            func.count(PixelQuery.id),
-            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
-        ).where(PixelQuery.task_id == task_id)
-    ).one()
-    return int(total), int(answered)
 
 
 def submit_answers(
@@ -188,15 +192,8 @@ def submit_answers(
             f"class ids {sorted(answerable)} (void {void_id} is not one), or null for unsure."
         )
 
-    current = session.execute(
-        select(
-            _queries.c.id,
-            _queries.c.answered,
-            _queries.c.class_id,
-            _queries.c.answered_by_id,
-            _queries.c.votes_needed,
-        ).where(_queries.c.task_id == task_id, _queries.c.id.in_(latest))
-    ).all()
+    connection = session.connection()
+    current = connection.execute(_CURRENT, {"task": task_id, "ids": list(latest)}).all()
     unknown = sorted(set(latest) - {row.id for row in current})
     if unknown:
         shown = ", ".join(str(q) for q in unknown[:10]) + (" ..." if len(unknown) > 10 else "")
@@ -212,11 +209,11 @@ def submit_answers(
     changed_rows = [r for r in single if not r.answered or r.class_id != latest[r.id]]
     changed = [row.id for row in changed_rows]
     if changed:
-        session.execute(
+        connection.execute(
             _SET_ANSWER,
             [{"query": q, "class_": latest[q], "by": annotator.id, "at": now} for q in changed],
         )
-        session.execute(
+        connection.execute(
             _RECORD_ANSWER,
             [
                 {
@@ -238,7 +235,7 @@ def submit_answers(
                 Change(r.answered, r.class_id, r.answered_by_id, latest[r.id]) for r in changed_rows
             ],
         )
-    total, answered = _counts(session, task_id)
+    total, answered = task_counts(session, task_id)
     done = answered == total and total > 0
     released = False
     if done:

@@ -19,12 +19,24 @@ from __future__ import annotations
 import datetime as dt
 from dataclasses import dataclass
 
-from sqlalchemy import ColumnElement, and_, case, exists, false, func, or_, select, update
+from sqlalchemy import (
+    ColumnElement,
+    and_,
+    bindparam,
+    case,
+    exists,
+    false,
+    func,
+    or_,
+    select,
+    update,
+)
 from sqlalchemy.orm import Session
 
 from labeling_api.schemas import ClassOut, LeasedTask, QueryOut
 from service.core.errors import Conflict, NotFound
 from service.core.models import (
+    Base,
     Environment,
     Frame,
     LabelTask,
@@ -156,6 +168,21 @@ class HeldTask:
     repeat_count: int = 0
 
 
+_tasks = Base.metadata.tables["label_task"]
+# Built once (the hot path of every answers batch): _is_held_by, with parameters.
+_RENEW = (
+    update(_tasks)
+    .where(
+        _tasks.c.id == bindparam("task"),
+        _tasks.c.lease_holder_id == bindparam("holder"),
+        _tasks.c.lease_expires_at > bindparam("now"),
+        _tasks.c.status == "open",
+    )
+    .values(lease_expires_at=bindparam("expires"))
+    .returning(_tasks.c.mission_id, _tasks.c.frame_id, _tasks.c.kind, _tasks.c.repeat_count)
+)
+
+
 def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: float) -> HeldTask:
     """Renew the caller's lease on ``task_id``; 404 for an unknown task, 409 when the caller
     does not hold an unexpired lease on it (or it is done). The UPDATE also takes the task's
@@ -163,13 +190,11 @@ def hold_lease(*, session: Session, task_id: int, annotator: Principal, ttl_s: f
     now = utcnow()
     expires = now + dt.timedelta(seconds=ttl_s)
     # One statement on the hot path: renew and read back (RETURNING: SQLite >= 3.35, PG).
-    row = session.execute(
-        update(LabelTask)
-        .where(LabelTask.id == task_id, _is_held_by(annotator.id, now))
-        .values(lease_expires_at=expires)
-        .returning(LabelTask.mission_id, LabelTask.frame_id, LabelTask.kind, LabelTask.repeat_count)
-        .execution_options(synchronize_session=False)
-    ).first()
+    row = (
+        session.connection()
+        .execute(_RENEW, {"task": task_id, "holder": annotator.id, "now": now, "expires": expires})
+        .first()
+    )
     if row is None:
         _refusal(session.get(LabelTask, task_id), task_id, annotator, now)
         raise AssertionError("unreachable")  # _refusal always raises
@@ -211,6 +236,27 @@ def release_task(*, session: Session, task_id: int, annotator: Principal) -> boo
     return False
 
 
+# The task's counters (labeling_api.counters), kept with the answers: no count of queries.
+_TASK_COUNTS = select(_tasks.c.query_count, _tasks.c.answered_count).where(
+    _tasks.c.id == bindparam("task")
+)
+
+
+def task_counts(session: Session, task_id: int) -> tuple[int, int]:
+    """(queries, answered queries) of the task, from its counters; counted from its queries
+    for a task made without a query count (by older code)."""
+    counted = session.connection().execute(_TASK_COUNTS, {"task": task_id}).one()
+    if counted.query_count is not None:
+        return int(counted.query_count), int(counted.answered_count)
+    total, answered = session.execute(
+        select(
+            func.count(PixelQuery.id),
+            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
+        ).where(PixelQuery.task_id == task_id)
+    ).one()
+    return int(total), int(answered)
+
+
 def task_view(session: Session, task: LabelTask, *, limit: int | None = None) -> LeasedTask:
     """The leased task as the annotator sees it: its oldest ``limit`` open queries (all
     when None) that the lease holder may answer, classes, image URL."""
@@ -223,12 +269,7 @@ def task_view(session: Session, task: LabelTask, *, limit: int | None = None) ->
         .where(LabelTask.id == task.id)
     ).one()
     assert task.lease_expires_at is not None
-    total, answered = session.execute(
-        select(
-            func.count(PixelQuery.id),
-            func.coalesce(func.sum(case((PixelQuery.answered, 1), else_=0)), 0),
-        ).where(PixelQuery.task_id == task.id)
-    ).one()
+    total, answered = task_counts(session, task.id)
     is_open: ColumnElement[bool] = PixelQuery.answered == false()
     if task.repeat_count and task.lease_holder_id is not None:
         is_open = _open_for(task.lease_holder_id)

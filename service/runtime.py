@@ -6,6 +6,7 @@ import logging
 import threading
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from functools import cached_property
 
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -73,7 +74,7 @@ class Runtime:
         if self.settings.perception != "pipeline" or self.pipeline is not None:
             return
         self.pipeline = PerceptionPipeline(
-            read_sessions(self.sessions),  # it only reads: never queues an upload's write
+            self.readers,  # it only reads: never queues an upload's write
             self.area,
             self.model,
             self.profile.mc_samples,
@@ -96,6 +97,11 @@ class Runtime:
 
     def __post_init__(self) -> None:
         self.areas = LruBytes(self.settings.map_cache_bytes, area_bytes)
+
+    @cached_property
+    def readers(self) -> sessionmaker[Session]:
+        """Sessions that only read (read_sessions): on SQLite they never take the write lock."""
+        return read_sessions(self.sessions)
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)
