@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import defer
+from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
@@ -120,7 +121,7 @@ def _parse_meta(meta: str) -> FrameMeta:
 
 
 @router.post("/missions/{mission_id}/frames", status_code=201)
-def upload_frame(
+async def upload_frame(
     mission_id: IdPath,
     image: Annotated[UploadFile, File(description="The frame as an RGB PNG.")],
     meta: Annotated[str, Form(description='JSON {"seq", "kind", "pose": {"x","y","z"}}')],
@@ -132,29 +133,36 @@ def upload_frame(
     answer, in frame order (``next-waypoint`` waits for them). Same seq and bytes again: 200
     with the stored frame."""
     frame_meta = _parse_meta(meta)
-    png = image.file.read()
-    # The expensive checks run before the write transaction, which stays short.
-    # Refused from the header beyond the largest camera; inflated in bounded pieces.
-    info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
-    with runtime.unit_of_work() as session:
-        mission = lookup.get_mission(session, mission_id)
-        missions.fly_as(session, mission, who)
-        # The area's row lock makes an area's frames commit in id order, so the perception
-        # pipeline's high-water mark never passes a frame that is still being committed.
-        env = lookup.get_environment(session, mission.environment_id, for_update=True)
-        frame, created = missions.store_frame(
-            session=session,
-            env=env,
-            mission=mission,
-            meta=frame_meta,
-            png=png,
-            info=info,
-            digest=digest,
-        )
+
+    def work() -> tuple[FrameOut, bool]:
+        # One worker-thread hop for the checks, the transaction and the pipeline's wake-up
+        # (a plain def endpoint hops to a thread for itself and again for its response).
+        png = image.file.read()
+        # The expensive checks run before the write transaction, which stays short.
+        # Refused from the header beyond the largest camera; inflated in bounded pieces.
+        info, digest = inspect_png(png, max_pixels=MAX_CAMERA_PX**2), sha256(png)
+        with runtime.unit_of_work() as session:
+            mission = lookup.get_mission(session, mission_id)
+            missions.fly_as(session, mission, who)
+            # The area's row lock makes an area's frames commit in id order, so the perception
+            # pipeline's high-water mark never passes a frame that is still being committed.
+            env = lookup.get_environment(session, mission.environment_id, for_update=True)
+            frame, created = missions.store_frame(
+                session=session,
+                env=env,
+                mission=mission,
+                meta=frame_meta,
+                png=png,
+                info=info,
+                digest=digest,
+            )
+        runtime.frame_stored(env)
+        return frame_out(frame), created
+
+    stored, created = await run_in_threadpool(work)
     if not created:
         response.status_code = 200
-    runtime.frame_stored(env)
-    return frame_out(frame)
+    return stored
 
 
 @router.get(
