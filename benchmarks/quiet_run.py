@@ -16,7 +16,9 @@ the chain end to end in a few minutes, its figures mean nothing):
 4. ``mc``: MC dropout against its floor in the same rounds, with the samples-per-call sweep, on
    2 threads and then 1 (item 4);
 5. ``lightning``: Lightning's overhead as whole fits (item 6), 12-minute budget;
-6. ``progress``: ``/labeling/progress`` at 5 M queries (issue 11); with ``--progress-db FILE``
+6. ``slowdemo``: the quick demo's first run on an emulated issue-12 machine (item 5,
+   ``benchmarks/slow_machine.py``: needs root and the cgroup v1 cpu controller), ~10 minutes;
+7. ``progress``: ``/labeling/progress`` at 5 M queries (issue 11); with ``--progress-db FILE``
    the file is seeded once (``--keep``) and timed again on later runs.
 
 A step that fails is reported and the run goes on; the exit status is 1 if any step failed.
@@ -52,6 +54,12 @@ def steps(progress_db: Path | None) -> list[Step]:
     # The smoke planner runs on a 3200² map (the script keeps its cell indices, e.g. the
     # vehicle at (3000, 3000), so it needs at least that).
     small_planning = "import benchmarks.planning as p; p.H = p.W = 3200; p.main()"
+    # A first run: an empty pretraining cache and a fresh output folder, both removed after.
+    ipp = Path(py).with_name("ipp")
+    demo = (
+        'd=$(mktemp -d) && IPP_CACHE_DIR="$d/cache" ' + str(ipp) + ' demo --profile {} '
+        '--out "$d/out"; rc=$?; cat "$d/out/phases.json"; rm -rf "$d"; exit $rc'
+    )
     return [
         Step(
             "ingest",
@@ -112,6 +120,13 @@ def steps(progress_db: Path | None) -> list[Step]:
                 [py, "-m", "benchmarks.lightning_overhead", "--steps", "4", "--rounds", "1",
                  "--configs", "lite:48:4,full:48:1", "--batches-per-epoch", "2"],
             ],
+        ),
+        Step(
+            "slowdemo",
+            "item 5: the quick demo, first run (empty pretraining cache), on an emulated "
+            "issue-12 machine (AVX2, no bf16, CPU quota to 106 GFLOP/s; root, cgroup v1)",
+            [[py, "-m", "benchmarks.slow_machine", "--", "sh", "-c", demo.format("quick")]],
+            [[py, "-m", "benchmarks.slow_machine", "--", "sh", "-c", demo.format("tiny")]],
         ),
         Step(
             "progress",
