@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import statistics
 import tempfile
 import time
@@ -182,6 +183,23 @@ def lightning_fit(
     return elapsed
 
 
+def machine_busy_seconds() -> float:
+    """CPU seconds every process of the machine (and the host's steal) has used since boot,
+    from /proc/stat; 0 where there is none. Minus the fit's own CPU time it says how much else
+    ran during a fit: with as many torch threads as cores, another process makes the idle
+    OpenMP workers spin and stall, which inflates the fit's CPU time too, so the CPU-time
+    ratio alone is no check for load (issue 12 item 6: a +13 % that 1-thread profiles did not
+    reproduce)."""
+    try:
+        with open("/proc/stat") as stat:
+            fields = stat.readline().split()[1:]
+    except OSError:
+        return 0.0
+    # user nice system idle iowait irq softirq steal: all but idle and iowait are busy.
+    busy = sum(int(v) for i, v in enumerate(fields[:8]) if i not in (3, 4))
+    return busy / os.sysconf("SC_CLK_TCK")
+
+
 def spread(values: list[float]) -> str:
     return f"{statistics.median(values):7.2f} [{min(values):.2f}, {max(values):.2f}]"
 
@@ -213,6 +231,7 @@ class Bench:
         config, images = self.config, self.images
         wall: dict[str, list[float]] = {"plain": [], "lightning": []}
         cpu: dict[str, list[float]] = {"plain": [], "lightning": []}
+        others: list[float] = []  # CPU seconds the rest of the machine used during each fit
         trained: dict[str, SegmentationModule] = {}
         with tempfile.TemporaryDirectory() as tmp:
             root = Path(tmp)
@@ -221,7 +240,7 @@ class Bench:
                     module = fresh(config, images, steps)
                     data = build_data(config, images)
                     extras = root / f"{mode}{r}" if service_extras else None
-                    c0 = time.process_time()
+                    c0, b0 = time.process_time(), machine_busy_seconds()
                     if mode == "plain":
                         save = root / "plain.pt" if extras else None
                         wall[mode].append(plain_fit(module, data, steps, save))
@@ -230,6 +249,7 @@ class Bench:
                             lightning_fit(module, data, config, batches_per_epoch, extras)
                         )
                     cpu[mode].append(time.process_time() - c0)
+                    others.append(max(0.0, machine_busy_seconds() - b0 - cpu[mode][-1]))
                     trained.setdefault(mode, module)
         # Same work: from the same seed both must end with the same weights.
         delta = max(
@@ -248,9 +268,17 @@ class Bench:
             f"({steps / statistics.median(p):5.2f} steps/s plain)  ratio {ratio:.3f}, per "
             f"round {statistics.median(ratios):.3f} [{min(ratios):.3f}, {max(ratios):.3f}], "
             f"CPU-time ratio {cpu_ratio:.3f}: overhead {100 * (ratio - 1):+.1f} % ({verdict}); "
-            f"final weights differ by {delta:.1e}",
+            f"final weights differ by {delta:.1e}; other processes used "
+            f"{max(others):.1f} CPU-s at most during one fit ({sum(others):.1f} in all)",
             flush=True,
         )
+        # Per fit, in run order: wall seconds / CPU-s others used meanwhile (a busy round shows).
+        fits = [
+            f"{mode[0]} {wall[mode][r]:.1f}/{others[2 * r + i]:.1f}"
+            for r in range(rounds)
+            for i, mode in enumerate(("plain", "lightning"))
+        ]
+        print(f"{'':>16}  fits (wall s / others' CPU-s): {', '.join(fits)}", flush=True)
         return ratio
 
 

@@ -4,14 +4,17 @@ times the two against each other, so the comparison is only fair if this holds).
 from __future__ import annotations
 
 import logging
+from collections import Counter
 
 import lightning as L
 import pytest
 import torch
 from lightning.pytorch.callbacks import ModelSummary, ProgressBar
+from torch.profiler import ProfilerActivity, profile
 
 from benchmarks.lightning_overhead import (
     Setup,
+    Width,
     fresh,
     lightning_fit,
     make_config,
@@ -53,3 +56,44 @@ def test_fit_trainer_has_no_progress_bar_or_model_summary() -> None:
     kinds = {type(c) for c in trainer.callbacks}
     assert not any(issubclass(k, ProgressBar | ModelSummary) for k in kinds), kinds
     assert trainer.num_sanity_val_steps == 0
+
+
+def _aten_op_counts(width: Width, steps: int, mode: str) -> tuple[Counter[str], int]:
+    """How often each aten op ran in a whole fit of ``steps`` steps (one batch an epoch)."""
+    setup = Setup(width, 32, 2)
+    images = make_images(setup, batches_per_epoch=1)
+    config = make_config(setup, steps, batches_per_epoch=1)
+    module = fresh(config, images, steps)
+    data = build_data(config, images)
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=False) as prof:
+        if mode == "plain":
+            plain_fit(module, data, steps, None)
+        else:
+            lightning_fit(module, data, config, 1, None)
+    counts = Counter({e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::")})
+    return counts, len(list(module.parameters()))
+
+
+def test_lightning_adds_no_tensor_work_per_step_that_grows_with_the_parameters() -> None:
+    """Issue 12 item 6: the fit's Trainer does no per-step work per parameter tensor (gradient
+    clipping or norm tracking, finite checks, foreach copies, a second optimizer pass): what
+    it adds per step, over the plain loop, is the same ~120 scalar ops (logging the step loss,
+    the epoch-end metric logs) for a 2.8x larger parameter list, and no convolution, norm or
+    foreach op at all. Per fit it adds ``module.to(device)`` (no-op ``aten::to`` per tensor)."""
+    logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    per_step: dict[str, Counter[str]] = {}
+    n_params: dict[str, int] = {}
+    for width in ("tiny", "full"):
+        extra = {}
+        for steps in (1, 2):  # one and two epochs: the slope holds the per-epoch work once
+            plain, n_params[width] = _aten_op_counts(width, steps, "plain")
+            light, _ = _aten_op_counts(width, steps, "lightning")
+            assert not plain - light, plain - light  # Lightning skips none of the work
+            extra[steps] = light - plain
+        assert not extra[1] - extra[2]
+        per_step[width] = extra[2] - extra[1]  # one more step and epoch end
+    assert n_params["full"] > 2 * n_params["tiny"]
+    assert per_step["full"] == per_step["tiny"], per_step["full"] - per_step["tiny"]
+    assert sum(per_step["tiny"].values()) <= 200  # a step and an epoch end: ~120 today
+    heavy = ("conv", "norm", "foreach", "isfinite", "isinf", "clamp", "addcdiv", "lerp", "sqrt")
+    assert not [op for op in per_step["tiny"] if any(word in op for word in heavy)]
