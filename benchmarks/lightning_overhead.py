@@ -18,9 +18,11 @@ weights, by
   module's own ``configure_optimizers`` (AdamW + one-cycle, stepped each step), over the same
   data module's loader; timed from building the loader to the last step.
 
-Rounds alternate plain, lightning, plain, lightning, … after an untimed warm-up fit of each
-and a 3-step probe of the plain step time; with ``--rounds 0`` (default) as many rounds as the
-probe says fit in ``--minutes`` (2 to 5). Printed per configuration: median [min, max] seconds
+Rounds run plain then lightning, then lightning then plain (ABBA, so a machine that slows down
+or speeds up over the run favours neither side: fits of one side drifted by 14 % over a quiet
+run), after an untimed warm-up fit of each and a 3-step probe of the plain step time; with
+``--rounds 0`` (default) as many whole pairs of rounds as the probe says fit in ``--minutes``
+(2 or 4). Printed per configuration: median [min, max] seconds
 per fit of each, the ratio of the medians, the median [min, max] of the per-round ratios, the
 CPU-time ratio (a check when the machine is busy) and how far the two final weights differ
 (0: the same work). Target: Lightning ≤ 1.05 × plain. The default batches (lite 200² b4, lite
@@ -227,16 +229,20 @@ class Bench:
         return cls(setup, images, config, seconds / 3)
 
     def run(self, steps: int, rounds: int, batches_per_epoch: int, service_extras: bool) -> float:
-        """Interleaved rounds of whole fits; prints the line and returns the median ratio."""
+        """Interleaved rounds of whole fits, plain first in even rounds and Lightning first in
+        odd ones (ABBA: a machine that slows or speeds up steadily over the run favours neither
+        side); prints the line and returns the median ratio."""
         config, images = self.config, self.images
         wall: dict[str, list[float]] = {"plain": [], "lightning": []}
         cpu: dict[str, list[float]] = {"plain": [], "lightning": []}
         others: list[float] = []  # CPU seconds the rest of the machine used during each fit
+        order: list[str] = []  # the modes in run order
         trained: dict[str, SegmentationModule] = {}
         with tempfile.TemporaryDirectory() as tmp:
             root = Path(tmp)
             for r in range(rounds):
-                for mode in ("plain", "lightning"):
+                for mode in ("plain", "lightning") if r % 2 == 0 else ("lightning", "plain"):
+                    order.append(mode)
                     module = fresh(config, images, steps)
                     data = build_data(config, images)
                     extras = root / f"{mode}{r}" if service_extras else None
@@ -273,11 +279,11 @@ class Bench:
             flush=True,
         )
         # Per fit, in run order: wall seconds / CPU-s others used meanwhile (a busy round shows).
-        fits = [
-            f"{mode[0]} {wall[mode][r]:.1f}/{others[2 * r + i]:.1f}"
-            for r in range(rounds)
-            for i, mode in enumerate(("plain", "lightning"))
-        ]
+        seen = {"plain": 0, "lightning": 0}
+        fits = []
+        for mode, busy in zip(order, others, strict=True):
+            fits.append(f"{mode[0]} {wall[mode][seen[mode]]:.1f}/{busy:.1f}")
+            seen[mode] += 1
         print(f"{'':>16}  fits (wall s / others' CPU-s): {', '.join(fits)}", flush=True)
         return ratio
 
@@ -328,11 +334,13 @@ def main() -> None:
     rounds = args.rounds
     if rounds <= 0:
         left = args.minutes * 60 - (time.perf_counter() - start)
-        rounds = max(2, min(5, int(left // max(per_round, 1e-9))))
+        rounds = max(2, min(4, int(left // max(per_round, 1e-9))))
+        rounds -= rounds % 2  # whole ABBA pairs
     steps_line = ", ".join(f"{b.setup.name} {b.step_s:.2f}" for b in benches)
     print(
         f"plain s/step (probed after warm-up): {steps_line}; {rounds} interleaved rounds "
-        f"(plain, lightning, ...), estimated {rounds * per_round / 60:.1f} min",
+        f"(plain, lightning, then lightning, plain, ...), estimated "
+        f"{rounds * per_round / 60:.1f} min",
         flush=True,
     )
     print("seconds per whole fit: median [min, max]; ratio = lightning / plain (target <= 1.05)")
