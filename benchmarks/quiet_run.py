@@ -58,7 +58,8 @@ def steps(progress_db: Path | None) -> list[Step]:
     ipp = Path(py).with_name("ipp")
     demo = (
         'd=$(mktemp -d) && IPP_CACHE_DIR="$d/cache" ' + str(ipp) + ' demo --profile {} '
-        '--out "$d/out"; rc=$?; cat "$d/out/phases.json"; rm -rf "$d"; exit $rc'
+        '--out "$d/out"; rc=$?; cat "$d/out/phases.json"; sed -n 3,12p "$d/out/report.md"; '
+        'rm -rf "$d"; exit $rc'
     )
     return [
         Step(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -73,12 +74,12 @@ def main() -> None:
         (cgroup / "cpu.shares").write_text("10240")
         capped, _ = probe(env, seconds=2.0, cgroup=cgroup)  # the ISA cap alone, no quota yet
         share = min(1.0, args.gflops / capped)
-        for _ in range(3):  # the quota's effect on the probe is not exactly linear: correct it
+        for _ in range(6):  # the quota's effect on the probe is not exactly linear: correct it
             (cgroup / "cpu.cfs_quota_us").write_text(
                 str(max(1000, round(share * cores * PERIOD_US)))
             )
             inside, bf16 = probe(env, seconds=3.0, cgroup=cgroup)
-            if abs(inside / args.gflops - 1) < 0.05:
+            if abs(inside / args.gflops - 1) < 0.03:
                 break
             share = min(1.0, share * args.gflops / inside)
         print(
@@ -87,12 +88,16 @@ def main() -> None:
             f"{args.gflops:.0f}); native bf16: {'yes' if bf16 else 'no'}",
             flush=True,
         )
-        # The service sizes its budgets by a 0.3 s best-of probe, which a quota lets run
+        # The service sizes its budgets by a 1 s best-of probe, which a quota lets run
         # unthrottled for a period or two; the machine emulated measures what the quota
         # averages to, so that is the figure the command's processes are given.
         env[GFLOPS_ENV] = f"{inside:.1f}"
         start = time.perf_counter()
-        code = subprocess.call(command, env=env, preexec_fn=lambda: join(cgroup))
+        child = subprocess.Popen(command, env=env, preexec_fn=lambda: join(cgroup))
+        # SIGTERM / SIGINT go to the command (which ends what it started), then the group goes.
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda signum, _frame: child.send_signal(signum))
+        code = child.wait()
         print(f"slow machine: the command took {time.perf_counter() - start:.1f} s (exit {code})",
               flush=True)
     finally:

@@ -143,12 +143,14 @@ PROFILES: dict[str, Profile] = {
         pretrain_patience=6,
         pretrain_min_steps=200,
         # The budgets scale with the machine (see scaled_to_machine): full on a machine of
-        # >= 200 fp32 GFLOP/s over its threads (this project's 2-core AMX machine measures
-        # 290-320 when quiet), half on the issue-12 machine (2 x 53 GFLOP/s, no bf16), where
-        # the full budgets took 14.9 min in an emulation of it (benchmarks/slow_machine.py)
-        # against the demo's 10. Studies pin fixed budgets (reference_gflops: null), so
-        # their runs compare configurations, not machines.
-        reference_gflops=200.0,
+        # >= 250 fp32 GFLOP/s over its threads (this project's 2-core AMX machine measures
+        # 290-320 when quiet, 233 at worst under a little load: 7/8 then), 3/8 from 94 to 124
+        # GFLOP/s, which holds the issue-12 machine (2 x 53, no bf16). In an emulation of
+        # that machine (benchmarks/slow_machine.py, quiet) the full budgets took 14.9 min,
+        # half of them 10.5 min and 3/8 of them 8.8 min, against the demo's 10 (README).
+        # Studies pin fixed budgets (reference_gflops: null), so their runs compare
+        # configurations, not machines.
+        reference_gflops=250.0,
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
         # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
         # images picks lucky spikes.

@@ -89,7 +89,7 @@ def matmul_gflops(threads: int | None = None, n: int = 1024, seconds: float = 0.
 @functools.cache
 def fp32_gflops() -> float:
     """This machine's fp32 matmul GFLOP/s on all of torch's threads: from ``IPP_MACHINE_GFLOPS``
-    when a parent process measured it, else measured now (0.3 s) and exported for children."""
+    when a parent process measured it, else measured now (1 s) and exported for children."""
     given = os.environ.get(GFLOPS_ENV)
     if given:
         try:
@@ -98,6 +98,6 @@ def fp32_gflops() -> float:
                 return value
         except ValueError:
             pass
-    value = matmul_gflops(seconds=0.3)
+    value = matmul_gflops(seconds=1.0)  # the best of a second: a busy host moves it less
     os.environ[GFLOPS_ENV] = f"{value:.1f}"
     return value

@@ -122,13 +122,14 @@ def test_quick_scales_with_the_machine_and_the_others_keep_fixed_budgets() -> No
     assert budget_share(PROFILES["paper"], 1.0) == 1.0
     assert scaled_to_machine(SCALED_QUICK, 4000.0) == SCALED_QUICK  # a fast machine loses nothing
     # This project's 2-core AMX machine measures 290-320 GFLOP/s: the full budgets.
-    assert scaled_to_machine(SCALED_QUICK, 290.0) == SCALED_QUICK
-    # The issue-12 machine (2 x 53 GFLOP/s) runs half of them, whatever the probe's noise.
-    for gflops in (100.0, 106.0, 112.0):
+    assert scaled_to_machine(SCALED_QUICK, 255.0) == SCALED_QUICK
+    assert budget_share(SCALED_QUICK, 233.0) == 0.875  # the same under a little load
+    # The issue-12 machine (2 x 53 GFLOP/s) and its emulation (116) run 3/8 of them.
+    for gflops in (96.0, 106.0, 112.0, 116.0, 124.0):
         slow = scaled_to_machine(SCALED_QUICK, gflops)
-        assert budget_share(SCALED_QUICK, gflops) == 0.5
-        assert slow.pretrain_steps == SCALED_QUICK.pretrain_steps // 2
-        assert slow.max_epochs == round(SCALED_QUICK.max_epochs / 2)
+        assert budget_share(SCALED_QUICK, gflops) == 0.375
+        assert slow.pretrain_steps == round(SCALED_QUICK.pretrain_steps * 0.375)
+        assert slow.max_epochs == round(SCALED_QUICK.max_epochs * 0.375)
     fixed = SCALED_QUICK.model_copy(update={"reference_gflops": None})
     assert scaled_to_machine(fixed, 1.0) == fixed
 
