@@ -124,26 +124,39 @@ def count_answers(
         return
     _count_task(session, task_id, answered, unsure)
     for who, (n_answered, n_unsure, n_given) in sorted(per.items()):
-        row = _upsert(
-            session,
-            _ADD_LABEL_COUNT,
-            task_id=task_id,
-            principal_id=who,
-            answered=n_answered,
-            unsure=n_unsure,
-            given=n_given,
-        )
-        # The task counts for an annotator while it holds a current answer of theirs.
-        holds, held = row.answered > 0, row.answered - n_answered > 0
-        _add(
-            session,
-            mission_id,
-            who,
-            answered=n_answered,
-            unsure=n_unsure,
-            given=n_given,
-            tasks=int(holds) - int(held),
-        )
+        _count_annotator(session, task_id, mission_id, who, n_answered, n_unsure, n_given)
+
+
+def _count_annotator(
+    session: Session,
+    task_id: int,
+    mission_id: int,
+    who: int,
+    answered: int,
+    unsure: int,
+    given: int,
+) -> None:
+    """Add to one annotator's counters in the task and in the mission."""
+    row = _upsert(
+        session,
+        _ADD_LABEL_COUNT,
+        task_id=task_id,
+        principal_id=who,
+        answered=answered,
+        unsure=unsure,
+        given=given,
+    )
+    # The task counts for an annotator while it holds a current answer of theirs.
+    holds, held = row.answered > 0, row.answered - answered > 0
+    _add(
+        session,
+        mission_id,
+        who,
+        answered=answered,
+        unsure=unsure,
+        given=given,
+        tasks=int(holds) - int(held),
+    )
 
 
 def count_votes(
@@ -165,27 +178,8 @@ def count_votes(
     n_new = len(new_unsure)
     n_unsure = sum(new_unsure) + sum(int(now) - int(was) for was, now in changed_unsure)
     n_given = n_new + len(changed_unsure)
-    if not n_given:
-        return
-    row = _upsert(
-        session,
-        _ADD_LABEL_COUNT,
-        task_id=task_id,
-        principal_id=annotator_id,
-        answered=n_new,
-        unsure=n_unsure,
-        given=n_given,
-    )
-    holds, held = row.answered > 0, row.answered - n_new > 0
-    _add(
-        session,
-        mission_id,
-        annotator_id,
-        answered=n_new,
-        unsure=n_unsure,
-        given=n_given,
-        tasks=int(holds) - int(held),
-    )
+    if n_given:
+        _count_annotator(session, task_id, mission_id, annotator_id, n_new, n_unsure, n_given)
 
 
 def count_task_done(session: Session, *, task_id: int, mission_id: int) -> None:
