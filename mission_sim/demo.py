@@ -26,11 +26,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from mission_sim.camera import Camera
 from mission_sim.campaign import CampaignRow, run_campaign
-from mission_sim.client import GroundStation, JSONObject, ServiceError
+from mission_sim.client import GroundStation, JSONObject
 from mission_sim.dataset import upload_dataset, world_crops, write_dataset
 from mission_sim.eta import MissionClock, estimate_remaining_s, format_duration
 from mission_sim.evalset import upload_evaluation_set
 from mission_sim.oracle import noise_rates
+from mission_sim.report import budget_line, write_report
 from mission_sim.station import StationError, ipp, running_service
 from mission_sim.vehicle import MissionSpec, Planner
 from mission_sim.world import World, generate_world, save_world
@@ -179,97 +180,6 @@ def _pretrain(
     return step_cap, retrain_epochs
 
 
-def _budget_line(profile: DemoProfile, step_cap: int | None, retrain_epochs: int) -> str:
-    """What the service's machine scaling left of the profile's training budgets."""
-    full_steps = int(profile.fields.get("pretrain_steps") or 0)
-    full_epochs = int(profile.fields.get("max_epochs") or 0)
-    steps = (
-        f"pretraining at most {step_cap} of the profile's {full_steps} steps"
-        if step_cap is not None
-        else "pretraining from the cache"
-    )
-    scaled = retrain_epochs < full_epochs or (step_cap is not None and step_cap < full_steps)
-    return (
-        f"Budgets {'scaled to this machine' if scaled else 'in full'}: {steps}, re-training "
-        f"at most {retrain_epochs} of {full_epochs} epochs per mission."
-    )
-
-
-def _pct(value: float | None) -> str:
-    return "-" if value is None else f"{100 * value:.1f} %"
-
-
-def _report_table(history: list[JSONObject], rows: list[CampaignRow]) -> list[str]:
-    lines = [
-        "| mission | waypoint frames | in-between frames | human pixels | pseudo pixels | "
-        "mIoU | accuracy | model |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for h in history:
-        if h["mission_id"] is None:
-            lines.append(
-                f"| pretrained | - | - | 0 | 0 | {_pct(h['miou'])} | "
-                f"{_pct(h['accuracy'])} | v{h['model_version']} |"
-            )
-    for r in rows:
-        lines.append(
-            f"| {r.mission_index} | {r.waypoint_frames} | {r.in_between_frames} | "
-            f"{r.human_pixels if r.human_pixels is not None else '-'} | "
-            f"{r.pseudo_pixels if r.pseudo_pixels is not None else '-'} | "
-            f"{_pct(r.miou)} | {_pct(r.accuracy)} | "
-            f"{'-' if r.model_version is None else f'v{r.model_version}'} |"
-        )
-    return lines
-
-
-def _mission_maps(client: GroundStation, env_id: int, r: CampaignRow, pictures: Path) -> list[str]:
-    lines = [f"## Mission {r.mission_index}", ""]
-    for layer in ("semantics", "uncertainty", "coverage"):
-        try:
-            picture = client.map_png(env_id, layer, mission_id=r.mission_id)
-        except ServiceError as exc:
-            lines.append(f"({layer}: {exc.detail})")
-            continue
-        name = f"mission{r.mission_index}-{layer}.png"
-        (pictures / name).write_bytes(picture)
-        lines.append(f"![{layer} map after mission {r.mission_index}](maps/{name})")
-    return [*lines, ""]
-
-
-def _write_report(
-    out: Path,
-    client: GroundStation,
-    env_id: int,
-    rows: list[CampaignRow],
-    station_env: dict[str, str],
-    profile: DemoProfile,
-    seconds: float,
-    budgets: str,
-) -> Path:
-    pictures = out / "maps"
-    pictures.mkdir(parents=True, exist_ok=True)
-    ipp(["history", str(env_id), "--plot", str(out / "miou.png")], station_env)
-    lines = [
-        f"# Demo report: profile `{profile.name}`, {len(rows)} missions",
-        "",
-        f"World: synthetic target style, {profile.world_size_px}² cells at "
-        f"{profile.resolution_m} m; camera {profile.camera_px}² px at {profile.altitude_m:.1f} m; "
-        f"budget {profile.budget_s:.0f} s per mission; ERFNet `{profile.model_width}`, "
-        f"T = {profile.mc_samples}; α = {profile.alpha}, β = {profile.beta:.0%}. "
-        f"{budgets} Wall time {seconds / 60:.1f} min. Every number below comes from this run.",
-        "",
-        *_report_table(client.history(env_id), rows),
-        "",
-        "![mIoU over missions and labelled pixels](miou.png)",
-        "",
-    ]
-    for r in rows:
-        lines += _mission_maps(client, env_id, r, pictures)
-    report = out / "report.md"
-    report.write_text("\n".join(lines))
-    return report
-
-
 def _prepare(profile: DemoProfile, out: Path, console: Console) -> tuple[World, Path]:
     """The target world the missions fly over and the source-style pretraining dataset."""
     with console.status("generating the target world and the pretraining dataset"):
@@ -370,7 +280,7 @@ def run_demo(
                     seed=profile.world_seed,
                 )
             phase = time.monotonic()
-            budgets = _budget_line(profile, *_pretrain(operator, env_id, dataset, console, profile))
+            budgets = budget_line(profile, *_pretrain(operator, env_id, dataset, console, profile))
             phases = {"setup": phase - started, "pretraining": time.monotonic() - phase}
             console.print(f"pretraining took {phases['pretraining']:.0f} s. {budgets}")
             phase = time.monotonic()
@@ -396,7 +306,7 @@ def run_demo(
             phases["missions"] = time.monotonic() - phase
             phases.update({f"mission {i + 1}": s for i, s in enumerate(clock.seconds)})
             seconds = time.monotonic() - started
-            report = _write_report(
+            report = write_report(
                 out, operator, env_id, rows, station_env, profile, seconds, budgets
             )
             history = operator.history(env_id)

@@ -430,7 +430,8 @@ def test_ipp_study_refuses_a_bad_file_with_exit_2(tmp_path: Path) -> None:
 
 
 def test_the_demo_report_says_how_far_the_budgets_were_scaled() -> None:
-    from mission_sim.demo import _budget_line, resolve_profile
+    from mission_sim.demo import resolve_profile
+    from mission_sim.report import budget_line as _budget_line
 
     quick = resolve_profile("quick")
     assert _budget_line(quick, 1200, 25).startswith("Budgets in full: pretraining at most 1200")
