@@ -17,13 +17,13 @@ from rich.console import Console
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
-    Progress,
     SpinnerColumn,
     TextColumn,
     TimeElapsedColumn,
 )
 from rich.table import Table
 
+from mission_sim.bars import Progress
 from mission_sim.camera import Camera
 from mission_sim.client import GroundStation, JSONObject
 from mission_sim.evalset import upload_evaluation_set
@@ -60,7 +60,7 @@ class CampaignRow:
 
 
 def progress_bars(console: Console | None = None) -> Progress:
-    """The progress display shared by the CLI commands."""
+    """The progress display shared by the CLI commands (plain lines where it can't draw)."""
     return Progress(
         SpinnerColumn(),
         TextColumn("[bold]{task.description}"),

@@ -22,8 +22,9 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
 
+from mission_sim.bars import Progress
 from mission_sim.camera import Camera
 from mission_sim.campaign import CampaignRow, run_campaign
 from mission_sim.client import GroundStation, JSONObject
@@ -145,6 +146,7 @@ def _pretrain(
         BarColumn(),
         TimeElapsedColumn(),
         console=console,
+        line_prefix="pretraining",
     ) as bars:
         bar = bars.add_task("queued", total=None)
         while True:
@@ -256,7 +258,8 @@ def run_demo(
     all_tokens = _tokens(station_env, annotators)
     tokens = {role: made[0] for role, made in all_tokens.items()}
     console.print(
-        f"service data in {station_env['IPP_DATA_DIR']}; operator token {tokens['operator']}"
+        f"service data in {station_env['IPP_DATA_DIR']}; operator token {tokens['operator']}",
+        soft_wrap=True,  # a token split over two lines can't be copied
     )
     with running_service(station_env, out / "service.log") as url:
         console.print(f"service running at {url} (docs at {url}/docs)")
