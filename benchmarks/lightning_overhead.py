@@ -18,9 +18,14 @@ weights, by
   module's own ``configure_optimizers`` (AdamW + one-cycle, stepped each step), over the same
   data module's loader; timed from building the loader to the last step.
 
-Rounds run plain then lightning, then lightning then plain (ABBA, so a machine that slows down
-or speeds up over the run favours neither side: fits of one side drifted by 14 % over a quiet
-run), after an untimed warm-up fit of each and a 3-step probe of the plain step time; with
+Each timed fit runs in a fresh process (``--isolation process``, the default), as the service
+runs each training job in its own: the process warms both kinds up for 2 steps, then times one
+fit. In one long process (``--isolation none``) each Lightning fit leaves cyclic garbage that
+later fits run beside, which charged Lightning 10-16 % on full 200² b2 where fresh processes
+showed 0-4 %. Rounds run plain then lightning, then lightning then plain (ABBA, so a machine
+that slows down or speeds up over the run favours neither side: fits of one side drifted by 14
+% over a quiet run), after an untimed warm-up fit of each and a 3-step probe of the plain step
+time in this process; with
 ``--rounds 0`` (default) as many whole pairs of rounds as the probe says fit in ``--minutes``
 (2 or 4). Printed per configuration: median [min, max] seconds
 per fit of each, the ratio of the medians, the median [min, max] of the per-round ratios, the
@@ -31,16 +36,20 @@ minutes on 2 cores; a cheaper step makes the same per-step overhead count for mo
 
     PYTHONPATH=. .venv/bin/python -m benchmarks.lightning_overhead [--steps 200] [--rounds 0]
         [--minutes 12] [--configs lite:200:4,lite:400:2,full:200:2,full:400:1] [--threads N]
-        [--batches-per-epoch 10] [--service-extras]
+        [--batches-per-epoch 10] [--service-extras] [--isolation process|none]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import logging
 import math
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -202,6 +211,97 @@ def machine_busy_seconds() -> float:
     return busy / os.sysconf("SC_CLK_TCK")
 
 
+@dataclass(frozen=True)
+class FitResult:
+    wall_s: float
+    cpu_s: float  # this process's CPU time during the fit (every thread)
+    others_cpu_s: float  # what the rest of the machine used meanwhile (and the host's steal)
+
+
+def timed_fit(
+    module: SegmentationModule,
+    data: SegmentationDataModule,
+    mode: str,
+    config: TrainConfig,
+    batches_per_epoch: int,
+    extras_dir: Path | None,
+) -> FitResult:
+    """One whole fit of ``mode`` (plain or lightning), with the CPU the machine spent beside."""
+    c0, b0 = time.process_time(), machine_busy_seconds()
+    if mode == "plain":
+        save = extras_dir / "plain.pt" if extras_dir is not None else None
+        if save is not None:
+            save.parent.mkdir(parents=True, exist_ok=True)
+        wall = plain_fit(module, data, config.max_steps, save)
+    else:
+        wall = lightning_fit(module, data, config, batches_per_epoch, extras_dir)
+    cpu = time.process_time() - c0
+    return FitResult(wall, cpu, max(0.0, machine_busy_seconds() - b0 - cpu))
+
+
+def fit_in_child(
+    setup: Setup,
+    mode: str,
+    steps: int,
+    batches_per_epoch: int,
+    service_extras: bool,
+    weights_to: Path | None,
+) -> FitResult:
+    """:func:`child_main` in a fresh interpreter: one timed fit, as a training job runs in its
+    own process. In one long process each Lightning fit leaves its Trainer and module in
+    reference cycles (~4400 objects, ~40 MB) until a full collection, and later fits of both
+    kinds run on that heap: 200-step Lightning fits then took 1.10-1.16x the plain ones, fresh
+    processes 0.98-1.04x on the same machine (2026-12-18)."""
+    command = [
+        sys.executable,
+        "-m",
+        "benchmarks.lightning_overhead",
+        "--child",
+        mode,
+        "--configs",
+        f"{setup.width}:{setup.size}:{setup.batch_size}",
+        "--steps",
+        str(steps),
+        "--batches-per-epoch",
+        str(batches_per_epoch),
+        "--threads",
+        str(torch.get_num_threads()),
+    ]
+    if service_extras:
+        command.append("--service-extras")
+    if weights_to is not None:
+        command += ["--weights-to", str(weights_to)]
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"the {mode} fit's process failed:\n{done.stderr[-3000:]}")
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    return FitResult(result["wall_s"], result["cpu_s"], result["others_cpu_s"])
+
+
+def child_main(
+    setup: Setup,
+    mode: str,
+    steps: int,
+    batches_per_epoch: int,
+    service_extras: bool,
+    weights_to: Path | None,
+) -> None:
+    """A fresh process's fit: both kinds warmed up for 2 steps (the same process state for
+    either mode), then one timed fit of ``mode``; prints its :class:`FitResult` as JSON."""
+    images = make_images(setup, batches_per_epoch)
+    warm = make_config(setup, 2, batches_per_epoch)
+    plain_fit(fresh(warm, images, 2), build_data(warm, images), 2, None)
+    lightning_fit(fresh(warm, images, 2), build_data(warm, images), warm, batches_per_epoch, None)
+    config = make_config(setup, steps, batches_per_epoch)
+    module = fresh(config, images, steps)
+    with tempfile.TemporaryDirectory() as tmp:
+        extras = Path(tmp) / mode if service_extras else None
+        fit = timed_fit(module, build_data(config, images), mode, config, batches_per_epoch, extras)
+    if weights_to is not None:
+        torch.save([p.detach() for p in module.parameters()], weights_to)
+    print(json.dumps(dataclasses.asdict(fit)), flush=True)
+
+
 def spread(values: list[float]) -> str:
     return f"{statistics.median(values):7.2f} [{min(values):.2f}, {max(values):.2f}]"
 
@@ -228,41 +328,55 @@ class Bench:
         seconds = plain_fit(fresh(probe, images, 3), build_data(probe, images), 3, None)
         return cls(setup, images, config, seconds / 3)
 
-    def run(self, steps: int, rounds: int, batches_per_epoch: int, service_extras: bool) -> float:
+    def run(
+        self,
+        steps: int,
+        rounds: int,
+        batches_per_epoch: int,
+        service_extras: bool,
+        isolation: str = "process",
+    ) -> float:
         """Interleaved rounds of whole fits, plain first in even rounds and Lightning first in
         odd ones (ABBA: a machine that slows or speeds up steadily over the run favours neither
-        side); prints the line and returns the median ratio."""
+        side); with ``isolation="process"`` each fit in a fresh process, as the service runs
+        each training job; prints the line and returns the median ratio."""
         config, images = self.config, self.images
         wall: dict[str, list[float]] = {"plain": [], "lightning": []}
         cpu: dict[str, list[float]] = {"plain": [], "lightning": []}
         others: list[float] = []  # CPU seconds the rest of the machine used during each fit
         order: list[str] = []  # the modes in run order
-        trained: dict[str, SegmentationModule] = {}
+        final: dict[str, list[torch.Tensor]] = {}  # each mode's first fit's final weights
         with tempfile.TemporaryDirectory() as tmp:
             root = Path(tmp)
             for r in range(rounds):
                 for mode in ("plain", "lightning") if r % 2 == 0 else ("lightning", "plain"):
                     order.append(mode)
-                    module = fresh(config, images, steps)
-                    data = build_data(config, images)
                     extras = root / f"{mode}{r}" if service_extras else None
-                    c0, b0 = time.process_time(), machine_busy_seconds()
-                    if mode == "plain":
-                        save = root / "plain.pt" if extras else None
-                        wall[mode].append(plain_fit(module, data, steps, save))
-                    else:
-                        wall[mode].append(
-                            lightning_fit(module, data, config, batches_per_epoch, extras)
+                    if isolation == "process":
+                        weights = root / f"{mode}-weights.pt" if mode not in final else None
+                        fit = fit_in_child(
+                            self.setup, mode, steps, batches_per_epoch, service_extras, weights
                         )
-                    cpu[mode].append(time.process_time() - c0)
-                    others.append(max(0.0, machine_busy_seconds() - b0 - cpu[mode][-1]))
-                    trained.setdefault(mode, module)
+                        if weights is not None:
+                            final[mode] = torch.load(weights)
+                    else:
+                        module = fresh(config, images, steps)
+                        fit = timed_fit(
+                            module,
+                            build_data(config, images),
+                            mode,
+                            config,
+                            batches_per_epoch,
+                            extras,
+                        )
+                        final.setdefault(mode, [p.detach().clone() for p in module.parameters()])
+                    wall[mode].append(fit.wall_s)
+                    cpu[mode].append(fit.cpu_s)
+                    others.append(fit.others_cpu_s)
         # Same work: from the same seed both must end with the same weights.
         delta = max(
-            float((a - b).detach().abs().max())
-            for a, b in zip(
-                trained["plain"].parameters(), trained["lightning"].parameters(), strict=True
-            )
+            float((a - b).abs().max())
+            for a, b in zip(final["plain"], final["lightning"], strict=True)
         )
         p, lt = wall["plain"], wall["lightning"]
         ratios = [b / a for a, b in zip(p, lt, strict=True)]
@@ -310,6 +424,15 @@ def main() -> None:
         action="store_true",
         help="Lightning with the fit's CSV logger and last-weights checkpoint (plain saves once)",
     )
+    parser.add_argument(
+        "--isolation",
+        choices=("process", "none"),
+        default="process",
+        help="process: each timed fit in a fresh process, as the service runs each training "
+        "job (default); none: every fit in this one process",
+    )
+    parser.add_argument("--child", choices=("plain", "lightning"), help=argparse.SUPPRESS)
+    parser.add_argument("--weights-to", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -317,13 +440,25 @@ def main() -> None:
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     warnings.filterwarnings("ignore", module="lightning")
     warnings.filterwarnings("ignore", module="torch.utils.data")
+    if args.child:
+        (setup,) = parse_configs(args.configs)
+        child_main(
+            setup,
+            args.child,
+            args.steps,
+            args.batches_per_epoch,
+            args.service_extras,
+            args.weights_to,
+        )
+        return
     start = time.perf_counter()
     print_machine()
     print(
         f"torch {torch.__version__}, lightning {L.__version__}, {torch.get_num_threads()} "
         f"threads; {args.steps} optimizer steps per fit, {args.batches_per_epoch} batches per "
         f"epoch; configs (width:crop:batch) {args.configs}; "
-        f"{'with' if args.service_extras else 'without'} the fit's logger and checkpoint",
+        f"{'with' if args.service_extras else 'without'} the fit's logger and checkpoint; "
+        + ("each fit in a fresh process" if args.isolation == "process" else "one process"),
         flush=True,
     )
     benches = [
@@ -345,7 +480,7 @@ def main() -> None:
     )
     print("seconds per whole fit: median [min, max]; ratio = lightning / plain (target <= 1.05)")
     for bench in benches:
-        bench.run(args.steps, rounds, args.batches_per_epoch, args.service_extras)
+        bench.run(args.steps, rounds, args.batches_per_epoch, args.service_extras, args.isolation)
     print(f"total {time.perf_counter() - start:.0f} s", flush=True)
 
 
