@@ -19,13 +19,14 @@ weights, by
   data module's loader; timed from building the loader to the last step.
 
 Each timed fit runs in a fresh process (``--isolation process``, the default), as the service
-runs each training job in its own: the process warms both kinds up for 2 steps, then times one
-fit. In one long process (``--isolation none``) each Lightning fit leaves cyclic garbage that
-later fits run beside, which charged Lightning 10-16 % on full 200² b2 where fresh processes
-showed 0-4 %. Rounds run plain then lightning, then lightning then plain (ABBA, so a machine
-that slows down or speeds up over the run favours neither side: fits of one side drifted by 14
-% over a quiet run), after an untimed warm-up fit of each and a 3-step probe of the plain step
-time in this process; with
+runs each training job in its own, with glibc keeping freed memory as the job's process does
+(``service.core.processes.keep_freed_memory``): the process warms both kinds up for 2 steps,
+then times one fit. In one long process (``--isolation none``) the ratio depends on what ran
+before in it (each Lightning fit leaves its Trainer and module in reference cycles), which
+charged Lightning 10-16 % on full 200² b2 where fresh processes showed 0-4 %. Rounds run plain
+then lightning, then lightning then plain (ABBA, so a machine that slows down or speeds up over
+the run favours neither side: fits of one side drifted by 14 % over a quiet run), after an
+untimed warm-up fit of each and a 3-step probe of the plain step time in this process; with
 ``--rounds 0`` (default) as many whole pairs of rounds as the probe says fit in ``--minutes``
 (2 or 4). Printed per configuration: median [min, max] seconds
 per fit of each, the ratio of the medians, the median [min, max] of the per-round ratios, the
@@ -62,6 +63,7 @@ import numpy as np
 import torch
 
 from benchmarks.machine import print_machine
+from service.core.processes import keep_freed_memory
 from service.learning.data import LabelledImage, SegmentationDataModule, pseudo_share
 from service.learning.module import SegmentationModule
 from service.learning.train import TrainConfig, build_data, build_module, trainer_flags
@@ -286,8 +288,10 @@ def child_main(
     service_extras: bool,
     weights_to: Path | None,
 ) -> None:
-    """A fresh process's fit: both kinds warmed up for 2 steps (the same process state for
-    either mode), then one timed fit of ``mode``; prints its :class:`FitResult` as JSON."""
+    """A fresh process's fit, set up as the service's job process is (glibc keeps freed
+    memory: ``keep_freed_memory``), both kinds warmed up for 2 steps (the same process state
+    for either mode), then one timed fit of ``mode``; prints its :class:`FitResult` as JSON."""
+    keep_freed_memory()
     images = make_images(setup, batches_per_epoch)
     warm = make_config(setup, 2, batches_per_epoch)
     plain_fit(fresh(warm, images, 2), build_data(warm, images), 2, None)

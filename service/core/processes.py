@@ -74,3 +74,30 @@ def stop_process(proc: subprocess.Popen[bytes], *, timeout_s: float = 10.0) -> i
             proc.kill()
             proc.wait()
     return proc.returncode
+
+
+_M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
+_M_MMAP_THRESHOLD = -3
+_TRIM_THRESHOLD = 2**31 - 1  # mallopt takes an int: in effect, never
+_MMAP_THRESHOLD = 32 * 2**20  # glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc's malloc to keep the memory a process frees instead of handing it back to the
+    kernel, for a job's process, which lives for one fit or evaluation. By default glibc trims
+    the heap's free top above twice its (dynamic) mmap threshold, so each training step's
+    activations, freed after the backward pass, came back as fresh zeroed pages at the next
+    forward: 2-3 M page faults and 5.5-10 s of system time in a 50-s fit of lite 400² b2,
+    where this leaves under 0.1 M and 0.2 s (2026-12-18, issue 12 item 6). The process keeps
+    its high-water mark until it ends. True where glibc took both settings; False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    trim = mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+    mmap = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)
+    return bool(trim and mmap)

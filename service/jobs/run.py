@@ -20,7 +20,7 @@ from service.core.db import (
 )
 from service.core.events import record_job, record_mission_status
 from service.core.models import Job, Mission
-from service.core.processes import watch_parent
+from service.core.processes import keep_freed_memory, watch_parent
 from service.core.settings import Settings
 from service.jobs.tasks import HANDLERS, JobCancelled
 from service.jobs.versions import JobRun
@@ -108,6 +108,7 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     job_id, worker = int(sys.argv[1]), sys.argv[2]
     watch_parent(lambda: os._exit(1))  # the worker is gone: so is this job's claim
+    keep_freed_memory()  # one fit per process: reuse its freed activations, no page faults
     sys.exit(run_job(Settings(), job_id, worker))
 
 
