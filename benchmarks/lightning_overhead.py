@@ -252,7 +252,7 @@ def fit_in_child(
     """:func:`child_main` in a fresh interpreter: one timed fit, as a training job runs in its
     own process. In one long process each Lightning fit leaves its Trainer and module in
     reference cycles (~4400 objects, ~40 MB) until a full collection, and later fits of both
-    kinds run on that heap: 200-step Lightning fits then took 1.10-1.16x the plain ones, fresh
+    kinds run on that heap: 200-step Lightning fits then took 1.03-1.16x the plain ones, fresh
     processes 0.98-1.04x on the same machine (2026-12-18)."""
     command = [
         sys.executable,
