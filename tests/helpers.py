@@ -12,10 +12,16 @@ from sqlalchemy.orm import Session
 
 from service.core.images import encode_png
 from service.core.models import Base
+from service.maps.area import AreaMap
 
 TINY_ENV = {"name": "field", "width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
-TINY_MISSION = {"budget_s": 150.0, "altitude_m": 14.4, "camera_px": 48,
-                "capture_spacing_m": 12.0, "step_px": 24}
+TINY_MISSION = {
+    "budget_s": 150.0,
+    "altitude_m": 14.4,
+    "camera_px": 48,
+    "capture_spacing_m": 12.0,
+    "step_px": 24,
+}
 
 
 def png(size: int = 48, seed: int = 0) -> bytes:
@@ -23,8 +29,9 @@ def png(size: int = 48, seed: int = 0) -> bytes:
     return encode_png(rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
 
 
-def meta(seq: int, x: float = 14.4, y: float = 14.4, z: float = 14.4,
-         kind: str = "waypoint") -> str:
+def meta(
+    seq: int, x: float = 14.4, y: float = 14.4, z: float = 14.4, kind: str = "waypoint"
+) -> str:
     import json
 
     return json.dumps({"seq": seq, "kind": kind, "pose": {"x": x, "y": y, "z": z}})
@@ -40,8 +47,9 @@ def db_state(session: Session) -> dict[str, list[tuple[Any, ...]]]:
     return state
 
 
-def readme_window(x: float, y: float, z: float, half_fov_deg: float,
-                  res: float) -> tuple[int, int, int]:
+def readme_window(
+    x: float, y: float, z: float, half_fov_deg: float, res: float
+) -> tuple[int, int, int]:
     """(row0, col0, side) of a footprint, straight from the README's Conventions."""
     import math
 
@@ -66,22 +74,44 @@ class IndependentMap:
         return 1 + real.argmax(axis=0), top2[1] - top2[0]
 
 
-def fuse_independently(session: Session, env_id: int, model: Any, samples: int,
-                       shape: tuple[int, int], num_classes: int,
-                       p_clip: tuple[float, float]) -> IndependentMap:
+def fuse_independently(
+    session: Session,
+    env_id: int,
+    model: Any,
+    samples: int,
+    shape: tuple[int, int],
+    num_classes: int,
+    p_clip: tuple[float, float],
+) -> IndependentMap:
     from service.core.images import decode_rgb_png
     from service.core.models import Environment, Frame, Mission
     from service.perception.mc_dropout import predict_image
 
     rows = session.execute(
-        select(Frame.id, Frame.kind, Frame.x, Frame.y, Frame.z, Frame.image_png,
-               Mission.half_fov_deg, Mission.environment_id)
-        .join(Mission, Frame.mission_id == Mission.id).order_by(Frame.id)).all()
-    res = float(session.execute(select(Environment.resolution_m)
-                                .where(Environment.id == env_id)).scalar_one())
+        select(
+            Frame.id,
+            Frame.kind,
+            Frame.x,
+            Frame.y,
+            Frame.z,
+            Frame.image_png,
+            Mission.half_fov_deg,
+            Mission.environment_id,
+        )
+        .join(Mission, Frame.mission_id == Mission.id)
+        .order_by(Frame.id)
+    ).all()
+    res = float(
+        session.execute(
+            select(Environment.resolution_m).where(Environment.id == env_id)
+        ).scalar_one()
+    )
     log_odds = np.zeros((num_classes, *shape))
-    total_u, hits, train_hits = np.zeros(shape), np.zeros(shape, np.int64), np.zeros(shape,
-                                                                                   np.int64)
+    total_u, hits, train_hits = (
+        np.zeros(shape),
+        np.zeros(shape, np.int64),
+        np.zeros(shape, np.int64),
+    )
     prior = np.log(1.0 / (num_classes - 1))
     for frame_id, kind, x, y, z, png_bytes, half_fov, frame_env in rows:
         if frame_env != env_id:
@@ -99,3 +129,12 @@ def fuse_independently(session: Session, env_id: int, model: Any, samples: int,
         train_hits[sl] += kind == "waypoint"
     mean_u = np.divide(total_u, hits, out=np.zeros(shape), where=hits > 0)
     return IndependentMap(log_odds, mean_u, hits, train_hits)
+
+
+def assert_same_map(live: AreaMap, rebuilt: AreaMap) -> None:
+    """Each frame fused once (the hit counts exactly); the uncertainty to float rounding: a
+    batch of frames and one frame at a time may take different convolution kernels (bitwise
+    equal with AVX-512, up to 2.4e-7 apart with AVX2 only, 2026-12-18)."""
+    np.testing.assert_array_equal(live.map.hits, rebuilt.map.hits)
+    np.testing.assert_array_equal(live.map.train_hits, rebuilt.map.train_hits)
+    np.testing.assert_allclose(live.map.uncertainty, rebuilt.map.uncertainty, rtol=0, atol=1e-6)

@@ -16,11 +16,11 @@ from service.app import create_app
 from service.core.auth import Role, create_token
 from service.core.models import Environment
 from service.core.settings import Settings
-from service.maps.area import fuse_stored_frames, new_area_map
+from service.maps.area import AreaMap, fuse_stored_frames, new_area_map
 from service.perception.mc_dropout import predict_image, predict_images
 from service.perception.registry import initial_model
 from service.runtime import Runtime
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from tests.helpers import TINY_ENV, TINY_MISSION, assert_same_map, meta, png
 
 Headers = dict[str, str]
 
@@ -70,19 +70,14 @@ def _upload(client: TestClient, headers: Headers, mission_id: int, seqs: range) 
     return ids
 
 
-def _rebuilt(runtime: Runtime, env_id: int) -> np.ndarray:
+def _rebuilt(runtime: Runtime, env_id: int) -> AreaMap:
     with runtime.sessions() as session:
         env = session.get(Environment, env_id)
         assert env is not None
         _v, model = runtime.model(session, env)
     fresh = new_area_map(env, None)
     fuse_stored_frames(runtime.sessions, env, fresh, model, runtime.profile.mc_samples, batch=1)
-    return np.stack([fresh.map.hits, fresh.map.train_hits, fresh.map.uncertainty.view(np.uint32)])
-
-
-def _live(runtime: Runtime, env_id: int) -> np.ndarray:
-    m = runtime.areas[env_id].map
-    return np.stack([m.hits, m.train_hits, m.uncertainty.view(np.uint32)])
+    return fresh
 
 
 def test_batched_mc_dropout_draws_what_each_image_draws_alone() -> None:
@@ -110,7 +105,7 @@ def test_next_waypoint_sees_every_frame_fused_in_id_order(
     assert r.json()["pose"] is not None
     assert runtime.areas[env_id].last_frame_id == max(ids)
     # Fused once each, in order, batched: the live map equals a one-by-one rebuild.
-    np.testing.assert_array_equal(_live(runtime, env_id), _rebuilt(runtime, env_id))
+    assert_same_map(runtime.areas[env_id], _rebuilt(runtime, env_id))
     assert runtime.pipeline.stats.frames == len(ids)
 
 
@@ -164,7 +159,7 @@ def test_a_restart_fuses_what_was_left_once(data_dir: Path) -> None:
         headers = _token(runtime)
         r = client.get(f"/missions/{mission_id}/next-waypoint", headers=headers)
         assert r.status_code == 200, r.text
-        np.testing.assert_array_equal(_live(runtime, env_id), _rebuilt(runtime, env_id))
+        assert_same_map(runtime.areas[env_id], _rebuilt(runtime, env_id))
         assert int(runtime.areas[env_id].map.hits.max()) >= 1
         assert runtime.pipeline.stats.frames == len(ids)  # each fused once
     # The lifespan stopped the pipeline: no perception thread outlives the service.

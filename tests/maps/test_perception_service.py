@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from service.core.models import Environment, ModelVersion
 from service.maps.area import fuse_stored_frames, new_area_map
 from service.maps.semantic_map import _P_MAX, _P_MIN, EVIDENCE_SCALE
-from tests.helpers import TINY_ENV, TINY_MISSION, fuse_independently, meta, png
+from tests.helpers import TINY_ENV, TINY_MISSION, assert_same_map, fuse_independently, meta, png
 
 Headers = dict[str, str]
 
@@ -46,9 +46,7 @@ def test_frames_are_fused_on_arrival_and_a_rebuild_equals_the_live_map(
     fused = fuse_stored_frames(runtime.sessions, env, rebuilt, model, runtime.profile.mc_samples)
     assert fused == 4
     np.testing.assert_array_equal(rebuilt.map.evidence, live.map.evidence)
-    np.testing.assert_array_equal(rebuilt.map.uncertainty, live.map.uncertainty)
-    np.testing.assert_array_equal(rebuilt.map.hits, live.map.hits)
-    np.testing.assert_array_equal(rebuilt.map.train_hits, live.map.train_hits)
+    assert_same_map(live, rebuilt)
     # ... and both equal the map fused independently from the stored frames: counts exactly
     # (two of the four frames are waypoints), the rest to fixed-point rounding.
     truth = fuse_independently(db_session, env_id, model, runtime.profile.mc_samples,
