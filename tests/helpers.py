@@ -15,13 +15,8 @@ from service.core.models import Base
 from service.maps.area import AreaMap
 
 TINY_ENV = {"name": "field", "width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
-TINY_MISSION = {
-    "budget_s": 150.0,
-    "altitude_m": 14.4,
-    "camera_px": 48,
-    "capture_spacing_m": 12.0,
-    "step_px": 24,
-}
+TINY_MISSION = {"budget_s": 150.0, "altitude_m": 14.4, "camera_px": 48,
+                "capture_spacing_m": 12.0, "step_px": 24}
 
 
 def png(size: int = 48, seed: int = 0) -> bytes:
@@ -29,9 +24,8 @@ def png(size: int = 48, seed: int = 0) -> bytes:
     return encode_png(rng.integers(0, 256, (size, size, 3), dtype=np.uint8))
 
 
-def meta(
-    seq: int, x: float = 14.4, y: float = 14.4, z: float = 14.4, kind: str = "waypoint"
-) -> str:
+def meta(seq: int, x: float = 14.4, y: float = 14.4, z: float = 14.4,
+         kind: str = "waypoint") -> str:
     import json
 
     return json.dumps({"seq": seq, "kind": kind, "pose": {"x": x, "y": y, "z": z}})
@@ -47,9 +41,8 @@ def db_state(session: Session) -> dict[str, list[tuple[Any, ...]]]:
     return state
 
 
-def readme_window(
-    x: float, y: float, z: float, half_fov_deg: float, res: float
-) -> tuple[int, int, int]:
+def readme_window(x: float, y: float, z: float, half_fov_deg: float,
+                  res: float) -> tuple[int, int, int]:
     """(row0, col0, side) of a footprint, straight from the README's Conventions."""
     import math
 
@@ -74,44 +67,22 @@ class IndependentMap:
         return 1 + real.argmax(axis=0), top2[1] - top2[0]
 
 
-def fuse_independently(
-    session: Session,
-    env_id: int,
-    model: Any,
-    samples: int,
-    shape: tuple[int, int],
-    num_classes: int,
-    p_clip: tuple[float, float],
-) -> IndependentMap:
+def fuse_independently(session: Session, env_id: int, model: Any, samples: int,
+                       shape: tuple[int, int], num_classes: int,
+                       p_clip: tuple[float, float]) -> IndependentMap:
     from service.core.images import decode_rgb_png
     from service.core.models import Environment, Frame, Mission
     from service.perception.mc_dropout import predict_image
 
     rows = session.execute(
-        select(
-            Frame.id,
-            Frame.kind,
-            Frame.x,
-            Frame.y,
-            Frame.z,
-            Frame.image_png,
-            Mission.half_fov_deg,
-            Mission.environment_id,
-        )
-        .join(Mission, Frame.mission_id == Mission.id)
-        .order_by(Frame.id)
-    ).all()
-    res = float(
-        session.execute(
-            select(Environment.resolution_m).where(Environment.id == env_id)
-        ).scalar_one()
-    )
+        select(Frame.id, Frame.kind, Frame.x, Frame.y, Frame.z, Frame.image_png,
+               Mission.half_fov_deg, Mission.environment_id)
+        .join(Mission, Frame.mission_id == Mission.id).order_by(Frame.id)).all()
+    res = float(session.execute(select(Environment.resolution_m)
+                                .where(Environment.id == env_id)).scalar_one())
     log_odds = np.zeros((num_classes, *shape))
-    total_u, hits, train_hits = (
-        np.zeros(shape),
-        np.zeros(shape, np.int64),
-        np.zeros(shape, np.int64),
-    )
+    total_u, hits, train_hits = np.zeros(shape), np.zeros(shape, np.int64), np.zeros(shape,
+                                                                                   np.int64)
     prior = np.log(1.0 / (num_classes - 1))
     for frame_id, kind, x, y, z, png_bytes, half_fov, frame_env in rows:
         if frame_env != env_id:
