@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.events import EventStreams
-from service.core.db import engine_from_settings, make_sessionmaker
+from service.core.db import WalCheckpointer, engine_from_settings, make_sessionmaker
 from service.core.errors import error_body, install_error_handlers
 from service.core.migrate import upgrade
 from service.core.settings import Settings
@@ -127,20 +127,29 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = None
+        checkpointer = None
         factory = sessions
         if factory is None:
             settings.data_dir.mkdir(parents=True, exist_ok=True)
             upgrade(settings.effective_database_url)
             engine = engine_from_settings(settings)
             factory = make_sessionmaker(engine)
+            checkpointer = WalCheckpointer.for_url(
+                settings.effective_database_url,
+                interval_s=settings.sqlite_checkpoint_interval_s,
+            )
         runtime = Runtime(settings=settings, profile=profile, sessions=factory)
         app.state.runtime = runtime
+        if checkpointer is not None:
+            checkpointer.start()
         runtime.start_pipeline()
         try:
             yield
         finally:
             app.state.event_streams.close()
             runtime.stop_pipeline()  # joins the perception threads before the engine goes
+            if checkpointer is not None:
+                checkpointer.stop()
             if engine is not None:
                 engine.dispose()
 

@@ -37,6 +37,13 @@ def is_sqlite(url: str) -> bool:
 
 _HOLDS_WRITER = "ipp_holds_writer"
 
+# Pages (4 KiB) the WAL may grow by before the connection that commits checkpoints it, inside
+# its own transaction's time: SQLite's default of 1000 is every dozen 325-KiB frames, the upload
+# p99 (46 ms against 20 ms without it, benchmarks/README.md). The service checkpoints in the
+# background (WalCheckpointer) long before this; it stays as the net for processes without one
+# (jobs, the CLI) and for a checkpointer that falls behind.
+WAL_AUTOCHECKPOINT_PAGES = 10_000
+
 
 class WriterQueue:
     """A lock that hands itself to the writers in the order they asked (FIFO). A plain
@@ -97,6 +104,7 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
         cursor.execute("PRAGMA synchronous=NORMAL")
+        cursor.execute(f"PRAGMA wal_autocheckpoint={WAL_AUTOCHECKPOINT_PAGES}")
         cursor.close()
 
     # One writer at a time inside this process, queued in arrival order rather than on SQLite's
@@ -133,6 +141,73 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000) -> Engine:
     event.listen(engine, "rollback", _release)
 
     return engine
+
+
+class WalCheckpointer:
+    """Copies a SQLite WAL back into its database file on a thread of its own, every
+    ``interval_s`` (``PRAGMA wal_checkpoint(PASSIVE)``: as far as the open readers allow,
+    waiting for nobody), so no request's commit pays for it. Writers go on meanwhile: in WAL
+    mode a checkpoint takes no write lock. Started and stopped with the service; its thread
+    is a daemon, so a process that dies without stopping it is not held up by it."""
+
+    def __init__(self, database: str, *, interval_s: float) -> None:
+        self.database = database
+        self.interval_s = interval_s
+        self.passes = 0  # checkpoints run, for tests and logs
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def for_url(cls, url: str, *, interval_s: float) -> WalCheckpointer | None:
+        """One for the SQLite file of ``url``; None for PostgreSQL, an in-memory database or
+        ``interval_s`` 0 (then commits checkpoint as SQLite does, every
+        ``WAL_AUTOCHECKPOINT_PAGES``)."""
+        if not is_sqlite(url) or interval_s <= 0:
+            return None
+        database = make_url(url).database
+        if not database or database == ":memory:":
+            return None
+        return cls(database, interval_s=interval_s)
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sqlite-wal-checkpoint", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Ends the thread (after the pass under way, if any) and waits for it."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def checkpoint(self, connection: sqlite3.Connection) -> tuple[int, int, int]:
+        """One passive checkpoint: (busy, frames in the WAL, frames now in the database)."""
+        row = connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+        self.passes += 1
+        return int(row[0]), int(row[1]), int(row[2])
+
+    def _run(self) -> None:
+        connection: sqlite3.Connection | None = None
+        failure: str | None = None
+        try:
+            while not self._stop.wait(self.interval_s):
+                try:
+                    if connection is None:
+                        # mode=rw: a database that went away is an error, not a new empty file.
+                        uri = f"{Path(self.database).resolve().as_uri()}?mode=rw"
+                        connection = sqlite3.connect(uri, uri=True, isolation_level=None)
+                    self.checkpoint(connection)
+                    failure = None
+                except sqlite3.Error as exc:  # the commits' auto-checkpoint is still there
+                    if str(exc) != failure:  # once per kind of failure, not every pass
+                        log.warning("background WAL checkpoint of %s: %s", self.database, exc)
+                    failure = str(exc)
+        finally:
+            if connection is not None:
+                connection.close()
 
 
 def engine_from_settings(settings: Settings) -> Engine:

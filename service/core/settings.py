@@ -52,6 +52,13 @@ class Settings(BaseSettings):
     )
     lease_ttl_s: float = Field(default=600.0, gt=0)
     sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
+    sqlite_checkpoint_interval_s: float = Field(
+        default=1.0,
+        ge=0,
+        description="SQLite: how often a background thread of the service copies the WAL back "
+        "into the database file (a passive checkpoint), so that no request's commit does it; "
+        "0 leaves it to the commits (every 10000 pages, about 40 MB).",
+    )
 
     perception: Literal["pipeline", "inline", "off"] = Field(
         default="pipeline",
