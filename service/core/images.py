@@ -119,15 +119,15 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
     decompression bomb costs time bounded by ``max_pixels``, not memory. About 3x faster
     than a full decode, which is what the frame store needs."""
     info = png_header(data, what, max_pixels=max_pixels)
-    pos, idat = 8, []
+    view, pos, idat = memoryview(data), 8, []  # slices of a memoryview copy nothing
     while pos + 12 <= len(data):
         (length,) = struct.unpack_from(">I", data, pos)
         kind = data[pos + 4 : pos + 8]
-        body = data[pos + 8 : pos + 8 + length]
+        body = view[pos + 8 : pos + 8 + length]
         if len(body) != length or pos + 12 + length > len(data):
             raise Unprocessable(f"{what} is a truncated PNG (chunk {kind!r} cut short).")
         (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
-        if isal_zlib.crc32(kind + body) != crc:
+        if isal_zlib.crc32(body, isal_zlib.crc32(kind)) != crc:
             raise Unprocessable(f"{what} is a corrupt PNG (bad CRC in chunk {kind!r}).")
         if kind == b"IDAT":
             idat.append(body)
@@ -139,27 +139,29 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
     starts = _row_starts(info)
     expected = int(starts[-1])
     # ISA-L inflates the same DEFLATE stream 2.4x faster than zlib (the frame store's
-    # largest cost: benchmarks/ingest.py), with the same bounded-piece interface.
+    # largest cost: benchmarks/ingest.py), with the same bounded-piece interface. The IDAT
+    # chunks are one stream: joined (no bigger than the upload), it inflates in a call or a
+    # few rather than one or more per chunk (encoders write 8-KiB chunks), each call
+    # releasing the GIL the other requests need.
     inflater, produced = isal_zlib.decompressobj(), 0
+    pending = b"".join(idat)
     try:
-        for piece in idat:
-            pending = piece
-            while pending:
-                out = inflater.decompress(pending, _INFLATE_PIECE)
-                pending = inflater.unconsumed_tail
-                if produced + len(out) > expected:
-                    raise Unprocessable(
-                        f"{what} inflates to more than the {expected} bytes of pixel data "
-                        f"a {info.width}x{info.height} PNG holds."
-                    )
-                lo, hi = np.searchsorted(starts[:-1], [produced, produced + len(out)])
-                if hi > lo:
-                    filters = np.frombuffer(out, np.uint8)[starts[lo:hi] - produced]
-                    if int(filters.max()) > 4:
-                        raise Unprocessable(f"{what} has an invalid PNG row filter.")
-                produced += len(out)
-                if inflater.eof:
-                    break
+        while pending:
+            out = inflater.decompress(pending, _INFLATE_PIECE)
+            pending = inflater.unconsumed_tail
+            if produced + len(out) > expected:
+                raise Unprocessable(
+                    f"{what} inflates to more than the {expected} bytes of pixel data "
+                    f"a {info.width}x{info.height} PNG holds."
+                )
+            lo, hi = np.searchsorted(starts[:-1], [produced, produced + len(out)])
+            if hi > lo:
+                filters = np.frombuffer(out, np.uint8)[starts[lo:hi] - produced]
+                if int(filters.max()) > 4:
+                    raise Unprocessable(f"{what} has an invalid PNG row filter.")
+            produced += len(out)
+            if inflater.eof or not out:
+                break
     except _InflateError as exc:
         raise Unprocessable(f"{what} has corrupt PNG image data ({exc}).") from exc
     if produced != expected or not inflater.eof:

@@ -345,6 +345,45 @@ def test_inspect_agrees_with_zlib_on_damaged_pixel_data(
     assert accepted == zlib_ok
 
 
+def _accepts(data: bytes) -> bool:
+    try:
+        inspect_png(data, max_pixels=10_000)
+    except Unprocessable:
+        return False
+    return True
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.integers(0, 10**6), max_size=12),
+       st.lists(st.tuples(st.integers(0, 10**6), st.integers(1, 255)), max_size=2))
+def test_inspect_judges_a_stream_the_same_however_it_is_cut_into_chunks(
+    cuts: list[int], flips: list[tuple[int, int]]
+) -> None:
+    """Encoders split the one DEFLATE stream over many IDAT chunks (8 KiB each for libpng,
+    some empty); the check inflates them joined, and its verdict on a stream, good or
+    damaged, must not depend on where the chunks end."""
+    import itertools
+
+    from tests.pngs import chunk
+
+    good = random_png(24, 17, seed=5)
+    _start, body = _idat_stream(good)
+    damaged = bytearray(body)
+    for where, xor in flips:
+        damaged[where % len(damaged)] ^= xor
+    stream = bytes(damaged)
+    head = good[: good.index(b"IDAT") - 4]
+    bounds = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
+    pieces = [stream[a:b] for a, b in itertools.pairwise(bounds)]
+    if cuts:
+        pieces.insert(cuts[0] % (len(pieces) + 1), b"")  # an empty IDAT is legal
+    split = head + b"".join(chunk(b"IDAT", p) for p in pieces) + chunk(b"IEND", b"")
+    whole = head + chunk(b"IDAT", stream) + chunk(b"IEND", b"")
+    assert _accepts(split) == _accepts(whole)
+    if not flips:
+        assert _accepts(split)
+
+
 # --- roles: evaluation images are the operator's; a mission is its vehicle's -----------------
 
 
