@@ -40,6 +40,21 @@ from service.core.images import encode_png
 from service.core.settings import Settings
 
 
+def filesystem(path: str) -> str:
+    """The type of the filesystem ``path`` lies on (Linux /proc/mounts; "?" elsewhere)."""
+    best, kind = "", "?"
+    try:
+        with open("/proc/mounts") as mounts:
+            for line in mounts:
+                _dev, point, fstype = line.split()[:3]
+                if (path == point or path.startswith(point.rstrip("/") + "/")) and \
+                        len(point) > len(best):
+                    best, kind = point, fstype
+    except OSError:
+        pass
+    return kind
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=400)
@@ -59,6 +74,7 @@ def main() -> None:
         noise = rng.integers(0, 8, img.shape, dtype=np.uint8)
         images.append(encode_png(cv2.add(img, noise)))
     with tempfile.TemporaryDirectory() as tmp:
+        fstype = filesystem(os.path.realpath(tmp))
         settings = Settings(data_dir=Path(tmp), profile="quick", perception=args.perception,
                             embedded_worker=False)
         with live_server(settings) as url:
@@ -116,7 +132,7 @@ def main() -> None:
               f"offered)" if args.rate > 0 else "closed loop, no pause")
     print(f"ingest ({'storage, perception pipeline behind it' if drained else 'storage path'}): "
           f"{args.frames} frames of 400x400 PNG (~{size_kb:.0f} KiB) with {args.clients} clients, "
-          f"{pacing}")
+          f"{pacing}; database on {fstype}")
     print(f"  {args.frames / elapsed:.1f} frames/s   p50 {np.percentile(lat, 50):.1f} ms   "
           f"p99 {np.percentile(lat, 99):.1f} ms   (targets: >= 100 frames/s storage path; "
           f"p99 <= 50 ms with the pipeline)")

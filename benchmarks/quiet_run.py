@@ -9,7 +9,8 @@ the chain end to end in a few minutes, its figures mean nothing):
 
 1. ``ingest``: upload with the perception pipeline fusing behind it, 4 vehicles (item 1), then
    the storage path alone with the same frames and clients as its baseline, both closed loop
-   (saturation); then 4 vehicles paced at 2.5 frames/s each (25x a flying vehicle's rate) with
+   (saturation), and the storage path with its database in tmpfs (``/dev/shm``) as the
+   control for the filesystem; then 4 vehicles paced at 2.5 frames/s each (25x a flying vehicle's rate) with
    the pipeline fusing behind them, and the same paced storage path alone;
 2. ``labeling``: the labelling tail, 1 and 16 annotators (item 2);
 3. ``planning``: fusion and the planner step on the 6000² map (item 3);
@@ -67,10 +68,14 @@ def steps(progress_db: Path | None) -> list[Step]:
             "item 1: upload p50/p99 with fusion on at 4 vehicles, then the storage path alone; "
             "closed loop, then paced",
             [
-                [py, "benchmarks/ingest.py", "--frames", "60", "--clients", "4",
+                [py, "benchmarks/ingest.py", "--frames", "400", "--clients", "4",
                  "--perception", "pipeline"],
-                [py, "benchmarks/ingest.py", "--frames", "60", "--clients", "4",
+                [py, "benchmarks/ingest.py", "--frames", "400", "--clients", "4",
                  "--perception", "off"],
+                # Control: the same on a database in tmpfs, no disk and no filesystem journal
+                # under the commits (the closed-loop tail is ext4's: benchmarks/README.md).
+                ["env", "TMPDIR=/dev/shm", py, "benchmarks/ingest.py", "--frames", "400",
+                 "--clients", "4", "--perception", "off"],
                 [py, "benchmarks/ingest.py", "--frames", "200", "--clients", "4",
                  "--rate", "2.5", "--perception", "pipeline"],
                 [py, "benchmarks/ingest.py", "--frames", "200", "--clients", "4",
