@@ -140,10 +140,10 @@ def create_app(
             )
         runtime = Runtime(settings=settings, profile=profile, sessions=factory)
         app.state.runtime = runtime
-        if checkpointer is not None:
-            checkpointer.start()
-        runtime.start_pipeline()
         try:
+            if checkpointer is not None:
+                checkpointer.start()
+            runtime.start_pipeline()
             yield
         finally:
             app.state.event_streams.close()

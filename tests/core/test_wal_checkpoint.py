@@ -116,3 +116,18 @@ def test_the_service_starts_its_checkpoint_and_ends_it_with_itself(tmp_path: Pat
         assert client.get("/health").status_code == 200
         assert len(_checkpoint_threads()) == 1
     assert not _checkpoint_threads()
+
+
+def test_a_start_up_that_fails_after_it_leaves_no_checkpoint_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.runtime import Runtime
+
+    def refuse(_runtime: Runtime) -> None:
+        raise RuntimeError("the perception pipeline could not start")
+
+    monkeypatch.setattr(Runtime, "start_pipeline", refuse)
+    settings = Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False)
+    with pytest.raises(RuntimeError, match="could not start"), TestClient(create_app(settings)):
+        pass
+    assert not _checkpoint_threads()
