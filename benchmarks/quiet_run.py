@@ -10,8 +10,8 @@ the chain end to end in a few minutes, its figures mean nothing):
 1. ``ingest``: upload with the perception pipeline fusing behind it, 4 vehicles (item 1), then
    the storage path alone with the same frames and clients as its baseline, both closed loop
    (saturation), and the storage path with its database in tmpfs (``/dev/shm``) as the
-   control for the filesystem; then 4 vehicles paced at 2.5 frames/s each (25x a flying vehicle's rate) with
-   the pipeline fusing behind them, and the same paced storage path alone;
+   control for the filesystem; then 4 vehicles paced at 2.5 frames/s each (25x a flying
+   vehicle's rate) with the pipeline fusing behind them, and the same paced storage path alone;
 2. ``labeling``: the labelling tail, 1 and 16 annotators (item 2);
 3. ``planning``: fusion and the planner step on the 6000² map (item 3);
 4. ``mc``: MC dropout against its floor in the same rounds, with the samples-per-call sweep, on

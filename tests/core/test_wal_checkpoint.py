@@ -8,6 +8,7 @@ import shutil
 import sqlite3
 import threading
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -22,11 +23,17 @@ ROW_BYTES = 8192
 
 
 def _rows_in_database_file(database: Path, tmp_path: Path) -> int:
-    """Rows of ``blobs`` in the database file alone: a copy without its -wal beside it."""
+    """Rows of ``blobs`` in the database file alone: a copy without its -wal beside it
+    (-1 for a copy taken while a checkpoint was writing the file: look again)."""
     copy = tmp_path / f"copy-{time.monotonic_ns()}.sqlite3"
     shutil.copyfile(database, copy)
-    with sqlite3.connect(copy) as connection:
-        return int(connection.execute("SELECT count(*) FROM blobs").fetchone()[0])
+    try:
+        with closing(sqlite3.connect(copy)) as connection:
+            return int(connection.execute("SELECT count(*) FROM blobs").fetchone()[0])
+    except sqlite3.DatabaseError:
+        return -1
+    finally:
+        copy.unlink()
 
 
 def _checkpoint_threads() -> list[threading.Thread]:
