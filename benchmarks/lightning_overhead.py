@@ -355,8 +355,7 @@ class Bench:
             for r in range(rounds):
                 for mode in ("plain", "lightning") if r % 2 == 0 else ("lightning", "plain"):
                     order.append(mode)
-                    extras = root / f"{mode}{r}" if service_extras else None
-                    if isolation == "process":
+                    if isolation == "process":  # the child keeps its extras in its own folder
                         weights = root / f"{mode}-weights.pt" if mode not in final else None
                         fit = fit_in_child(
                             self.setup, mode, steps, batches_per_epoch, service_extras, weights
@@ -365,6 +364,7 @@ class Bench:
                             final[mode] = torch.load(weights)
                     else:
                         module = fresh(config, images, steps)
+                        extras = root / f"{mode}{r}" if service_extras else None
                         fit = timed_fit(
                             module,
                             build_data(config, images),
