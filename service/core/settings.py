@@ -39,10 +39,10 @@ class Settings(BaseSettings):
         "frame.",
     )
     max_map_bytes: int = Field(
-        default=1 << 30,
+        default=5 << 28,
         gt=0,
-        description="The most bytes one area's maps may take (cells x (2 x classes + 8)); "
-        "the paper's 6000² cells of 7 classes take 0.8 GB.",
+        description="The most bytes one area's maps may take (cells x (4 x classes + 8)); "
+        "the paper's 6000² cells of 7 classes take 1.3 GB (1.21 GiB) of the default 1.25 GiB.",
     )
     map_cache_bytes: int = Field(
         default=2 << 30,

@@ -12,9 +12,9 @@ V = TypeVar("V")
 
 
 def map_bytes(rows: int, cols: int, classes: int) -> int:
-    """Bytes of one area's :class:`~service.maps.semantic_map.SemanticMap`: int16 evidence
+    """Bytes of one area's :class:`~service.maps.semantic_map.SemanticMap`: int32 evidence
     per class, float32 uncertainty and two uint16 hit counts per cell."""
-    return rows * cols * (2 * classes + 4 + 2 + 2)
+    return rows * cols * (4 * classes + 4 + 2 + 2)
 
 
 class LruBytes(Generic[K, V]):

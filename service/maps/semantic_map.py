@@ -2,23 +2,24 @@
 
 Geometry follows the README's Conventions: cell (row, col), origin top-left, x along columns.
 
-Storage (per cell, K classes), chosen so that a 6000 x 6000 map with K = 7 stays under 1 GiB:
+Storage (per cell, K classes), chosen so that a 6000 x 6000 map with K = 7 stays within 1.25 GiB:
 
-* semantics: int16 fixed-point *evidence* e_k = (l_k - max_j l_j) * 1600 in a [K, H, W] array,
-  where l_k is the per-class binary log-odds of the paper's occupancy-grid update (prior
-  l0 = logit(1/K), l_k += logit(p_k) - l0). Every fusion adds the same -l0 to all classes of a
-  cell, so only the offsets from the cell's leader carry information about which class it is:
-  we keep those. The leader sits at exactly 0 and the others are negative, so two classes that
-  both keep gaining evidence (both predicted above 1/K) never meet at a cap: their gap grows
-  instead. int16 saturation at -32768 (20.48 nat below the leader) is the customary log-odds
-  clamp, at the bottom only, where ties among hopeless classes do not matter; it keeps a
-  confident cell able to change its mind after a bounded number of contrary measurements.
-  A fresh map (every class at the prior) is all zeros (np.zeros), and fixed point gives a
-  uniform resolution of 1/1600 nat.
+* semantics: int32 fixed-point *evidence* e_k = S * (l_k - max_j l_j) in a [K, H, W] array, at
+  S = 2^16 units per nat, where l_k is the per-class binary log-odds of the paper's occupancy-grid
+  update (Sec. III-A: prior l0 = logit(1/K), l_k += logit(p_k) - l0). Every fusion adds the same
+  -l0 to all classes of a cell, so only the offsets from the cell's leader say which class it
+  is: we keep those, the leader at exactly 0 and the others below it.
+  Each view adds round(S * logit(p_k)) to e_k, and re-centring on the new leader subtracts one
+  integer from all classes, so e_a - e_b is exactly the sum of the rounded per-view increments
+  of a and b: the same views in any order give the same evidence, and after n views the gap
+  between two classes is within n * 1.2 / S nat of exact fusion's (0.018 nat after 1000 views).
+  There is no clamp near the leader: a class may fall 32 736 nat behind before it is held at
+  the floor, which takes over 3 500 maximally confident contrary views (at most 9.2 nat each);
+  only such a hopeless class forgets. A fresh map (every class at the prior) is all zeros.
 * uncertainty: float32 running mean of the per-pixel measurements (maximum likelihood).
 * hits (M_hits) and training hits (M_T): uint16, saturating.
 
-That is 7*2 + 4 + 2 + 2 = 22 bytes per cell: 792 MB (755 MiB) for 6000 x 6000.
+That is 7*4 + 4 + 2 + 2 = 36 bytes per cell: 1.296 GB (1.207 GiB) for 6000 x 6000.
 """
 
 from __future__ import annotations
@@ -32,14 +33,24 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-EVIDENCE_SCALE = 1600.0  # fixed-point units per nat of log-odds
-_EVIDENCE_FLOOR = -32768.0  # int16 minimum: 20.48 nat below the cell's leader
-_P_MIN, _P_MAX = 0.01, 0.99  # measurement clipping before renormalisation (DESIGN.md section 6)
+EVIDENCE_SCALE = 65536.0  # fixed-point units per nat of log-odds (2^16)
+# One view moves a class by at most |logit| <= log((0.01 + 0.99 (K - 1)) / 0.01) <= 10.2 nat for
+# K <= 256, under 2^20 units; the floor leaves 2^21 units of headroom above int32's minimum, so
+# adding a view and re-centring never overflows before the floor is applied.
+_EVIDENCE_FLOOR = -(2**31) + 2**21  # -32 736 nat below the cell's leader
+_MAX_CLASSES = 256  # labels are uint8
+_P_MIN, _P_MAX = 0.01, 0.99  # measurement clipping before renormalisation (docs/design.md §6)
 _CHUNK_ROWS = 512  # row block for whole-map reductions: bounds temporaries to a few tens of MB
-_FORMAT_VERSION = 2  # 1: evidence as the offset from the prior (converted on load)
+# 1: int16 offsets from the prior at 1600 units per nat; 2: int16 offsets from the leader at 1600
+# units per nat (both converted on load); 3: int32 offsets from the leader at 2^16 units per nat.
+_FORMAT_VERSION = 3
+_LEGACY_SCALE = 1600.0
+_LEGACY_FLOOR = -32768
 
 _F32 = npt.NDArray[np.float32]
-_Buffers = tuple[_F32, _F32, _F32]  # clipped probabilities, logits, per-cell sums
+_I32 = npt.NDArray[np.int32]
+# clipped probabilities, logits, per-cell sums, per-class increments, per-cell leader
+_Buffers = tuple[_F32, _F32, _F32, _I32, _I32]
 
 
 @dataclass(frozen=True)
@@ -129,15 +140,15 @@ class SemanticMap:
         """
         if height <= 0 or width <= 0:
             raise ValueError(f"map size must be positive, got {height} x {width}")
-        if num_classes < 2:
-            raise ValueError(f"need at least 2 classes, got {num_classes}")
+        if not 2 <= num_classes <= _MAX_CLASSES:
+            raise ValueError(f"need 2 to {_MAX_CLASSES} classes, got {num_classes}")
         self.height = height
         self.width = width
         self.num_classes = num_classes
         # logit(1/K) = log(1 / (K - 1)): the uniform prior every cell starts from.
         self.prior_log_odds = math.log(1.0 / (num_classes - 1))
         # np.zeros maps fresh zero pages, so an untouched map costs (almost) no resident memory.
-        self.evidence = np.zeros((num_classes, height, width), np.int16)
+        self.evidence = np.zeros((num_classes, height, width), np.int32)
         self.uncertainty = np.zeros((height, width), np.float32)
         self.hits = np.zeros((height, width), np.uint16)
         self.train_hits = np.zeros((height, width), np.uint16)
@@ -191,7 +202,7 @@ class SemanticMap:
         if (h, w) != (window.rows, window.cols):
             probs = np.stack([_resize(probs[i], window.rows, window.cols) for i in range(k)])
         u = _resize(np.asarray(uncertainty, np.float32), window.rows, window.cols)[local_sl]
-        p, logit, s = self._scratch(u.shape)
+        p, logit, s, inc, lead = self._scratch(u.shape)
         np.clip(probs[(slice(None), *local_sl)], _P_MIN, _P_MAX, out=p)
 
         # Renormalised p_k = p_k / s, so logit(p_k) = log(p_k / (s - p_k)): one log per value.
@@ -200,18 +211,17 @@ class SemanticMap:
         np.divide(p, logit, out=logit)
         np.log(logit, out=logit)
         # Per-class binary log-odds (Elfes; the paper's Sec. III-A): l_k += logit(p_k) - l0. The
-        # common -l0 cancels in the offsets from the leader, e_k = S * (l_k - max_j l_j).
+        # common -l0 cancels in the offsets from the leader, e_k = S * (l_k - max_j l_j). The
+        # increment is rounded once, to an integer under 2^20 (exact in float32), and everything
+        # after it is integer arithmetic: no rounding depends on the evidence already stored.
+        np.multiply(logit, EVIDENCE_SCALE, out=logit)
+        np.rint(logit, out=logit)
+        np.copyto(inc, logit, casting="unsafe")
         ev = self.evidence[(slice(None), *map_sl)]
-        for i in range(k):  # logit_i <- e_i + S * logit_i, and s <- the running max
-            cv2.addWeighted(
-                ev[i], 1.0, logit[i], EVIDENCE_SCALE, 0.0, dst=logit[i], dtype=cv2.CV_32F
-            )
-            if i == 0:
-                np.copyto(s, logit[0])
-            else:
-                np.maximum(s, logit[i], out=s)
-        for i in range(k):  # e_i <- logit_i - max: the leader at exactly 0, rounded, saturated
-            cv2.addWeighted(logit[i], 1.0, s, -1.0, 0.0, dst=ev[i], dtype=cv2.CV_16S)
+        np.add(inc, ev, out=inc)
+        np.max(inc, axis=0, out=lead)
+        np.subtract(inc, lead, out=inc)  # the new leader at exactly 0
+        np.maximum(inc, _EVIDENCE_FLOOR, out=ev)
 
         # Counts saturate at 65535 (numpy, not cv2.add: a 1 x 1 array would be taken as a scalar).
         hits = self.hits[map_sl]
@@ -235,6 +245,8 @@ class SemanticMap:
                 np.empty(key, np.float32),
                 np.empty(key, np.float32),
                 np.empty(shape, np.float32),
+                np.empty(key, np.int32),
+                np.empty(shape, np.int32),
             )
             self._buffers = {key: cached}  # keep one size: frames of a mission share it
         return cached
@@ -245,7 +257,7 @@ class SemanticMap:
         """Per-class log-odds relative to the cell's leader, l_k - max_j l_j [K, rows, cols].
 
         0 for the leader (for every class where unobserved or outside the map), negative for the
-        others, at least -20.48 nat.
+        others, at least -32 736 nat.
         """
         out = np.zeros((self.num_classes, window.rows, window.cols), np.float32)
         clipped = _clip_window(window, self.height, self.width)
@@ -255,14 +267,16 @@ class SemanticMap:
         out *= 1.0 / EVIDENCE_SCALE
         return out
 
-    def probabilities(self, window: Window) -> npt.NDArray[np.float32]:
+    def probabilities(self, window: Window) -> npt.NDArray[np.float64]:
         """Class distribution [K, rows, cols]: exp(l_k - max_j l_j), normalised to sum 1.
 
         The ratio of two classes is the odds ratio exp(l_a - l_b) of their binary posteriors, so
         the order of the log-odds is kept strictly: normalised sigmoids would tend to equal
-        shares for every class that keeps gaining evidence. Uniform where unobserved.
+        shares for every class that keeps gaining evidence. float64, so that exp keeps every
+        class within 700 nat of the leader above zero and in order (float32 underflows past
+        100 nat). Uniform where unobserved.
         """
-        p = self.log_odds(window)  # in [-20.48, 0]: exp never underflows
+        p = self.log_odds(window).astype(np.float64)
         np.exp(p, out=p)
         p /= p.sum(axis=0, keepdims=True)
         return p
@@ -349,19 +363,24 @@ class SemanticMap:
     @classmethod
     def from_npz_bytes(cls, data: bytes) -> SemanticMap:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            if int(z["version"]) not in (1, _FORMAT_VERSION) or float(z["evidence_scale"]) != (
-                EVIDENCE_SCALE
+            version, scale = int(z["version"]), float(z["evidence_scale"])
+            if (version, scale) not in (
+                (1, _LEGACY_SCALE),
+                (2, _LEGACY_SCALE),
+                (_FORMAT_VERSION, EVIDENCE_SCALE),
             ):
                 raise ValueError("unsupported semantic map snapshot format")
-            version = int(z["version"])
-            evidence = np.asarray(z["evidence"], np.int32)
+            evidence = np.asarray(z["evidence"], np.int64)
             if version == 1:  # offsets from the prior: re-express relative to the leader
-                evidence = np.maximum(evidence - evidence.max(axis=0), int(_EVIDENCE_FLOOR))
+                evidence = np.maximum(evidence - evidence.max(axis=0), _LEGACY_FLOOR)
+            if version < _FORMAT_VERSION:  # int16 at 1600 units per nat: rescale (exact in
+                # float64), what was floored at 20.48 nat behind stays there
+                evidence = np.rint(evidence * (EVIDENCE_SCALE / _LEGACY_SCALE)).astype(np.int64)
             k, h, w = evidence.shape
             new = cls.__new__(cls)
             new.height, new.width, new.num_classes = int(h), int(w), int(k)
             new.prior_log_odds = math.log(1.0 / (k - 1))
-            new.evidence = np.ascontiguousarray(evidence, np.int16)
+            new.evidence = np.ascontiguousarray(evidence, np.int32)
             new.uncertainty = np.ascontiguousarray(z["uncertainty"], np.float32)
             new.hits = np.ascontiguousarray(z["hits"], np.uint16)
             new.train_hits = np.ascontiguousarray(z["train_hits"], np.uint16)

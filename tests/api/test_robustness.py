@@ -165,7 +165,7 @@ def test_map_bytes_count_the_classes_and_cannot_be_bypassed(
                  "IPP_MAX_MAP_BYTES")
     # The same cells with 64 classes is refused by bytes where the cell count alone passes.
     many = [{"id": i, "name": f"c{i}", "color": [i, i, i]} for i in range(64)]
-    rows = cols = int((settings.max_map_bytes / (2 * 64 + 8)) ** 0.5) + 2
+    rows = cols = int((settings.max_map_bytes / (4 * 64 + 8)) ** 0.5) + 2
     spec = {"name": "many", "width_m": cols * 1.0, "height_m": rows * 1.0, "resolution_m": 1.0,
             "classes": many}
     assert_error(client.post("/environments", json=spec, headers=operator), 422, "bytes")

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from service.maps.cache import map_bytes
 from service.maps.render import (
     colorize_coverage,
     colorize_semantics,
@@ -27,7 +28,7 @@ from service.maps.semantic_map import (
 K = 3
 # One fixed-point unit (rounding) per fusion, plus float32 slack.
 TOL = 1.0 / EVIDENCE_SCALE
-FLOOR = -32768 / EVIDENCE_SCALE  # int16 evidence: at most 20.48 nat below the cell's leader
+FLOOR = (-(2**31) + 2**21) / EVIDENCE_SCALE  # int32 evidence: the floor, 32 736 nat behind
 
 
 def logit(p: np.ndarray) -> np.ndarray:
@@ -113,19 +114,36 @@ def test_running_mean_and_training_counts(values: list[float], train: list[bool]
     assert np.all(m.train_hits == sum(train[: len(values)]))
 
 
-def test_log_odds_saturate_instead_of_overflowing() -> None:
+def test_a_confident_cell_changes_its_mind_only_when_the_evidence_says_so() -> None:
+    # 20 views of class 0 at the clip limit, then views of class 1 at the clip limit: the
+    # exact log-odds give class 0 until the contrary views outnumber the first ones.
     m = SemanticMap(2, 2, K)
     probs = uniform_probs(K, 2, 2, [1.0, 0.0, 0.0])
-    for _ in range(20):  # 20 * 5.3 nat would overflow int16 fixed point without saturation
+    for _ in range(20):
         m.fuse(Window(0, 0, 2, 2), probs, np.zeros((2, 2), np.float32), training=False)
+    c = np.array([0.99, 0.01, 0.01]) / 1.01
+    per_view = logit(c[:1]) - logit(c[1:2])
     lo = m.log_odds(Window(0, 0, 2, 2))
-    assert np.all(lo[0] == 0) and np.all(lo[1:] == np.float32(FLOOR))
-    assert np.all(m.argmax() == 0)
-    # A bounded number of contrary measurements flips a saturated cell.
+    assert np.all(lo[0] == 0)
+    np.testing.assert_allclose(lo[1:], -20 * per_view[0], atol=20 * TOL)
     flip = uniform_probs(K, 2, 2, [0.0, 1.0, 0.0])
-    for _ in range(10):
+    for _ in range(19):
+        m.fuse(Window(0, 0, 2, 2), flip, np.zeros((2, 2), np.float32), training=False)
+    assert np.all(m.argmax() == 0)
+    for _ in range(2):
         m.fuse(Window(0, 0, 2, 2), flip, np.zeros((2, 2), np.float32), training=False)
     assert np.all(m.argmax() == 1)
+
+
+def test_evidence_is_held_at_the_floor_far_below_the_leader() -> None:
+    # Only a class 32 736 nat behind stops falling (thousands of maximally confident views).
+    m = SemanticMap(1, 1, 2, preallocate=False)
+    m.evidence[1, 0, 0] = int(FLOOR * EVIDENCE_SCALE) + 5
+    m.hits[0, 0] = 1
+    m.fuse(Window(0, 0, 1, 1), uniform_probs(2, 1, 1, [1.0, 0.0]), np.zeros((1, 1), np.float32),
+           training=False)
+    assert m.evidence[0, 0, 0] == 0
+    assert m.log_odds(Window(0, 0, 1, 1))[1, 0, 0] == np.float32(FLOOR)
 
 
 def test_fuse_touches_only_its_window_and_clips_at_the_border() -> None:
@@ -223,11 +241,11 @@ def test_snapshot_round_trip_and_copy() -> None:
         SemanticMap.from_npz_bytes(b"not a snapshot")
 
 
-def test_memory_of_a_potsdam_map_is_below_one_gib() -> None:
+def test_memory_of_a_potsdam_map_is_within_one_and_a_quarter_gib() -> None:
     # Without preallocation the pages stay lazily zeroed: quick, and (almost) no memory touched.
     m = SemanticMap(6000, 6000, 7, preallocate=False)
-    assert m.nbytes <= 1024**3
-    assert m.nbytes == 6000 * 6000 * (7 * 2 + 4 + 2 + 2)
+    assert m.nbytes <= 1.25 * 1024**3
+    assert m.nbytes == 6000 * 6000 * (7 * 4 + 4 + 2 + 2) == map_bytes(6000, 6000, 7)
 
 
 def test_fuse_rejects_mismatched_shapes() -> None:
@@ -268,20 +286,8 @@ def test_colour_helpers() -> None:
     assert drawn[30, 10].sum() == 0
 
 
-# -- regression: evidence saturation (issue 10, 1.1) and one-cell windows (issue 10, 1.2) -----
-
-
-def _reference_log_odds(measurements: list[np.ndarray], k: int) -> np.ndarray:
-    """Float64 per-class binary log-odds (Elfes) of a cell, l += logit(p) - l0, as offsets from
-    the cell's leader, each class held at most FLOOR below it (the customary clamp)."""
-    l0 = math.log(1 / (k - 1))
-    out = np.zeros(k)
-    for p in measurements:
-        c = np.clip(p.astype(np.float64), 0.01, 0.99)
-        c /= c.sum()
-        out += logit(c) - l0
-        out = np.maximum(out - out.max(), FLOOR)
-    return out
+# -- regression: two confident classes never tie, and one-cell windows ----------------------
+# (exact fusion against a float64 reference: tests/maps/test_exact_fusion.py)
 
 
 @pytest.mark.parametrize("views", [20, 10_000])
@@ -297,42 +303,6 @@ def test_two_confident_classes_never_tie_at_a_cap(views: int) -> None:
     assert np.all(m.argmax() == 3)
     probs = m.probabilities(Window(0, 0, 2, 2))
     assert np.all(probs[3] > probs[2]) and np.all(probs[2] >= probs[1])
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    seed=st.integers(0, 2**32 - 1),
-    views=st.integers(1, 300),
-    k=st.integers(2, 7),
-    concentration=st.sampled_from([0.2, 1.0, 5.0]),
-)
-def test_argmax_and_probability_order_follow_the_exact_log_odds(
-    seed: int, views: int, k: int, concentration: float
-) -> None:
-    # A cell seen `views` times with biased random class distributions: the stored map must rank
-    # the classes like float64 log-odds do, except for near-ties (within the fixed-point rounding
-    # of the fusions) and classes at the floor, hopelessly far below the leader.
-    rng = np.random.default_rng(seed)
-    bias = rng.dirichlet(np.ones(k))
-    ms = [rng.dirichlet(concentration * (1 + 5 * bias)).astype(np.float32) for _ in range(views)]
-    m = SemanticMap(1, 1, k, preallocate=False)
-    for p in ms:
-        m.fuse(Window(0, 0, 1, 1), p[:, None, None], np.zeros((1, 1), np.float32), training=False)
-    ref = _reference_log_odds(ms, k)
-    slack = views * 0.5 / EVIDENCE_SCALE + 1e-3
-    order = np.argsort(-ref)
-    if ref[order[0]] - ref[order[1]] > slack:
-        assert m.argmax()[0, 0] == order[0]
-    got = m.log_odds(Window(0, 0, 1, 1))[:, 0, 0]
-    probs = m.probabilities(Window(0, 0, 1, 1))[:, 0, 0]
-    np.testing.assert_allclose(probs.sum(), 1.0, rtol=1e-5)
-    for a in range(k):
-        for b in range(k):
-            if got[a] > got[b]:  # two different stored posteriors never give equal probabilities
-                assert probs[a] > probs[b]
-            gap = ref[a] - ref[b]
-            if gap > slack:
-                assert got[a] > got[b]
 
 
 @settings(max_examples=80, deadline=None)
@@ -377,21 +347,34 @@ def test_every_window_size_fuses(
     assert np.all(m.argmax()[inside] == label) and np.all(m.argmax()[~inside] == 0)
 
 
-def test_version_1_snapshot_is_read_relative_to_the_leader() -> None:
-    # Version 1 stored the offset from the prior; loading re-expresses it relative to the leader.
+@pytest.mark.parametrize("version", [1, 2])
+def test_int16_snapshots_are_read_at_the_new_scale(version: int) -> None:
+    # Versions 1 (offsets from the prior) and 2 (offsets from the leader) stored int16 evidence
+    # at 1600 units per nat; loading re-expresses it relative to the leader at 2^16 per nat.
     import io
 
-    ev = np.array([[[3200]], [[-800]], [[-32768]]], np.int16)
+    raw = [[[3200]], [[-800]], [[-32768]]] if version == 1 else [[[0]], [[-4000]], [[-32768]]]
     buf = io.BytesIO()
     np.savez_compressed(
         buf,
-        version=np.int64(1),
-        evidence_scale=np.float64(EVIDENCE_SCALE),
-        evidence=ev,
+        version=np.int64(version),
+        evidence_scale=np.float64(1600.0),
+        evidence=np.array(raw, np.int16),
         uncertainty=np.zeros((1, 1), np.float32),
         hits=np.ones((1, 1), np.uint16),
         train_hits=np.zeros((1, 1), np.uint16),
     )
     back = SemanticMap.from_npz_bytes(buf.getvalue())
-    assert back.evidence[:, 0, 0].tolist() == [0, -4000, -32768]
+    assert back.evidence.dtype == np.int32
+    np.testing.assert_allclose(back.log_odds(Window(0, 0, 1, 1))[:, 0, 0], [0, -2.5, -20.48],
+                               atol=1e-5)
     assert back.argmax()[0, 0] == 0
+    # A snapshot of today's format round-trips exactly; the old scale with the new version
+    # number is refused.
+    again = SemanticMap.from_npz_bytes(back.to_npz_bytes())
+    assert np.array_equal(again.evidence, back.evidence)
+    wrong = io.BytesIO()
+    np.savez_compressed(wrong, version=np.int64(3), evidence_scale=np.float64(1600.0),
+                        evidence=np.zeros((3, 1, 1), np.int16))
+    with pytest.raises(ValueError, match="unsupported"):
+        SemanticMap.from_npz_bytes(wrong.getvalue())

@@ -45,7 +45,11 @@ def test_frames_are_fused_on_arrival_and_a_rebuild_equals_the_live_map(
     _version, model = runtime.model(db_session, env)
     fused = fuse_stored_frames(runtime.sessions, env, rebuilt, model, runtime.profile.mc_samples)
     assert fused == 4
-    np.testing.assert_array_equal(rebuilt.map.evidence, live.map.evidence)
+    # A batch of frames and one frame at a time may take different convolution kernels (see
+    # assert_same_map): a probability 2.4e-7 apart can round a view's increment to the next
+    # of the 2^16 units per nat, so the evidence agrees to one unit per class and fusion.
+    diff = np.abs(rebuilt.map.evidence.astype(np.int64) - live.map.evidence)
+    assert diff.max() <= 2 * fused, diff.max()
     assert_same_map(live, rebuilt)
     # ... and both equal the map fused independently from the stored frames: counts exactly
     # (two of the four frames are waypoints), the rest to fixed-point rounding.
@@ -55,12 +59,11 @@ def test_frames_are_fused_on_arrival_and_a_rebuild_equals_the_live_map(
     np.testing.assert_array_equal(live.map.train_hits, truth.train_hits)
     assert truth.train_hits.max() == 2 and truth.hits.max() >= 2
     np.testing.assert_allclose(live.map.uncertainty, truth.uncertainty, atol=1e-5)
-    # The map keeps each class's log-odds relative to the cell's leader (floored 20.48 nat
-    # below it), rounded to 1/EVIDENCE_SCALE nat after each of the 4 fusions.
+    # The map keeps each class's log-odds relative to the cell's leader, with no clamp near it,
+    # each view's increment rounded to 1/EVIDENCE_SCALE nat (4 fusions, 2 classes per gap).
     evidence = live.map.evidence.astype(np.float64) / EVIDENCE_SCALE
     relative = truth.log_odds - truth.log_odds.max(axis=0)
-    expected = np.maximum(relative, -32768 / EVIDENCE_SCALE)
-    np.testing.assert_allclose(evidence, expected, atol=4 * 1.0 / EVIDENCE_SCALE)
+    np.testing.assert_allclose(evidence, relative, atol=8 * 1.2 / EVIDENCE_SCALE)
 
 
 def test_map_pictures(client: TestClient, operator: Headers) -> None:
