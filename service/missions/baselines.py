@@ -43,21 +43,19 @@ def _lane_positions(size: int, footprint_cells: int, spacing: int) -> list[int]:
 PAPER_LANE_FRACTIONS = (0.5, 5 / 6, 7 / 6)
 
 
-def coverage_pattern(
-    mission_index: int, seed: int, lane_spacings: Sequence[float]
-) -> tuple[float, bool]:
+def coverage_pattern(mission_index: int, lane_spacings: Sequence[float]) -> tuple[float, bool]:
     """Lane spacing and orientation (True: lanes along columns) of mission ``mission_index``.
 
-    As in the authors' coverage baseline, the spacing cycles through ``lane_spacings`` from one
-    mission to the next and the orientation alternates, so the baseline does not fly the same
-    lawnmower every mission; ``seed`` picks where both cycles start.
+    As the authors' coverage baseline: with the 0-based mission id i = ``mission_index`` - 1,
+    the spacing is ``lane_spacings[i % n]`` and the lanes run along columns when i is odd, so
+    the baseline flies a different lawnmower each mission and every campaign the same ones.
     """
     if not lane_spacings or min(lane_spacings) <= 0:
         raise ValueError(f"need positive lane spacings, got {list(lane_spacings)}")
-    rng = np.random.default_rng([seed, 0x636F76])
-    phase, flip = int(rng.integers(len(lane_spacings))), int(rng.integers(2))
+    if mission_index < 1:
+        raise ValueError(f"mission indices start at 1, got {mission_index}")
     i = mission_index - 1
-    return float(lane_spacings[(phase + i) % len(lane_spacings)]), (flip + i) % 2 == 1
+    return float(lane_spacings[i % len(lane_spacings)]), i % 2 == 1
 
 
 def coverage_waypoints(

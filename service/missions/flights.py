@@ -371,14 +371,15 @@ def _next_coverage(
     budget_left: float,
     lane_spacings_m: Sequence[float] | None,
 ) -> flight.PlanResult | None:
-    # A mission's own lane spacing wins; otherwise spacing and orientation vary per mission.
+    # A mission's own lane spacing wins; otherwise spacing and orientation follow the mission's
+    # index in its area (not its seed: a campaign seeds each mission differently).
     if mission.lane_spacing_m:
         spacings: Sequence[float] = (mission.lane_spacing_m,)
     elif lane_spacings_m:
         spacings = lane_spacings_m
     else:
         spacings = [f * side * env.resolution_m for f in baselines.PAPER_LANE_FRACTIONS]
-    lane, along_columns = baselines.coverage_pattern(mission.index, mission.seed, spacings)
+    lane, along_columns = baselines.coverage_pattern(mission.index, spacings)
     lane_cells = max(1, round(lane / env.resolution_m))
     start = pose_rc(env, mission.start_x, mission.start_y)
     path = baselines.coverage_waypoints(

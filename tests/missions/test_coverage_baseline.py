@@ -1,5 +1,7 @@
-"""The coverage baseline varies per mission (issue 10, 1.4): lane spacing cycles over the
-profile's spacings, the orientation alternates, seeded; through the REST service too."""
+"""The coverage baseline varies per mission as the authors' does: lane spacing
+``spacings[(index - 1) % 3]`` and orientation ``(index - 1) % 2`` by the mission's index in its
+area (the reference's 0-based mission id), whatever the mission's seed; through the REST
+service too."""
 
 from __future__ import annotations
 
@@ -15,21 +17,23 @@ from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 Headers = dict[str, str]
 
 
-@given(seed=st.integers(0, 2**31), first=st.integers(1, 20))
-def test_consecutive_missions_cycle_spacings_and_alternate_orientation(
-    seed: int, first: int
-) -> None:
+@given(first=st.integers(1, 20))
+def test_consecutive_missions_cycle_spacings_and_alternate_orientation(first: int) -> None:
     spacings = (30.0, 50.0, 70.0)
-    plans = [coverage_pattern(first + i, seed, spacings) for i in range(6)]
+    plans = [coverage_pattern(first + i, spacings) for i in range(6)]
     assert sorted(p[0] for p in plans[:3]) == sorted(spacings)  # every spacing once in 3
     assert [p[0] for p in plans[:3]] == [p[0] for p in plans[3:]]  # then the cycle repeats
     assert all(plans[i][1] != plans[i + 1][1] for i in range(5))  # orientation alternates
-    assert plans == [coverage_pattern(first + i, seed, spacings) for i in range(6)]  # seeded
 
 
-def test_the_seed_picks_where_the_cycles_start() -> None:
-    firsts = {coverage_pattern(1, seed, (30.0, 50.0, 70.0)) for seed in range(40)}
-    assert len(firsts) == 6  # every spacing and both orientations start some campaign
+def test_the_first_mission_flies_the_first_spacing_along_rows() -> None:
+    # The reference's mission 0 (our index 1): step_sizes[0], lanes along x (rows).
+    assert [coverage_pattern(i, (30.0, 50.0, 70.0)) for i in (1, 2, 3, 4)] == [
+        (30.0, False),
+        (50.0, True),
+        (70.0, False),
+        (30.0, True),
+    ]
 
 
 @settings(max_examples=40, deadline=None)
@@ -68,16 +72,16 @@ def test_wider_lanes_than_the_footprint_leave_gaps_like_the_authors_70_m() -> No
 
 
 def _fly_coverage(client: TestClient, env_id: int, operator: Headers, vehicle: Headers,
-                  hops: int) -> list[tuple[float, float]]:
-    body = {**TINY_MISSION, "planner": "coverage", "seed": 5}
+                  hops: int, seed: int = 5) -> list[tuple[float, float]]:
+    body = {**TINY_MISSION, "planner": "coverage", "seed": seed}
     mission = client.post(f"/environments/{env_id}/missions", json=body, headers=operator).json()
     x0, y0 = mission["start_pose"]["x"], mission["start_pose"]["y"]
+    poses = [(x0, y0)]
     seq = 0
     r = client.post(f"/missions/{mission['id']}/frames", headers=vehicle,
                     files={"image": ("f.png", png(seed=seq), "image/png")},
                     data={"meta": meta(seq, x=x0, y=y0)})
     assert r.status_code == 201, r.text
-    poses = []
     for _ in range(hops):
         nxt = client.get(f"/missions/{mission['id']}/next-waypoint", headers=vehicle).json()
         if nxt["done"]:
@@ -107,3 +111,24 @@ def test_the_service_flies_a_different_lawnmower_each_mission(
         (_, y1), (_, y2) = p[0], p[1]
         axis.append("x" if y1 == y2 else "y")
     assert axis[0] != axis[1] and axis[1] != axis[2]
+
+
+def test_a_campaign_flies_each_spacing_and_alternates_by_mission_index(
+    client: TestClient, operator: Headers, vehicle: Headers
+) -> None:
+    # A campaign gives mission k the seed base + k: the pattern must follow the index alone.
+    spacings = PROFILES["tiny"].coverage_lane_spacings_m
+    assert spacings is not None and len(set(spacings)) == 3
+    env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
+    flown = []
+    for k in range(4):
+        (x0, y0), (x1, y1), *_ = _fly_coverage(client, env_id, operator, vehicle, hops=2,
+                                               seed=11 + k)
+        along_x = y1 == y0  # lanes along rows: the first hop moves along x
+        flown.append((round(abs(x1 - x0) + abs(y1 - y0), 6), along_x))
+    assert flown == [
+        (spacings[0], True),
+        (spacings[1], False),
+        (spacings[2], True),
+        (spacings[0], False),
+    ]
