@@ -1,11 +1,10 @@
 """Pseudo labels from the map for in-between frames (§III-D): render the map over each
-frame's footprint, pick α pixels by the strategy (the β lowest uncertainty, random, or
-Dist-Align's global per-class thresholds), store them. The picking itself lives in
-:mod:`service.labels.selection`."""
+frame's footprint, pick α pixels by the strategy (the β lowest uncertainty, random, or every
+pixel under Dist-Align's global per-class thresholds, set over the waypoint frames), store
+them. The picking itself lives in :mod:`service.labels.selection`."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,13 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.core.db import read_only
 from service.core.images import decode_label_png
 from service.core.models import Environment, EvaluationImage, Frame, Mission, PseudoLabel, utcnow
-from service.labels.selection import (
-    DIST_ALIGN_BINS,
-    class_frequencies,
-    dist_align_thresholds,
-    select_pseudo_pixels,
-    uncertainty_histograms,
-)
+from service.labels.selection import class_frequencies, dist_align_thresholds, select_pseudo_pixels
 from service.maps.area import AreaMap
 from service.maps.semantic_map import footprint_window
 
@@ -71,14 +64,20 @@ def _render(
 def _dist_align_thresholds(
     env: Environment, area: AreaMap, frames: Sequence[Any], alpha: int, freq: npt.NDArray[Any]
 ) -> npt.NDArray[np.float64]:
-    """Global per-class thresholds over every pseudo-label image (a first rendering pass)."""
-    k = len(env.classes)
-    u_max = math.log(k)  # mutual information in nats is at most log K
-    hist = np.zeros((k, DIST_ALIGN_BINS), np.int64)
-    for frame in frames:
-        labels, uncertainty = _render(env, area, frame)
-        hist += uncertainty_histograms(labels, uncertainty, k, u_max, void_id=env.void_id)
-    return dist_align_thresholds(hist, u_max, freq, n_images=len(frames), alpha=alpha)
+    """Global per-class thresholds over ``frames``, the area's human-labelled waypoint frames
+    (the reference's ``all_train_poses``): the map rendered over each footprint."""
+    rendered = (_render(env, area, frame) for frame in frames)
+    return dist_align_thresholds(rendered, freq, alpha=alpha, void_id=env.void_id)
+
+
+def _frames(session: Session, env: Environment, kind: str) -> Sequence[Any]:
+    """The area's frames of one kind, oldest first: id, pose, width_px and half FoV."""
+    return session.execute(
+        select(Frame.id, Frame.x, Frame.y, Frame.z, Frame.width_px, Mission.half_fov_deg)
+        .join(Mission, Frame.mission_id == Mission.id)
+        .where(Mission.environment_id == env.id, Frame.kind == kind)
+        .order_by(Frame.id)
+    ).all()
 
 
 def render_pseudo_labels(
@@ -86,22 +85,18 @@ def render_pseudo_labels(
 ) -> list[FramePseudo]:
     """For every in-between frame of the area: render the map's argmax and uncertainty over
     its footprint at image resolution, then pick α pixels from the β lowest uncertainty (or,
-    for Dist-Align, those below global per-class thresholds; without validation labels it
-    falls back to the β lowest uncertainty)."""
+    for Dist-Align, every pixel below global per-class thresholds set over the waypoint frames;
+    without validation labels it falls back to the β lowest uncertainty)."""
     if spec.strategy == "none":
         return []
     with read_only(sessions) as session:
-        frames = session.execute(
-            select(Frame.id, Frame.x, Frame.y, Frame.z, Frame.width_px, Mission.half_fov_deg)
-            .join(Mission, Frame.mission_id == Mission.id)
-            .where(Mission.environment_id == env.id, Frame.kind == "in_between")
-            .order_by(Frame.id)
-        ).all()
+        frames = _frames(session, env, "in_between")
+        waypoints = _frames(session, env, "waypoint") if spec.strategy == "dist_align" else []
         freq = validation_class_frequencies(session, env) if spec.strategy == "dist_align" else None
     strategy, thresholds = spec.strategy, None
     if freq is not None:
         if freq.any():
-            thresholds = _dist_align_thresholds(env, area, frames, spec.alpha, freq)
+            thresholds = _dist_align_thresholds(env, area, waypoints, spec.alpha, freq)
         else:
             strategy = "uncertainty_random"
     rng = np.random.default_rng(spec.seed)

@@ -19,17 +19,18 @@ Pseudo label strategies (``PSEUDO_STRATEGIES``) only ever pick non-void pixels:
 * ``uncertainty_random`` (ours): α uniformly from the β lowest-uncertainty pixels.
 * ``random``: α uniformly.
 * ``dist_align`` (Dist-Align, He et al. 2021 as the authors' reference computes it): global
-  per-class uncertainty thresholds over all pseudo-label images (:func:`dist_align_thresholds`)
-  such that the pseudo labels' class distribution matches the class frequencies of the dense
-  validation labels at α pixels per image on average; every pixel below its class's threshold
-  is kept, at most α per image (a uniform draw where more are below).
+  per-class uncertainty thresholds (:func:`dist_align_thresholds`) over the human-labelled
+  waypoint images, chosen so that there the class distribution matches the class frequencies
+  of the dense validation labels at α pixels per image; every pixel of a pseudo-label image
+  below its class's threshold is kept, with no per-image cap (α "on average", as the paper
+  says).
 * ``none``: nothing.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any, Final, get_args
 
 import cv2
@@ -39,7 +40,6 @@ import numpy.typing as npt
 from service.core.schemas import HumanStrategy, PseudoStrategy, scale_alpha
 
 __all__ = [
-    "DIST_ALIGN_BINS",
     "HUMAN_STRATEGIES",
     "PSEUDO_STRATEGIES",
     "class_frequencies",
@@ -49,7 +49,6 @@ __all__ = [
     "scale_alpha",
     "select_human_pixels",
     "select_pseudo_pixels",
-    "uncertainty_histograms",
 ]
 
 HUMAN_STRATEGIES: Final[tuple[str, ...]] = get_args(HumanStrategy)
@@ -60,9 +59,6 @@ Pixels = npt.NDArray[np.int64]
 _U8_MAX: Final[int] = 255
 # Strided sample size for the sample-select threshold search in sample_top_share.
 _SAMPLE: Final[int] = 2048
-# Dist-Align's per-class uncertainty histograms: bins over [0, u_max] (u_max = log K for mutual
-# information), so thresholds over thousands of images need no more than K x 65536 counts.
-DIST_ALIGN_BINS: Final[int] = 1 << 16
 
 
 def _empty_pixels() -> Pixels:
@@ -295,59 +291,49 @@ def class_frequencies(
     return counts / total if total > 0 else counts
 
 
-def uncertainty_histograms(
-    labels: npt.NDArray[np.integer],
-    uncertainty: npt.NDArray[np.floating],
-    num_classes: int,
-    u_max: float,
-    *,
-    void_id: int = 0,
-    bins: int = DIST_ALIGN_BINS,
-) -> npt.NDArray[np.int64]:
-    """Per-class uncertainty histograms [K, bins] of one image's observed (non-void, finite)
-    pixels, over [0, u_max] (larger values in the last bin); sum them over images."""
-    if labels.shape != uncertainty.shape:
-        raise ValueError(f"labels has shape {labels.shape}, uncertainty {uncertainty.shape}")
-    ok = (labels != void_id) & np.isfinite(uncertainty)
-    cls = labels[ok].astype(np.intp)
-    if cls.size and int(cls.max()) >= num_classes:
-        raise ValueError(f"labels hold class {int(cls.max())} >= K = {num_classes}")
-    b = np.clip((uncertainty[ok] * (bins / u_max)).astype(np.intp), 0, bins - 1)
-    flat = np.bincount(cls * bins + b, minlength=num_classes * bins)
-    return flat.reshape(num_classes, bins).astype(np.int64)
-
-
 def dist_align_thresholds(
-    histograms: npt.NDArray[np.integer],
-    u_max: float,
+    images: Iterable[tuple[npt.NDArray[np.integer], npt.NDArray[np.floating]]],
     frequencies: npt.NDArray[np.floating],
     *,
-    n_images: int,
     alpha: int,
+    void_id: int = 0,
 ) -> npt.NDArray[np.float64]:
-    """Dist-Align's global per-class uncertainty thresholds [K] (keep pixels with u < thr[k]).
+    """Dist-Align's global per-class uncertainty thresholds [K] (keep pixels with u <= thr[k]).
 
-    Class k gets n_k = floor(n_images * α * f_k) pseudo-labelled pixels over all images, the n_k
-    least uncertain of the pixels labelled k: its threshold is the upper edge of the histogram
-    bin holding the n_k-th; -inf where n_k = 0 (f_k = 0, e.g. void), +inf where fewer than n_k
-    pixels are labelled k (all of them are kept), as in the authors' reference.
+    ``images`` are (labels, uncertainty) pairs, the reference's human-labelled waypoint images
+    rendered from the map. Over those n images class k gets n_k = floor(n * α * f_k) pixels,
+    the n_k least uncertain of its observed (non-void, finite) pixels: its threshold is the
+    n_k-th lowest uncertainty among them, exactly (pixels tied with it are kept too, as the
+    reference's ``<=`` does); -inf where n_k = 0 (f_k = 0, e.g. void), +inf where fewer than
+    n_k pixels are labelled k (all of them are kept).
     """
-    hist = np.asarray(histograms, np.int64)
     freq = np.asarray(frequencies, np.float64)
-    if hist.ndim != 2 or freq.shape != (hist.shape[0],):
-        raise ValueError(f"histograms {hist.shape} and frequencies {freq.shape} do not match")
-    bins = hist.shape[1]
-    cum = np.cumsum(hist, axis=1)
-    out = np.full(hist.shape[0], -np.inf)
-    for k in range(hist.shape[0]):
-        n_k = math.floor(n_images * alpha * freq[k])
-        if n_k <= 0:
+    if freq.ndim != 1:
+        raise ValueError(f"frequencies must be [K], got shape {freq.shape}")
+    k = freq.size
+    values: list[list[npt.NDArray[np.float32]]] = [[] for _ in range(k)]
+    n_images = 0
+    for labels, uncertainty in images:
+        if labels.shape != uncertainty.shape:
+            raise ValueError(f"labels has shape {labels.shape}, uncertainty {uncertainty.shape}")
+        n_images += 1
+        ok = (labels != void_id) & np.isfinite(uncertainty)
+        cls, u = labels[ok].astype(np.intp), uncertainty[ok].astype(np.float32)
+        if cls.size and int(cls.max()) >= k:
+            raise ValueError(f"labels hold class {int(cls.max())} >= K = {k}")
+        order = np.argsort(cls, kind="stable")  # one pass: the values grouped by class
+        bounds = np.searchsorted(cls[order], np.arange(k + 1))
+        for c in range(k):
+            if bounds[c + 1] > bounds[c]:
+                values[c].append(u[order[bounds[c] : bounds[c + 1]]])
+    out = np.full(k, -np.inf)
+    for c in range(k):
+        n_c = math.floor(n_images * alpha * freq[c])
+        if n_c <= 0:
             continue
-        if n_k > cum[k, -1]:
-            out[k] = np.inf
-            continue
-        b = int(np.searchsorted(cum[k], n_k))  # first bin where the count reaches n_k
-        out[k] = np.inf if b == bins - 1 else (b + 1) * u_max / bins
+        pool = np.concatenate(values[c]) if values[c] else np.empty(0, np.float32)
+        values[c] = []  # free as we go
+        out[c] = np.inf if n_c > pool.size else float(np.partition(pool, n_c - 1)[n_c - 1])
     return out
 
 
@@ -364,8 +350,8 @@ def select_pseudo_pixels(
 ) -> Pixels:
     """Pick the pseudo-labelled pixels of one rendered map image (only non-void pixels).
 
-    ``dist_align`` needs ``class_thresholds`` ([K], from :func:`dist_align_thresholds` over all
-    the pseudo-label images); it keeps every pixel below its class's threshold, α at most.
+    ``dist_align`` needs ``class_thresholds`` ([K], from :func:`dist_align_thresholds`); it
+    keeps every pixel below its class's threshold, however many (α plays no part here).
     """
     if strategy not in PSEUDO_STRATEGIES:
         raise ValueError(
@@ -392,6 +378,6 @@ def select_pseudo_pixels(
                 f"class_thresholds has shape {thr.shape}; expected [K] with K > every label "
                 f"(max {int(labels.max()) if labels.size else None})"
             )
-        below = observed & (uncertainty < thr[labels.astype(np.intp)])
-        return _random_pixels(shape, alpha, rng, below)  # all of them, or α uniformly
+        below = observed & (uncertainty <= thr[labels.astype(np.intp)])
+        return np.argwhere(below).astype(np.int64)  # all of them, in row-major order
     return sample_top_share(uncertainty, alpha, beta, rng, valid=observed, highest=False)

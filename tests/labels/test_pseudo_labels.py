@@ -73,11 +73,12 @@ def test_no_pseudo_labels_for_strategy_none(
                                 PseudoSpec("none", 30, 0.1, 0)) == []
 
 
-def test_dist_align_matches_the_validation_class_frequencies_with_global_thresholds(
+def test_dist_align_sets_its_thresholds_on_the_waypoint_frames_and_keeps_all_below(
     client: TestClient, operator: Headers, db_session: Session
 ) -> None:
-    # Regression (issue 10, 1.5): Dist-Align's target is the class distribution of the dense
-    # validation labels, reached with global per-class thresholds over all pseudo-label images.
+    # As the reference: the per-class thresholds come from the map over the human-labelled
+    # waypoint frames (n_k = floor(α * n_waypoints * f_k), f from the dense validation labels),
+    # and every pixel of an in-between frame below its class's threshold is kept, no cap.
     from service.core.images import encode_png
 
     env_id = _area_with_frames(client, operator)
@@ -89,14 +90,19 @@ def test_dist_align_matches_the_validation_class_frequencies_with_global_thresho
     # No validation labels yet: the β lowest-uncertainty draw, α per image.
     assert [len(p.pixels) for p in render_pseudo_labels(runtime.sessions, env, area, spec)] == [
         30, 30]
-    in_between = db_session.scalars(
-        select(Frame).where(Frame.kind == "in_between").order_by(Frame.id)).all()
-    rendered = [area.map.render(footprint_window(f.x, f.y, f.z, 45.0, env.resolution_m),
-                                f.width_px, real_classes_only=True)[:2] for f in in_between]
-    classes, counts = np.unique(np.concatenate([lab.ravel() for lab, _ in rendered]),
+
+    def rendered(kind: str) -> list[tuple[np.ndarray, np.ndarray]]:
+        frames = db_session.scalars(
+            select(Frame).where(Frame.kind == kind).order_by(Frame.id)).all()
+        return [area.map.render(footprint_window(f.x, f.y, f.z, 45.0, env.resolution_m),
+                                f.width_px, real_classes_only=True)[:2] for f in frames]
+
+    waypoints, in_between = rendered("waypoint"), rendered("in_between")
+    assert len(waypoints) == 2 and len(in_between) == 2
+    classes, counts = np.unique(np.concatenate([lab.ravel() for lab, _ in in_between]),
                                 return_counts=True)
     c = int(classes[np.argmax(counts)])  # the class the map shows most in these footprints
-    # Validation labels: three quarters class c, one quarter void (void never counts).
+    # Validation labels: three quarters class c, one quarter void (void never counts): f_c = 1.
     val = np.full((48, 48), c, np.uint8)
     val[:12] = env.void_id
     r = client.post(f"/environments/{env_id}/evaluation-images", headers=operator,
@@ -104,11 +110,23 @@ def test_dist_align_matches_the_validation_class_frequencies_with_global_thresho
                            "labels": ("l.png", encode_png(val, rgb=False), "image/png")},
                     data={"split": "val"})
     assert r.status_code == 201, r.text
-    got = render_pseudo_labels(runtime.sessions, env, area, spec)
-    assert all(len(p.pixels) <= 30 for p in got)  # α per image is the cap
-    assert all((p.pixels[:, 2] == c).all() for p in got)  # no class the val labels lack
-    # Global threshold: the 2 * 30 least uncertain class-c pixels over both images.
-    u_c = np.sort(np.concatenate([u[lab == c] for lab, u in rendered]))
-    threshold = u_c[min(59, u_c.size - 1)]
-    expected = [min(30, int(((lab == c) & (u <= threshold)).sum())) for lab, u in rendered]
-    assert np.abs(np.array([len(p.pixels) for p in got]) - expected).max() <= 2
+    u_c = np.sort(np.concatenate([u[lab == c] for lab, u in waypoints]))
+    u_own = np.sort(np.concatenate([u[lab == c] for lab, u in in_between]))
+    differs = False
+    # The tiny model is sure of itself: most rendered uncertainties are exactly 0, so only an α
+    # past the zeros (2 * 1700 of 4608 pixels) puts the threshold where the frames differ.
+    for alpha in (30, 1700):
+        got = render_pseudo_labels(runtime.sessions, env, area,
+                                   PseudoSpec("dist_align", alpha=alpha, beta=0.1, seed=0))
+        assert all((p.pixels[:, 2] == c).all() for p in got)  # no class the val labels lack
+        # The threshold: the (α * 2)-th least uncertain class-c pixel of the two waypoints.
+        assert u_c.size > 2 * alpha
+        threshold = u_c[2 * alpha - 1]
+        expected = [int(((lab == c) & (u <= threshold)).sum()) for lab, u in in_between]
+        assert [len(p.pixels) for p in got] == expected
+        if alpha == 30:
+            assert max(expected) > alpha  # what a cap at α per image would have cut
+        # Thresholds set over the in-between frames themselves would keep other counts.
+        own = [int(((lab == c) & (u <= u_own[2 * alpha - 1])).sum()) for lab, u in in_between]
+        differs |= own != expected
+    assert differs

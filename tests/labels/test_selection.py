@@ -254,7 +254,8 @@ def test_pseudo_strategies_pick_only_non_void_pixels(strategy: str) -> None:
     if strategy == "none":
         assert px.shape == (0, 2)
         return
-    assert len(px) == 150
+    # Dist-Align keeps every pixel under its threshold (here all observed ones), the rest α.
+    assert len(px) == (np.count_nonzero(labels) if strategy == "dist_align" else 150)
     assert (labels[tuple(px.T)] != 0).all()
 
 
