@@ -1,5 +1,5 @@
 # The paper's three claims on the CPU profile (160 px images, lite ERFNet, 3 missions), each
-# configuration on two synthetic worlds. 10 configurations x 2 worlds = 20 campaigns; the
+# configuration on two synthetic worlds. 11 configurations x 2 worlds = 22 campaigns; the
 # progress bar estimates the time left from the first runs. Resumable: run `ipp study
 # studies/quick.yaml` again after an interruption and only what is unfinished is flown.
 #
@@ -33,6 +33,13 @@ grids:
     planner: [frontier]
     alpha_per_400: [1000]
     fields: {loss: [eq3, joint]}
+  # The paper's own planner comparisons (Fig. 3 and 6): dense labels flown by each planner,
+  # and the full method by frontier against dense by coverage.
+  - name: "claim 3: dense labels, frontier vs coverage"
+    human_strategy: [dense]
+    pseudo_strategy: [none]
+    planner: [frontier, coverage]
+    alpha_per_400: [1000]
   - name: "claim 3: frontier vs coverage for the full method"
     human_strategy: [impurity_random]
     pseudo_strategy: [uncertainty_random]
