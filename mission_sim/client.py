@@ -262,6 +262,10 @@ class GroundStation:
         """Every annotator's quality figures (operator token): ``GET /labeling/annotators``."""
         return self._json_list("GET", "/labeling/annotators")
 
+    def queue_training_run(self, env_id: int) -> JSONObject:
+        """Re-train the area's model on every label so far (``POST .../training-runs``)."""
+        return self._json("POST", f"/environments/{env_id}/training-runs", idempotent=False)
+
     def get_training_run(self, run_id: int) -> JSONObject:
         return self._json("GET", f"/training-runs/{run_id}")
 
