@@ -1,5 +1,6 @@
 """A campaign: N missions over one area, each flown, annotated by the oracle and trained on,
-with the mIoU history collected after every re-training (the paper's experiment, DESIGN.md §2).
+with the mIoU history collected after every re-training (the paper's experiment,
+docs/design.md §2).
 
 Roles stay separate as in a real deployment: the operator token creates the area and reads
 the history, the vehicle token flies, the annotator tokens label.

@@ -1,4 +1,4 @@
-"""The simulated UAV: fly one mission against the ground station over REST (DESIGN.md §2).
+"""The simulated UAV: fly one mission against the ground station over REST (docs/design.md §2).
 
 The vehicle knows nothing about maps or planning; it captures, uploads, and asks where to go.
 """
@@ -40,7 +40,7 @@ PseudoStrategy = Literal["uncertainty_random", "random", "dist_align", "none"]
 class MissionSpec:
     """What the operator asks of a mission; sent as the body of ``POST .../missions``.
 
-    Defaults are the paper's configuration (DESIGN.md §6); ``None`` leaves a value to the
+    Defaults are the paper's configuration (docs/design.md §6); ``None`` leaves a value to the
     service (which scales α with the camera resolution, for instance)."""
 
     planner: Planner = "frontier"

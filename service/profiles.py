@@ -1,6 +1,6 @@
 """Named presets of the one run configuration: ``tiny`` (tests), ``quick`` (CPU demo), ``paper``.
 
-Every figure of the method (DESIGN.md §6) is a field here, so a profile is the whole
+Every figure of the method (docs/design.md §6) is a field here, so a profile is the whole
 experiment: world, camera, flight, model, selection and training. Profiles can be
 overridden field by field from the CLI or from a YAML/TOML file (:func:`load_profile`).
 """

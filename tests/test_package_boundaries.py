@@ -1,4 +1,4 @@
-"""The arrows between packages run one way (DESIGN.md §3): the service imports neither the
+"""The arrows between packages run one way (docs/design.md §3): the service imports neither the
 simulator nor the labelling API (they plug in through entry points), the simulator never
 imports the service (it talks REST and runs `ipp` commands), and the plugins compose into
 the application and the CLI; a plugin that is installed but broken fails loudly."""

@@ -1,4 +1,4 @@
-"""Evaluation (DESIGN.md §6): a confusion matrix over every test pixel, IoU per real class,
+"""Evaluation (docs/design.md §6): a confusion matrix over every test pixel, IoU per real class,
 mIoU over the classes present, and a bootstrap interval of the mIoU over the test images."""
 
 from __future__ import annotations

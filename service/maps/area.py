@@ -1,6 +1,6 @@
 """The per-area maps as the service holds them: built from stored frames with one model.
 
-Maps are derived state (DESIGN.md §2): they can always be rebuilt from the frames and a
+Maps are derived state (docs/design.md §2): they can always be rebuilt from the frames and a
 model version. The web server keeps one live :class:`AreaMap` per area and fuses frames
 as they arrive; the worker rebuilds maps after a re-training and stores a snapshot that
 the server adopts, so the server never has to run inference over every frame itself.

@@ -1,9 +1,9 @@
 """The perception pipeline: stored frames are fused into the live maps behind the uploads.
 
-An upload answers once its frame is committed (DESIGN.md §2); this pipeline then runs MC dropout
-on it and fuses it into its area's live map. One thread per area, woken through a queue of
-area ids; each wake-up fuses every frame newer than the live map's high-water mark, in frame id
-order, in batches of up to ``batch`` frames that share one MC-dropout call.
+An upload answers once its frame is committed (docs/design.md §2); this pipeline then runs MC
+dropout on it and fuses it into its area's live map. One thread per area, woken through a queue
+of area ids; each wake-up fuses every frame newer than the live map's high-water mark, in frame
+id order, in batches of up to ``batch`` frames that share one MC-dropout call.
 
 The database stays the source of truth. What is fused is the live map's high-water mark
 (:attr:`AreaMap.last_frame_id`): frames of an area are fused in id order, so "every frame up to

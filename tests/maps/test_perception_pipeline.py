@@ -1,6 +1,7 @@
-"""The perception pipeline behind the uploads (DESIGN.md §2), on real SQLite files: uploads answer
-once stored, frames are fused in id order by a thread per area, next-waypoint waits for them
-(or answers 202), a restart picks up what was not fused, and the threads end with the service."""
+"""The perception pipeline behind the uploads (docs/design.md §2), on real SQLite files:
+uploads answer once stored, frames are fused in id order by a thread per area, next-waypoint
+waits for them (or answers 202), a restart picks up what was not fused, and the threads end
+with the service."""
 
 from __future__ import annotations
 
