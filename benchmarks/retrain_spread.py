@@ -1,15 +1,17 @@
 """The spread of one re-training: a campaign's final labels re-trained from the pretrained
 checkpoint with other training seeds, as every campaign of a study re-trains.
 
-Run: PYTHONPATH=. python -m benchmarks.retrain_spread [--study studies/retrain-spread.yaml]
-         [--retrainings 3]
-Flies the study (its runs keep their data; finished runs are kept, as `ipp study` does), then
-for each run starts `ipp serve` on the run's own data and profile, queues ``--retrainings``
-training runs over REST one after another (a new job each, so a new training seed; the same
-labels, validation and test images; each from the pretrained checkpoint, IPP_RETRAIN_FROM's
-default) and prints each test mIoU beside the campaign's own last one, with the mean, the
-standard deviation and the range. The study's configuration has no pseudo labels, so the data
-of every re-training is exactly the campaign's last training data.
+Run, after `ipp study studies/quick.yaml` (whose runs keep their data):
+    PYTHONPATH=. python -m benchmarks.retrain_spread [--results results/quick]
+        [--config impurity_random+none--frontier--a1000--loss-eq3] [--retrainings 2]
+For each finished run of that configuration, starts `ipp serve` on the run's own data and
+profile and queues ``--retrainings`` training runs over REST one after another: a new job each,
+so a new training seed, on the same labels, validation and test images, each from the
+pretrained checkpoint (IPP_RETRAIN_FROM's default). Prints each test mIoU beside the
+campaign's own last one, with the mean, the standard deviation and the range, and the sd
+pooled over the runs. Take a configuration without pseudo labels: then the data of every
+re-training is exactly the campaign's last training data (a re-training rebuilds the maps,
+which would re-render pseudo labels).
 """
 
 from __future__ import annotations
@@ -17,8 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -69,20 +69,16 @@ def spread_of(run_dir: Path, retrainings: int) -> tuple[float, list[float]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--study", type=Path, default=Path("studies/retrain-spread.yaml"))
-    parser.add_argument("--retrainings", type=int, default=3)
+    parser.add_argument("--results", type=Path, default=Path("results/quick"))
+    parser.add_argument("--config", default="impurity_random+none--frontier--a1000--loss-eq3")
+    parser.add_argument("--retrainings", type=int, default=2)
     args = parser.parse_args()
     print_machine()
-    flown = subprocess.run(
-        [sys.executable, "-m", "service.cli", "study", str(args.study)], check=False
-    )
-    if flown.returncode != 0:
-        sys.exit(f"the study exited with {flown.returncode}")
-    from mission_sim.study.config import load_study_config
-
-    study = load_study_config(args.study)
     every = []
-    for run_dir in sorted((study.results_dir() / "runs").iterdir()):
+    for run_dir in sorted((args.results / "runs").glob(f"{args.config}--*")):
+        if not (run_dir / "done.json").exists() or not (run_dir / "data").is_dir():
+            print(f"{run_dir.name}: not finished, or its data was not kept; skipped")
+            continue
         print(f"{run_dir.name}:", flush=True)
         last, scores = spread_of(run_dir, args.retrainings)
         values = [last, *scores]
@@ -95,7 +91,7 @@ def main() -> None:
         )
     if len(every) > 1:
         pooled = statistics.mean(statistics.variance(v) for v in every) ** 0.5
-        print(f"pooled sd over {len(every)} campaigns: {100 * pooled:.1f} points", flush=True)
+        print(f"sd pooled over {len(every)} campaigns: {100 * pooled:.1f} points", flush=True)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,10 @@ profile: quick
 missions: 3
 world_seeds: [7, 8]
 repeats: 1
+# Each run keeps its database, checkpoints and world (about 160 MB a run), so that the
+# pseudo labels and the re-training spread can be measured on the study's own runs
+# (benchmarks/pseudo_label_accuracy.py, benchmarks/retrain_spread.py).
+keep_data: true
 grids:
   - name: "claim 1: targeted sparse human labels vs random and dense (Fig. 3, Table I)"
     human_strategy: [dense, random, impurity_random]
