@@ -52,7 +52,6 @@ def activate_model_version(
         env,
         model_version_id,
         principal_id=who.id,
-        max_attempts=runtime.settings.job_max_attempts,
     )
     (row,) = activation_rows(session, env.id, activation_id=activation.id)
     return row

@@ -11,8 +11,15 @@ from sqlalchemy.orm import Session
 from service.core.errors import Conflict
 from service.core.events import JOB_FINAL, record_job, record_job_by_id, record_mission_status
 from service.core.models import Job, LabelTask, Mission, utcnow
+from service.core.settings import Settings
 
 ACTIVE = ("queued", "running")
+
+
+def configured_attempts() -> int:
+    """How often a job is tried: IPP_JOB_MAX_ATTEMPTS, read here for every path that queues
+    one (requests, the worker's follow-up jobs, the CLI), so no caller can forget it."""
+    return Settings().job_max_attempts
 
 
 def enqueue(
@@ -22,7 +29,6 @@ def enqueue(
     environment_id: int,
     mission_id: int | None = None,
     payload: dict[str, Any] | None = None,
-    max_attempts: int = 3,
 ) -> Job:
     job = Job(
         kind=kind,
@@ -30,7 +36,7 @@ def enqueue(
         mission_id=mission_id,
         status="queued",
         payload=payload or {},
-        max_attempts=max_attempts,
+        max_attempts=configured_attempts(),
         progress={},
         result={},
     )
@@ -48,9 +54,7 @@ def active_training(session: Session, environment_id: int) -> Job | None:
     )
 
 
-def enqueue_training(
-    session: Session, *, environment_id: int, mission_id: int | None, max_attempts: int = 3
-) -> Job:
+def enqueue_training(session: Session, *, environment_id: int, mission_id: int | None) -> Job:
     """Queue a re-training of the area; 409 if one is queued or running already."""
     existing = active_training(session, environment_id)
     if existing is not None:
@@ -58,16 +62,10 @@ def enqueue_training(
             f"Training run {existing.id} of environment {environment_id} is "
             f"{existing.status} already."
         )
-    return enqueue(
-        session,
-        kind="train",
-        environment_id=environment_id,
-        mission_id=mission_id,
-        max_attempts=max_attempts,
-    )
+    return enqueue(session, kind="train", environment_id=environment_id, mission_id=mission_id)
 
 
-def mission_labels_done(session: Session, mission: Mission, *, max_attempts: int = 3) -> Job | None:
+def mission_labels_done(session: Session, mission: Mission) -> Job | None:
     """Call in the transaction that finished one of the mission's tasks. When every task is
     done and the mission is still 'labelling', it moves to 'training' and its training run
     is queued — exactly once, because the status change and the check happen under the
@@ -87,11 +85,7 @@ def mission_labels_done(session: Session, mission: Mission, *, max_attempts: int
     if active_training(session, mission.environment_id) is not None:
         return None  # a hand-queued run will include these labels
     return enqueue(
-        session,
-        kind="train",
-        environment_id=mission.environment_id,
-        mission_id=mission.id,
-        max_attempts=max_attempts,
+        session, kind="train", environment_id=mission.environment_id, mission_id=mission.id
     )
 
 

@@ -149,7 +149,6 @@ def run_train(run: JobRun) -> dict[str, Any]:
             environment_id=env.id,
             mission_id=job.mission_id,
             payload={"model_version_id": row.id},
-            max_attempts=settings.job_max_attempts,
         )
 
     labels = LabelsUsed(human_pixels, pseudo_pixels, len(humans), len(pseudos))

@@ -76,7 +76,6 @@ def activate_version(
     model_version_id: int,
     *,
     principal_id: int,
-    max_attempts: int,
 ) -> ModelActivation:
     """Make a stored version of ``env`` (locked by the caller) its current model: an
     earlier one is a rollback, a later one is ``activate``. Queues the ``rebuild_maps`` job
@@ -121,7 +120,6 @@ def activate_version(
         environment_id=env.id,
         mission_id=None,
         payload={"model_version_id": version.id, "activation_id": activation.id},
-        max_attempts=max_attempts,
     )
     activation.job_id = rebuild.id
     env.current_model_id = version.id

@@ -157,7 +157,7 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
             queries=int(n_queries),
         )
         # Records mission.status 'training' itself when no task is open (all empty).
-        mission_labels_done(session, mission, max_attempts=runtime.settings.job_max_attempts)
+        mission_labels_done(session, mission)
 
 
 def _claim(runtime: Runtime, mission_id: int) -> _Claim:

@@ -294,8 +294,9 @@ def test_ipp_history_lists_rollbacks_between_the_missions(
 
 
 def test_the_rebuild_of_an_activation_leaves_a_training_mission_training(
-    db_sessions: sessionmaker[Session], settings: Settings
+    db_sessions: sessionmaker[Session], settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setenv("IPP_JOB_MAX_ATTEMPTS", "1")
     """The rebuild a rollback queues fuses every frame with the activated model and writes
     its snapshot, but does not end the newest mission's training (only the rebuild after a
     training finishes the mission it trained on)."""
@@ -313,7 +314,7 @@ def test_the_rebuild_of_an_activation_leaves_a_training_mission_training(
         assert env is not None
         who = session.scalars(select(Principal)).first()
         assert who is not None
-        activation = activate_version(session, env, ids[0], principal_id=who.id, max_attempts=1)
+        activation = activate_version(session, env, ids[0], principal_id=who.id)
         session.commit()
         job = session.get(Job, activation.job_id)
         assert job is not None

@@ -146,9 +146,12 @@ def test_postgres_never_passes_an_id_still_in_flight_and_passes_a_rolled_back_on
             conn.execute(delete(Event).where(Event.environment_id.is_(None)))
 
 
-def test_the_queue_tells_each_job_transition(db_session: Session) -> None:
+def test_the_queue_tells_each_job_transition(
+    db_session: Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("IPP_JOB_MAX_ATTEMPTS", "2")
     env_id = area(db_session, "a")
-    stale = queue.enqueue(db_session, kind="train", environment_id=env_id, max_attempts=2)
+    stale = queue.enqueue(db_session, kind="train", environment_id=env_id)
     for attempt in (1, 2):
         claimed = queue.claim(db_session, worker=f"w{attempt}")
         assert claimed is not None

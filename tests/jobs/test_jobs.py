@@ -37,9 +37,12 @@ def test_claim_is_exclusive_and_oldest_first(db_session: Session) -> None:
     assert queue.claim(db_session, worker="c") is None
 
 
-def test_stale_job_is_requeued_then_fails_after_its_attempts(db_session: Session) -> None:
+def test_stale_job_is_requeued_then_fails_after_its_attempts(
+    db_session: Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("IPP_JOB_MAX_ATTEMPTS", "2")
     seeded = seed_labelled_area(db_session, frames=1, queries=5)
-    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id, max_attempts=2)
+    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id)
     for attempt in (1, 2):
         claimed = queue.claim(db_session, worker=f"w{attempt}")
         assert claimed is not None and claimed.attempts == attempt
@@ -154,12 +157,13 @@ def test_train_evaluate_promote_rebuild(file_settings: Settings,
 
 @pytest.mark.slow
 def test_failing_job_records_error_and_keeps_the_model(
-    file_settings: Settings, file_sessions: sessionmaker[Session]
+    file_settings: Settings, file_sessions: sessionmaker[Session], monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setenv("IPP_JOB_MAX_ATTEMPTS", "1")  # one try: the failure is final
     with unit_of_work(file_sessions) as session:
         seeded = seed_labelled_area(session, queries=0)  # nothing labelled: fit must refuse
         job = queue.enqueue(session, kind="train", environment_id=seeded.env_id,
-                            mission_id=seeded.mission_id, max_attempts=1)
+                            mission_id=seeded.mission_id)
     Worker(file_settings).run(max_jobs=1)
     with file_sessions() as session:
         failed = session.get(Job, job.id)
