@@ -5,7 +5,7 @@ planner (Eq. 2) in ``frontier``, the coverage and random baselines in ``baseline
 """
 
 from service.missions.baselines import coverage_waypoints, random_waypoint, start_pose_rc
-from service.missions.flight import PlanResult, flight_time, max_hop_distance
+from service.missions.flight_time import PlanResult, flight_time, max_hop_distance
 from service.missions.frontier import frontier_candidates, information_scores, plan_next_waypoint
 
 __all__ = [

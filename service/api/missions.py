@@ -30,7 +30,7 @@ from service.core.schemas import (
     Pose,
 )
 from service.labels import after_flight as labels
-from service.missions import flights as missions
+from service.missions import service as missions
 from service.runtime import Runtime
 
 router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)

@@ -30,10 +30,6 @@ def area_shape(env: Environment) -> tuple[int, int]:
     return round(env.height_m / env.resolution_m), round(env.width_m / env.resolution_m)
 
 
-def waypoint_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
-    return int(y / env.resolution_m), int(x / env.resolution_m)
-
-
 @dataclass
 class AreaMap:
     """One area's live maps, the model version they were made with, and what they hold."""

@@ -100,6 +100,14 @@ def footprint_center_xy(
     return (col + offset) * resolution_m, (row + offset) * resolution_m
 
 
+def pose_cell(x: float, y: float, resolution_m: float) -> tuple[int, int]:
+    """The cell (row, col) that a metric position (x, y) lies in (README, Conventions): a point
+    on a cell edge belongs to the cell that starts there. One millionth of a cell of slack
+    absorbs the float error of positions made from cells (x = col * resolution_m), so this is
+    the inverse of :func:`footprint_center_xy` for either footprint parity."""
+    return math.floor(y / resolution_m + 1e-6), math.floor(x / resolution_m + 1e-6)
+
+
 def _clip_window(
     window: Window, height: int, width: int
 ) -> tuple[tuple[slice, slice], tuple[slice, slice]] | None:

@@ -12,6 +12,7 @@ from service.core.lookup import get_environment
 from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.maps import render as map_render
 from service.maps.area import AreaMap, area_from_snapshot
+from service.maps.semantic_map import pose_cell
 
 if TYPE_CHECKING:  # the runtime holds these rooms; only its type is needed here
     from service.runtime import Runtime
@@ -36,9 +37,7 @@ def _paths(
         rows = session.execute(query).all()
     paths: dict[int, list[tuple[int, int]]] = {}
     for mission_id, x, y in rows:
-        paths.setdefault(mission_id, []).append(
-            (round(y / env.resolution_m), round(x / env.resolution_m))
-        )
+        paths.setdefault(mission_id, []).append(pose_cell(x, y, env.resolution_m))
     return list(paths.values())
 
 

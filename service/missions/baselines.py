@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from service.missions.flight import PlanResult, check_dynamics, flight_times, max_hop_distance
+from service.missions.flight_time import PlanResult, check_dynamics, flight_times, max_hop_distance
 
 _MAX_ENUMERATE = 1 << 20  # random_waypoint enumerates reachable cells exactly below this
 

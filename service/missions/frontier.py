@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 from service.maps.score_tables import TILE as _TILE
 from service.maps.score_tables import ScoreTables, active_tiles
-from service.missions.flight import PlanResult, check_dynamics, flight_times
+from service.missions.flight_time import PlanResult, check_dynamics, flight_times
 
 _TIE_RTOL = 1e-9  # scores this close (relative to the sums involved) count as ties
 

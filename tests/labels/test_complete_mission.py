@@ -161,7 +161,7 @@ def test_a_completing_mission_is_refused_until_its_claim_is_stale(
 def test_a_new_mission_waits_for_the_completion(runtime: Runtime, mission_id: int) -> None:
     from service.core.lookup import get_environment
     from service.core.schemas import MissionCreate
-    from service.missions.flights import create_mission
+    from service.missions.service import create_mission
 
     with unit_of_work(runtime.sessions) as session:
         session.execute(update(Mission).where(Mission.id == mission_id)

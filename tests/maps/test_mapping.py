@@ -23,6 +23,7 @@ from service.maps.semantic_map import (
     centred_window,
     footprint_center_xy,
     footprint_window,
+    pose_cell,
 )
 
 K = 3
@@ -378,3 +379,23 @@ def test_int16_snapshots_are_read_at_the_new_scale(version: int) -> None:
                         evidence=np.zeros((3, 1, 1), np.int16))
     with pytest.raises(ValueError, match="unsupported"):
         SemanticMap.from_npz_bytes(wrong.getvalue())
+
+
+@given(
+    row=st.integers(0, 5000),
+    col=st.integers(0, 5000),
+    side=st.integers(1, 401),
+    res=st.sampled_from([0.05, 0.15, 0.3, 0.6, 1.0]),
+)
+def test_pose_cell_inverts_the_footprint_centre_and_owns_its_edges(
+    row: int, col: int, side: int, res: float
+) -> None:
+    # The one rule from a metric position to a cell: the planner's poses come back to their
+    # cell for either footprint parity, and a point on a cell edge belongs to the cell that
+    # starts there, a point just before it to the one before.
+    x, y = footprint_center_xy(row, col, side, res)
+    assert pose_cell(x, y, res) == (row, col)
+    assert pose_cell(col * res, row * res, res) == (row, col)
+    assert pose_cell((col + 0.999) * res, (row + 0.999) * res, res) == (row, col)
+    if row and col:
+        assert pose_cell((col - 1e-3) * res, (row - 1e-3) * res, res) == (row - 1, col - 1)

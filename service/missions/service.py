@@ -16,8 +16,8 @@ from service.core.images import PngInfo
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, from_row, scale_alpha
 from service.maps.area import AreaMap, area_shape
-from service.maps.semantic_map import footprint_center_xy, footprint_window
-from service.missions import baselines, flight, frontier
+from service.maps.semantic_map import footprint_center_xy, footprint_window, pose_cell
+from service.missions import baselines, flight_time, frontier
 
 
 def fly_as(session: Session, mission: Mission, who: Principal) -> None:
@@ -52,8 +52,8 @@ def rc_to_xy(env: Environment, row: int, col: int, side: int) -> tuple[float, fl
 
 
 def pose_rc(env: Environment, x: float, y: float) -> tuple[int, int]:
-    """The planner cell of a pose made by :func:`rc_to_xy` (inverse for either parity)."""
-    return math.floor(y / env.resolution_m + 1e-6), math.floor(x / env.resolution_m + 1e-6)
+    """The planner cell of a pose (the inverse of :func:`rc_to_xy` for either parity)."""
+    return pose_cell(x, y, env.resolution_m)
 
 
 def create_mission(
@@ -298,7 +298,7 @@ def next_waypoint(
     side = footprint_cells(env, mission.altitude_m, mission.half_fov_deg)
     current = pose_rc(env, mission.pose_x, mission.pose_y)
     rng = np.random.default_rng([mission.seed, mission.id, len(mission.waypoints)])
-    result: flight.PlanResult | None
+    result: flight_time.PlanResult | None
     with area.lock:
         if mission.planner == "frontier":
             known = area.observed()
@@ -370,7 +370,7 @@ def _next_coverage(
     current: tuple[int, int],
     budget_left: float,
     lane_spacings_m: Sequence[float] | None,
-) -> flight.PlanResult | None:
+) -> flight_time.PlanResult | None:
     # A mission's own lane spacing wins; otherwise spacing and orientation follow the mission's
     # index in its area (not its seed: a campaign seeds each mission differently).
     if mission.lane_spacing_m:
@@ -392,7 +392,7 @@ def _next_coverage(
         return None
     row, col = path[index]
     distance = math.hypot(row - current[0], col - current[1]) * env.resolution_m
-    eta = flight.flight_time(distance, mission.v_max, mission.a_max)
+    eta = flight_time.flight_time(distance, mission.v_max, mission.a_max)
     if eta > budget_left:
         return None
-    return flight.PlanResult(row=int(row), col=int(col), score=0.0, eta_s=eta)
+    return flight_time.PlanResult(row=int(row), col=int(col), score=0.0, eta_s=eta)
