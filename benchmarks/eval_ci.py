@@ -23,7 +23,8 @@ import torch
 
 from benchmarks.world_learnability import crops
 from mission_sim.world import generate_world
-from service.learning.train import TrainConfig, evaluate, fit
+from service.learning.evaluation import evaluate
+from service.learning.train import TrainConfig, fit
 
 
 def main() -> None:

@@ -20,7 +20,8 @@ import numpy as np
 from benchmarks.world import colour_only_miou
 from mission_sim.world import World, generate_world
 from service.learning.data import LabelledImage
-from service.learning.train import TrainConfig, evaluate, fit
+from service.learning.evaluation import evaluate
+from service.learning.train import TrainConfig, fit
 
 
 def crops(world: World, n: int, px: int, cols: tuple[int, int], seed: int) -> list[LabelledImage]:

@@ -2,7 +2,7 @@
 
 Rich draws a progress display only on a terminal; written to a file or a pipe (a log, CI,
 ``nohup``) it shows the bars once, when they stop, so a 30-minute pretraining printed nothing
-until it ended (issue 12, item 5). :class:`Progress` keeps rich's display on a terminal and
+until it ended. :class:`Progress` keeps rich's display on a terminal and
 elsewhere prints each task's state as one plain line: on its first update, at most every
 ``every_s`` seconds after that, and once when it completes (or, unfinished, when the display
 stops), and leaves out rich's final drawing of the bars, which an 80-column file truncates.

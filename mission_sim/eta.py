@@ -12,9 +12,9 @@ from rich.console import Console
 from mission_sim.campaign import CampaignRow
 
 # Before any mission has finished, one mission (flight, fusion, re-training, evaluation) is
-# priced in pretraining steps: 6 per re-training epoch plus 25, fitted to two runs (25 epochs:
-# a mission took about 180 pretraining steps' time, issue 12's first slow-machine run; 6
-# epochs: about 60, the machine-scaled run of 16 Dec 2026). Measured missions replace it.
+# priced in pretraining steps: 6 per re-training epoch plus 25, fitted to two demo runs (25
+# epochs: a mission took about 180 pretraining steps' time; 6 epochs: about 60). Measured
+# missions replace it.
 STEPS_PER_EPOCH_PRIOR = 6.0
 STEPS_PER_MISSION_PRIOR = 25.0
 

@@ -52,13 +52,6 @@ class OracleStats:
         self.per_annotator[annotator] = self.per_annotator.get(annotator, 0) + other.tasks
 
 
-@dataclass(frozen=True)
-class _FrameView:
-    pose: Pose
-    camera_px: int
-    half_fov_deg: float
-
-
 def answer_labels(
     truth: U8,
     *,

@@ -1,7 +1,8 @@
-"""Stable import path of the label selection (``service.selection.region_impurity`` and friends).
-
-The code lives in :mod:`service.labels.selection` (Eq. 4 and the pseudo-label strategies).
+"""Stable import path of two label-selection functions (``service.selection.region_impurity``
+and ``service.selection.sample_top_share``), kept for code written against it. The selection
+lives in :mod:`service.labels.selection` (Eq. 4 and the pseudo-label strategies).
 """
 
-from service.labels.selection import *  # noqa: F403  (this module is only the old path)
-from service.labels.selection import __all__ as __all__
+from service.labels.selection import region_impurity, sample_top_share
+
+__all__ = ["region_impurity", "sample_top_share"]

@@ -87,8 +87,8 @@ def keep_freed_memory() -> bool:
     kernel, for a job's process, which lives for one fit or evaluation. By default glibc trims
     the heap's free top above twice its (dynamic) mmap threshold, so each training step's
     activations, freed after the backward pass, came back as fresh zeroed pages at the next
-    forward: 2-3 M page faults and 5.5-10 s of system time in a 50-s fit of lite 400² b2,
-    where this leaves under 0.1 M and 0.2 s (2026-12-18, issue 12 item 6). The process keeps
+    forward: millions of page faults and seconds of system time in a fit of under a minute,
+    where this leaves almost none (benchmarks/lightning_overhead.py). The process keeps
     its high-water mark until it ends. True where glibc took both settings; False elsewhere."""
     if not sys.platform.startswith("linux"):
         return False

@@ -18,7 +18,7 @@ from service.core.models import Environment, Evaluation, Job, ModelActivation, M
 from service.core.queue import enqueue
 from service.core.settings import Settings
 from service.learning.data import LabelledImage
-from service.learning.train import EvalResult, evaluate
+from service.learning.evaluation import EvalResult, evaluate
 from service.profiles import Profile
 
 Progress = Callable[[dict[str, Any]], None]

@@ -225,7 +225,7 @@ class SegmentationModule(L.LightningModule):
         self.log(f"{stage}/miou", miou)
         if stage == "val" and not self.trainer.sanity_checking:
             # Mean of the last k validations: selecting on one noisy epoch of a few val images
-            # picks lucky spikes (issue 10, variance).
+            # picks lucky spikes.
             self._val_history.append(float(miou))
             recent = self._val_history[-self.val_smoothing :]
             self.log("val/miou_smooth", sum(recent) / len(recent))

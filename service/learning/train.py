@@ -1,7 +1,7 @@
-"""Fit, pretrain and evaluate: labelled images in, best checkpoint and metrics out.
+"""Fit and pretrain: labelled images in, the best checkpoint out.
 
 ``fit`` runs a Lightning ``Trainer`` (best checkpoint and early stopping on ``val/miou``);
-``evaluate`` is a plain deterministic loop (eval mode, no MC dropout) over a confusion matrix.
+evaluation lives in :mod:`service.learning.evaluation`.
 A multi-device strategy re-executes the calling script (DDP), so run ``fit`` with several
 devices from its own process, never inside the web server.
 """
@@ -27,23 +27,13 @@ from service.learning.data import (
     LabelledImage,
     SegmentationDataModule,
 )
-from service.learning.evaluation import (
-    EvalResult,
-    bootstrap_miou_ci,
-    evaluate,
-    metrics_from_confusion,
-)
 from service.learning.module import LossMode, SegmentationModule
 
 __all__ = [
-    "EvalResult",
     "FitResult",
     "TrainConfig",
-    "bootstrap_miou_ci",
-    "evaluate",
     "fit",
     "mc_dropout_weight_decay",
-    "metrics_from_confusion",
     "pretrain",
 ]
 

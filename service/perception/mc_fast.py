@@ -242,12 +242,10 @@ def _get_plan(model: ERFNet, dtype: torch.dtype) -> _Plan:
 Generators = torch.Generator | list[torch.Generator] | None
 
 # Samples per batched call: as many as keep (samples x images x cells at the first dropout's
-# resolution) under this. Measured on a quiet 2-core machine (full ERFNet 400², T = 8,
-# `benchmarks/perception.py --floor-only --sweep`, 2026-12-16), against the batch-8 floor:
-# 1 / 2 / 4 / 8 samples per call 0.81 / 0.78 / 0.85 / 0.98x on 2 threads and
-# 0.82 / 0.80 / 0.89 / 1.00x on 1 — so 2 samples of a 400² frame (100 x 100 cells there) a
-# call on both; every sample of a frame up to 200² at once (a loop of small calls cost 2.3x
-# the batch at 64², 1.4x at 200²).
+# resolution) under this: 2 samples of a 400² frame (100 x 100 cells there) a call, every
+# sample of a frame up to 200² at once. Fewer per call leaves the cores idle between small
+# calls, more spill the caches; `benchmarks/perception.py --floor-only --sweep` measures the
+# choice against the batched floor (benchmarks/README.md has the figures).
 _SAMPLE_PIXELS = 2 * 100 * 100
 
 

@@ -11,8 +11,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from service.learning.evaluation import bootstrap_miou_ci, evaluate, metrics_from_confusion
 from service.learning.module import SegmentationModule
-from service.learning.train import bootstrap_miou_ci, evaluate, metrics_from_confusion
 from tests.learning.test_learning import grid_image
 
 
@@ -90,8 +90,8 @@ def test_evaluate_keeps_per_image_confusions_and_reports_an_interval() -> None:
 def test_the_history_row_carries_the_interval(client, operator, db_session) -> None:  # type: ignore[no-untyped-def]
     from service.core.models import Environment, ModelVersion
     from service.jobs.versions import evaluation_row
+    from service.learning.evaluation import EvalResult
     from service.learning.history import rows
-    from service.learning.train import EvalResult
     from tests.helpers import TINY_ENV
 
     env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]

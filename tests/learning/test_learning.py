@@ -20,6 +20,7 @@ from service.learning.data import (
     dihedral,
     pseudo_share,
 )
+from service.learning.evaluation import evaluate, metrics_from_confusion
 from service.learning.module import (
     HUMAN,
     PSEUDO,
@@ -30,10 +31,8 @@ from service.learning.module import (
 from service.learning.train import (
     TrainConfig,
     _load_net_weights,
-    evaluate,
     fit,
     mc_dropout_weight_decay,
-    metrics_from_confusion,
 )
 
 # Class colours (index = class id, 0 = void); the toy task maps colour → class.

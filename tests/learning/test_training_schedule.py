@@ -139,7 +139,7 @@ def test_images_resize_to_the_reference_width_with_nearest_labels() -> None:
 
 def test_an_evaluation_row_stores_the_interval() -> None:
     from service.jobs.versions import evaluation_row
-    from service.learning.train import EvalResult
+    from service.learning.evaluation import EvalResult
 
     conf = np.zeros((3, 3, 3), np.int64)
     conf[:, 1, 1], conf[:, 2, 2], conf[:, 2, 1] = 5, 4, 1

@@ -9,17 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.maps.semantic_map import footprint_center_xy, footprint_window
-from service.planning import (
-    PlanResult,
-    coverage_waypoints,
-    flight_time,
-    frontier_candidates,
-    information_scores,
-    max_hop_distance,
-    plan_next_waypoint,
-    random_waypoint,
-    start_pose_rc,
-)
+from service.missions.baselines import coverage_waypoints, random_waypoint, start_pose_rc
+from service.missions.flight_time import PlanResult, flight_time, max_hop_distance
+from service.missions.frontier import frontier_candidates, information_scores, plan_next_waypoint
 
 # -- flight time ------------------------------------------------------------------------------
 
