@@ -73,7 +73,7 @@ def steps(progress_db: Path | None) -> list[Step]:
                 [py, "benchmarks/ingest.py", "--frames", "400", "--clients", "4",
                  "--perception", "off"],
                 # Control: the same on a database in tmpfs, no disk and no filesystem journal
-                # under the commits (the closed-loop tail is ext4's: benchmarks/README.md).
+                # under the commits (the closed-loop tail is ext4's: benchmarks/HISTORY.md).
                 ["env", "TMPDIR=/dev/shm", py, "benchmarks/ingest.py", "--frames", "400",
                  "--clients", "4", "--perception", "off"],
                 [py, "benchmarks/ingest.py", "--frames", "200", "--clients", "4",

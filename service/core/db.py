@@ -39,7 +39,7 @@ _HOLDS_WRITER = "ipp_holds_writer"
 
 # Pages (4 KiB) the WAL may grow by before the connection that commits checkpoints it, inside
 # its own transaction's time: SQLite's default of 1000 is every dozen 325-KiB frames, the upload
-# p99 (46 ms against 20 ms without it, benchmarks/README.md). The service checkpoints in the
+# p99 (46 ms against 20 ms without it, benchmarks/HISTORY.md). The service checkpoints in the
 # background (WalCheckpointer) long before this; it stays as the net for processes without one
 # (jobs, the CLI) and for a checkpointer that falls behind.
 WAL_AUTOCHECKPOINT_PAGES = 10_000
