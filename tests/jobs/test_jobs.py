@@ -208,9 +208,18 @@ def test_worker_killed_mid_run_is_retried_by_another(
 def test_training_seed_follows_the_mission_seed_and_the_job() -> None:
     """Repeats of a campaign reuse job ids (a fresh database each); their re-trainings must
     still draw differently, and one job of one mission always the same."""
+    import os
+    import subprocess
+    import sys
+
     from service.jobs.tasks import training_seed
 
-    assert training_seed(2, 0) == training_seed(2, 0)
+    # The same in another process with another hash seed: a rerun of the job (another worker,
+    # after a restart) trains with the same seed.
+    probe = "from service.jobs.tasks import training_seed; print(training_seed(2, 0))"
+    other = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                           check=True, env={**os.environ, "PYTHONHASHSEED": "12345"})
+    assert int(other.stdout) == training_seed(2, 0)
     assert len({training_seed(2, s) for s in (0, 1000, 2000)}) == 3
     assert len({training_seed(j, 0) for j in (2, 5, 8)}) == 3
     assert all(0 <= training_seed(j, s) < 2**31 for j in (1, 99) for s in (0, 7))
