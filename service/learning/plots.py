@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service.core.schemas import HistoryRow
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def mission_axis(rows: Sequence[HistoryRow]) -> list[int]:
@@ -15,6 +19,18 @@ def mission_axis(rows: Sequence[HistoryRow]) -> list[int]:
 
 
 def plot_history(rows: Sequence[HistoryRow], out: Path) -> None:
+    """Write :func:`history_figure` of ``rows`` to ``out`` (PNG)."""
+    import matplotlib.pyplot as plt
+
+    fig = history_figure(rows)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def history_figure(rows: Sequence[HistoryRow]) -> Figure:
+    """mIoU [%] against the mission (0 = pretrained) and against the labelled pixels the model
+    trained on (human, and human + pseudo), one point per row."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -40,6 +56,4 @@ def plot_history(rows: Sequence[HistoryRow], out: Path) -> None:
     by_pixels.legend()
     by_pixels.grid(alpha=0.3)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    return fig
