@@ -1,6 +1,6 @@
 """The operator CLI: ``ipp serve | watch | worker | db upgrade | token create|list|revoke |
-pretrain | history | profile show``, plus the commands of installed plugins (``ipp.commands``
-entry points)."""
+pretrain | history | profile show | settings``, plus the commands of installed plugins
+(``ipp.commands`` entry points)."""
 
 from __future__ import annotations
 
@@ -60,10 +60,13 @@ def serve(
     from service.app import Server, create_app
     from service.core.processes import watch_parent
     from service.jobs.supervisor import WorkerSupervisor
+    from service.profiles import machine_settings
 
     settings = _settings()
     updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
-    settings = settings.model_copy(update=updates)
+    # Measured once here (where the profile scales to the machine) and handed to the worker
+    # and its jobs with the other settings.
+    settings = machine_settings(settings.model_copy(update=updates))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     application = create_app(settings)
     server = Server(
@@ -426,6 +429,15 @@ def profile_show(
         raise typer.Exit(2) from None
     derived = {"altitude_m": chosen.altitude_m, "alpha": chosen.alpha}
     print(json.dumps({"profile": chosen.model_dump(mode="json"), **derived}, indent=2))
+
+
+@app.command("settings")
+def settings_command() -> None:
+    """Print every IPP_ setting as a Markdown table: its variable, default and what it sets
+    (the README's table)."""
+    from service.core.settings_doc import settings_table
+
+    print(settings_table(), end="")
 
 
 def _add_plugin_commands() -> None:

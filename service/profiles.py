@@ -231,12 +231,33 @@ def scaled_to_machine(profile: Profile, gflops: float) -> Profile:
     )
 
 
+def _machine_gflops(settings: Settings) -> float:
+    """The setting ``machine_gflops``, else this machine's figure measured now (once a process)."""
+    if settings.machine_gflops is not None:
+        return settings.machine_gflops
+    from service.perception.hardware import fp32_gflops  # torch: only where it is needed
+
+    return fp32_gflops()
+
+
 def settings_profile(settings: Settings) -> Profile:
-    """The profile a service or worker runs with: the preset, updated from its file, with its
-    budgets scaled to this machine's measured fp32 GFLOP/s (profiles with a reference only)."""
+    """The profile a service or job runs with: the preset, updated from its file, with its
+    budgets scaled to this machine's fp32 GFLOP/s (profiles with a reference only): the
+    setting ``machine_gflops`` where given, else measured."""
     profile = load_profile(settings.profile, file=settings.profile_file)
     if profile.reference_gflops is None:
         return profile
-    from service.perception.hardware import fp32_gflops  # torch: only where it is needed
+    return scaled_to_machine(profile, _machine_gflops(settings))
 
-    return scaled_to_machine(profile, fp32_gflops())
+
+def machine_settings(settings: Settings) -> Settings:
+    """``settings`` with ``machine_gflops`` filled in (measured now, once a process, where it is
+    unset) when the profile scales its budgets to the machine; unchanged otherwise. A process
+    hands these to its children (``as_env()``), so that its worker and job processes size
+    their budgets by the same figure, without measuring again."""
+    if settings.machine_gflops is not None:
+        return settings
+    profile = load_profile(settings.profile, file=settings.profile_file)
+    if profile.reference_gflops is None:
+        return settings
+    return settings.model_copy(update={"machine_gflops": _machine_gflops(settings)})

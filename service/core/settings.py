@@ -18,19 +18,44 @@ class Settings(BaseSettings):
 
     data_dir: Path = Field(
         default=Path("data"),
-        description="Where the SQLite file, checkpoints and training logs live.",
+        description="Where the SQLite file, checkpoints and training logs live (a relative "
+        "path: from the working directory).",
     )
     database_url: str | None = Field(
-        default=None, description="SQLAlchemy URL; a SQLite file in data_dir when unset."
+        default=None,
+        description="SQLAlchemy URL, e.g. `postgresql+psycopg://user:pw@host/db`; unset: the "
+        "SQLite file `ipp.sqlite3` in the data dir.",
     )
-    host: str = "127.0.0.1"
-    port: int = Field(default=8000, ge=0, le=65535)
-    profile: ProfileName = "quick"
+    host: str = Field(
+        default="127.0.0.1",
+        description="The address `ipp serve` binds (`--host` overrides it); the CLI's "
+        "client commands call `http://host:port` unless given `--url`.",
+    )
+    port: int = Field(
+        default=8000, ge=0, le=65535, description="The port `ipp serve` listens on (`--port`)."
+    )
+    profile: ProfileName = Field(
+        default="quick",
+        description="The run configuration's preset (`service/profiles.py`); "
+        "`ipp profile show` prints its fields.",
+    )
     profile_file: Path | None = Field(
         default=None, description="YAML/TOML/JSON of profile fields overriding the preset."
     )
+    machine_gflops: float | None = Field(
+        default=None,
+        description="This machine's fp32 matmul GFLOP/s over all threads, by which a profile "
+        "with a `reference_gflops` (quick) scales its training budgets. Unset (or not a "
+        "positive number): measured (1 s) by the process that needs it; `ipp serve` and a job "
+        "pass their figure on to their worker and job processes.",
+    )
 
-    max_upload_bytes: int = Field(default=20 * 1024 * 1024, gt=0)
+    max_upload_bytes: int = Field(
+        default=20 * 1024 * 1024,
+        gt=0,
+        description="The largest request body; a larger one is refused with 413 (by its "
+        "Content-Length, else while it streams in).",
+    )
     max_image_pixels: int = Field(
         default=4096 * 4096,
         gt=0,
@@ -50,8 +75,18 @@ class Settings(BaseSettings):
         description="The live maps kept in memory, least recently used dropped first "
         "(a dropped area is rebuilt from its snapshot and frames when asked for).",
     )
-    lease_ttl_s: float = Field(default=600.0, gt=0)
-    sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
+    lease_ttl_s: float = Field(
+        default=600.0,
+        gt=0,
+        description="How long an annotator holds a leased labelling task; every answer "
+        "renews the lease, an expired one lets the task go to someone else.",
+    )
+    sqlite_busy_timeout_ms: int = Field(
+        default=30_000,
+        ge=0,
+        description="SQLite: how long a connection waits for another's write lock before "
+        "failing with 'database is locked'.",
+    )
     sqlite_checkpoint_interval_s: float = Field(
         default=1.0,
         ge=0,
@@ -87,10 +122,27 @@ class Settings(BaseSettings):
     embedded_worker: bool = Field(
         default=True, description="`ipp serve` starts one job worker process beside the server."
     )
-    job_heartbeat_s: float = Field(default=5.0, gt=0)
-    job_stale_after_s: float = Field(default=60.0, gt=0)
-    job_max_attempts: int = Field(default=3, ge=1)
-    job_poll_s: float = Field(default=1.0, gt=0)
+    job_heartbeat_s: float = Field(
+        default=5.0,
+        gt=0,
+        description="How often a worker heartbeats its running job and looks for a cancel "
+        "request (at least every 0.5 s).",
+    )
+    job_stale_after_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="A running job without a heartbeat for this long (its worker died) goes "
+        "back to the queue, or fails after its last attempt.",
+    )
+    job_max_attempts: int = Field(
+        default=3, ge=1, description="How often a job is tried before it fails for good."
+    )
+    job_poll_s: float = Field(
+        default=1.0,
+        gt=0,
+        description="How often an idle worker looks for a queued job (the first backoff "
+        "when the database is busy).",
+    )
     complete_stale_after_s: float = Field(
         default=300.0,
         gt=0,
@@ -106,10 +158,26 @@ class Settings(BaseSettings):
         "disagree) for a mission that names no repeat_share; 0: one answer per query.",
     )
 
-    train_accelerator: str = "auto"
-    train_devices: str = "auto"
-    train_strategy: str = "auto"
-    train_precision: str = "32-true"
+    train_accelerator: str = Field(
+        default="auto",
+        description="Lightning's `Trainer(accelerator=)` for training and pretraining jobs "
+        "(`cpu`, `gpu`, ...).",
+    )
+    train_devices: str = Field(
+        default="auto",
+        description="Lightning's `Trainer(devices=)` for training jobs: a count (`4`), device "
+        "ids (`0,1`) or `auto`.",
+    )
+    train_strategy: str = Field(
+        default="auto",
+        description="Lightning's `Trainer(strategy=)` for training jobs (`ddp` over several "
+        "devices).",
+    )
+    train_precision: str = Field(
+        default="32-true",
+        description="Lightning's `Trainer(precision=)` for training and pretraining jobs "
+        "(`bf16-mixed`, ...).",
+    )
     retrain_from: Literal["pretrained", "current"] = Field(
         default="pretrained",
         description="Each re-training starts from the pretrained "
@@ -125,6 +193,16 @@ class Settings(BaseSettings):
     @classmethod
     def _absolute(cls, value: Path) -> Path:
         return value.expanduser().resolve()
+
+    @field_validator("machine_gflops", mode="before")
+    @classmethod
+    def _measured_unless_positive(cls, value: object) -> float | None:
+        """Anything but a positive number (empty, garbage, 0) leaves the figure to be measured."""
+        try:
+            number = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return None
+        return number if number > 0 else None
 
     def as_env(self) -> dict[str, str]:
         """These settings as IPP_* variables, for a child process (worker, job, server)."""

@@ -12,8 +12,10 @@ from torch import nn
 
 __all__ = ["GFLOPS_ENV", "bf16_supported", "fp32_gflops", "matmul_gflops", "model_device"]
 
-# The service measures once and puts the figure here, so its worker and job processes (which
-# inherit the environment) size their budgets by the same number without measuring again.
+# The environment name of the setting ``machine_gflops`` (service.core.settings), which stands in
+# for fp32_gflops(): a process that measured passes its figure on to its children as that
+# setting (service.profiles.machine_settings), and tools that pin it for a whole process tree
+# (benchmarks/slow_machine.py) name it from here.
 GFLOPS_ENV = "IPP_MACHINE_GFLOPS"
 
 
@@ -88,16 +90,7 @@ def matmul_gflops(threads: int | None = None, n: int = 1024, seconds: float = 0.
 
 @functools.cache
 def fp32_gflops() -> float:
-    """This machine's fp32 matmul GFLOP/s on all of torch's threads: from ``IPP_MACHINE_GFLOPS``
-    when a parent process measured it, else measured now (1 s) and exported for children."""
-    given = os.environ.get(GFLOPS_ENV)
-    if given:
-        try:
-            value = float(given)
-            if value > 0:
-                return value
-        except ValueError:
-            pass
-    value = matmul_gflops(seconds=1.0)  # the best of a second: a busy host moves it less
-    os.environ[GFLOPS_ENV] = f"{value:.1f}"
-    return value
+    """This machine's fp32 matmul GFLOP/s on all of torch's threads, measured once per process
+    (1 s). Where the setting ``machine_gflops`` is given (a parent process measured it), that
+    figure is used instead and this is never called (service.profiles)."""
+    return matmul_gflops(seconds=1.0)  # the best of a second: a busy host moves it less
