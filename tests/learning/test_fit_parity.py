@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from pathlib import Path
 
 import lightning as L
 import pytest
@@ -21,7 +22,14 @@ from benchmarks.lightning_overhead import (
     make_images,
     plain_fit,
 )
-from service.learning.train import build_data, trainer_flags
+from service.learning.module import SegmentationModule
+from service.learning.train import (
+    _load_net_weights,
+    build_data,
+    build_module,
+    fit,
+    trainer_flags,
+)
 
 
 @pytest.mark.parametrize("batch_size", [4, 1])
@@ -97,3 +105,28 @@ def test_lightning_adds_no_tensor_work_per_step_that_grows_with_the_parameters()
     assert sum(per_step["tiny"].values()) <= 200  # a step and an epoch end: ~120 today
     heavy = ("conv", "norm", "foreach", "isfinite", "isinf", "clamp", "addcdiv", "lerp", "sqrt")
     assert not [op for op in per_step["tiny"] if any(word in op for word in heavy)]
+
+
+def test_the_service_fit_trains_what_the_plain_loop_trains(tmp_path: Path) -> None:
+    """The comparison above is of the benchmark's own Lightning fit; this one holds the
+    service's ``fit()`` (its callbacks, checkpoint and logger included) to the same plain loop:
+    the same seed, data and steps end with the same weights."""
+    logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    setup = Setup("tiny", 32, 4)
+    images = make_images(setup, batches_per_epoch=2)
+    steps = 6  # three epochs of 2 batches
+    config = make_config(setup, steps, batches_per_epoch=2)
+    result = fit(config=config, train=images, val=[], init_checkpoint=None, out_dir=tmp_path)
+    assert result.steps_run == steps
+    trained = SegmentationModule(width=setup.width, num_classes=config.num_classes)
+    _load_net_weights(trained, result.checkpoint_path)
+
+    L.seed_everything(config.seed, workers=True, verbose=False)  # as fit() seeds
+    plain = build_module(config, n_train=len(images), max_lr_steps=steps)
+    initial = [p.detach().clone() for p in plain.net.parameters()]
+    plain_fit(plain, build_data(config, images), steps, None)
+    moved = max(float((p.detach() - q).abs().max()) for p, q in
+                zip(plain.net.parameters(), initial, strict=True))
+    assert moved > 1e-4
+    for p, q in zip(plain.net.parameters(), trained.net.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)

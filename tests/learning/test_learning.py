@@ -319,7 +319,13 @@ def test_fit_improves_miou_on_images_it_did_not_train_on(tmp_path: Path) -> None
         out_dir=tmp_path / "retrain",
     )
     assert second.epochs_run == 1 and second.best_val_miou is not None
-    assert second.best_val_miou > initial.miou
+    # The same one-epoch fit (data, seed) from a random start: far behind the one that
+    # started from the checkpoint.
+    cold = fit(config=short, train=human + pseudo, val=val, init_checkpoint=None,
+               out_dir=tmp_path / "cold")
+    assert cold.best_val_miou is not None
+    assert second.best_val_miou > cold.best_val_miou + 0.05, (second.best_val_miou,
+                                                              cold.best_val_miou)
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(tmp_path: Path) -> None:

@@ -25,7 +25,23 @@ def test_an_isa_cap_below_bf16_means_no_native_bf16(var: str, isa: str) -> None:
     assert _probe({var: isa}) == "False"
 
 
+def _kernel_says_bf16() -> bool | None:
+    """What the kernel's CPU flags say (None where there is no /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
+    except OSError:
+        return None
+    flags = {f for line in text.splitlines() if line.startswith("flags") for f in line.split()}
+    return bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
 def test_an_isa_cap_with_bf16_leaves_the_cpu_to_decide() -> None:
+    # Uncapped, and capped at an ISA that has bf16, the answer is the CPU's own: on Linux,
+    # whether the kernel lists a bf16 instruction set among the CPU's flags.
     uncapped = _probe({"ONEDNN_MAX_CPU_ISA": ""})
-    assert uncapped in {"True", "False"}
+    expected = _kernel_says_bf16()
+    if expected is None:
+        pytest.skip("no /proc/cpuinfo to read the CPU's flags from")
+    assert uncapped == str(expected)
     assert _probe({"ONEDNN_MAX_CPU_ISA": "AVX512_CORE_AMX"}) == uncapped
