@@ -16,6 +16,7 @@ from service.core.db import read_sessions, unit_of_work
 from service.core.events import record_event
 from service.core.models import Environment, ModelVersion
 from service.core.settings import Settings
+from service.labels.after_flight import CompletionDeps
 from service.maps.area import (
     AreaMap,
     area_from_snapshot,
@@ -105,6 +106,16 @@ class Runtime:
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)
+
+    def completion(self) -> CompletionDeps:
+        """What completing a mission takes from this process (labels.after_flight)."""
+        return CompletionDeps(
+            sessions=self.sessions,
+            live_area=self.refresh_area,
+            model=self.model,
+            mc_samples=self.profile.mc_samples,
+            stale_after_s=self.settings.complete_stale_after_s,
+        )
 
     def model(self, session: Session, env: Environment) -> tuple[int | None, nn.Module]:
         """The loaded model for ``env``, swapped when a new version was promoted. A checkpoint

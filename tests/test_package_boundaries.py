@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import subprocess
 import sys
 from importlib import invalidate_caches
@@ -116,49 +117,164 @@ def test_ipp_demo_is_the_simulators_plugin() -> None:
         assert option in done.stdout
 
 
-# The rooms inside the service and the rooms each may import (the README's map of rooms).
-# Imports under ``if TYPE_CHECKING:`` name types only and are left out.
-ROOMS: dict[str, set[str]] = {
-    "core": set(),
-    "perception": set(),
-    "maps": {"core", "perception"},
-    "missions": {"core", "maps"},
-    "labels": {"core", "maps", "perception"},
-    "learning": {"core", "perception"},
-    "jobs": {"core", "perception", "maps", "missions", "labels", "learning", "profiles"},
-    "api": {"core", "perception", "maps", "missions", "labels", "learning", "jobs", "runtime",
-            "profiles"},
-}
+# -- the rooms inside the service: the README's map of rooms is the one list --------------------
+
+ROOM_LINE = re.compile(r"^  (?P<name>[a-z_]+)(?P<kind>/|\.py)\s.*; imports (?P<allowed>[^;]+)$")
 
 
-def _runtime_imports(tree: ast.Module) -> set[str]:
-    """Absolute ``service.*`` imports outside ``if TYPE_CHECKING:`` blocks."""
-    skipped: set[int] = set()
+def map_of_rooms() -> dict[str, set[str]]:
+    """The README's map of rooms: each room of ``service/`` (a sub-package or a top-level
+    module) and the rooms it may import."""
+    block = README.split("```text", 1)[1].split("```", 1)[0].splitlines()
+    start = next(i for i, line in enumerate(block) if line.startswith("service/"))
+    lines = []
+    for line in block[start + 1 :]:
+        if not line.startswith("  "):
+            break
+        lines.append(line)
+    rooms: dict[str, str] = {}
+    for line in lines:
+        match = ROOM_LINE.match(line)
+        assert match, f"README map of rooms: no '; imports ...' in {line!r}"
+        rooms[match["name"]] = match["allowed"].strip()
+    subpackages = {n for n in rooms if (ROOT / "service" / n).is_dir()}
+    out: dict[str, set[str]] = {}
+    for name, text in rooms.items():
+        allowed: set[str] = set()
+        for word in (w.strip() for w in text.split(",")):
+            if word == "no room":
+                continue
+            if word.startswith("every room"):
+                but = word.removeprefix("every room").removeprefix(" but ").strip()
+                allowed |= subpackages - {but} - {name}
+            else:
+                allowed.add(word)
+        out[name] = allowed
+    return out
+
+
+README = (ROOT / "README.md").read_text()
+
+
+def _type_checking_nodes(tree: ast.Module) -> set[int]:
+    nodes: set[int] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
-            skipped.update(id(n) for child in node.body for n in ast.walk(child))
-    names = set()
-    for node in ast.walk(tree):
-        if id(node) in skipped:
-            continue
-        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            names.add(node.module)
-        elif isinstance(node, ast.Import):
+            nodes.update(id(n) for child in node.body for n in ast.walk(child))
+    return nodes
+
+
+def service_imports(source: str, module: str) -> set[str]:
+    """Every ``service.*`` module that ``source`` (the module named ``module``, e.g.
+    ``service.maps.view``) imports, in any form: ``import service.x``, ``from service.x
+    import y``, ``from service import x``, relative imports, ``importlib.import_module``
+    with a constant name, and imports under ``if TYPE_CHECKING:`` (types are a dependency
+    too)."""
+    package = module.split(".")[:-1]
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
-    return {n for n in names if n.startswith("service.")}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package[: len(package) - node.level + 1]
+                base = ".".join([*parent, *([node.module] if node.module else [])])
+            names.add(base)
+            names.update(f"{base}.{alias.name}" for alias in node.names)  # a submodule or not
+        elif (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("import_module",
+                                                                                "__import__")
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
+            names.add(node.args[0].value)
+    return {n for n in names if n == "service" or n.startswith("service.")}
 
 
-@pytest.mark.parametrize("room", sorted(ROOMS))
-def test_each_room_imports_only_the_rooms_below_it(room: str) -> None:
+def rooms_imported(source: str, module: str) -> set[str]:
+    """The rooms of ``service/`` that the module's imports reach (a sub-package or a
+    top-level module; names that are neither, like a function imported from a room, count
+    for the room they come from)."""
+    rooms = set()
+    for name in service_imports(source, module):
+        parts = name.split(".")
+        if len(parts) < 2:
+            continue
+        first = parts[1]
+        if (ROOT / "service" / first).is_dir() or (ROOT / "service" / f"{first}.py").exists():
+            rooms.add(first)
+    return rooms
+
+
+def _service_files() -> list[tuple[Path, str, str]]:
+    """(path, dotted module name, room) of every file under service/."""
+    out = []
+    for path in sorted((ROOT / "service").rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("")
+        parts = list(rel.parts)
+        module = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        if parts[-1] == "__init__" and len(parts) == 2:
+            continue  # service/__init__.py
+        room = parts[1] if len(parts) > 2 else parts[1]
+        out.append((path, module, room))
+    return out
+
+
+def test_every_room_of_the_service_is_on_the_map() -> None:
+    rooms = map_of_rooms()
+    found = {room for _path, _module, room in _service_files()}
+    assert found == set(rooms), (sorted(found - set(rooms)), sorted(set(rooms) - found))
+    for name, allowed in rooms.items():
+        assert allowed <= set(rooms) - {name}, (name, sorted(allowed - set(rooms)))
+
+
+@pytest.mark.parametrize("room", sorted(map_of_rooms()))
+def test_each_room_imports_only_the_rooms_the_map_allows(room: str) -> None:
+    allowed = map_of_rooms()[room]
     bad = {}
-    for path in sorted((ROOT / "service" / room).rglob("*.py")):
-        rooms = {n.split(".")[1] for n in _runtime_imports(ast.parse(path.read_text()))}
-        extra = rooms - ROOMS[room] - {room}
+    for path, module, own in _service_files():
+        if own != room:
+            continue
+        extra = rooms_imported(path.read_text(), module) - allowed - {room}
         if extra:
             bad[str(path.relative_to(ROOT))] = sorted(extra)
-    assert bad == {}, f"service/{room} may import only {sorted(ROOMS[room])}"
+    assert bad == {}, f"service/{room} may import only {sorted(allowed)} (README's map of rooms)"
 
 
-def test_the_room_check_can_fail() -> None:
-    tree = ast.parse("from service.api.deps import SessionDep\nimport service.maps.area\n")
-    assert _runtime_imports(tree) == {"service.api.deps", "service.maps.area"}
+@pytest.mark.parametrize(
+    "source",
+    [
+        "from service import jobs\n",
+        "from .. import jobs\n",
+        "from ..jobs import run\n",
+        "from ..jobs.run import main\n",
+        "import service.jobs.run\n",
+        "from service.jobs.run import main\n",
+        "import importlib\nimportlib.import_module('service.jobs.run')\n",
+        "from importlib import import_module\nimport_module('service.jobs')\n",
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from service.jobs import run\n",
+    ],
+)
+def test_the_room_check_sees_every_form_of_import(source: str) -> None:
+    # As if written in service/maps/view.py, which may not import jobs.
+    assert "jobs" in rooms_imported(source, "service.maps.view")
+    assert "jobs" not in map_of_rooms()["maps"]
+
+
+def test_the_labelling_api_imports_only_what_the_map_allows() -> None:
+    line = next(l for l in README.splitlines() if l.startswith("labeling_api/"))
+    allowed = tuple(w.strip() for w in line.split("; imports ", 1)[1].split(","))
+    bad = {}
+    for path in sorted((ROOT / "labeling_api").rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("")
+        names = service_imports(path.read_text(), ".".join(rel.parts))
+        extra = sorted(
+            n for n in names if not any(n == a or n.startswith(f"{a}.") for a in allowed)
+            and n != "service"
+        )
+        if extra:
+            bad[str(path.relative_to(ROOT))] = extra
+    assert bad == {}, f"labeling_api may import only {allowed} (README's map of rooms)"

@@ -175,7 +175,12 @@ def map_picture(
 ) -> Response:
     """A picture of one map layer with the flown paths drawn on top."""
     png = maps_view.render_layer(
-        runtime=runtime, env_id=env_id, layer=layer, mission_id=mission_id, paths=paths
+        sessions=runtime.sessions,
+        live_area=runtime.refresh_area,
+        env_id=env_id,
+        layer=layer,
+        mission_id=mission_id,
+        paths=paths,
     )
     return Response(png, media_type="image/png")
 

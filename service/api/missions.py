@@ -243,7 +243,7 @@ def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVeh
     or an operator only."""
     with runtime.unit_of_work() as session:
         missions.fly_as(session, lookup.get_mission(session, mission_id), who)
-    labels.complete_mission(runtime=runtime, mission_id=mission_id)
+    labels.complete_mission(deps=runtime.completion(), mission_id=mission_id)
     with runtime.sessions() as session:
         return missions.mission_out(session, lookup.get_mission(session, mission_id))
 

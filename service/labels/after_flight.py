@@ -7,16 +7,16 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 from sqlalchemy import delete, func, insert, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.core.db import read_only
+from service.core.db import read_only, unit_of_work
 from service.core.errors import Conflict
 from service.core.events import record_event, record_mission_status
 from service.core.images import decode_rgb_png
@@ -39,13 +39,23 @@ from service.labels.pseudo import (
     store_pseudo_labels,
 )
 from service.labels.selection import select_human_pixels
-from service.maps.area import snapshot
+from service.maps.area import AreaMap, snapshot
 from service.perception.mc_dropout import predict_image
 
-if TYPE_CHECKING:  # the runtime holds these rooms; only its type is needed here
-    from service.runtime import Runtime
-
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CompletionDeps:
+    """What completing a mission needs from the process: its sessions, the area's live maps
+    (brought up to date with every stored frame), the area's current model, the MC samples of
+    the profile, and when a claim on a completion counts as abandoned."""
+
+    sessions: sessionmaker[Session]
+    live_area: Callable[[Environment], AreaMap]
+    model: Callable[[Session, Environment], tuple[int | None, nn.Module]]
+    mc_samples: int
+    stale_after_s: float
 
 
 def human_queries(
@@ -102,7 +112,7 @@ class _Claim:
         self.stamp, self.renewed = now, time.monotonic()
 
 
-def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
+def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
     """End a flight: the mission is claimed (``flying`` → ``completing``) in one short
     transaction, the selection (MC inference, region impurity, pseudo-label rendering) runs
     outside any transaction, the tasks, queries and pseudo labels are inserted in bounded
@@ -110,16 +120,16 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
     ``labelling``. A failure puts the mission back to ``flying`` with nothing stored; a
     process that died mid-way leaves a ``completing`` claim that a later call takes over
     once it is ``complete_stale_after_s`` old."""
-    claim = _claim(runtime, mission_id)
+    claim = _claim(deps, mission_id)
     try:
-        with runtime.sessions() as session:
+        with deps.sessions() as session:
             mission = get_mission(session, mission_id)
             env = get_environment(session, mission.environment_id)
-        _discard_partial(runtime, claim)
-        queries, pseudo, snap, version = _select(runtime, env, mission, claim)
-        _insert_tasks(runtime, claim, queries, repeat_draws(mission, queries))
+        _discard_partial(deps, claim)
+        queries, pseudo, snap, version = _select(deps, env, mission, claim)
+        _insert_tasks(deps, claim, queries, repeat_draws(mission, queries))
         for chunk in pseudo_chunks(pseudo):
-            with runtime.unit_of_work() as session:
+            with unit_of_work(deps.sessions) as session:
                 claim.renew(session)
                 store_pseudo_labels(
                     session,
@@ -129,9 +139,9 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
                     strategy=mission.pseudo_strategy,
                 )
     except BaseException:
-        _release(runtime, claim)
+        _release(deps, claim)
         raise
-    with runtime.unit_of_work() as session:
+    with unit_of_work(deps.sessions) as session:
         mission = get_mission(session, mission_id, for_update=True)
         claim.renew(session)
         session.execute(
@@ -160,11 +170,11 @@ def complete_mission(*, runtime: Runtime, mission_id: int) -> None:
         mission_labels_done(session, mission)
 
 
-def _claim(runtime: Runtime, mission_id: int) -> _Claim:
-    with runtime.unit_of_work() as session:
+def _claim(deps: CompletionDeps, mission_id: int) -> _Claim:
+    with unit_of_work(deps.sessions) as session:
         mission = get_mission(session, mission_id, for_update=True)
         now = utcnow()
-        stale = now - dt.timedelta(seconds=runtime.settings.complete_stale_after_s)
+        stale = now - dt.timedelta(seconds=deps.stale_after_s)
         if mission.status == "completing" and (
             mission.completed_at is None or mission.completed_at < stale
         ):
@@ -182,15 +192,15 @@ def _claim(runtime: Runtime, mission_id: int) -> _Claim:
 
 
 def _select(
-    runtime: Runtime, env: Environment, mission: Mission, claim: _Claim
+    deps: CompletionDeps, env: Environment, mission: Mission, claim: _Claim
 ) -> tuple[
     list[tuple[int, npt.NDArray[np.int64] | None]], list[FramePseudo], MapSnapshot, int | None
 ]:
     """The selection work, outside any write transaction (frames read one at a time)."""
-    area = runtime.refresh_area(env)
-    with read_only(runtime.sessions) as session:
-        version, model = runtime.model(session, env)
-    with read_only(runtime.sessions) as session:
+    area = deps.live_area(env)
+    with read_only(deps.sessions) as session:
+        version, model = deps.model(session, env)
+    with read_only(deps.sessions) as session:
         frame_ids = session.scalars(
             select(Frame.id)
             .where(Frame.mission_id == mission.id, Frame.kind == "waypoint")
@@ -199,7 +209,7 @@ def _select(
     rng = np.random.default_rng([mission.seed, mission.id])
     queries: list[tuple[int, npt.NDArray[np.int64] | None]] = []
     for frame_id in frame_ids:
-        with read_only(runtime.sessions) as session:
+        with read_only(deps.sessions) as session:
             png = session.scalar(select(Frame.image_png).where(Frame.id == frame_id))
         assert png is not None
         queries.append(
@@ -211,7 +221,7 @@ def _select(
                     strategy=mission.human_strategy,
                     alpha=mission.human_alpha,
                     beta=mission.human_beta,
-                    samples=runtime.profile.mc_samples,
+                    samples=deps.mc_samples,
                     rng=rng,
                     void_id=env.void_id,
                     seed=frame_id,
@@ -219,9 +229,9 @@ def _select(
             )
         )
         if time.monotonic() - claim.renewed > _RENEW_S:
-            with runtime.unit_of_work() as session:
+            with unit_of_work(deps.sessions) as session:
                 claim.renew(session)
-    pseudo = render_pseudo_labels(runtime.sessions, env, area, pseudo_spec(mission))
+    pseudo = render_pseudo_labels(deps.sessions, env, area, pseudo_spec(mission))
     snap = snapshot(area, mission_id=mission.id, kind="mission_end")
     return queries, pseudo, snap, version
 
@@ -242,7 +252,7 @@ def repeat_draws(
 
 
 def _insert_tasks(
-    runtime: Runtime,
+    deps: CompletionDeps,
     claim: _Claim,
     queries: list[tuple[int, npt.NDArray[np.int64] | None]],
     repeats: list[npt.NDArray[np.bool_] | None],
@@ -251,7 +261,7 @@ def _insert_tasks(
     its queries inserted ``WRITE_CHUNK_ROWS`` at a time, one executemany per chunk; the
     queries ``repeats`` marks take two answers (``votes_needed`` 2)."""
     for (frame_id, pixels), repeat in zip(queries, repeats, strict=True):
-        with runtime.unit_of_work() as session:
+        with unit_of_work(deps.sessions) as session:
             claim.renew(session)
             empty = pixels is not None and len(pixels) == 0
             task = LabelTask(
@@ -278,7 +288,7 @@ def _insert_tasks(
                 chunk = repeat[start : start + WRITE_CHUNK_ROWS].tolist()
                 for value, repeated in zip(values, chunk, strict=True):
                     value["votes_needed"] = 2 if repeated else 1
-            with runtime.unit_of_work() as session:
+            with unit_of_work(deps.sessions) as session:
                 claim.renew(session)
                 session.execute(insert(PixelQuery), values)
 
@@ -297,13 +307,13 @@ def pseudo_chunks(pseudo: list[FramePseudo]) -> list[list[FramePseudo]]:
     return [c for c in chunks if c]
 
 
-def _discard_partial(runtime: Runtime, claim: _Claim) -> None:
+def _discard_partial(deps: CompletionDeps, claim: _Claim) -> None:
     """Remove what an interrupted completion of the mission stored (a completing mission has
     no rows of its own yet): queries in bounded chunks, then tasks and pseudo labels."""
     mission_id = claim.mission_id
     tasks = select(LabelTask.id).where(LabelTask.mission_id == mission_id)
     while True:
-        with runtime.unit_of_work() as session:
+        with unit_of_work(deps.sessions) as session:
             claim.renew(session)
             chunk = (
                 select(PixelQuery.id)
@@ -320,11 +330,11 @@ def _discard_partial(runtime: Runtime, claim: _Claim) -> None:
                 return
 
 
-def _release(runtime: Runtime, claim: _Claim) -> None:
+def _release(deps: CompletionDeps, claim: _Claim) -> None:
     """A completion that failed: what it stored goes, and the mission is flying again."""
     try:
-        _discard_partial(runtime, claim)
-        with runtime.unit_of_work() as session:
+        _discard_partial(deps, claim)
+        with unit_of_work(deps.sessions) as session:
             claim.renew(session)
             session.execute(
                 update(Mission)

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.errors import NotFound
 from service.core.images import encode_png
@@ -14,18 +15,15 @@ from service.maps import render as map_render
 from service.maps.area import AreaMap, area_from_snapshot
 from service.maps.semantic_map import pose_cell
 
-if TYPE_CHECKING:  # the runtime holds these rooms; only its type is needed here
-    from service.runtime import Runtime
-
 # One colour per mission, chosen to stand out from the Potsdam class colours.
 PATH_COLORS = [(255, 0, 255), (255, 128, 0), (128, 0, 255), (0, 128, 128), (255, 64, 128)]
 
 
 def _paths(
-    runtime: Runtime, env: Environment, up_to_mission: int | None
+    sessions: sessionmaker[Session], env: Environment, up_to_mission: int | None
 ) -> list[list[tuple[int, int]]]:
     """Each mission's flown path: its frames' positions in capture order, in cells."""
-    with runtime.sessions() as session:
+    with sessions() as session:
         query = (
             select(Mission.id, Frame.x, Frame.y)
             .join(Frame, Frame.mission_id == Mission.id)
@@ -42,9 +40,17 @@ def _paths(
 
 
 def render_layer(
-    *, runtime: Runtime, env_id: int, layer: str, mission_id: int | None, paths: bool
+    *,
+    sessions: sessionmaker[Session],
+    live_area: Callable[[Environment], AreaMap],
+    env_id: int,
+    layer: str,
+    mission_id: int | None,
+    paths: bool,
 ) -> bytes:
-    with runtime.sessions() as session:
+    """One layer of the area's maps as a PNG: the live maps (``live_area``: brought up to date
+    with every stored frame), or the snapshot taken at the end of ``mission_id``."""
+    with sessions() as session:
         env = get_environment(session, env_id)
         area: AreaMap | None = None
         if mission_id is not None:
@@ -64,7 +70,7 @@ def render_layer(
                 )
             area = area_from_snapshot(env, snap)
     if area is None:
-        area = runtime.refresh_area(env)
+        area = live_area(env)
     colors = {int(c["id"]): tuple(c["color"]) for c in env.classes}
     with area.lock:
         semantic_map = area.map
@@ -77,5 +83,5 @@ def render_layer(
         else:
             rgb = map_render.colorize_coverage(semantic_map.hits)
     if paths:
-        rgb = map_render.draw_paths(rgb, _paths(runtime, env, mission_id), PATH_COLORS)
+        rgb = map_render.draw_paths(rgb, _paths(sessions, env, mission_id), PATH_COLORS)
     return encode_png(rgb)

@@ -108,7 +108,7 @@ def test_completion_writes_in_bounded_transactions(
 ) -> None:
     monkeypatch.setattr(after_flight, "WRITE_CHUNK_ROWS", 400)
     rows = RowsPerTransaction(engine)
-    after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
     assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
     assert sum(rows.done) >= FRAMES * ALPHA
     # Every transaction stayed small: a chunk of queries plus the claim's renewal.
@@ -126,7 +126,7 @@ def test_a_failed_completion_stores_nothing_and_the_mission_flies_again(
         last = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission_id))
         session.execute(update(Frame).where(Frame.id == last).values(image_png=b"not a png"))
     with pytest.raises(Exception):  # noqa: B017 - whatever the decoder raises
-        after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+        after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
     assert counts(runtime.sessions, mission_id) == ("flying", 0, 0)
 
 
@@ -146,13 +146,13 @@ def test_a_completing_mission_is_refused_until_its_claim_is_stale(
         session.execute(update(Mission).where(Mission.id == mission_id)
                         .values(status="completing", completed_at=utcnow()))
     with pytest.raises(Conflict, match="being completed"):
-        after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+        after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
     assert counts(runtime.sessions, mission_id) == ("completing", 1, 40)
     stale = utcnow() - dt.timedelta(seconds=runtime.settings.complete_stale_after_s + 1)
     with unit_of_work(runtime.sessions) as session:
         session.execute(update(Mission).where(Mission.id == mission_id)
                         .values(completed_at=stale))
-    after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
     assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
     with runtime.sessions() as session:
         assert session.scalar(select(func.count()).select_from(Job)) == 0  # nothing answered
@@ -211,7 +211,7 @@ def test_the_repeated_queries_are_a_seeded_draw_of_the_missions_share(
     mission's own (repeat_draws, from its seed) and each task counts its repeated queries."""
     with unit_of_work(runtime.sessions) as session:
         session.execute(update(Mission).where(Mission.id == mission_id).values(repeat_share=0.5))
-    after_flight.complete_mission(runtime=runtime, mission_id=mission_id)
+    after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
     with runtime.sessions() as session:
         mission = session.get(Mission, mission_id)
         assert mission is not None
