@@ -4,6 +4,9 @@ A stream polls the table in short read-only transactions (rows are the truth, so
 recorded by any process, the workers' job processes included, arrive), sends each event as
 ``id: <id>`` / ``event: <kind>`` / ``data: <json>``, and a ``: keepalive`` comment when idle.
 A client resumes with ``Last-Event-ID`` (or ``after``) and gets exactly what followed.
+The caller's token is checked again every :data:`TOKEN_CHECK_S` while the stream is open: once
+it is revoked or expired the stream sends ``event: token.ended`` (no id, so resuming skips
+nothing) and ends, and the client's reconnection gets 401.
 
 Open streams would hold a server's shutdown forever (uvicorn waits for open connections
 before the lifespan ends): they end when :class:`EventStreams` is closed, which
@@ -26,9 +29,11 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import MAX_ID, AnyRole, RuntimeDep
 from service.core import lookup
+from service.core.auth import token_state
 from service.core.db import read_only
 from service.core.errors import ERROR_RESPONSES, Unprocessable
 from service.core.events import EventPage, event_json, events_after
+from service.core.models import Principal, utcnow
 
 router = APIRouter(tags=["events"], responses=ERROR_RESPONSES)
 
@@ -36,6 +41,7 @@ POLL_S = 0.25  # how often an open stream looks for new rows
 KEEPALIVE_S = 15.0  # a comment line this often when nothing happens
 STREAM_BATCH = 200  # events read per poll of a stream
 RETRY_MS = 2000  # the reconnection delay the stream asks EventSource clients to use
+TOKEN_CHECK_S = 2.0  # how often an open stream checks that its caller's token still holds
 
 
 class EventStreams:
@@ -64,6 +70,17 @@ def _page(
         return page, [event_json(e) for e in page.events]
 
 
+def _token_ended(sessions: sessionmaker[Session], principal_id: int) -> dict[str, str] | None:
+    """None while the caller's token holds; else why it ended (``revoked`` or ``expired``)."""
+    with read_only(sessions) as session:
+        principal = session.get(Principal, principal_id)
+        state = token_state(principal, utcnow()) if principal is not None else "revoked"
+        name = principal.name if principal is not None else f"principal {principal_id}"
+    if state == "active":
+        return None
+    return {"reason": state, "detail": f"The bearer token of {name!r} was {state}."}
+
+
 def _check_environment(sessions: sessionmaker[Session], environment_id: int | None) -> None:
     if environment_id is not None:
         with read_only(sessions) as session:
@@ -88,10 +105,18 @@ async def _stream(
     after: int,
     environment_id: int | None,
     limit: int | None,
+    principal_id: int,
 ) -> AsyncIterator[str]:
     yield f"retry: {RETRY_MS}\n: connected after {after}\n\n"
     cursor, sent, quiet_since = after, 0, time.monotonic()
+    checked = time.monotonic()
     while not streams.closing:
+        if time.monotonic() - checked >= TOKEN_CHECK_S:
+            ended = await run_in_threadpool(_token_ended, sessions, principal_id)
+            if ended is not None:
+                yield f"event: token.ended\ndata: {json.dumps(ended)}\n\n"
+                return
+            checked = time.monotonic()
         batch = STREAM_BATCH if limit is None else min(STREAM_BATCH, limit - sent)
         page, events = await run_in_threadpool(_page, sessions, cursor, environment_id, batch)
         cursor = page.last_id
@@ -125,7 +150,7 @@ async def _stream(
 async def events(
     request: Request,
     runtime: RuntimeDep,
-    _who: AnyRole,
+    who: AnyRole,
     environment_id: Annotated[
         int | None, Query(ge=1, le=MAX_ID, description="only this area's events")
     ] = None,
@@ -166,7 +191,7 @@ async def events(
         return JSONResponse({"events": items, "last_id": page.last_id})
     streams: EventStreams = request.app.state.event_streams
     return StreamingResponse(
-        _stream(request, streams, runtime.sessions, start, environment_id, limit),
+        _stream(request, streams, runtime.sessions, start, environment_id, limit, who.id),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
     )

@@ -241,6 +241,54 @@ def test_the_stream_resumes_from_last_event_id_losing_and_repeating_nothing(
     assert {"id", "kind", "environment_id", "created_at", "data"} == set(seen[0])
 
 
+def _read_until_end(lines: Iterator[str], timeout_s: float) -> tuple[list[str], float]:
+    """Every line until the server ends the stream, and how long that took."""
+    started, seen = time.monotonic(), []
+    for line in lines:
+        seen.append(line)
+        assert time.monotonic() - started < timeout_s, f"still open after {timeout_s} s"
+    return seen, time.monotonic() - started
+
+
+@pytest.mark.parametrize("how", ["revoked", "expired"])
+def test_an_open_stream_ends_within_seconds_of_its_token_ending(
+    server: LiveServer, how: str
+) -> None:
+    env_id = add_environment(server, "a")
+    name = f"annotator-{how}"
+    expires = None
+    if how == "expired":
+        import datetime as dt
+
+        expires = dt.datetime.now(dt.UTC) + dt.timedelta(seconds=3)
+    with Session(server.engine) as session:
+        _principal, token = create_token(session=session, role=Role.annotator, name=name,
+                                         expires_at=expires)
+        session.commit()
+    headers = {"Authorization": f"Bearer {token}"}
+    with httpx.Client(timeout=20) as http, http.stream(
+        "GET", f"{server.base_url}/events", params={"environment_id": env_id}, headers=headers
+    ) as r:
+        assert r.status_code == 200
+        lines = r.iter_lines()
+        record(server, env_id, 1)
+        assert len(read_events(lines, 1, timeout_s=5)) == 1
+        if how == "revoked":
+            from service.core.auth import revoke_token
+
+            with Session(server.engine) as session:
+                revoke_token(session=session, who=name)
+                session.commit()
+        rest, took = _read_until_end(lines, timeout_s=10)
+    assert took < 5 + (3 if how == "expired" else 0), f"the stream went on for {took:.1f} s"
+    # It says why, as the last event, and delivers nothing after the token ended.
+    assert "event: token.ended" in rest
+    data = json.loads(next(l for l in reversed(rest) if l.startswith("data: "))[6:])
+    assert data["reason"] == how and name in data["detail"]
+    again = httpx.get(f"{server.base_url}/events", params={"format": "json"}, headers=headers)
+    assert again.status_code == 401
+
+
 def test_an_unfiltered_stream_sends_every_area_and_ends_when_the_server_stops(
     tmp_path: Path,
 ) -> None:
