@@ -18,7 +18,7 @@ from fastapi import APIRouter, FastAPI
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.api.events import EventStreams
+from service.api.event_hub import EventStreams
 from service.core.db import WalCheckpointer, engine_from_settings, make_sessionmaker
 from service.core.errors import error_body, install_error_handlers
 from service.core.migrate import upgrade
@@ -162,7 +162,9 @@ def create_app(
         lifespan=lifespan,
     )
     install_error_handlers(app)
-    app.state.event_streams = EventStreams()
+    app.state.event_streams = EventStreams(
+        per_token=settings.event_streams_per_token, total=settings.event_streams_max
+    )
     from service.api import console, environments, events, jobs, missions, models, pretraining
 
     app.include_router(environments.router)

@@ -1,15 +1,16 @@
 """``GET /events``: the event table as server-sent events (or one JSON page).
 
-A stream polls the table in short read-only transactions (rows are the truth, so events
-recorded by any process, the workers' job processes included, arrive), sends each event as
-``id: <id>`` / ``event: <kind>`` / ``data: <json>``, and a ``: keepalive`` comment when idle.
-A client resumes with ``Last-Event-ID`` (or ``after``) and gets exactly what followed.
-The caller's token is checked again every :data:`TOKEN_CHECK_S` while the stream is open: once
-it is revoked or expired the stream sends ``event: token.ended`` (no id, so resuming skips
-nothing) and ends, and the client's reconnection gets 401.
+Rows are the truth, so events recorded by any process (the workers' job processes included)
+arrive. A stream first reads what it missed itself (from ``Last-Event-ID`` or ``after``), then
+takes new events from the process's one poller (:mod:`service.api.event_hub`), and sends each
+as ``id: <id>`` / ``event: <kind>`` / ``data: <json>``, with a ``: keepalive`` comment when
+idle: a client resuming from the last id it saw gets exactly what followed.
 
-Open streams would hold a server's shutdown forever (uvicorn waits for open connections
-before the lifespan ends): they end when :class:`EventStreams` is closed, which
+A stream ends, with a last ``event: token.ended`` (no id, so resuming skips nothing), within
+seconds of its caller's token being revoked or expiring, and the reconnection gets 401. A token
+may hold a few streams at once and the server a bounded number: past either, 429 with
+``Retry-After``. Open streams would hold a server's shutdown forever (uvicorn waits for open
+connections before the lifespan ends): they end when :class:`EventStreams` is closed, which
 ``service.app.Server`` does as its shutdown begins.
 """
 
@@ -17,8 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import threading
-import time
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
@@ -28,57 +27,26 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import MAX_ID, AnyRole, RuntimeDep
+from service.api.event_hub import (
+    POLL_S,
+    STREAM_BATCH,
+    EventStreams,
+    KeepAlive,
+    StreamEnd,
+    Subscription,
+    read_page,
+)
 from service.core import lookup
-from service.core.auth import token_state
 from service.core.db import read_only
-from service.core.errors import ERROR_RESPONSES, Unprocessable
-from service.core.events import EventPage, event_json, events_after
-from service.core.models import Principal, utcnow
+from service.core.errors import ERROR_RESPONSES, TooManyRequests, Unprocessable, error_response
 
 router = APIRouter(tags=["events"], responses=ERROR_RESPONSES)
 
-POLL_S = 0.25  # how often an open stream looks for new rows
-KEEPALIVE_S = 15.0  # a comment line this often when nothing happens
-STREAM_BATCH = 200  # events read per poll of a stream
 RETRY_MS = 2000  # the reconnection delay the stream asks EventSource clients to use
-TOKEN_CHECK_S = 2.0  # how often an open stream checks that its caller's token still holds
-
-
-class EventStreams:
-    """The open streams' shared stop flag (set from any thread)."""
-
-    def __init__(self) -> None:
-        self._closing = threading.Event()
-
-    def close(self) -> None:
-        self._closing.set()
-
-    @property
-    def closing(self) -> bool:
-        return self._closing.is_set()
 
 
 def sse_message(event: dict[str, Any]) -> str:
     return f"id: {event['id']}\nevent: {event['kind']}\ndata: {json.dumps(event)}\n\n"
-
-
-def _page(
-    sessions: sessionmaker[Session], after: int, environment_id: int | None, limit: int
-) -> tuple[EventPage, list[dict[str, Any]]]:
-    with read_only(sessions) as session:
-        page = events_after(session, after, environment_id, limit)
-        return page, [event_json(e) for e in page.events]
-
-
-def _token_ended(sessions: sessionmaker[Session], principal_id: int) -> dict[str, str] | None:
-    """None while the caller's token holds; else why it ended (``revoked`` or ``expired``)."""
-    with read_only(sessions) as session:
-        principal = session.get(Principal, principal_id)
-        state = token_state(principal, utcnow()) if principal is not None else "revoked"
-        name = principal.name if principal is not None else f"principal {principal_id}"
-    if state == "active":
-        return None
-    return {"reason": state, "detail": f"The bearer token of {name!r} was {state}."}
 
 
 def _check_environment(sessions: sessionmaker[Session], environment_id: int | None) -> None:
@@ -99,42 +67,54 @@ def _resume_from(after: int | None, last_event_id: str | None) -> int:
 
 
 async def _stream(
-    request: Request,
     streams: EventStreams,
+    sub: Subscription,
     sessions: sessionmaker[Session],
     after: int,
-    environment_id: int | None,
+    handed_out: int,
     limit: int | None,
-    principal_id: int,
 ) -> AsyncIterator[str]:
-    yield f"retry: {RETRY_MS}\n: connected after {after}\n\n"
-    cursor, sent, quiet_since = after, 0, time.monotonic()
-    checked = time.monotonic()
-    while not streams.closing:
-        if time.monotonic() - checked >= TOKEN_CHECK_S:
-            ended = await run_in_threadpool(_token_ended, sessions, principal_id)
-            if ended is not None:
-                yield f"event: token.ended\ndata: {json.dumps(ended)}\n\n"
+    """The stream of one subscription: its backlog from ``after`` up to ``handed_out`` (the
+    poller's position when it subscribed) read here, then what the poller hands it."""
+    try:
+        yield f"retry: {RETRY_MS}\n: connected after {after}\n\n"
+        cursor, sent = after, 0
+        while cursor < handed_out:  # the backlog, in pages, up to where the queue starts
+            batch = STREAM_BATCH if limit is None else min(STREAM_BATCH, limit - sent)
+            page, events = await run_in_threadpool(
+                read_page, sessions, cursor, sub.environment_id, batch
+            )
+            for event in events:
+                if event["id"] > handed_out:
+                    break  # the queue has it
+                yield sse_message(event)
+                sent += 1
+                if limit is not None and sent >= limit:
+                    return
+            if page.last_id <= cursor:
+                await asyncio.sleep(POLL_S)  # stopped before a gap that may still fill
+            cursor = max(cursor, min(page.last_id, handed_out))
+        while True:
+            item = await sub.queue.get()
+            if isinstance(item, KeepAlive):
+                yield ": keepalive\n\n"
+                continue
+            if isinstance(item, StreamEnd):
+                if item.reason in ("revoked", "expired"):
+                    end = {"reason": item.reason, "detail": item.detail}
+                    yield f"event: token.ended\ndata: {json.dumps(end)}\n\n"
+                elif item.reason == "lagging":
+                    yield f": {item.detail}\n\n"
                 return
-            checked = time.monotonic()
-        batch = STREAM_BATCH if limit is None else min(STREAM_BATCH, limit - sent)
-        page, events = await run_in_threadpool(_page, sessions, cursor, environment_id, batch)
-        cursor = page.last_id
-        for event in events:
-            yield sse_message(event)
-        sent += len(events)
-        if limit is not None and sent >= limit:
-            return
-        if events:
-            quiet_since = time.monotonic()
-            if len(events) == batch:
-                continue  # more may be waiting
-        elif time.monotonic() - quiet_since >= KEEPALIVE_S:
-            yield ": keepalive\n\n"
-            quiet_since = time.monotonic()
-        if await request.is_disconnected():
-            return
-        await asyncio.sleep(POLL_S)
+            if item["id"] <= cursor:
+                continue  # already read with the backlog
+            cursor = item["id"]
+            yield sse_message(item)
+            sent += 1
+            if limit is not None and sent >= limit:
+                return
+    finally:
+        streams.unsubscribe(sub)
 
 
 @router.get(
@@ -144,7 +124,8 @@ async def _stream(
             "description": "Server-sent events (`text/event-stream`), or with `format=json` "
             '(or `Accept: application/json`) one page: `{"events": [...], "last_id": N}`.',
             "content": {"text/event-stream": {}, "application/json": {}},
-        }
+        },
+        429: error_response(TooManyRequests),
     },
 )
 async def events(
@@ -186,12 +167,13 @@ async def events(
     )
     if wants_json:
         page, items = await run_in_threadpool(
-            _page, runtime.sessions, start, environment_id, limit or 100
+            read_page, runtime.sessions, start, environment_id, limit or 100
         )
         return JSONResponse({"events": items, "last_id": page.last_id})
     streams: EventStreams = request.app.state.event_streams
+    sub, handed_out = await streams.subscribe(runtime.sessions, who.id, environment_id)
     return StreamingResponse(
-        _stream(request, streams, runtime.sessions, start, environment_id, limit, who.id),
+        _stream(streams, sub, runtime.sessions, start, handed_out, limit),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
     )

@@ -7,7 +7,8 @@
     ├── NotFound (404)
     ├── Conflict (409)          the request contradicts stored state
     ├── PayloadTooLarge (413)
-    └── Unprocessable (422)     the request is well-formed but its values are not acceptable
+    ├── Unprocessable (422)     the request is well-formed but its values are not acceptable
+    └── TooManyRequests (429)   past a limit for now; ``Retry-After`` says when to try again
 
 Every error body is ``{"error": "<Kind>", "detail": "<what and why, naming the bad value>"}``.
 """
@@ -40,6 +41,7 @@ class AppError(Exception):
     def __init__(self, detail: str) -> None:
         super().__init__(detail)
         self.detail = detail
+        self.headers: dict[str, str] = {}
 
 
 class BadRequest(AppError, status=400):
@@ -70,6 +72,15 @@ class Unprocessable(AppError, status=422):
     """The request is well-formed but its values are not acceptable."""
 
 
+class TooManyRequests(AppError, status=429):
+    """Past a limit for now (open event streams); ``Retry-After`` gives the seconds to wait.
+    Documented only on the endpoints that can answer it."""
+
+    def __init__(self, detail: str, *, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.headers = {"Retry-After": str(retry_after_s)}
+
+
 _APP_ERRORS: tuple[type[AppError], ...] = tuple(AppError.__subclasses__())
 # Kinds of the errors Starlette raises itself: ours, and two only it raises.
 _HTTP_KINDS = {err.status_code: err.kind for err in _APP_ERRORS} | {
@@ -82,12 +93,16 @@ def error_body(kind: str, detail: str) -> dict[str, str]:
     return {"error": kind, "detail": detail}
 
 
-ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    err.status_code: {
+def error_response(err: type[AppError]) -> dict[str, Any]:
+    """The OpenAPI response of one error kind."""
+    return {
         "description": err.kind,
         "content": {"application/json": {"example": error_body(err.kind, "what and why")}},
     }
-    for err in _APP_ERRORS
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    err.status_code: error_response(err) for err in _APP_ERRORS if err is not TooManyRequests
 }
 ERROR_RESPONSES[400]["description"] = "BadRequest: the body could not be parsed (multipart)"
 
@@ -109,7 +124,9 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _app_error(_request: Request, exc: AppError) -> JSONResponse:
         if exc.status_code >= 500:
             log.error("internal error: %s", exc.detail)
-        return JSONResponse(error_body(exc.kind, exc.detail), status_code=exc.status_code)
+        return JSONResponse(
+            error_body(exc.kind, exc.detail), status_code=exc.status_code, headers=exc.headers
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -134,6 +134,19 @@ class Settings(BaseSettings):
         description="A running job without a heartbeat for this long (its worker died) goes "
         "back to the queue, or fails after its last attempt.",
     )
+    event_streams_per_token: int = Field(
+        default=8,
+        ge=1,
+        description="The most `GET /events` streams one token may hold open at once; past it "
+        "the next gets 429 with Retry-After.",
+    )
+    event_streams_max: int = Field(
+        default=1000,
+        ge=1,
+        description="The most `GET /events` streams the server holds open at once, all tokens "
+        "together; past it the next gets 429 with Retry-After. An idle stream costs a queue, "
+        "not a poll: one reader per process feeds them all.",
+    )
     job_max_attempts: int = Field(
         default=3, ge=1, description="How often a job is tried before it fails for good."
     )

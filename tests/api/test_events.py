@@ -289,6 +289,81 @@ def test_an_open_stream_ends_within_seconds_of_its_token_ending(
     assert again.status_code == 401
 
 
+def _open(http: httpx.Client, live: LiveServer, token: str) -> httpx.Response:
+    request = http.build_request("GET", f"{live.base_url}/events",
+                                 headers={"Authorization": f"Bearer {token}"})
+    return http.send(request, stream=True)
+
+
+def test_streams_are_capped_per_token_and_in_all_with_retry_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("IPP_EVENT_STREAMS_PER_TOKEN", "2")
+    monkeypatch.setenv("IPP_EVENT_STREAMS_MAX", "3")
+    with live_server(tmp_path / "data") as live, httpx.Client(timeout=10) as http:
+        one, two = live.token("annotator"), live.token("operator")
+        first, second = _open(http, live, one), _open(http, live, one)
+        assert first.status_code == second.status_code == 200
+        refused = http.get(f"{live.base_url}/events", headers={"Authorization": f"Bearer {one}"})
+        assert refused.status_code == 429 and refused.headers["Retry-After"].isdigit()
+        assert refused.json()["error"] == "TooManyRequests"
+        assert "IPP_EVENT_STREAMS_PER_TOKEN=2" in refused.json()["detail"]
+        third = _open(http, live, two)
+        assert third.status_code == 200
+        refused = http.get(f"{live.base_url}/events", headers={"Authorization": f"Bearer {two}"})
+        assert refused.status_code == 429 and "IPP_EVENT_STREAMS_MAX=3" in refused.json()["detail"]
+        # A JSON page is no stream: never refused for them.
+        page = http.get(f"{live.base_url}/events", params={"format": "json"},
+                        headers={"Authorization": f"Bearer {two}"})
+        assert page.status_code == 200
+        # A closed stream frees its place.
+        first.close()
+        deadline = time.monotonic() + 10
+        while True:
+            again = _open(http, live, one)
+            if again.status_code == 200 or time.monotonic() > deadline:
+                break
+            again.close()
+            time.sleep(0.2)
+        assert again.status_code == 200
+        for response in (second, third, again):
+            response.close()
+
+
+def test_idle_streams_share_one_reader_of_the_event_table(
+    server: LiveServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.api import event_hub
+
+    reads: list[float] = []
+    real = event_hub.read_page
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        reads.append(time.monotonic())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(event_hub, "read_page", counted)
+    monkeypatch.setattr("service.api.events.read_page", counted)
+    tokens = [server.token("annotator") for _ in range(5)]
+
+    def reads_per_second(streams: int) -> float:
+        opened = [_open(http, server, tokens[i % 5]) for i in range(streams)]
+        assert all(r.status_code == 200 for r in opened)
+        time.sleep(1.0)  # the backlogs are read (empty)
+        start = len(reads)
+        time.sleep(2.0)
+        rate = (len(reads) - start) / 2.0
+        for r in opened:
+            r.close()
+        return rate
+
+    with httpx.Client(timeout=10) as http:
+        one = reads_per_second(1)
+        many = reads_per_second(20)
+    assert 1 <= one <= 6, one  # the poller's 4 reads a second
+    assert many <= one + 2, (one, many)  # not 20 times as many
+
+
 def test_an_unfiltered_stream_sends_every_area_and_ends_when_the_server_stops(
     tmp_path: Path,
 ) -> None:

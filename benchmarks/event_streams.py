@@ -1,0 +1,152 @@
+"""What idle event streams cost the server: `/health` latency and the server's CPU with N open,
+idle `GET /events` streams, the service's code beside an older tree's, in one run.
+
+Run: PYTHONPATH=. python -m benchmarks.event_streams [--streams 200,1000] [--seconds 10]
+         [--before TREE] [--before-streams 200]
+``TREE`` is a checkout of the code to compare with (e.g. `git worktree add /tmp/before
+<commit>`); without it only this tree is measured. For each tree: `ipp serve` (tiny profile, a
+fresh SQLite file, no worker) in its own process; first nothing open, then each N of streams, an
+SSE connection that stays idle (no event is recorded); over ``--seconds``, `/health` is asked
+20 times a second and the server's CPU time is read from /proc. Prints p50/p99 of `/health`
+and the server's share of one core, with and without the streams. Tokens: one per 8 streams
+(the default per-token cap).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from benchmarks.machine import print_machine
+
+HERE = Path(__file__).resolve().parents[1]
+PER_TOKEN = 8
+
+
+def cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def ipp(tree: Path, env: dict[str, str], *args: str) -> str:
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli", *args],
+        env={**env, "PYTHONPATH": str(tree)},
+        cwd=tree,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    return done.stdout.strip().splitlines()[-1]
+
+
+async def measure(url: str, pid: int, tokens: list[str], streams: int, seconds: float) -> str:
+    limits = httpx.Limits(max_connections=streams + 50, max_keepalive_connections=streams + 50)
+    async with httpx.AsyncClient(timeout=120, limits=limits) as http:
+        opened: list[httpx.Response] = []
+        for i in range(streams):
+            request = http.build_request(
+                "GET",
+                f"{url}/events",
+                headers={"Authorization": f"Bearer {tokens[i // PER_TOKEN]}"},
+            )
+            response = await http.send(request, stream=True)
+            if response.status_code != 200:
+                raise RuntimeError(f"stream {i} answered {response.status_code}")
+            opened.append(response)
+        await asyncio.sleep(2.0)  # the streams' first reads are done
+        latencies: list[float] = []
+        # A client of its own: httpx's pool scans its connections on each request, and the
+        # one holding the streams has a thousand of them.
+        async with httpx.AsyncClient(timeout=120) as probe:
+            cpu0, t0 = cpu_seconds(pid), time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                start = time.perf_counter()
+                assert (await probe.get(f"{url}/health")).status_code == 200
+                latencies.append((time.perf_counter() - start) * 1e3)
+                await asyncio.sleep(max(0.0, 0.05 - (time.perf_counter() - start)))
+            share = (cpu_seconds(pid) - cpu0) / (time.monotonic() - t0)
+        for response in opened:
+            await response.aclose()
+    p50 = statistics.median(latencies)
+    p99 = statistics.quantiles(latencies, n=100)[98] if len(latencies) >= 2 else latencies[0]
+    return (
+        f"{streams:5d} idle streams: /health p50 {p50:7.1f} ms, p99 {p99:8.1f} ms "
+        f"({len(latencies)} requests); server CPU {100 * share:5.1f} % of a core"
+    )
+
+
+def run_tree(tree: Path, label: str, streams: list[int], seconds: float) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {
+            **os.environ,
+            "IPP_DATA_DIR": tmp,
+            "IPP_PROFILE": "tiny",
+            "IPP_EMBEDDED_WORKER": "false",
+            "IPP_PERCEPTION": "off",
+        }
+        ipp(tree, env, "db", "upgrade")
+        tokens = [
+            ipp(tree, env, "token", "create", "--role", "annotator", "--name", f"bench-{i}")
+            for i in range(max(streams) // PER_TOKEN + 1)
+        ]
+        port = 18000 + os.getpid() % 1000
+        server = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--no-worker", "--port", str(port)],
+            env={**env, "PYTHONPATH": str(tree)},
+            cwd=tree,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if httpx.get(f"{url}/health", timeout=1).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline or server.poll() is not None:
+                    raise RuntimeError(f"{label}: the server did not start")
+                time.sleep(0.2)
+            for n in (0, *streams):
+                print(
+                    f"{label}: {asyncio.run(measure(url, server.pid, tokens, n, seconds))}",
+                    flush=True,
+                )
+        finally:
+            server.terminate()
+            server.wait(timeout=60)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--streams", default="200,1000", help="comma-separated counts")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--before", type=Path, help="a checkout of the code to compare with")
+    parser.add_argument("--before-streams", default="200", help="comma-separated counts")
+    args = parser.parse_args()
+    _soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 65536), hard))  # children inherit
+    print_machine()
+    if args.before is not None:
+        counts = [int(n) for n in args.before_streams.split(",")]
+        run_tree(args.before.resolve(), "before", counts, args.seconds)
+    run_tree(HERE, "this tree", [int(n) for n in args.streams.split(",")], args.seconds)
+
+
+if __name__ == "__main__":
+    main()
