@@ -58,7 +58,9 @@ def _check_environment(sessions: sessionmaker[Session], environment_id: int | No
 def _resume_from(after: int | None, last_event_id: str | None) -> int:
     if last_event_id is not None and last_event_id.strip():
         value = last_event_id.strip()
-        if not value.isdigit() or int(value) > MAX_ID:
+        # ASCII digits only (str.isdigit takes '²', which int() refuses), and few of them (a
+        # 4301-digit number is past int()'s conversion limit).
+        if not (len(value) <= 10 and value.isascii() and value.isdigit()) or int(value) > MAX_ID:
             raise Unprocessable(
                 f"Last-Event-ID {last_event_id[:40]!r} is not an event id (an integer 0..{MAX_ID})."
             )

@@ -153,6 +153,10 @@ def test_refusals_name_the_bad_value(client: TestClient, operator: Headers) -> N
     refused(404, "Environment 999", environment_id=999)
     refused(422, "'x1'", headers={"Last-Event-ID": "x1"})
     refused(422, "'-3'", headers={"Last-Event-ID": "-3"})
+    # Past Python's int-conversion limit, and a digit that is not ASCII: 422, not 500.
+    refused(422, "Last-Event-ID '1111", headers={"Last-Event-ID": "1" * 4301})
+    # '²' (latin-1 on the wire, as HTTP/1.1 header bytes are read): str.isdigit says yes.
+    refused(422, "Last-Event-ID", headers={"Last-Event-ID": "²".encode("latin-1")})  # type: ignore[dict-item]
     refused(422, "xml", format="xml")
     assert client.get("/events").status_code == 401
     assert client.get("/events", headers={"Authorization": "Bearer nope"}).status_code == 401
