@@ -17,6 +17,7 @@ from torch import nn
 from service.learning.data import LabelledImage, SegmentationDataset
 from service.learning.module import SegmentationModule, real_class_argmax
 from service.perception.mc_dropout import mc_predict
+from service.perception.registry import load_checkpoint
 
 __all__ = ["EvalResult", "bootstrap_miou_ci", "evaluate", "metrics_from_confusion"]
 
@@ -118,17 +119,17 @@ def evaluate(
     IoU per real class = TP / (TP + FP + FN) from the confusion matrix of all labelled pixels
     (void ignored); mIoU averages the real classes present in GT or prediction; accuracy =
     correct / labelled; ``miou_ci`` is a bootstrap interval over the images
-    (:func:`bootstrap_miou_ci`). ``checkpoint_or_module`` is a SegmentationModule checkpoint path, a
-    SegmentationModule or a bare network. ``device`` defaults to the model's own device (CPU
-    for a checkpoint).
+    (:func:`bootstrap_miou_ci`). ``checkpoint_or_module`` is a checkpoint path (any the
+    service writes), a SegmentationModule or a bare network. ``device`` defaults to the
+    model's own device (CPU for a checkpoint).
     """
     if not images:
         raise ValueError("evaluate needs at least one image")
     model: nn.Module
     if isinstance(checkpoint_or_module, str | Path):
-        model = SegmentationModule.load_from_checkpoint(
-            Path(checkpoint_or_module), map_location="cpu"
-        )
+        # The registry's reader takes every checkpoint the service writes: a fit's Lightning
+        # checkpoint and save_checkpoint's (a random init's), which lacks Lightning's metadata.
+        model = load_checkpoint(Path(checkpoint_or_module))
     else:
         model = checkpoint_or_module
     net = model.net if isinstance(model, SegmentationModule) else model

@@ -223,3 +223,41 @@ def test_training_seed_follows_the_mission_seed_and_the_job() -> None:
     assert len({training_seed(2, s) for s in (0, 1000, 2000)}) == 3
     assert len({training_seed(j, 0) for j in (2, 5, 8)}) == 3
     assert all(0 <= training_seed(j, s) < 2**31 for j in (1, 99) for s in (0, 7))
+
+
+@pytest.mark.parametrize("init", ["random", "dataset"])
+def test_pretraining_makes_version_zero_where_the_area_has_test_images(
+    init: str, file_settings: Settings, file_sessions: sessionmaker[Session], tmp_path: Path
+) -> None:
+    """Both inits end to end: version 0 stored, scored on the area's dense test images (a
+    random init's checkpoint once lacked what evaluation's loader needs: KeyError)."""
+    import numpy as np
+
+    from service.core.images import encode_png
+
+    payload: dict[str, str] = {"init": init}
+    if init == "dataset":
+        rng = np.random.default_rng(0)
+        for split, n in (("train", 4), ("val", 1)):
+            for folder in ("images", "labels"):
+                (tmp_path / "ds" / split / folder).mkdir(parents=True)
+            for i in range(n):
+                rgb = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+                labels = rng.integers(0, 7, (32, 32), dtype=np.uint8)
+                (tmp_path / "ds" / split / "images" / f"{i}.png").write_bytes(encode_png(rgb))
+                (tmp_path / "ds" / split / "labels" / f"{i}.png").write_bytes(
+                    encode_png(labels, rgb=False)
+                )
+        payload["dataset"] = str(tmp_path / "ds")
+    with unit_of_work(file_sessions) as session:
+        seeded = seed_labelled_area(session, frames=1, queries=5)  # dense test + val images
+        job = queue.enqueue(session, kind="pretrain", environment_id=seeded.env_id,
+                            payload=payload)
+    Worker(file_settings).run(max_jobs=1)
+    with file_sessions() as session:
+        done = session.get(Job, job.id)
+        assert done is not None and done.status == "succeeded", done.error if done else None
+        assert done.attempts == 1 and done.result["init"] == init
+        assert done.result["model_version"] == 0 and done.result["test_miou"] is not None
+        env = session.get(Environment, seeded.env_id)
+        assert env is not None and env.current_model_id == done.result["model_version_id"]
