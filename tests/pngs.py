@@ -74,3 +74,11 @@ def jpeg(width: int = 48, height: int = 48) -> bytes:
     ok, buf = cv2.imencode(".jpg", np.zeros((height, width, 3), np.uint8))
     assert ok
     return bytes(buf.tobytes())
+
+
+def lying_png(inflated: int, *, width: int = 1, height: int = 1) -> bytes:
+    """A PNG whose header says ``width`` x ``height`` (RGB) while its image data inflates to
+    ``inflated`` bytes: a bomb that no header check sees."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zeros_zlib(inflated))
+            + chunk(b"IEND", b""))

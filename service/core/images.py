@@ -175,7 +175,9 @@ def inspect_png(data: bytes, what: str = "image", *, max_pixels: int) -> PngInfo
 def _decode(
     data: bytes, what: str, max_pixels: int, size: tuple[int, int] | None
 ) -> npt.NDArray[np.uint8]:
-    info = png_header(data, what, max_pixels=max_pixels)  # bounded before libpng sees it
+    # Header, chunks and the inflated size, checked in bounded pieces before libpng sees the
+    # data: a header may lie (1 x 1 with gigabytes of image data behind it).
+    info = inspect_png(data, what, max_pixels=max_pixels)
     if size is not None:
         check_size(info, size[0], size[1], what, "the size it must have")
     array = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)

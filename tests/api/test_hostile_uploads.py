@@ -25,7 +25,7 @@ from service.core.migrate import upgrade
 from service.core.settings import Settings
 from tests.helpers import TINY_ENV, TINY_MISSION, db_state, meta, png
 from tests.live_server import free_port
-from tests.pngs import bomb, header_only_bomb, jpeg, random_png
+from tests.pngs import bomb, header_only_bomb, jpeg, lying_png, random_png
 from tests.seed import seed_labelling_mission
 
 pytestmark = pytest.mark.slow
@@ -44,6 +44,7 @@ def hostile(size: int, upload_limit: int) -> dict[str, bytes]:
         "bomb 50000²": header_only_bomb(50_000, 50_000),
         "bomb 12000² interlaced": bomb(12_000, 12_000, interlaced=True),
         "bomb 4097x4096 grey": bomb(4097, 4096, channels=1),
+        "header says 1x1, 1 GiB of data": lying_png(1 << 30),
         "16-bit": random_png(size, size, depth=16),
         "grey": random_png(size, size, channels=1),
         "RGBA": random_png(size, size, channels=4),
