@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -26,6 +27,8 @@ from service.core.db import read_only
 from service.core.errors import TooManyRequests
 from service.core.events import EventPage, event_json, events_after
 from service.core.models import Event, Principal, utcnow
+
+log = logging.getLogger(__name__)
 
 POLL_S = 0.25  # how often the poller looks for new rows while a stream is open
 STREAM_BATCH = 200  # events read per poll
@@ -98,6 +101,7 @@ class EventStreams:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sessions: sessionmaker[Session] | None = None
         self._wake: asyncio.Event | None = None
+        self._ready: asyncio.Event | None = None
 
     @property
     def closing(self) -> bool:
@@ -147,14 +151,16 @@ class EventStreams:
                 retry_after_s=RETRY_AFTER_S,
             )
         loop = asyncio.get_running_loop()
-        if self._task is None or self._task.done():
+        if self._task is None or self._task.done():  # no await before the task exists: one
             self._loop, self._sessions = loop, sessions
-            self._wake = asyncio.Event()
-            self._cursor = await run_in_threadpool(_newest_settled, sessions)
+            self._wake, self._ready = asyncio.Event(), asyncio.Event()
             self._task = loop.create_task(self._run(), name="event-streams")
+        assert self._wake is not None and self._ready is not None
+        await self._ready.wait()  # the poller knows where it starts
+        if self.closing:
+            raise TooManyRequests("The server is stopping.", retry_after_s=RETRY_AFTER_S)
         sub = Subscription(principal_id, environment_id)
         self._subs.add(sub)
-        assert self._wake is not None
         self._wake.set()
         return sub, self._cursor
 
@@ -163,38 +169,59 @@ class EventStreams:
         self._subs.discard(sub)
 
     async def _run(self) -> None:
-        assert self._sessions is not None and self._wake is not None
-        sessions, checked, kept = self._sessions, time.monotonic(), time.monotonic()
+        assert self._sessions is not None and self._wake is not None and self._ready is not None
+        sessions = self._sessions
+        while not self.closing:  # where to start: the last id a reader may pass now
+            try:
+                self._cursor = await run_in_threadpool(_newest_settled, sessions)
+                break
+            except Exception:  # a database hiccup must not strand the streams waiting here
+                log.exception("finding the newest event failed; trying again")
+                await asyncio.sleep(4 * POLL_S)
+        self._ready.set()
+        checked = kept = time.monotonic()
         while not self.closing:
             if not self._subs:
                 self._wake.clear()
                 await self._wake.wait()  # nobody listens: read nothing
                 continue
-            page, events = await run_in_threadpool(
-                read_page, sessions, self._cursor, None, STREAM_BATCH
+            try:
+                checked, kept = await self._poll(sessions, checked, kept)
+            except Exception:  # nor may it end the open streams' only reader
+                log.exception("reading new events failed; trying again")
+                await asyncio.sleep(4 * POLL_S)
+
+    async def _poll(
+        self, sessions: sessionmaker[Session], checked: float, kept: float
+    ) -> tuple[float, float]:
+        """One round: hand out the new events, check the tokens and send the keepalives when
+        due; returns when the tokens were last checked and the keepalives last sent."""
+        page, events = await run_in_threadpool(
+            read_page, sessions, self._cursor, None, STREAM_BATCH
+        )
+        self._cursor = page.last_id
+        for event in events:
+            for sub in list(self._subs):
+                if sub.environment_id in (None, event["environment_id"]):
+                    if sub.queue.qsize() >= MAX_BACKLOG:
+                        self._end(sub, StreamEnd("lagging", "Reconnect with Last-Event-ID."))
+                    else:
+                        sub.queue.put_nowait(event)
+        if time.monotonic() - checked >= TOKEN_CHECK_S and self._subs:
+            checked = time.monotonic()
+            ended = await run_in_threadpool(
+                ended_tokens, sessions, {s.principal_id for s in self._subs}
             )
-            self._cursor = page.last_id
-            for event in events:
-                for sub in list(self._subs):
-                    if sub.environment_id in (None, event["environment_id"]):
-                        if sub.queue.qsize() >= MAX_BACKLOG:
-                            self._end(sub, StreamEnd("lagging", "Reconnect with Last-Event-ID."))
-                        else:
-                            sub.queue.put_nowait(event)
-            if time.monotonic() - checked >= TOKEN_CHECK_S and self._subs:
-                checked = time.monotonic()
-                ended = await run_in_threadpool(
-                    ended_tokens, sessions, {s.principal_id for s in self._subs}
-                )
-                for sub in list(self._subs):
-                    if sub.principal_id in ended:
-                        self._end(sub, ended[sub.principal_id])
-            if time.monotonic() - kept >= KEEPALIVE_S:  # one timer for every stream
-                kept = time.monotonic()
-                for sub in self._subs:
-                    sub.queue.put_nowait(KEEPALIVE)
-            if len(events) < STREAM_BATCH:
-                await asyncio.sleep(POLL_S)
+            for sub in list(self._subs):
+                if sub.principal_id in ended:
+                    self._end(sub, ended[sub.principal_id])
+        if time.monotonic() - kept >= KEEPALIVE_S:  # one timer for every stream
+            kept = time.monotonic()
+            for sub in self._subs:
+                sub.queue.put_nowait(KEEPALIVE)
+        if len(events) < STREAM_BATCH:
+            await asyncio.sleep(POLL_S)
+        return checked, kept
 
 
 def _newest_settled(sessions: sessionmaker[Session]) -> int:
