@@ -129,12 +129,9 @@ class EventStreams:
             sub.queue.put_nowait(end)
         self._subs.discard(sub)
 
-    async def subscribe(
-        self, sessions: sessionmaker[Session], principal_id: int, environment_id: int | None
-    ) -> tuple[Subscription, int]:
-        """A new stream's subscription and the id up to which the poller has handed events
-        out: the stream reads what lies between its own start and that id itself, everything
-        after it arrives in its queue. 429 past a cap."""
+    def check_capacity(self, principal_id: int) -> None:
+        """429 when the server stops, or when another stream of this token (or at all) would
+        be past its cap."""
         if self.closing:
             raise TooManyRequests("The server is stopping.", retry_after_s=RETRY_AFTER_S)
         mine = sum(1 for s in self._subs if s.principal_id == principal_id)
@@ -150,6 +147,16 @@ class EventStreams:
                 f"(IPP_EVENT_STREAMS_MAX={self.total}).",
                 retry_after_s=RETRY_AFTER_S,
             )
+
+    async def subscribe(
+        self, sessions: sessionmaker[Session], principal_id: int, environment_id: int | None
+    ) -> tuple[Subscription, int]:
+        """A new stream's subscription and the id up to which the poller has handed events
+        out: the stream reads what lies between its own start and that id itself, everything
+        after it arrives in its queue. 429 past a cap. Call it from the stream's own
+        generator, which unsubscribes when it ends: a response that never starts (its client
+        gone first) then holds no place."""
+        self.check_capacity(principal_id)
         loop = asyncio.get_running_loop()
         if self._task is None or self._task.done():  # no await before the task exists: one
             self._loop, self._sessions = loop, sessions

@@ -33,7 +33,6 @@ from service.api.event_hub import (
     EventStreams,
     KeepAlive,
     StreamEnd,
-    Subscription,
     read_page,
 )
 from service.core import lookup
@@ -70,14 +69,20 @@ def _resume_from(after: int | None, last_event_id: str | None) -> int:
 
 async def _stream(
     streams: EventStreams,
-    sub: Subscription,
     sessions: sessionmaker[Session],
+    principal_id: int,
+    environment_id: int | None,
     after: int,
-    handed_out: int,
     limit: int | None,
 ) -> AsyncIterator[str]:
-    """The stream of one subscription: its backlog from ``after`` up to ``handed_out`` (the
-    poller's position when it subscribed) read here, then what the poller hands it."""
+    """One stream: subscribed here (so a response that never starts holds no place), its
+    backlog from ``after`` up to ``handed_out`` (the poller's position when it subscribed)
+    read here, then what the poller hands it."""
+    try:
+        sub, handed_out = await streams.subscribe(sessions, principal_id, environment_id)
+    except TooManyRequests as exc:  # a race past the endpoint's check: end at once
+        yield f"retry: {RETRY_MS}\n: {exc.detail}\n\n"
+        return
     try:
         yield f"retry: {RETRY_MS}\n: connected after {after}\n\n"
         cursor, sent = after, 0
@@ -173,9 +178,9 @@ async def events(
         )
         return JSONResponse({"events": items, "last_id": page.last_id})
     streams: EventStreams = request.app.state.event_streams
-    sub, handed_out = await streams.subscribe(runtime.sessions, who.id, environment_id)
+    streams.check_capacity(who.id)  # 429 before the response starts
     return StreamingResponse(
-        _stream(streams, sub, runtime.sessions, start, handed_out, limit),
+        _stream(streams, runtime.sessions, who.id, environment_id, start, limit),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
     )
