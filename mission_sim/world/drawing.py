@@ -137,7 +137,8 @@ class _Block:
         rows, cols = np.divmod(pick, where.shape[1])
         res = self.canvas.res
         jitter = rng.random((pick.size, 2))
-        return np.stack([(cols + self.x0 + jitter[:, 0]), (rows + self.y0 + jitter[:, 1])], 1) * res
+        xy = np.stack([(cols + self.x0 + jitter[:, 0]), (rows + self.y0 + jitter[:, 1])], 1)
+        return np.asarray(xy * res, dtype=np.float64)
 
 
 class _Plan:

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import Any, Final, get_args
+from typing import Any, Final, cast, get_args
 
 import cv2
 import numpy as np
@@ -227,13 +227,10 @@ def _random_pixels(
 def _ml_labels(probs: npt.NDArray[np.floating], void_id: int | None) -> npt.NDArray[np.intp]:
     """Maximum-likelihood labels; the void channel never wins (it is never a training target)."""
     num_classes = probs.shape[0]
-    best: npt.NDArray[np.intp]
     if void_id is None or num_classes == 1:
-        best = np.argmax(probs, axis=0)
-        return best
+        return cast(npt.NDArray[np.intp], np.argmax(probs, axis=0))
     real = np.delete(np.arange(num_classes), void_id)
-    best = real[np.argmax(probs[real], axis=0)]
-    return best
+    return cast(npt.NDArray[np.intp], real[np.argmax(probs[real], axis=0)])
 
 
 def select_human_pixels(
