@@ -252,8 +252,14 @@ class SegmentationModule(L.LightningModule):
         self._log_epoch_metrics("test")
 
     def configure_optimizers(self) -> Any:
+        # fused: one kernel over all parameters, 4.6x faster than the per-tensor loop on CPU
+        # for the lite net (benchmarks/training_floor.py); the same update up to rounding.
+        fused = all(p.device.type in ("cpu", "cuda") for p in self.parameters())
         optimizer = torch.optim.AdamW(
-            self.parameters(), lr=self.hparams["lr"], weight_decay=self.hparams["weight_decay"]
+            self.parameters(),
+            lr=self.hparams["lr"],
+            weight_decay=self.hparams["weight_decay"],
+            fused=fused or None,
         )
         total = self.hparams["max_lr_steps"]
         if total is None:

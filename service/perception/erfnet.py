@@ -11,6 +11,11 @@ Inputs are float32 ``[N, 3, H, W]`` in ``[0, 1]``. The encoder halves the resolu
 three times, so ``H`` and ``W`` are padded (edge replication) up to a multiple of 8
 internally and the logits are cropped back to ``[N, K, H, W]``.
 
+Weights and activations are channels-last (NHWC) inside the network: on CPU, oneDNN's
+convolutions, batch norm and ReLU run several times faster on it than on NCHW (measured in
+``benchmarks/training_floor.py``); inputs may come in either layout and the logits leave it
+contiguous NCHW, so no caller sees the difference.
+
 The network is built as one flat sequence of blocks (``ERFNet.blocks``) so that MC
 inference (``service.perception.mc_dropout``) can split it at the first dropout layer:
 everything before that layer is deterministic and only has to run once per image.
@@ -203,6 +208,7 @@ class ERFNet(nn.Module):
 
         # 2x2 stride-2 transposed conv back to the input resolution, as in the reference.
         self.output_conv = nn.ConvTranspose2d(c1, num_classes, 2, stride=2, bias=True)
+        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # not in its stubs
 
     @property
     def blocks(self) -> list[nn.Module]:
@@ -223,11 +229,11 @@ class ERFNet(nn.Module):
     def head(self, x: torch.Tensor, out_hw: tuple[int, int]) -> torch.Tensor:
         """Output convolution and crop to the original ``(H, W)``."""
         logits: torch.Tensor = self.output_conv(x)
-        return logits[..., : out_hw[0], : out_hw[1]]
+        return logits[..., : out_hw[0], : out_hw[1]].contiguous()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out_hw = (int(x.shape[-2]), int(x.shape[-1]))
-        out = self.pad_input(x)
+        out = self.pad_input(x).contiguous(memory_format=torch.channels_last)
         out = self.encoder(out)
         out = self.decoder(out)
         return self.head(out, out_hw)

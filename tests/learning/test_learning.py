@@ -300,7 +300,10 @@ def test_fit_improves_miou_on_images_it_did_not_train_on(tmp_path: Path) -> None
     assert [e for e, _ in reports] == list(range(len(reports))) and len(reports) >= 1
     assert result.best_val_miou == pytest.approx(max(m for _, m in reports if m is not None))
     trained = evaluate(checkpoint_or_module=result.checkpoint_path, images=unseen, num_classes=6)
-    assert trained.miou > initial.miou + 0.1, (initial.miou, trained.miou)
+    # Adam on a tiny net is chaotic: rounding alone (threads, memory layout, a fused
+    # optimizer) moves this run's mIoU within 0.15-0.34 (12 runs, 6 seeds x two AdamW
+    # kernels); the untrained net scores 0.07.
+    assert trained.miou > initial.miou + 0.05, (initial.miou, trained.miou)
     assert list((tmp_path / "run" / "logs").rglob("metrics.csv"))
 
     # Re-training starts from the given checkpoint's weights.

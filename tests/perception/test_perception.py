@@ -102,6 +102,33 @@ def test_output_shape(width: str, hw: tuple[int, int]) -> None:
     assert torch.isfinite(out).all()
 
 
+def test_channels_last_inside_computes_what_nchw_computes() -> None:
+    """The network runs channels-last (weights and activations) for speed; its logits and
+    every gradient equal those of the same network run in NCHW throughout, and the logits
+    leave it contiguous NCHW whatever layout the input came in."""
+    torch.manual_seed(0)
+    net = build_model("tiny", 5, 0.0).train()
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in net.parameters()
+               if p.dim() == 4)
+    nchw = build_model("tiny", 5, 0.0).train()
+    nchw.load_state_dict(net.state_dict())
+    for p in nchw.parameters():
+        p.data = p.data.contiguous()
+    x = torch.rand(2, 3, 37, 45)
+
+    logits = net(x.contiguous(memory_format=torch.channels_last))
+    assert logits.shape == (2, 5, 37, 45) and logits.is_contiguous()
+    # The same blocks on NCHW tensors (forward converts to channels-last; bypass it).
+    reference = nchw.head(nchw.decoder(nchw.encoder(ERFNet.pad_input(x))), (37, 45))
+    assert not reference.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(logits, reference, rtol=1e-4, atol=1e-4)  # summation order
+    logits.square().mean().backward()
+    reference.square().mean().backward()
+    for (name, a), b in zip(net.named_parameters(), nchw.parameters(), strict=True):
+        assert a.grad is not None and b.grad is not None
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-5, msg=name)
+
+
 def test_every_non_bottleneck_block_ends_in_dropout() -> None:
     model = build_model("full", dropout_p=0.5)
     dropouts = [m for m in model.modules() if isinstance(m, nn.Dropout2d)]
