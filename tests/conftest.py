@@ -4,6 +4,9 @@ Databases: every test that asks for ``db_sessions`` runs on a migrated SQLite fi
 also on PostgreSQL when ``IPP_TEST_DATABASE_URL`` is set (``.ci/run`` sets it). Each test's
 work happens inside an outer transaction that is rolled back afterwards; the code under
 test commits to a SAVEPOINT (``join_transaction_mode="create_savepoint"``).
+
+Workers: the suite runs under pytest-xdist (``-n auto``, at most four workers); each worker has
+a PostgreSQL database of its own and its share of the cores for torch.
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import torch
 from fastapi.testclient import TestClient
-from sqlalchemy import Connection, Engine, text
+from sqlalchemy import Connection, Engine, create_engine, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -24,7 +28,46 @@ from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.settings import Settings
 
-POSTGRES_URL = os.environ.get("IPP_TEST_DATABASE_URL", "")
+
+
+def _worker_database(url: str) -> str:
+    """The PostgreSQL database of this pytest-xdist worker: ``<name>_<worker>`` on the same
+    server, created on first use, so no worker drops the schema another one is using."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if not url or not worker:
+        return url
+    base = make_url(url)
+    name = f"{base.database}_{worker}"
+    admin = create_engine(base, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        found = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name})
+        if found.first() is None:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return base.set(database=name).render_as_string(hide_password=False)
+
+
+def _share_the_cores() -> None:
+    """Under pytest-xdist, each worker (and every process it starts) gets its share of the
+    cores for torch's threads: workers x threads = cores, not cores squared."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+    if workers > 1:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+        torch.set_num_threads(threads)
+
+
+_share_the_cores()
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: one worker per core, at most four (each worker, with the servers and jobs
+    it starts, holds about a GiB)."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+POSTGRES_URL = _worker_database(os.environ.get("IPP_TEST_DATABASE_URL", ""))
+if POSTGRES_URL:  # tests and the processes they start read the variable too
+    os.environ["IPP_TEST_DATABASE_URL"] = POSTGRES_URL
 # Without a server the PostgreSQL runs are reported as skipped, not silently left out.
 BACKENDS = [
     "sqlite",
@@ -47,9 +90,8 @@ def reset_postgres(url: str) -> None:
 def fresh_database_url(backend: str, directory: Path) -> str:
     if backend == "sqlite":
         return f"sqlite:///{directory / 'test.sqlite3'}"
-    url = os.environ["IPP_TEST_DATABASE_URL"]
-    reset_postgres(url)
-    return url
+    reset_postgres(POSTGRES_URL)
+    return POSTGRES_URL
 
 
 @pytest.fixture(scope="session", params=BACKENDS)

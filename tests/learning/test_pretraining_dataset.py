@@ -183,7 +183,8 @@ def test_upload_conflict_and_roles(
 def test_cli_refuses_a_bad_dataset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("IPP_DATA_DIR", str(tmp_path / "data"))
     result = CliRunner().invoke(ipp_app, ["pretrain", "--env", "1", "--dataset", str(tmp_path)])
-    assert result.exit_code == 2 and "images is missing" in result.output
+    # Joined: the console wraps the message at its width, wherever the long path ends.
+    assert result.exit_code == 2 and "images is missing" in " ".join(result.output.split())
 
 
 def test_pretrained_checkpoint_is_cached_by_dataset_content(tmp_path: Path) -> None:
