@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from service.core.errors import Conflict
 from service.core.events import JOB_FINAL, record_job, record_job_by_id, record_mission_status
-from service.core.models import Job, LabelTask, Mission, utcnow
+from service.core.models import Job, LabelTask, Mission, ModelVersion, utcnow
 from service.core.settings import Settings
 
 ACTIVE = ("queued", "running")
@@ -181,6 +181,39 @@ def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
     return True
 
 
+def fail_attempt(session: Session, job_id: int, worker: str, *, error: str) -> str | None:
+    """One attempt of a job this worker runs has failed (its handler raised, or its process
+    died: a signal, the OOM killer). The job goes back to the queue, or after its last attempt
+    fails, and its mission with it (the mission records why). A job whose model version was
+    promoted before its process died did its work: it succeeds, whatever the attempt (the
+    promotion and the rebuild it queues commit together). Returns the job's new status, or
+    None when the job was no longer this worker's."""
+    job = session.get(Job, job_id, populate_existing=True)
+    if job is None or job.status != "running" or job.worker != worker:
+        return None
+    made = session.scalar(select(ModelVersion).where(ModelVersion.job_id == job_id))
+    if made is not None:
+        result = {
+            "model_version": made.version,
+            "model_version_id": made.id,
+            "recovered": f"promoted before the attempt ended: {_short(error)}",
+        }
+        finish(session, job_id, worker, status="succeeded", result=result)
+        return "succeeded"
+    if job.attempts < job.max_attempts:
+        requeue(session, job_id, worker, error=error)
+        return "queued"
+    finish(session, job_id, worker, status="failed", error=error)
+    if job.mission_id is not None:
+        mission = session.get(Mission, job.mission_id)
+        if mission is not None and mission.status == "training":
+            why = f"training job {job_id} failed after {job.attempts} attempts: {error}"
+            mission.status, mission.error = "failed", why[:2000]
+            record_mission_status(session, mission)
+    session.flush()
+    return "failed"
+
+
 def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
     """Jobs whose heartbeat stopped go back to the queue, or fail after their last attempt."""
     cutoff = utcnow() - dt.timedelta(seconds=stale_after_s)
@@ -225,6 +258,7 @@ __all__ = [
     "claim",
     "enqueue",
     "enqueue_training",
+    "fail_attempt",
     "finish",
     "heartbeat",
     "mission_labels_done",

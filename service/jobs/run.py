@@ -18,8 +18,8 @@ from service.core.db import (
     retry_transaction,
     unit_of_work,
 )
-from service.core.events import record_job, record_mission_status
-from service.core.models import Job, Mission
+from service.core.events import record_job
+from service.core.models import Job
 from service.core.processes import keep_freed_memory, watch_parent
 from service.core.settings import Settings
 from service.jobs.tasks import HANDLERS, JobCancelled
@@ -81,18 +81,12 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
     except Exception as exc:  # a failed job records its error; the model stays as it was
         log.exception("job %s failed", job_id)
         if rank_zero:
-            with unit_of_work(sessions) as session:
-                final = job.attempts >= job.max_attempts
-                detail = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
-                if final:
-                    queue.finish(session, job_id, worker, status="failed", error=detail)
-                    if job.mission_id is not None:
-                        mission = session.get(Mission, job.mission_id)
-                        if mission is not None and mission.status == "training":
-                            mission.status, mission.error = "failed", detail[:2000]
-                            record_mission_status(session, mission)
-                else:
-                    queue.requeue(session, job_id, worker, error=detail)
+            detail = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+            retry_transaction(
+                sessions,
+                lambda s: queue.fail_attempt(s, job_id, worker, error=detail),
+                what=f"recording the failed attempt of job {job_id}",
+            )
         return 1
     if rank_zero:
         retry_transaction(

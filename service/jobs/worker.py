@@ -163,12 +163,13 @@ class Worker:
 
 
 def _fail_if_mine(session: Session, job_id: int, worker: str, returncode: int) -> None:
-    job = session.get(Job, job_id)
-    if job is not None and job.status == "running" and job.worker == worker:
-        queue.finish(
-            session,
-            job_id,
-            worker,
-            status="failed",
-            error=f"job process exited with status {returncode}",
-        )
+    """The job's process exited without ending its job (killed by a signal, or it crashed):
+    that attempt failed like any other, so the job is retried up to its attempts."""
+    if returncode < 0:
+        try:
+            how = f"was killed by {signal.Signals(-returncode).name}"
+        except ValueError:
+            how = f"was killed by signal {-returncode}"
+    else:
+        how = f"exited with status {returncode}"
+    queue.fail_attempt(session, job_id, worker, error=f"job process {how}")

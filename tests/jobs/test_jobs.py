@@ -70,6 +70,48 @@ def test_training_queued_once_per_area(db_session: Session) -> None:
         queue.enqueue_training(db_session, environment_id=seeded.env_id, mission_id=None)
 
 
+def test_a_failed_attempt_is_retried_then_fails_the_job_and_its_mission(
+    db_session: Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("IPP_JOB_MAX_ATTEMPTS", "2")
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id,
+                        mission_id=seeded.mission_id)
+    claimed = queue.claim(db_session, worker="w1")
+    assert claimed is not None
+    assert queue.fail_attempt(db_session, job.id, "someone-else", error="x") is None
+    assert queue.fail_attempt(db_session, job.id, "w1", error="job process was killed by "
+                              "SIGKILL") == "queued"
+    mission = db_session.get(Mission, seeded.mission_id)
+    assert mission is not None and mission.status == "training"  # it is retried
+    assert queue.claim(db_session, worker="w2") is not None
+    assert queue.fail_attempt(db_session, job.id, "w2", error="job process was killed by "
+                              "SIGKILL") == "failed"
+    db_session.refresh(job)
+    db_session.refresh(mission)
+    assert (job.status, job.attempts) == ("failed", 2)
+    assert mission.status == "failed"
+    assert mission.error is not None and "after 2 attempts" in mission.error
+    assert "SIGKILL" in mission.error
+
+
+def test_an_attempt_killed_after_its_promotion_succeeded(db_session: Session) -> None:
+    """The promotion (and the rebuild it queues) committed before the process died: the job
+    did its work, so it neither fails nor trains again."""
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id,
+                        mission_id=seeded.mission_id)
+    assert queue.claim(db_session, worker="w") is not None
+    version = ModelVersion(environment_id=seeded.env_id, version=1, job_id=job.id,
+                           checkpoint_path="unused.ckpt", width="tiny")
+    db_session.add(version)
+    db_session.flush()
+    assert queue.fail_attempt(db_session, job.id, "w", error="killed") == "succeeded"
+    db_session.refresh(job)
+    assert job.status == "succeeded" and job.result["model_version_id"] == version.id
+    assert "killed" in job.result["recovered"]
+
+
 # --- real processes on a SQLite file --------------------------------------------------------
 
 
@@ -203,6 +245,50 @@ def test_worker_killed_mid_run_is_retried_by_another(
     with file_sessions() as session:
         assert session.scalar(select(func.count()).select_from(Evaluation)) == 1
         assert session.scalar(select(func.count()).select_from(ModelVersion)) == 1
+
+
+def _job_process(job_id: int) -> int:
+    """The pid of ``python -m service.jobs.run JOB_ID ...``."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            args = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"service.jobs.run" in args and str(job_id).encode() in args:
+            return int(entry.name)
+    raise AssertionError(f"no process runs job {job_id}")
+
+
+@pytest.mark.slow
+def test_a_killed_job_process_is_retried_and_its_mission_goes_on(
+    file_settings: Settings, file_sessions: sessionmaker[Session]
+) -> None:
+    """kill -9 of the job's own process (not its worker) mid-fit is one failed attempt: the
+    same worker runs it again, and the mission does not stay 'training'."""
+    with unit_of_work(file_sessions) as session:
+        seeded = seed_labelled_area(session)
+        job = queue.enqueue_training(session, environment_id=seeded.env_id,
+                                     mission_id=seeded.mission_id)
+    command = [sys.executable, "-m", "service.cli", "worker", "--max-jobs", "2"]
+    worker = subprocess.Popen(command, env={**os.environ, **file_settings.as_env()})
+    try:
+        _wait(file_sessions, job.id, {"running"}, stage="fitting")
+        os.kill(_job_process(job.id), signal.SIGKILL)
+        done = _wait(file_sessions, job.id, {"succeeded", "failed"}, timeout=180)
+    finally:
+        worker.terminate()
+        worker.wait(timeout=60)
+    assert done.status == "succeeded", done.error
+    assert done.attempts == 2
+    with file_sessions() as session:
+        told = [e.data for e in events_after(session, 0, seeded.env_id, 1000).events
+                if e.kind == "job.queued" and e.data.get("retry")]
+        assert [d["error"] for d in told] == ["job process was killed by SIGKILL"]
+        assert session.scalar(select(func.count()).select_from(ModelVersion)) == 1
+        mission = session.get(Mission, seeded.mission_id)
+        assert mission is not None and mission.status != "failed"
 
 
 def test_training_seed_follows_the_mission_seed_and_the_job() -> None:
