@@ -119,17 +119,26 @@ def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]
     return env_id, {int(c["id"]) for c in classes}, void_id
 
 
+def _lock_mission(session: Session, mission_id: int) -> None:
+    """Take the mission's row lock (FOR NO KEY UPDATE, as ``mission_labels_done`` takes it).
+
+    Every transaction that writes a mission's answer counters takes it right after its task
+    lease and before the first counter, so on PostgreSQL they write counters one at a time,
+    in one lock order: a batch writes its annotator's ``annotator_count`` row, a completing
+    batch then the row of everyone holding an answer in the task, and taken in any other
+    order two of them deadlock (seen with repeated queries). NO KEY UPDATE does not conflict
+    with the KEY SHARE locks that rows referring to the mission take, so the task and counter
+    rows written before it are no hindrance. (SQLite ignores it; its write transaction
+    serialises.)"""
+    session.execute(
+        select(Mission.id).where(Mission.id == mission_id).with_for_update(key_share=True)
+    )
+
+
 def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     """Mark the task done and, in the same transaction, let the mission move on to training
     once it was its last open task (``mission_labels_done`` queues that run exactly once)."""
-    # The mission's lock (FOR NO KEY UPDATE, as ``mission_labels_done`` takes it) comes
-    # first: on PostgreSQL every row written above that refers to the mission (the task, the
-    # answer counters) holds a KEY SHARE lock on it, which FOR UPDATE would wait for — two
-    # annotators finishing tasks together then deadlock. NO KEY UPDATE does not conflict with
-    # KEY SHARE, so they queue instead. (SQLite ignores it; its write transaction serialises.)
-    session.execute(
-        select(Mission.id).where(Mission.id == task.mission_id).with_for_update(key_share=True)
-    )
+    _lock_mission(session, task.mission_id)  # a no-op where the transaction holds it
     session.execute(
         update(LabelTask)
         .where(LabelTask.id == task.id)
@@ -182,6 +191,7 @@ def submit_answers(
             f"Label task {task_id} is {task.kind!r}: send its mask "
             f"(PUT /labeling/tasks/{task_id}/mask), not pixel answers."
         )
+    _lock_mission(session, task.mission_id)  # before any counter (see _lock_mission)
     latest = {a.query_id: a.class_id for a in answers}
     env_id, class_ids, void_id = _environment(session, task.mission_id)
     answerable = class_ids - {void_id}

@@ -97,7 +97,15 @@ def _set_lease(
 
 def lease_next_task(*, session: Session, annotator: Principal, ttl_s: float) -> LabelTask | None:
     """The task the annotator holds (lease renewed), else the oldest open task nobody holds
-    (or whose lease ran out), now leased to them; None when nothing is open."""
+    (or whose lease ran out), now leased to them; None when nothing is open. One annotator
+    holds one lease: concurrent lease requests of one annotator take turns on their principal
+    row's lock (PostgreSQL; SQLite's write transaction serialises them anyway), so each later
+    one finds the lease the first one took."""
+    if session.get_bind().dialect.name == "postgresql":
+        # NO KEY UPDATE: rows that refer to the principal (answers) take KEY SHARE, no wait.
+        session.execute(
+            select(Principal.id).where(Principal.id == annotator.id).with_for_update(key_share=True)
+        )
     now = utcnow()
     expires = now + dt.timedelta(seconds=ttl_s)
     held = session.scalar(

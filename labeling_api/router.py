@@ -10,6 +10,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Depends, Query, Response
 from fastapi.responses import FileResponse, RedirectResponse
 from sqlalchemy import exists, select
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from labeling_api.answers import Answer, AnswerOutcome, submit_answers, submit_mask
@@ -78,14 +79,13 @@ async def lease(
     `lease_ttl_s` seconds; every answer renews the lease. 204 when nothing is open. The
     open queries come a page at a time: `total - answered` says how many are open."""
 
-    def work() -> LeasedTask | None:
-        with runtime.unit_of_work() as session:
-            task = lease_next_task(
-                session=session, annotator=annotator, ttl_s=runtime.settings.lease_ttl_s
-            )
-            return None if task is None else task_view(session, task, limit=queries_limit)
+    def work(session: Session) -> LeasedTask | None:
+        task = lease_next_task(
+            session=session, annotator=annotator, ttl_s=runtime.settings.lease_ttl_s
+        )
+        return None if task is None else task_view(session, task, limit=queries_limit)
 
-    view = await run_in_threadpool(work)
+    view = await run_in_threadpool(runtime.transaction, work)
     return Response(status_code=204) if view is None else view
 
 
@@ -100,17 +100,16 @@ async def answer(
     (not void) or null for unsure. Unchanged answers are no-ops; changed ones are kept in
     the history. The task is done when no query is left open."""
 
-    def work() -> AnswerOutcome:
-        with runtime.unit_of_work() as session:
-            return submit_answers(
-                session=session,
-                task_id=task_id,
-                annotator=annotator,
-                answers=[Answer(query_id=a.query_id, class_id=a.class_id) for a in answers],
-                ttl_s=runtime.settings.lease_ttl_s,
-            )
+    def work(session: Session) -> AnswerOutcome:
+        return submit_answers(
+            session=session,
+            task_id=task_id,
+            annotator=annotator,
+            answers=[Answer(query_id=a.query_id, class_id=a.class_id) for a in answers],
+            ttl_s=runtime.settings.lease_ttl_s,
+        )
 
-    return from_row(AnswerResult, await run_in_threadpool(work))
+    return from_row(AnswerResult, await run_in_threadpool(runtime.transaction, work))
 
 
 @labeling.put("/tasks/{task_id}/mask")

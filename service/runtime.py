@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TypeVar
 
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.core.db import read_sessions, unit_of_work
+from service.core.db import read_sessions, retry_conflicts, unit_of_work
 from service.core.events import record_event
 from service.core.models import Environment, ModelVersion
 from service.core.settings import Settings
@@ -35,6 +37,7 @@ from service.perception.registry import (
 )
 from service.profiles import Profile
 
+T = TypeVar("T")
 log = logging.getLogger(__name__)
 
 # A fresh model from a fixed seed stands in until an area has a model version.
@@ -106,6 +109,11 @@ class Runtime:
 
     def unit_of_work(self) -> AbstractContextManager[Session]:
         return unit_of_work(self.sessions)
+
+    def transaction(self, work: Callable[[Session], T]) -> T:
+        """``work`` in one unit of work, retried when PostgreSQL rolls it back for a deadlock
+        or a serialisation failure (db.retry_conflicts)."""
+        return retry_conflicts(self.sessions, work)
 
     def completion(self) -> CompletionDeps:
         """What completing a mission takes from this process (labels.after_flight)."""

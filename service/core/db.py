@@ -252,6 +252,37 @@ def read_only(factory: sessionmaker[Session]) -> Iterator[Session]:
         yield session
 
 
+# PostgreSQL's serialization_failure and deadlock_detected: the transaction was rolled back
+# whole, and running it again is what the server asks for.
+CONFLICT_SQLSTATES = frozenset({"40001", "40P01"})
+
+
+def is_conflict(exc: BaseException) -> bool:
+    """True for a transaction that lost a serialisation conflict or a deadlock."""
+    return isinstance(exc, OperationalError) and (
+        getattr(exc.orig, "sqlstate", None) in CONFLICT_SQLSTATES
+    )
+
+
+def retry_conflicts(
+    factory: sessionmaker[Session], work: Callable[[Session], T], *, attempts: int = 4
+) -> T:
+    """Run ``work`` in one unit of work, again (a few times, after a short jittered pause)
+    when PostgreSQL rolled it back for a deadlock or a serialisation failure: what a request
+    does instead of answering 500. ``work`` must be safe to repeat (a failed attempt stored
+    nothing). Other errors, and the last conflict, go to the caller."""
+    for attempt in range(1, attempts + 1):
+        try:
+            with unit_of_work(factory) as session:
+                return work(session)
+        except OperationalError as exc:
+            if not is_conflict(exc) or attempt == attempts:
+                raise
+            log.warning("transaction lost a conflict (%s); retry %d", exc.orig, attempt)
+            time.sleep(0.02 * 2**attempt * (1.0 + random.random()))
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 def retry_transaction(
     factory: sessionmaker[Session],
     work: Callable[[Session], T],

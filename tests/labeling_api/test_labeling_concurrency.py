@@ -309,3 +309,120 @@ def check_database(engine: Engine, seeded: SeededMission, seqs: dict[int, int], 
         assert mission is not None and mission.status == "training"
         jobs = session.execute(select(Job.kind, Job.mission_id)).all()
         assert [tuple(j) for j in jobs] == [("train", seeded.mission_id)]
+
+
+def test_sixteen_annotators_vote_on_repeated_queries_without_a_5xx(
+    database_url: str, tmp_path: Path
+) -> None:
+    """Every query asked of two annotators (a mission with repeat_share 1): batches that
+    write several annotators' counters and complete tasks run side by side. On PostgreSQL
+    they deadlocked (7 of 91 batches answered 500) until every such transaction took the
+    mission's lock before its first counter."""
+    settings = Settings(
+        data_dir=tmp_path / "data",
+        database_url=database_url,
+        profile="tiny",
+        embedded_worker=False,
+        lease_ttl_s=30.0,  # no lease runs out here: this is about concurrent writers
+    )
+    log = Log()
+    errors: list[BaseException] = []
+    with serve(settings) as base_url:
+        engine = make_engine(database_url)
+        try:
+            with Session(engine) as session:
+                seeded = seed_labelling_mission(
+                    session, tasks=TASKS, queries_per_task=QUERIES, size=96, rng_seed=8,
+                    repeated=QUERIES,
+                )
+                seqs = dict(
+                    session.execute(
+                        select(Frame.id, Frame.seq).where(Frame.mission_id == seeded.mission_id)
+                    ).all()
+                )
+                people = []
+                for i in range(ANNOTATORS):
+                    principal, token = create_token(
+                        session=session, role=Role.annotator, name=f"voter-{i}"
+                    )
+                    people.append((principal.id, token))
+                session.commit()
+            threads = [
+                threading.Thread(
+                    target=annotate,
+                    args=(base_url, token, pid, seqs, False, log, errors, threading.Event()),
+                )
+                for pid, token in people
+            ]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(timeout=300)
+            assert not any(t.is_alive() for t in threads), "annotators still busy after 300 s"
+            assert errors == []
+            with Session(engine) as session:
+                statuses = session.scalars(
+                    select(LabelTask.status).where(LabelTask.mission_id == seeded.mission_id)
+                ).all()
+                assert statuses == ["done"] * TASKS
+                mission = session.get(Mission, seeded.mission_id)
+                assert mission is not None and mission.status == "training"
+                jobs = session.scalar(
+                    select(func.count()).select_from(Job).where(Job.kind == "train")
+                )
+                assert jobs == 1
+        finally:
+            engine.dispose()
+    assert not [k for k in log.statuses if k[1] >= 500], log.statuses
+    assert log.statuses[("answers", 200)] > TASKS  # two annotators' batches per task at least
+
+
+def test_concurrent_leases_of_one_annotator_hold_one_task(
+    database_url: str, tmp_path: Path
+) -> None:
+    """Ten lease requests at once with one token: one task, leased once (PostgreSQL gave
+    eight different tasks, each held until its lease ran out)."""
+    settings = Settings(
+        data_dir=tmp_path / "data",
+        database_url=database_url,
+        profile="tiny",
+        embedded_worker=False,
+        lease_ttl_s=60.0,
+    )
+    with serve(settings) as base_url:
+        engine = make_engine(database_url)
+        try:
+            with Session(engine) as session:
+                seeded = seed_labelling_mission(session, tasks=10, queries_per_task=5, size=32)
+                _principal, token = create_token(session=session, role=Role.annotator,
+                                                 name="greedy")
+                session.commit()
+            start = threading.Barrier(10)
+            got: list[int] = []
+            lock = threading.Lock()
+
+            def lease() -> None:
+                with httpx.Client(base_url=base_url, timeout=60,
+                                  headers={"Authorization": f"Bearer {token}"}) as client:
+                    start.wait()
+                    response = client.post("/labeling/tasks/lease")
+                assert response.status_code == 200, response.text
+                with lock:
+                    got.append(response.json()["id"])
+
+            threads = [threading.Thread(target=lease) for _ in range(10)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(timeout=60)
+            assert len(got) == 10 and len(set(got)) == 1, got
+            with Session(engine) as session:
+                held = session.scalar(
+                    select(func.count()).select_from(LabelTask).where(
+                        LabelTask.mission_id == seeded.mission_id,
+                        LabelTask.lease_holder_id.is_not(None),
+                    )
+                )
+            assert held == 1
+        finally:
+            engine.dispose()
