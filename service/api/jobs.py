@@ -8,7 +8,7 @@ from sqlalchemy import select
 from service.api.deps import AnyRole, IdPath, Operator, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core import queue
-from service.core.errors import ERROR_RESPONSES, NotFound
+from service.core.errors import ERROR_RESPONSES, QUEUE_FULL, NotFound
 from service.core.lookup import get_environment
 from service.core.models import Job
 from service.core.schemas import JobOut, from_row
@@ -27,7 +27,7 @@ def _training_run(session: SessionDep, run_id: int) -> Job:
     return job
 
 
-@router.post("/environments/{env_id}/training-runs", status_code=201)
+@router.post("/environments/{env_id}/training-runs", status_code=201, responses=QUEUE_FULL)
 def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Re-train the area's model on every label so far (409 if a run is queued or running)."""
     env = get_environment(session, env_id)

@@ -8,7 +8,7 @@ from sqlalchemy import select
 
 from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
-from service.core.errors import ERROR_RESPONSES
+from service.core.errors import ERROR_RESPONSES, QUEUE_FULL
 from service.core.lookup import get_environment
 from service.core.models import ModelVersion
 from service.core.schemas import ModelActivationOut, ModelVersionOut, from_row
@@ -33,7 +33,9 @@ def list_model_versions(
     ]
 
 
-@router.post("/environments/{env_id}/model-versions/{model_version_id}/activate")
+@router.post(
+    "/environments/{env_id}/model-versions/{model_version_id}/activate", responses=QUEUE_FULL
+)
 def activate_model_version(
     env_id: IdPath,
     model_version_id: IdPath,

@@ -12,7 +12,13 @@ from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.environments import LabelledUploadDep
 from service.api.jobs import job_out
 from service.core import queue
-from service.core.errors import ERROR_RESPONSES, Conflict, NotFound, Unprocessable
+from service.core.errors import (
+    ERROR_RESPONSES,
+    QUEUE_FULL,
+    Conflict,
+    NotFound,
+    Unprocessable,
+)
 from service.core.images import sha256
 from service.core.lookup import get_environment
 from service.core.models import Job
@@ -70,7 +76,7 @@ def upload_pretraining_image(
     )
 
 
-@router.post("/environments/{env_id}/pretraining-runs", status_code=201)
+@router.post("/environments/{env_id}/pretraining-runs", status_code=201, responses=QUEUE_FULL)
 def queue_pretraining_run(
     env_id: IdPath,
     spec: PretrainingRunCreate,
@@ -88,7 +94,11 @@ def queue_pretraining_run(
                 f"environment {env.id} has no usable pretraining dataset: {exc}"
             ) from exc
     job = queue.enqueue(
-        session, kind="pretrain", environment_id=env.id, payload={"init": spec.init}
+        session,
+        kind="pretrain",
+        environment_id=env.id,
+        payload={"init": spec.init},
+        requested=True,
     )
     return job_out(job)
 

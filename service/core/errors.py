@@ -22,6 +22,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
+from starlette.types import Scope
 
 log = logging.getLogger(__name__)
 
@@ -73,8 +75,8 @@ class Unprocessable(AppError, status=422):
 
 
 class TooManyRequests(AppError, status=429):
-    """Past a limit for now (open event streams); ``Retry-After`` gives the seconds to wait.
-    Documented only on the endpoints that can answer it."""
+    """Past a limit for now (open event streams, queued jobs); ``Retry-After`` gives the
+    seconds to wait. Documented only on the endpoints that can answer it."""
 
     def __init__(self, detail: str, *, retry_after_s: int) -> None:
         super().__init__(detail)
@@ -105,6 +107,8 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     err.status_code: error_response(err) for err in _APP_ERRORS if err is not TooManyRequests
 }
 ERROR_RESPONSES[400]["description"] = "BadRequest: the body could not be parsed (multipart)"
+# The endpoints that queue a job: past the area's bound on queued jobs (queued_jobs_per_area).
+QUEUE_FULL: dict[int | str, dict[str, Any]] = {429: error_response(TooManyRequests)}
 
 
 def _describe_validation(exc: RequestValidationError) -> str:
@@ -117,6 +121,21 @@ def _describe_validation(exc: RequestValidationError) -> str:
             shown = shown[:77] + "..."
         parts.append(f"{where}: {err.get('msg', 'invalid')} (got {shown})")
     return "; ".join(parts) or "invalid request"
+
+
+_METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
+
+
+def _allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
+    """The methods some route of ``app`` answers in full at the scope's path."""
+    return [
+        method
+        for method in _METHODS
+        if any(
+            route.matches({**scope, "method": method})[0] is Match.FULL
+            for route in app.router.routes
+        )
+    ]
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -133,10 +152,15 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(error_body("ValidationError", _describe_validation(exc)), 422)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = _HTTP_KINDS.get(exc.status_code, "HTTPError")
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # Starlette names the methods of the first route that matched the path; FastAPI
+            # makes one route per method, so name every route's (RFC 9110 section 15.5.6).
+            headers["Allow"] = ", ".join(_allowed_methods(app, request.scope))
         return JSONResponse(
-            error_body(kind, str(exc.detail)), status_code=exc.status_code, headers=exc.headers
+            error_body(kind, str(exc.detail)), status_code=exc.status_code, headers=headers
         )
 
     @app.exception_handler(Exception)

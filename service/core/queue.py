@@ -5,10 +5,10 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import or_, select, update
+from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
 
-from service.core.errors import Conflict
+from service.core.errors import Conflict, TooManyRequests
 from service.core.events import JOB_FINAL, record_job, record_job_by_id, record_mission_status
 from service.core.models import Job, LabelTask, Mission, ModelVersion, utcnow
 from service.core.settings import Settings
@@ -22,6 +22,11 @@ def configured_attempts() -> int:
     return Settings().job_max_attempts
 
 
+# What a refused request is told to wait: a queued job of the area has started by then, or
+# most of a tiny one has run.
+REFUSED_RETRY_AFTER_S = 30
+
+
 def enqueue(
     session: Session,
     *,
@@ -29,7 +34,26 @@ def enqueue(
     environment_id: int,
     mission_id: int | None = None,
     payload: dict[str, Any] | None = None,
+    requested: bool = False,
 ) -> Job:
+    """Queue a job. ``requested``: a request (an operator's, a client's) asks for it, and it is
+    refused with 429 while the area has ``queued_jobs_per_area`` jobs queued already; the
+    service's own follow-up jobs (the training after the last label, the rebuild after a
+    promotion) pass ``requested=False`` and are never refused."""
+    if requested:
+        limit = Settings().queued_jobs_per_area
+        queued = session.scalar(
+            select(func.count())
+            .select_from(Job)
+            .where(Job.environment_id == environment_id, Job.status == "queued")
+        )
+        if (queued or 0) >= limit:
+            raise TooManyRequests(
+                f"environment {environment_id} has {queued} jobs queued already, the most "
+                f"a request may add to (queued_jobs_per_area={limit}); try again when one "
+                "has started.",
+                retry_after_s=REFUSED_RETRY_AFTER_S,
+            )
     job = Job(
         kind=kind,
         environment_id=environment_id,
@@ -55,14 +79,21 @@ def active_training(session: Session, environment_id: int) -> Job | None:
 
 
 def enqueue_training(session: Session, *, environment_id: int, mission_id: int | None) -> Job:
-    """Queue a re-training of the area; 409 if one is queued or running already."""
+    """Queue a re-training of the area that a request asked for; 409 if one is queued or
+    running already, 429 past the area's bound on queued jobs."""
     existing = active_training(session, environment_id)
     if existing is not None:
         raise Conflict(
             f"Training run {existing.id} of environment {environment_id} is "
             f"{existing.status} already."
         )
-    return enqueue(session, kind="train", environment_id=environment_id, mission_id=mission_id)
+    return enqueue(
+        session,
+        kind="train",
+        environment_id=environment_id,
+        mission_id=mission_id,
+        requested=True,
+    )
 
 
 def mission_labels_done(session: Session, mission: Mission) -> Job | None:

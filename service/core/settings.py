@@ -147,6 +147,13 @@ class Settings(BaseSettings):
         "together; past it the next gets 429 with Retry-After. An idle stream costs a queue, "
         "not a poll: one reader per process feeds them all.",
     )
+    queued_jobs_per_area: int = Field(
+        default=8,
+        ge=1,
+        description="The most jobs one area may have queued (not yet running) that a request "
+        "asked for (training and pretraining runs, model activations); past it such a "
+        "request gets 429 with Retry-After. The service's own follow-up jobs are not refused.",
+    )
     job_max_attempts: int = Field(
         default=3, ge=1, description="How often a job is tried before it fails for good."
     )

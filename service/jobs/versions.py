@@ -120,6 +120,7 @@ def activate_version(
         environment_id=env.id,
         mission_id=None,
         payload={"model_version_id": version.id, "activation_id": activation.id},
+        requested=True,
     )
     activation.job_id = rebuild.id
     env.current_model_id = version.id
