@@ -44,21 +44,33 @@ class UploadLimit:
         if length is not None and length.isdigit() and int(length) > self.limit:
             await self._refuse(send, int(length))
             return
-        seen = 0
+        seen, over, refused = 0, False, False
 
         async def limited() -> Message:
-            nonlocal seen
+            nonlocal seen, over
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.limit:
+                    over = True
                     raise _TooLarge(seen)
             return message
 
+        async def guarded(message: Message) -> None:
+            # A body parser may catch the overflow and answer for itself (the multipart
+            # parser says 400): once the body is over the limit the answer is 413.
+            nonlocal refused
+            if not over:
+                await send(message)
+            elif not refused and message["type"] == "http.response.start":
+                refused = True
+                await self._refuse(send, seen)
+
         try:
-            await self.app(scope, limited, send)
+            await self.app(scope, limited, guarded)
         except _TooLarge as exc:
-            await self._refuse(send, exc.seen)
+            if not refused:
+                await self._refuse(send, exc.seen)
 
     async def _refuse(self, send: Send, size: int) -> None:
         body = json.dumps(
@@ -78,6 +90,43 @@ class UploadLimit:
             }
         )
         await send({"type": "http.response.body", "body": body})
+
+
+# Every response: the pages load their own scripts, styles and images only (the console's
+# map tiles are blob: URLs), and no other site may frame them (clickjacking).
+SECURITY_HEADERS: tuple[tuple[bytes, bytes], ...] = (
+    (
+        b"content-security-policy",
+        b"default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+        b"connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
+        b"frame-ancestors 'none'",
+    ),
+    (b"x-frame-options", b"DENY"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+)
+
+
+class SecurityHeaders:
+    """Add :data:`SECURITY_HEADERS` to every HTTP response that does not set them itself."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                present = {name.lower() for name, _ in headers}
+                headers += [(k, v) for k, v in SECURITY_HEADERS if k not in present]
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
 
 
 class _TooLarge(Exception):
@@ -182,4 +231,5 @@ def create_app(
         return {"status": "ok"}
 
     app.add_middleware(UploadLimit, limit=settings.max_upload_bytes)
+    app.add_middleware(SecurityHeaders)  # outermost: the upload limit's 413 gets them too
     return app

@@ -187,6 +187,7 @@ def next_waypoint(
     with runtime.sessions() as session:
         mission = lookup.get_mission(session, mission_id)
         env = lookup.get_environment(session, mission.environment_id)
+        missions.refuse_waypoint(mission)  # before waiting for fusion, not after
         newest = missions.newest_frame_id(session, mission)
     if runtime.pipeline is None:
         area = runtime.refresh_area(env)

@@ -41,6 +41,13 @@ def fly_as(session: Session, mission: Mission, who: Principal) -> None:
         )
 
 
+def refuse_waypoint(mission: Mission) -> None:
+    """409 where the mission can have no next waypoint: asked before the planner waits for the
+    mission's frames to be fused (a refusal must not wait), and again under its lock."""
+    if mission.status != "flying":
+        raise Conflict(f"Mission {mission.id} is {mission.status!r}; it has no next waypoint.")
+
+
 def footprint_cells(env: Environment, altitude_m: float, half_fov_deg: float) -> int:
     return footprint_window(0.0, 0.0, altitude_m, half_fov_deg, env.resolution_m).rows
 
@@ -275,8 +282,7 @@ def next_waypoint(
 
     Asking again before the granted waypoint's frame has arrived returns the same waypoint
     (a vehicle retrying after a dropped connection is not charged twice)."""
-    if mission.status != "flying":
-        raise Conflict(f"Mission {mission.id} is {mission.status!r}; it has no next waypoint.")
+    refuse_waypoint(mission)
     waypoint_frames = (
         session.scalar(
             select(func.count(Frame.id)).where(
