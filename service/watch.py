@@ -96,6 +96,11 @@ def summary(event: dict[str, Any]) -> str:
         )
     if kind == "maps.rebuilt":
         return f"maps rebuilt with {_model(d.get('model_version_id'))} (job {d['job_id']})"
+    if kind == "maps.superseded":
+        return (
+            f"rebuild with {_model(d.get('model_version_id'))} dropped: "
+            f"{_model(d.get('current_model_version_id'))} is current (job {d['job_id']})"
+        )
     return json.dumps(d)
 
 

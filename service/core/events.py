@@ -18,6 +18,7 @@ Kinds (dotted, stable) and their data (ids included, so a client can fetch more)
     job.cancelled      job_id, job_kind, error
     model.promoted     model_version_id, version, val_miou
     maps.rebuilt       job_id, model_version_id
+    maps.superseded    job_id, model_version_id, current_model_version_id (nothing stored)
     model.activated    model_version_id, version, previous_model_version_id, reason, job_id
 
 Ids come from the table's autoincrement key. On SQLite writers are serialised, so ids become
@@ -54,6 +55,7 @@ KINDS = (
     "job.cancelled",
     "model.promoted",
     "maps.rebuilt",
+    "maps.superseded",
     "model.activated",
 )
 # A job's final status and the event that reports it.

@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import read_only, unit_of_work
 from service.core.events import record_event, record_mission_status
-from service.core.models import Environment, Mission, ModelVersion
+from service.core.models import Environment, Job, Mission, ModelVersion
 from service.core.queue import enqueue
 from service.core.settings import Settings
 from service.jobs.pretraining import run_pretrain
@@ -175,14 +175,30 @@ def run_train(run: JobRun) -> dict[str, Any]:
     }
 
 
+def _superseded(session: Session, env_id: int, model_id: int | None) -> int | None:
+    """The area's current model where it is no longer ``model_id`` (a later promotion or
+    activation queued a rebuild of its own), else None. Takes the area's row in share mode
+    (PostgreSQL), so no activation commits between this check and the caller's writes."""
+    current = session.scalar(
+        select(Environment.current_model_id)
+        .where(Environment.id == env_id)
+        .with_for_update(read=True)
+    )
+    return current if current != model_id else None
+
+
 def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
-    """Recompute the maps from every stored frame with the new model (the informed prior for
-    the next mission), re-render the pseudo labels from them, and finish the mission."""
+    """Recompute the maps from every stored frame with the model version the job was queued
+    for (the informed prior for the next mission), re-render the pseudo labels from them, and
+    finish the mission. A rebuild whose version is no longer the area's current model is
+    superseded by the rebuild queued with the newer one: it stops, at its start or before
+    any write, and never stores maps or pseudo labels over a newer version's."""
     _, profile, sessions, job, progress = run
     with read_only(sessions) as session:
         env = session.get(Environment, job.environment_id)
         assert env is not None
-        model_id = env.current_model_id
+        queued_for = (job.payload or {}).get("model_version_id")
+        model_id = int(queued_for) if queued_for is not None else env.current_model_id
         version = session.get(ModelVersion, model_id) if model_id is not None else None
         mission = (
             session.get(Mission, job.mission_id)
@@ -191,6 +207,13 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
                 select(Mission).where(Mission.environment_id == env.id).order_by(Mission.id.desc())
             )
         )
+    # A rebuild after a training finishes the mission it trained on (a hand-queued run's:
+    # the newest); one queued by an operator's activation must not end a training under way.
+    after_training = not (job.payload or {}).get("activation_id")
+    with read_only(sessions) as session:
+        newer = _superseded(session, env.id, model_id)
+    if newer is not None:
+        return _skip_superseded(sessions, job, mission, model_id, newer, after_training)
     model = (
         load_checkpoint(version.checkpoint_path)
         if version is not None
@@ -211,6 +234,9 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
         # leaves extra rows that are harmless: training reads each frame's newest labels.
         for chunk in pseudo_chunks(pseudo):
             with unit_of_work(sessions) as session:
+                newer = _superseded(session, env.id, model_id)
+                if newer is not None:
+                    break
                 # Lock the mission before inserting rows that refer to it: on PostgreSQL
                 # those inserts take a shared lock on it, and two rebuilds upgrading theirs
                 # deadlock.
@@ -222,26 +248,54 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
                     after_mission_id=mission.id,
                     strategy=mission.pseudo_strategy,
                 )
+        if newer is not None:
+            return _skip_superseded(sessions, job, mission, model_id, newer, after_training)
         with unit_of_work(sessions) as session:
-            live = session.get(Mission, mission.id, with_for_update=True)
-            session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
-            record_event(
-                session,
-                kind="maps.rebuilt",
-                environment_id=env.id,
-                job_id=job.id,
-                model_version_id=model_id,
-                mission_id=mission.id,
-                frames=fused,
-            )
-            # A rebuild after a training finishes the mission it trained on (a hand-queued
-            # run's: the newest); one queued by an operator's activation must not end a
-            # training still under way.
-            after_training = not (job.payload or {}).get("activation_id")
-            if after_training and live is not None and live.status == "training":
-                live.status = "done"
-                record_mission_status(session, live)
-    return {"frames": fused, "pseudo_frames": len(pseudo)}
+            newer = _superseded(session, env.id, model_id)
+            if newer is None:
+                live = session.get(Mission, mission.id, with_for_update=True)
+                session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
+                record_event(
+                    session,
+                    kind="maps.rebuilt",
+                    environment_id=env.id,
+                    job_id=job.id,
+                    model_version_id=model_id,
+                    mission_id=mission.id,
+                    frames=fused,
+                )
+                if after_training and live is not None and live.status == "training":
+                    live.status = "done"
+                    record_mission_status(session, live)
+        if newer is not None:
+            return _skip_superseded(sessions, job, mission, model_id, newer, after_training)
+    return {"frames": fused, "pseudo_frames": len(pseudo), "model_version_id": model_id}
+
+
+def _skip_superseded(
+    sessions: sessionmaker[Session],
+    job: Job,
+    mission: Mission | None,
+    model_id: int | None,
+    newer: int,
+    after_training: bool,
+) -> dict[str, Any]:
+    """End a superseded rebuild: nothing of its maps is stored; the mission it would have
+    finished is finished (the newer version's rebuild makes its maps)."""
+    with unit_of_work(sessions) as session:
+        record_event(
+            session,
+            kind="maps.superseded",
+            environment_id=job.environment_id,
+            job_id=job.id,
+            model_version_id=model_id,
+            current_model_version_id=newer,
+        )
+        live = session.get(Mission, mission.id, with_for_update=True) if mission else None
+        if after_training and live is not None and live.status == "training":
+            live.status = "done"
+            record_mission_status(session, live)
+    return {"superseded": True, "model_version_id": model_id, "current_model_version_id": newer}
 
 
 HANDLERS = {"train": run_train, "rebuild_maps": run_rebuild_maps, "pretrain": run_pretrain}

@@ -19,7 +19,15 @@ from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.events import events_after
 from service.core.migrate import upgrade
-from service.core.models import Environment, Evaluation, Job, MapSnapshot, Mission, ModelVersion
+from service.core.models import (
+    Environment,
+    Evaluation,
+    Job,
+    MapSnapshot,
+    Mission,
+    ModelVersion,
+    PseudoLabel,
+)
 from service.core.settings import Settings
 from service.jobs.worker import Worker
 from service.learning.history import rows as history_rows
@@ -245,6 +253,67 @@ def test_worker_killed_mid_run_is_retried_by_another(
     with file_sessions() as session:
         assert session.scalar(select(func.count()).select_from(Evaluation)) == 1
         assert session.scalar(select(func.count()).select_from(ModelVersion)) == 1
+
+
+def test_a_rebuild_for_a_version_no_longer_current_stores_nothing(
+    file_settings: Settings, file_sessions: sessionmaker[Session], tmp_path: Path
+) -> None:
+    """Two workers finished two rebuilds out of order, and the older version's maps landed
+    last. A rebuild makes the maps of the version it was queued for, and one whose version
+    was replaced meanwhile is dropped; the mission it would have finished still is."""
+    import torch
+
+    from service.jobs.tasks import run_rebuild_maps
+    from service.jobs.versions import JobRun
+    from service.perception.registry import initial_model
+    from service.profiles import settings_profile
+
+    profile = settings_profile(file_settings)
+    with unit_of_work(file_sessions) as session:
+        seeded = seed_labelled_area(session, frames=2, queries=20)
+        versions = []
+        for number in (1, 2):
+            path = tmp_path / f"v{number}.pt"
+            torch.save(initial_model(profile.model_width, 7, profile.dropout_p).state_dict(), path)
+            row = ModelVersion(environment_id=seeded.env_id, version=number,
+                               checkpoint_path=str(path), width=profile.model_width)
+            session.add(row)
+            session.flush()
+            versions.append(row.id)
+        env = session.get(Environment, seeded.env_id)
+        env.current_model_id = versions[1]  # v2 was activated after v1's rebuild was queued
+        stale = queue.enqueue(session, kind="rebuild_maps", environment_id=seeded.env_id,
+                              mission_id=seeded.mission_id,
+                              payload={"model_version_id": versions[0]})
+    with unit_of_work(file_sessions) as session:
+        job = queue.claim(session, worker="w")
+        assert job is not None and job.id == stale.id
+        session.expunge(job)
+
+    result = run_rebuild_maps(JobRun(file_settings, profile, file_sessions, job, lambda _: None))
+    assert result["superseded"] and result["current_model_version_id"] == versions[1]
+    with file_sessions() as session:
+        assert session.scalar(select(func.count()).select_from(MapSnapshot)) == 0
+        assert session.scalar(select(func.count()).select_from(PseudoLabel)) == 0
+        kinds = [e.kind for e in events_after(session, 0, seeded.env_id, 1000).events]
+        assert "maps.superseded" in kinds and "maps.rebuilt" not in kinds
+        mission = session.get(Mission, seeded.mission_id)
+        assert mission is not None and mission.status == "done"
+
+    # The current version's rebuild makes its maps, with that version.
+    with unit_of_work(file_sessions) as session:
+        queue.enqueue(session, kind="rebuild_maps", environment_id=seeded.env_id,
+                      mission_id=seeded.mission_id, payload={"model_version_id": versions[1]})
+    with unit_of_work(file_sessions) as session:
+        job = queue.claim(session, worker="w")
+        assert job is not None
+        session.expunge(job)
+    result = run_rebuild_maps(JobRun(file_settings, profile, file_sessions, job, lambda _: None))
+    assert result["model_version_id"] == versions[1] and "superseded" not in result
+    with file_sessions() as session:
+        (rebuilt,) = [e.data for e in events_after(session, 0, seeded.env_id, 1000).events
+                      if e.kind == "maps.rebuilt"]
+        assert rebuilt["model_version_id"] == versions[1]
 
 
 def _job_process(job_id: int) -> int:

@@ -507,6 +507,7 @@ const REFRESH_ON = {
   "model.promoted": ["versions", "history", "area"],
   "model.activated": ["versions", "area", "maps"],
   "maps.rebuilt": ["maps", "missions"],
+  "maps.superseded": ["missions"],
 };
 const REFRESHERS = {
   missions: refreshMissions, maps: () => refreshMaps(), runs: refreshRuns,
