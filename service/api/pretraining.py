@@ -7,6 +7,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Form
 from pydantic import BaseModel
+from sqlalchemy.orm import Session
 
 from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.environments import LabelledUploadDep
@@ -103,10 +104,21 @@ def queue_pretraining_run(
     return job_out(job)
 
 
-@router.get("/pretraining-runs/{run_id}")
-def get_pretraining_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
-    """Status, progress (epoch, val mIoU), result and error of a pretraining run."""
+def _pretraining_run(session: Session, run_id: int) -> Job:
     job = session.get(Job, run_id)
     if job is None or job.kind != "pretrain":
         raise NotFound(f"Pretraining run {run_id} does not exist.")
-    return job_out(job)
+    return job
+
+
+@router.get("/pretraining-runs/{run_id}")
+def get_pretraining_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
+    """Status, progress (epoch, val mIoU), result and error of a pretraining run."""
+    return job_out(_pretraining_run(session, run_id))
+
+
+@router.post("/pretraining-runs/{run_id}/cancel")
+def cancel_pretraining_run(run_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
+    """Cancel a queued run at once, or ask a running one to stop (within a few steps); no
+    version is made and the area keeps its model. 409 once the run has ended."""
+    return job_out(queue.cancel(session, _pretraining_run(session, run_id)))

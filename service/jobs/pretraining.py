@@ -53,26 +53,23 @@ def pretrain_cache_key(
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _fit_dataset(
-    settings: Settings,
-    profile: Profile,
-    num_classes: int,
-    data: LabelledDataset,
-    out_dir: Path,
-    progress: Progress,
-) -> Path:
-    batches_per_epoch = math.ceil(len(data.train) / profile.batch_size)
-    every = profile.pretrain_eval_every or None
-    config = TrainConfig(
+def pretrain_config(
+    settings: Settings, profile: Profile, num_classes: int, n_train: int, out_dir: Path
+) -> TrainConfig:
+    """The pretraining fit: at most ``pretrain_steps`` optimizer steps whatever the dataset's
+    size (the one-cycle schedule spans them), validating every ``pretrain_eval_every`` steps,
+    or once an epoch (0) — where the steps end inside the first epoch, at their last step."""
+    batches_per_epoch = math.ceil(n_train / profile.batch_size)
+    steps = profile.pretrain_steps
+    every = profile.pretrain_eval_every or (steps if steps < batches_per_epoch else None)
+    return TrainConfig(
         width=profile.model_width,
         num_classes=num_classes,
         dropout_p=profile.dropout_p,
         batch_size=profile.batch_size,
-        # At most pretrain_steps (the one-cycle schedule spans them); whole epochs when
-        # validating once an epoch, so each ends with a validation.
-        max_epochs=max(1, math.ceil(profile.pretrain_steps / batches_per_epoch)),
-        max_steps=profile.pretrain_steps if every else -1,
-        val_every_steps=min(every, profile.pretrain_steps) if every else None,
+        max_epochs=max(1, math.ceil(steps / batches_per_epoch)),
+        max_steps=steps,
+        val_every_steps=min(every, steps) if every else None,
         progress_every_steps=5,  # the step rate for the demo's estimate, between validations
         # Patience in validations on the val crops' (smoothed) mIoU: the plateau stops it.
         patience=profile.pretrain_patience,
@@ -84,8 +81,21 @@ def _fit_dataset(
         precision=settings.train_precision,
         log_dir=out_dir / "logs",
     )
+
+
+def _fit_dataset(
+    settings: Settings,
+    profile: Profile,
+    num_classes: int,
+    data: LabelledDataset,
+    out_dir: Path,
+    progress: Progress,
+) -> Path:
+    batches_per_epoch = math.ceil(len(data.train) / profile.batch_size)
+    config = pretrain_config(settings, profile, num_classes, len(data.train), out_dir)
+    every = config.val_every_steps
     started = time.monotonic()
-    max_steps = config.max_steps if every else config.max_epochs * batches_per_epoch
+    max_steps = config.max_steps
 
     def report(at: int, val_miou: float | None) -> None:
         step = at if every else (at + 1) * batches_per_epoch

@@ -48,6 +48,7 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/environments/{env_id}/training-runs"): ANY,
     ("GET", "/training-runs/{run_id}"): ANY,
     ("POST", "/training-runs/{run_id}/cancel"): OP,
+    ("POST", "/pretraining-runs/{run_id}/cancel"): OP,
     ("POST", "/labeling/tasks/lease"): ANNOTATOR,
     ("POST", "/labeling/tasks/{task_id}/answers"): ANNOTATOR,
     ("PUT", "/labeling/tasks/{task_id}/mask"): ANNOTATOR,

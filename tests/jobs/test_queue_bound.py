@@ -4,6 +4,8 @@ the service's own follow-up jobs are never refused."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
@@ -65,3 +67,47 @@ def test_the_bound_is_documented_where_it_can_answer(client: TestClient) -> None
                  "/environments/{env_id}/training-runs",
                  "/environments/{env_id}/model-versions/{model_version_id}/activate"):
         assert "429" in paths[path]["post"]["responses"], path
+
+
+def test_pretraining_is_bounded_by_the_profile_whatever_the_dataset(tmp_path: Path) -> None:
+    """10 000 uploaded pairs once planned 2 344 steps of a tiny-profile run whose profile
+    says 20: one epoch of a dataset that size is more steps than the profile allows."""
+    from service.core.settings import Settings
+    from service.jobs.pretraining import pretrain_config
+    from service.profiles import load_profile
+
+    settings = Settings(data_dir=tmp_path / "data", profile="tiny")
+    tiny = load_profile("tiny")
+    assert tiny.pretrain_eval_every == 0  # validates once an epoch
+    big = pretrain_config(settings, tiny, 7, 10_000, tmp_path)
+    assert (big.max_steps, big.max_epochs, big.val_every_steps) == (tiny.pretrain_steps, 1,
+                                                                      tiny.pretrain_steps)
+    small = pretrain_config(settings, tiny, 7, 8, tmp_path)  # 2 batches an epoch
+    assert small.max_steps == tiny.pretrain_steps and small.val_every_steps is None
+    assert small.max_epochs == tiny.pretrain_steps // 2
+    quick = load_profile("quick")
+    stepped = pretrain_config(settings, quick, 7, 10_000, tmp_path)
+    assert (stepped.max_steps, stepped.val_every_steps) == (quick.pretrain_steps,
+                                                            quick.pretrain_eval_every)
+
+
+def test_a_pretraining_run_can_be_cancelled(client: TestClient, operator: Headers,
+                                             db_session: Session) -> None:
+    env = client.post("/environments", json=TINY_ENV, headers=operator).json()
+    run = client.post(f"/environments/{env['id']}/pretraining-runs", json={"init": "random"},
+                      headers=operator).json()
+    cancelled = client.post(f"/pretraining-runs/{run['id']}/cancel", headers=operator)
+    assert cancelled.status_code == 200, cancelled.text
+    assert cancelled.json()["status"] == "cancelled"
+    again = client.post(f"/pretraining-runs/{run['id']}/cancel", headers=operator)
+    assert again.status_code == 409 and "cancelled" in again.json()["detail"]
+    assert client.post("/pretraining-runs/999999/cancel", headers=operator).status_code == 404
+    # A running one is asked to stop: its heartbeat says so, and the job ends cancelled.
+    running = client.post(f"/environments/{env['id']}/pretraining-runs",
+                          json={"init": "random"}, headers=operator).json()
+    claimed = queue.claim(db_session, worker="w")
+    assert claimed is not None and claimed.id == running["id"]
+    db_session.commit()
+    assert client.post(f"/pretraining-runs/{running['id']}/cancel",
+                       headers=operator).status_code == 200
+    assert not queue.heartbeat(db_session, running["id"], "w")
