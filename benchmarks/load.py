@@ -5,7 +5,7 @@ recorded once), and prints p50/p99 per endpoint beside a solo baseline measured 
 same run (one vehicle and one annotator alone), as a ratio.
 
     .venv/bin/python -m benchmarks.load [--seconds 60] [--vehicles 4] [--annotators 16]
-        [--batch 5]
+        [--batch 5] [--repeat-share 1]
     IPP_DATABASE_URL=postgresql+psycopg://... .venv/bin/python -m benchmarks.load
 
 Runs ``ipp serve --no-worker`` (tiny profile, perception on ingest) on a fresh SQLite file,
@@ -185,7 +185,14 @@ def annotate(
 
 
 def setup(
-    engine: Engine, base: str, vehicles: int, annotators: int, tasks: int, queries: int, tag: str
+    engine: Engine,
+    base: str,
+    vehicles: int,
+    annotators: int,
+    tasks: int,
+    queries: int,
+    tag: str,
+    repeated: int = 0,
 ) -> tuple[list[tuple[str, int]], list[tuple[str, str]], dict[int, int]]:
     with Session(engine) as session:
         operator = create_token(session=session, role=Role.operator, name=f"{tag}-op")[1]
@@ -201,7 +208,8 @@ def setup(
             for i in range(annotators)
         ]
         seeded = seed_labelling_mission(
-            session, tasks=tasks, queries_per_task=queries, size=64, rng_seed=1
+            session, tasks=tasks, queries_per_task=queries, size=64, rng_seed=1,
+            repeated=repeated,
         )
         seqs = dict(
             session.execute(
@@ -306,7 +314,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=5, help="answers per POST")
     parser.add_argument("--tasks", type=int, default=2000, help="labelling tasks seeded")
     parser.add_argument("--queries", type=int, default=20, help="queries per task")
+    parser.add_argument(
+        "--repeat-share",
+        type=float,
+        default=0.0,
+        help="share of each task's queries asked of two annotators (the mission's repeat_share)",
+    )
     args = parser.parse_args(argv)
+    repeated = round(args.repeat_share * args.queries)
 
     print(describe(), flush=True)
     with tempfile.TemporaryDirectory(prefix="ipp-load-") as tmp:
@@ -319,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         with service(url, data_dir) as base:
             print(
                 f"service on {engine.dialect.name}; {args.vehicles} vehicles, "
-                f"{args.annotators} annotators, {args.batch} answers per POST",
+                f"{args.annotators} annotators, {args.batch} answers per POST, "
+                f"{repeated} of {args.queries} queries a task repeated",
                 flush=True,
             )
             # Solo baseline (one vehicle, one annotator), after a warm-up round that loads
@@ -331,7 +347,14 @@ def main(argv: list[str] | None = None) -> int:
                 run(base, flights, annotators, seqs, args.batch, None, solo, frame_limit=20)
             record = Record()
             flights, annotators, seqs = setup(
-                engine, base, args.vehicles, args.annotators, args.tasks, args.queries, tag
+                engine,
+                base,
+                args.vehicles,
+                args.annotators,
+                args.tasks,
+                args.queries,
+                tag,
+                repeated,
             )
             elapsed = run(base, flights, annotators, seqs, args.batch, args.seconds, record)
             problems = verify(engine, solo) + verify(engine, record)

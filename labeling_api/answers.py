@@ -30,6 +30,7 @@ from labeling_api.counters import (
     count_answers,
     count_mask,
     count_task_done,
+    write_annotator_counts,
 )
 from labeling_api.queue import HeldTask, hold_lease, task_counts
 from labeling_api.votes import release_when_through, submit_votes
@@ -120,16 +121,12 @@ def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]
 
 
 def _lock_mission(session: Session, mission_id: int) -> None:
-    """Take the mission's row lock (FOR NO KEY UPDATE, as ``mission_labels_done`` takes it).
-
-    Every transaction that writes a mission's answer counters takes it right after its task
-    lease and before the first counter, so on PostgreSQL they write counters one at a time,
-    in one lock order: a batch writes its annotator's ``annotator_count`` row, a completing
-    batch then the row of everyone holding an answer in the task, and taken in any other
-    order two of them deadlock (seen with repeated queries). NO KEY UPDATE does not conflict
-    with the KEY SHARE locks that rows referring to the mission take, so the task and counter
-    rows written before it are no hindrance. (SQLite ignores it; its write transaction
-    serialises.)"""
+    """Take the mission's row lock (FOR NO KEY UPDATE, as ``mission_labels_done`` takes it),
+    before the transaction's first ``annotator_count`` write (they come last, in one order:
+    ``write_annotator_counts``). NO KEY UPDATE does not conflict with the KEY SHARE locks that
+    rows referring to the mission take (the task and answers written before it); FOR UPDATE
+    would wait for them, and two annotators finishing tasks together then deadlock. (SQLite
+    ignores it; its write transaction serialises.)"""
     session.execute(
         select(Mission.id).where(Mission.id == mission_id).with_for_update(key_share=True)
     )
@@ -138,7 +135,7 @@ def _lock_mission(session: Session, mission_id: int) -> None:
 def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     """Mark the task done and, in the same transaction, let the mission move on to training
     once it was its last open task (``mission_labels_done`` queues that run exactly once)."""
-    _lock_mission(session, task.mission_id)  # a no-op where the transaction holds it
+    _lock_mission(session, task.mission_id)
     session.execute(
         update(LabelTask)
         .where(LabelTask.id == task.id)
@@ -191,7 +188,6 @@ def submit_answers(
             f"Label task {task_id} is {task.kind!r}: send its mask "
             f"(PUT /labeling/tasks/{task_id}/mask), not pixel answers."
         )
-    _lock_mission(session, task.mission_id)  # before any counter (see _lock_mission)
     latest = {a.query_id: a.class_id for a in answers}
     env_id, class_ids, void_id = _environment(session, task.mission_id)
     answerable = class_ids - {void_id}
@@ -253,6 +249,7 @@ def submit_answers(
         count_task_done(session, task_id=task_id, mission_id=task.mission_id)  # progress
     elif task.repeat_count:
         released = release_when_through(session, task, annotator)
+    write_annotator_counts(session)  # last, in one order (see there)
     if changed or voted or done:
         record_progress(session, env_id, task.mission_id)
     return AnswerOutcome(
@@ -300,5 +297,6 @@ def submit_mask(
         )
     _complete(session, task, mask_png=png, mask_by_id=annotator.id)
     count_mask(session, mission_id=task.mission_id, annotator_id=annotator.id)  # progress
+    write_annotator_counts(session)
     record_progress(session, env_id, task.mission_id)
     return MaskOutcome(task_id=task_id, width_px=width_px, height_px=height_px)

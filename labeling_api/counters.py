@@ -19,7 +19,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Table, bindparam, select, update
+from sqlalchemy import Table, bindparam, event, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
@@ -84,14 +84,34 @@ def _count_task(session: Session, task_id: int, answered: int, unsure: int) -> N
     )
 
 
+_PENDING = "annotator_counts"  # session.info key of the deltas not written yet
+
+
 def _add(session: Session, mission_id: int, who: int, **add: int) -> None:
-    _upsert(
-        session,
-        _ADD_ANNOTATOR_COUNT,
-        mission_id=mission_id,
-        principal_id=who,
-        **{**dict.fromkeys(_ANNOTATOR_COLUMNS, 0), **add},
-    )
+    """Add to the annotator's mission counters: gathered, and written by
+    :func:`write_annotator_counts`."""
+    pending: dict[tuple[int, int], dict[str, int]] = session.info.setdefault(_PENDING, {})
+    row = pending.setdefault((mission_id, who), dict.fromkeys(_ANNOTATOR_COLUMNS, 0))
+    for column, value in add.items():
+        row[column] += value
+
+
+@event.listens_for(Session, "after_soft_rollback")
+def _forget_pending(session: Session, _previous: object) -> None:
+    """A rolled-back transaction's gathered deltas never reach a later one."""
+    session.info.pop(_PENDING, None)
+
+
+def write_annotator_counts(session: Session) -> None:
+    """Write the ``annotator_count`` deltas this transaction gathered, in (mission, annotator)
+    order. Call it last in every transaction that counts. One order for every transaction:
+    a batch adds to its annotator's row and, when it completes a task, to the row of everyone
+    holding an answer in it; written as they came, two such batches on PostgreSQL took the
+    same rows in opposite orders and deadlocked."""
+    pending: dict[tuple[int, int], dict[str, int]] = session.info.pop(_PENDING, {})
+    for (mission_id, who), add in sorted(pending.items()):
+        if any(add.values()):
+            _upsert(session, _ADD_ANNOTATOR_COUNT, mission_id=mission_id, principal_id=who, **add)
 
 
 def count_answers(
