@@ -235,14 +235,21 @@ def fail_attempt(session: Session, job_id: int, worker: str, *, error: str) -> s
         requeue(session, job_id, worker, error=error)
         return "queued"
     finish(session, job_id, worker, status="failed", error=error)
-    if job.mission_id is not None:
-        mission = session.get(Mission, job.mission_id)
-        if mission is not None and mission.status == "training":
-            why = f"training job {job_id} failed after {job.attempts} attempts: {error}"
-            mission.status, mission.error = "failed", why[:2000]
-            record_mission_status(session, mission)
+    _fail_mission(session, job, error)
     session.flush()
     return "failed"
+
+
+def _fail_mission(session: Session, job: Job, error: str) -> None:
+    """The job failed for good: a mission waiting on it ('training', through its training
+    and the map rebuild after it) fails too, saying why, instead of waiting for ever."""
+    if job.mission_id is None:
+        return
+    mission = session.get(Mission, job.mission_id)
+    if mission is not None and mission.status == "training":
+        why = f"{job.kind} job {job.id} failed after {job.attempts} attempts: {error}"
+        mission.status, mission.error = "failed", why[:2000]
+        record_mission_status(session, mission)
 
 
 def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
@@ -262,6 +269,7 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
             )
             job.finished_at = utcnow()
             record_job(session, "job.failed", job, error=job.error)
+            _fail_mission(session, job, job.error)
         else:
             job.status, job.worker = "queued", None
             record_job(session, "job.queued", job, retry=True, error="stale heartbeat")

@@ -50,7 +50,8 @@ def test_stale_job_is_requeued_then_fails_after_its_attempts(
 ) -> None:
     monkeypatch.setenv("IPP_JOB_MAX_ATTEMPTS", "2")
     seeded = seed_labelled_area(db_session, frames=1, queries=5)
-    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id)
+    job = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id,
+                        mission_id=seeded.mission_id)
     for attempt in (1, 2):
         claimed = queue.claim(db_session, worker=f"w{attempt}")
         assert claimed is not None and claimed.attempts == attempt
@@ -59,6 +60,9 @@ def test_stale_job_is_requeued_then_fails_after_its_attempts(
         assert queue.requeue_stale(db_session, stale_after_s=60) == [job.id]
     db_session.refresh(job)
     assert job.status == "failed" and "stopped heartbeating" in (job.error or "")
+    mission = db_session.get(Mission, seeded.mission_id)  # not left 'training' for ever
+    assert mission is not None and mission.status == "failed"
+    assert "stopped heartbeating" in (mission.error or "")
 
 
 def test_heartbeat_reports_cancellation(db_session: Session) -> None:
@@ -100,7 +104,7 @@ def test_a_failed_attempt_is_retried_then_fails_the_job_and_its_mission(
     assert (job.status, job.attempts) == ("failed", 2)
     assert mission.status == "failed"
     assert mission.error is not None and "after 2 attempts" in mission.error
-    assert "SIGKILL" in mission.error
+    assert "SIGKILL" in mission.error and mission.error.startswith("train job")
 
 
 def test_an_attempt_killed_after_its_promotion_succeeded(db_session: Session) -> None:
