@@ -214,7 +214,16 @@ def create_app(
     app.state.event_streams = EventStreams(
         per_token=settings.event_streams_per_token, total=settings.event_streams_max
     )
-    from service.api import console, environments, events, jobs, missions, models, pretraining
+    from service.api import (
+        console,
+        environments,
+        events,
+        jobs,
+        me,
+        missions,
+        models,
+        pretraining,
+    )
 
     app.include_router(environments.router)
     app.include_router(events.router)
@@ -223,6 +232,7 @@ def create_app(
     app.include_router(pretraining.router)
     app.include_router(models.router)
     app.include_router(console.router)
+    app.include_router(me.router)
     for router in plugin_routers():
         app.include_router(router)
 

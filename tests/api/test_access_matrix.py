@@ -25,6 +25,7 @@ PUBLIC = None  # no token needed
 
 ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/health"): PUBLIC,
+    ("GET", "/me"): ANY,
     ("GET", "/labeling"): PUBLIC,
     ("GET", "/labeling/"): PUBLIC,
     ("GET", "/labeling/static/{name}"): PUBLIC,

@@ -283,3 +283,55 @@ def _wait_job(server: LiveServer, job_id: int, timeout_ms: int) -> None:
                 return
         time.sleep(0.3)
     raise AssertionError(f"job {job_id} did not finish in {timeout_ms} ms")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_signed_out_nothing_of_an_area_stays_and_other_roles_are_refused(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    """Before sign-in the app (areas list, create form) showed: `#app{display:flex}` beat
+    `hidden`. After a sign-out the area's maps and missions stayed in the page. An annotator
+    token signed in to an empty list."""
+    from playwright.sync_api import expect, sync_playwright
+
+    operator = server.token("operator", name="console-operator")
+    annotator = server.token("annotator", name="ann-1")
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(f"{server.base_url}/console/")
+            expect(page.locator("#login")).to_be_visible()
+            expect(page.locator("#app")).to_be_hidden()
+            expect(page.locator("#area-form")).to_be_hidden()
+
+            page.fill("#token", annotator)
+            page.click("#signin")
+            expect(page.locator("#login-error")).to_contain_text("needs an operator token")
+            expect(page.locator("#login-error")).to_contain_text("annotator ann-1")
+            expect(page.locator("#app")).to_be_hidden()
+
+            page.fill("#token", operator)
+            page.click("#signin")
+            expect(page.locator("#app")).to_be_visible()
+            page.fill("#area-name", "secret-field")
+            page.fill("#area-width", "115.2")
+            page.fill("#area-height", "115.2")
+            page.fill("#area-res", "0.6")
+            page.click("#area-create")
+            expect(page.locator("#area-title")).to_contain_text("secret-field")
+            _shoot(page, tmp_path, "console-signed-in.png")
+
+            page.click("#signout")
+            expect(page.locator("#login")).to_be_visible()
+            expect(page.locator("#app")).to_be_hidden()
+            assert "secret-field" not in page.content()
+            _shoot(page, tmp_path, "console-signed-out.png")
+        finally:
+            browser.close()
+    assert errors == []

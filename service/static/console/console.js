@@ -6,6 +6,7 @@
 "use strict";
 
 const TOKEN_KEY = "ipp.console.token";
+const REASON_KEY = "ipp.console.signed-out"; // why the last sign-out happened, across its reload
 const PAGE = 1000;            // list endpoints page at most this many items
 const MAP_MIN_MS = 1000;      // maps are fetched at most this often
 const POLL_MS = 3000;         // without a live event stream, everything is re-read this often
@@ -83,6 +84,13 @@ const when = (iso) => (iso ? new Date(iso).toLocaleTimeString() : "–");
 
 function signOut(reason) {
   sessionStorage.removeItem(TOKEN_KEY);
+  if (state.token !== null && !$("app").hidden) {
+    // Signed out, nothing of an area may stay in the page: load it afresh, saying why.
+    stopLive();
+    sessionStorage.setItem(REASON_KEY, reason || "");
+    location.reload();
+    return;
+  }
   state.token = null;
   stopLive();
   $("app").hidden = true;
@@ -95,6 +103,16 @@ function signOut(reason) {
 async function signIn(token) {
   state.token = token;
   try {
+    const me = await getJson("/me");
+    if (me.role !== "operator") {
+      // Refused here, not with an empty list: say which role the console needs.
+      state.token = null;
+      sessionStorage.removeItem(TOKEN_KEY);
+      $("login-error").textContent =
+        `The console needs an operator token; this one is ${me.role} ${me.name}'s.` +
+        (me.role === "annotator" ? " Annotators label at /labeling/." : "");
+      return;
+    }
     await loadAreas();
   } catch (error) {
     if (error.status !== 401) $("login-error").textContent = error.message;
@@ -614,5 +632,7 @@ function dispatchBlock(block) {
 
 // ---- start ----
 
+const signedOut = sessionStorage.getItem(REASON_KEY);
+sessionStorage.removeItem(REASON_KEY);
 if (state.token) signIn(state.token);
-else signOut("");
+else signOut(signedOut || "");
