@@ -1,5 +1,6 @@
 """What idle event streams cost the server: `/health` latency and the server's CPU with N open,
-idle `GET /events` streams, the service's code beside an older tree's, in one run.
+idle `GET /events` streams, the service's code beside an older tree's, in one run, and what a
+vehicle's frame upload takes meanwhile.
 
 Run: PYTHONPATH=. python -m benchmarks.event_streams [--streams 200,1000] [--seconds 10]
          [--before TREE] [--before-streams 200]
@@ -7,15 +8,18 @@ Run: PYTHONPATH=. python -m benchmarks.event_streams [--streams 200,1000] [--sec
 <commit>`); without it only this tree is measured. For each tree: `ipp serve` (tiny profile, a
 fresh SQLite file, no worker) in its own process; first nothing open, then each N of streams, an
 SSE connection that stays idle (no event is recorded); over ``--seconds``, `/health` is asked
-20 times a second and the server's CPU time is read from /proc. Prints p50/p99 of `/health`
-and the server's share of one core, with and without the streams. Tokens: one per 8 streams
-(the default per-token cap).
+20 times a second, a vehicle uploads a 48² frame to its mission 4 times a second (each
+upload records an event, which every open stream is then sent: the streams are idle only
+between uploads), and the server's CPU time is read from /proc. Prints p50/p99 of `/health`
+and of the uploads, and the server's share of one core, with and without the streams.
+Tokens: one per 8 streams (the default per-token cap).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import resource
 import statistics
@@ -23,9 +27,11 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 from benchmarks.machine import print_machine
 
@@ -52,7 +58,31 @@ def ipp(tree: Path, env: dict[str, str], *args: str) -> str:
     return done.stdout.strip().splitlines()[-1]
 
 
-async def measure(url: str, pid: int, tokens: list[str], streams: int, seconds: float) -> str:
+@dataclass
+class Uploads:
+    """Where the vehicle uploads, and the next frame's seq (one mission for every N)."""
+
+    mission_id: int
+    token: str
+    seq: int = 0
+
+
+def frame_png(seq: int) -> bytes:
+    from service.core.images import encode_png
+
+    rng = np.random.default_rng(seq)
+    return encode_png(rng.integers(0, 256, (48, 48, 3), dtype=np.uint8))
+
+
+def quantiles(latencies: list[float]) -> tuple[float, float]:
+    p50 = statistics.median(latencies)
+    p99 = statistics.quantiles(latencies, n=100)[98] if len(latencies) >= 2 else latencies[0]
+    return p50, p99
+
+
+async def measure(
+    url: str, pid: int, tokens: list[str], streams: int, seconds: float, uploads: Uploads
+) -> str:
     limits = httpx.Limits(max_connections=streams + 50, max_keepalive_connections=streams + 50)
     async with httpx.AsyncClient(timeout=120, limits=limits) as http:
         opened: list[httpx.Response] = []
@@ -71,21 +101,59 @@ async def measure(url: str, pid: int, tokens: list[str], streams: int, seconds: 
         # A client of its own: httpx's pool scans its connections on each request, and the
         # one holding the streams has a thousand of them.
         async with httpx.AsyncClient(timeout=120) as probe:
+            upload_ms: list[float] = []
+            vehicle = {"Authorization": f"Bearer {uploads.token}"}
             cpu0, t0 = cpu_seconds(pid), time.monotonic()
+            tick = 0
             while time.monotonic() - t0 < seconds:
                 start = time.perf_counter()
                 assert (await probe.get(f"{url}/health")).status_code == 200
                 latencies.append((time.perf_counter() - start) * 1e3)
+                if tick % 5 == 0:  # 4 uploads a second beside 20 health checks
+                    meta = json.dumps(
+                        {
+                            "seq": uploads.seq,
+                            "kind": "waypoint",
+                            "pose": {"x": 14.4, "y": 14.4, "z": 14.4},
+                        }
+                    )
+                    sent = time.perf_counter()
+                    answer = await probe.post(
+                        f"{url}/missions/{uploads.mission_id}/frames",
+                        headers=vehicle,
+                        files={"image": ("f.png", frame_png(uploads.seq), "image/png")},
+                        data={"meta": meta},
+                    )
+                    assert answer.status_code == 201, answer.text
+                    upload_ms.append((time.perf_counter() - sent) * 1e3)
+                    uploads.seq += 1
+                tick += 1
                 await asyncio.sleep(max(0.0, 0.05 - (time.perf_counter() - start)))
             share = (cpu_seconds(pid) - cpu0) / (time.monotonic() - t0)
         for response in opened:
             await response.aclose()
-    p50 = statistics.median(latencies)
-    p99 = statistics.quantiles(latencies, n=100)[98] if len(latencies) >= 2 else latencies[0]
+    p50, p99 = quantiles(latencies)
+    up50, up99 = quantiles(upload_ms)
     return (
         f"{streams:5d} idle streams: /health p50 {p50:7.1f} ms, p99 {p99:8.1f} ms "
-        f"({len(latencies)} requests); server CPU {100 * share:5.1f} % of a core"
+        f"({len(latencies)} requests); upload p50 {up50:7.1f} ms, p99 {up99:8.1f} ms "
+        f"({len(upload_ms)} frames); server CPU {100 * share:5.1f} % of a core"
     )
+
+
+def make_mission(url: str, operator: str, vehicle: str) -> Uploads:
+    """A tiny area and a mission for the vehicle's uploads (48² camera, as the tiny profile)."""
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {operator}"}) as http:
+        env = http.post(
+            "/environments",
+            json={"name": "bench", "width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6},
+        ).json()
+        mission = http.post(
+            f"/environments/{env['id']}/missions",
+            json={"budget_s": 150.0, "altitude_m": 14.4, "camera_px": 48},
+        )
+        mission.raise_for_status()
+    return Uploads(mission_id=int(mission.json()["id"]), token=vehicle)
 
 
 def run_tree(tree: Path, label: str, streams: list[int], seconds: float) -> None:
@@ -122,11 +190,14 @@ def run_tree(tree: Path, label: str, streams: list[int], seconds: float) -> None
                 if time.monotonic() > deadline or server.poll() is not None:
                     raise RuntimeError(f"{label}: the server did not start")
                 time.sleep(0.2)
+            uploads = make_mission(
+                url,
+                ipp(tree, env, "token", "create", "--role", "operator", "--name", "bench-op"),
+                ipp(tree, env, "token", "create", "--role", "vehicle", "--name", "bench-uav"),
+            )
             for n in (0, *streams):
-                print(
-                    f"{label}: {asyncio.run(measure(url, server.pid, tokens, n, seconds))}",
-                    flush=True,
-                )
+                figures = asyncio.run(measure(url, server.pid, tokens, n, seconds, uploads))
+                print(f"{label}: {figures}", flush=True)
         finally:
             server.terminate()
             server.wait(timeout=60)
