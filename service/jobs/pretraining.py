@@ -49,7 +49,8 @@ def pretrain_cache_key(
             "val_smoothing",
         )
     }
-    fields.update(num_classes=num_classes, init=init, dataset=dataset_hash, v=3)
+    # v: the fit itself changed (4: the steps bound it whatever the dataset size).
+    fields.update(num_classes=num_classes, init=init, dataset=dataset_hash, v=4)
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
