@@ -207,11 +207,10 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
                 select(Mission).where(Mission.environment_id == env.id).order_by(Mission.id.desc())
             )
         )
+        newer = _superseded(session, env.id, model_id)
     # A rebuild after a training finishes the mission it trained on (a hand-queued run's:
     # the newest); one queued by an operator's activation must not end a training under way.
     after_training = not (job.payload or {}).get("activation_id")
-    with read_only(sessions) as session:
-        newer = _superseded(session, env.id, model_id)
     if newer is not None:
         return _skip_superseded(sessions, job, mission, model_id, newer, after_training)
     model = (
@@ -248,28 +247,34 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
                     after_mission_id=mission.id,
                     strategy=mission.pseudo_strategy,
                 )
-        if newer is not None:
-            return _skip_superseded(sessions, job, mission, model_id, newer, after_training)
-        with unit_of_work(sessions) as session:
-            newer = _superseded(session, env.id, model_id)
-            if newer is None:
-                live = session.get(Mission, mission.id, with_for_update=True)
-                session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
-                record_event(
-                    session,
-                    kind="maps.rebuilt",
-                    environment_id=env.id,
-                    job_id=job.id,
-                    model_version_id=model_id,
-                    mission_id=mission.id,
-                    frames=fused,
-                )
-                if after_training and live is not None and live.status == "training":
-                    live.status = "done"
-                    record_mission_status(session, live)
+        else:  # every chunk stored: the maps, unless superseded meanwhile
+            with unit_of_work(sessions) as session:
+                newer = _superseded(session, env.id, model_id)
+                if newer is None:
+                    # Locked before the snapshot refers to it (see the chunks above).
+                    session.get(Mission, mission.id, with_for_update=True)
+                    session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
+                    record_event(
+                        session,
+                        kind="maps.rebuilt",
+                        environment_id=env.id,
+                        job_id=job.id,
+                        model_version_id=model_id,
+                        mission_id=mission.id,
+                        frames=fused,
+                    )
+                    _finish_mission(session, mission.id, after_training)
         if newer is not None:
             return _skip_superseded(sessions, job, mission, model_id, newer, after_training)
     return {"frames": fused, "pseudo_frames": len(pseudo), "model_version_id": model_id}
+
+
+def _finish_mission(session: Session, mission_id: int, after_training: bool) -> None:
+    """The mission a rebuild after its training was for is done (locked, still 'training')."""
+    live = session.get(Mission, mission_id, with_for_update=True)
+    if after_training and live is not None and live.status == "training":
+        live.status = "done"
+        record_mission_status(session, live)
 
 
 def _skip_superseded(
@@ -291,10 +296,8 @@ def _skip_superseded(
             model_version_id=model_id,
             current_model_version_id=newer,
         )
-        live = session.get(Mission, mission.id, with_for_update=True) if mission else None
-        if after_training and live is not None and live.status == "training":
-            live.status = "done"
-            record_mission_status(session, live)
+        if mission is not None:
+            _finish_mission(session, mission.id, after_training)
     return {"superseded": True, "model_version_id": model_id, "current_model_version_id": newer}
 
 

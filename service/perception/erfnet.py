@@ -208,7 +208,7 @@ class ERFNet(nn.Module):
 
         # 2x2 stride-2 transposed conv back to the input resolution, as in the reference.
         self.output_conv = nn.ConvTranspose2d(c1, num_classes, 2, stride=2, bias=True)
-        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # not in its stubs
+        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # stubs lack it
 
     @property
     def blocks(self) -> list[nn.Module]:

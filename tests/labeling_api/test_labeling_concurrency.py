@@ -186,10 +186,13 @@ def _annotate(
             log.holds.append(hold)
 
 
-def seed(engine: Engine) -> tuple[SeededMission, dict[int, int], list[tuple[int, str]]]:
+def seed(
+    engine: Engine, *, rng_seed: int = 7, repeated: int = 0, name: str = "oracle"
+) -> tuple[SeededMission, dict[int, int], list[tuple[int, str]]]:
     with Session(engine) as session:
         seeded = seed_labelling_mission(
-            session, tasks=TASKS, queries_per_task=QUERIES, size=96, rng_seed=7
+            session, tasks=TASKS, queries_per_task=QUERIES, size=96, rng_seed=rng_seed,
+            repeated=repeated,
         )
         seqs = dict(
             session.execute(
@@ -199,7 +202,7 @@ def seed(engine: Engine) -> tuple[SeededMission, dict[int, int], list[tuple[int,
         people = []
         for i in range(ANNOTATORS):
             principal, token = create_token(
-                session=session, role=Role.annotator, name=f"oracle-{i}"
+                session=session, role=Role.annotator, name=f"{name}-{i}"
             )
             people.append((principal.id, token))
         session.commit()
@@ -316,8 +319,8 @@ def test_sixteen_annotators_vote_on_repeated_queries_without_a_5xx(
 ) -> None:
     """Every query asked of two annotators (a mission with repeat_share 1): batches that
     write several annotators' counters and complete tasks run side by side. On PostgreSQL
-    they deadlocked (7 of 91 batches answered 500) until every such transaction took the
-    mission's lock before its first counter."""
+    they deadlocked (7 of 91 batches answered 500) until the counters were written in one
+    order (labeling_api.counters.write_annotator_counts)."""
     settings = Settings(
         data_dir=tmp_path / "data",
         database_url=database_url,
@@ -330,23 +333,7 @@ def test_sixteen_annotators_vote_on_repeated_queries_without_a_5xx(
     with serve(settings) as base_url:
         engine = make_engine(database_url)
         try:
-            with Session(engine) as session:
-                seeded = seed_labelling_mission(
-                    session, tasks=TASKS, queries_per_task=QUERIES, size=96, rng_seed=8,
-                    repeated=QUERIES,
-                )
-                seqs = dict(
-                    session.execute(
-                        select(Frame.id, Frame.seq).where(Frame.mission_id == seeded.mission_id)
-                    ).all()
-                )
-                people = []
-                for i in range(ANNOTATORS):
-                    principal, token = create_token(
-                        session=session, role=Role.annotator, name=f"voter-{i}"
-                    )
-                    people.append((principal.id, token))
-                session.commit()
+            seeded, seqs, people = seed(engine, rng_seed=8, repeated=QUERIES, name="voter")
             threads = [
                 threading.Thread(
                     target=annotate,
