@@ -12,6 +12,11 @@ decides). An annotator may change an answer of theirs while the query is open; a
 repeated query takes no new or changed answer (409). Once the lease holder has answered
 everything of the task that is open to them, their lease ends and the task waits in the
 queue for the next annotator (``released`` in the outcome).
+
+Re-sending a batch is harmless: a client whose response was lost (a dropped connection, a
+restarted server) sends it again, and a batch that holds only what the caller's answers
+already are is acknowledged (``recorded`` 0) even when the task is done or the lease has
+ended since; anything new in it still needs a live lease.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from labeling_api.counters import (
 )
 from labeling_api.queue import HeldTask, hold_lease, task_counts
 from labeling_api.votes import release_when_through, submit_votes
-from service.core.errors import Unprocessable
+from service.core.errors import Conflict, Unprocessable
 from service.core.events import insert_event
 from service.core.images import decode_label_png
 from service.core.models import (
@@ -170,6 +175,51 @@ def record_progress(session: Session, env_id: int, mission_id: int) -> None:
     )
 
 
+_votes = Base.metadata.tables["query_vote"]
+_TASK_STATUS = select(_tasks.c.status).where(_tasks.c.id == bindparam("task"))
+
+
+def _already_answered(
+    session: Session, task_id: int, annotator: Principal, latest: dict[int, int | None]
+) -> AnswerOutcome | None:
+    """The outcome of a re-sent batch: every answer in it is what the caller's answer to
+    that query of ``task_id`` already is (a repeated query's by their vote). None when
+    anything in it is new or changed, or a query is not the task's."""
+    if not latest:
+        return None
+    connection = session.connection()
+    rows = connection.execute(_CURRENT, {"task": task_id, "ids": list(latest)}).all()
+    if len(rows) != len(latest):
+        return None
+    repeated = [r.id for r in rows if r.votes_needed > 1]
+    votes = dict(
+        connection.execute(
+            select(_votes.c.query_id, _votes.c.class_id).where(
+                _votes.c.principal_id == annotator.id, _votes.c.query_id.in_(repeated)
+            )
+        ).all()
+        if repeated
+        else []
+    )
+    for r in rows:
+        if r.votes_needed > 1:
+            same = r.id in votes and votes[r.id] == latest[r.id]
+        else:
+            same = r.answered and r.answered_by_id == annotator.id and r.class_id == latest[r.id]
+        if not same:
+            return None
+    total, answered = task_counts(session, task_id)
+    status = connection.execute(_TASK_STATUS, {"task": task_id}).scalar_one()
+    return AnswerOutcome(
+        task_id=task_id,
+        total=total,
+        answered=answered,
+        recorded=0,
+        done=status == "done",
+        lease_expires_at=None,
+    )
+
+
 def submit_answers(
     *,
     session: Session,
@@ -180,15 +230,22 @@ def submit_answers(
 ) -> AnswerOutcome:
     """Record answers to the queries of a sparse task the caller holds (the lease renewed).
     A query named twice in one batch takes its last answer. When no query is left open, the
-    task is done. 404 unknown task; 409 no live lease; 422 dense task, a class id that is not
-    a real class of the area, or a query id that is not the task's."""
-    task = hold_lease(session=session, task_id=task_id, annotator=annotator, ttl_s=ttl_s)
+    task is done. 404 unknown task; 409 no live lease (unless the batch is one the server
+    has already: see the module); 422 dense task, a class id that is not a real class of
+    the area, or a query id that is not the task's."""
+    latest = {a.query_id: a.class_id for a in answers}
+    try:
+        task = hold_lease(session=session, task_id=task_id, annotator=annotator, ttl_s=ttl_s)
+    except Conflict:
+        resent = _already_answered(session, task_id, annotator, latest)
+        if resent is None:
+            raise
+        return resent
     if task.kind != "sparse":
         raise Unprocessable(
             f"Label task {task_id} is {task.kind!r}: send its mask "
             f"(PUT /labeling/tasks/{task_id}/mask), not pixel answers."
         )
-    latest = {a.query_id: a.class_id for a in answers}
     env_id, class_ids, void_id = _environment(session, task.mission_id)
     answerable = class_ids - {void_id}
     bad = sorted({c for c in latest.values() if c is not None and c not in answerable})

@@ -61,7 +61,8 @@ class AnswerResult(BaseModel):
     lease_expires_at: dt.datetime | None = Field(
         description="null once the task is done; null with done false: you have answered "
         "everything of it open to you, its repeated queries wait for other annotators and "
-        "your lease ended (lease the next task)"
+        "your lease ended (lease the next task); null too when a re-sent batch the server "
+        "had already is acknowledged without a lease"
     )
 
 

@@ -220,6 +220,74 @@ def test_answering_after_the_own_lease_expired_is_409(
     assert lease(client, annotator)["id"] == task["id"]
 
 
+def test_a_re_sent_batch_is_acknowledged_after_the_lease_expired(
+    client: TestClient,
+    annotator: Headers,
+    seed: Callable[..., SeededMission],
+    db_sessions: Sessions,
+) -> None:
+    # The page lost the first response (the server restarted) and sends the batch again.
+    seed(tasks=1, queries_per_task=3)
+    task = lease(client, annotator)
+    first, second = (q["id"] for q in task["queries"][:2])
+    answer_all(client, annotator, task["id"], {first: 2, second: None})
+    expire_lease(db_sessions, task["id"])
+    path = f"/labeling/tasks/{task['id']}/answers"
+    with unchanged(db_sessions):
+        again = answer_all(client, annotator, task["id"], {first: 2, second: None})
+        assert (again["recorded"], again["answered"], again["done"]) == (0, 2, False)
+        assert again["lease_expires_at"] is None  # acknowledged, not re-leased
+        # Anything new or changed in it needs a live lease.
+        changed = [{"query_id": first, "class_id": 3}]
+        assert "expired" in error_of(client.post(path, json=changed, headers=annotator), 409)
+        third = task["queries"][2]["id"]
+        more = [{"query_id": first, "class_id": 2}, {"query_id": third, "class_id": 1}]
+        assert "expired" in error_of(client.post(path, json=more, headers=annotator), 409)
+
+
+def test_a_re_sent_last_batch_is_acknowledged_once_the_task_is_done(
+    client: TestClient,
+    annotator: Headers,
+    other_annotator: Headers,
+    seed: Callable[..., SeededMission],
+    db_sessions: Sessions,
+) -> None:
+    seed(tasks=1, queries_per_task=2)
+    task = lease(client, annotator)
+    answers = truth(db_sessions, task["id"])
+    assert answer_all(client, annotator, task["id"], answers)["done"] is True
+    path = f"/labeling/tasks/{task['id']}/answers"
+    body = [{"query_id": q, "class_id": c} for q, c in answers.items()]
+    with unchanged(db_sessions):
+        again = answer_all(client, annotator, task["id"], answers)
+        assert (again["recorded"], again["answered"], again["total"]) == (0, 2, 2)
+        assert again["done"] is True
+        # Someone else's copy of the batch is not theirs to re-send.
+        response = client.post(path, json=body, headers=other_annotator)
+        assert "done already" in error_of(response, 409)
+        other_class = 1 if body[0]["class_id"] != 1 else 2
+        changed = [{"query_id": body[0]["query_id"], "class_id": other_class}]
+        response = client.post(path, json=changed, headers=annotator)
+        assert "done already" in error_of(response, 409)
+
+
+def test_a_re_sent_vote_is_acknowledged_after_the_lease_was_handed_on(
+    client: TestClient,
+    annotator: Headers,
+    seed: Callable[..., SeededMission],
+    db_sessions: Sessions,
+) -> None:
+    seed(tasks=1, queries_per_task=2, repeated=1)
+    task = lease(client, annotator)
+    answers = truth(db_sessions, task["id"])
+    first = answer_all(client, annotator, task["id"], answers)
+    # The repeated query waits for a second annotator: this one's lease ended.
+    assert (first["done"], first["lease_expires_at"]) == (False, None)
+    with unchanged(db_sessions):
+        again = answer_all(client, annotator, task["id"], answers)
+        assert (again["recorded"], again["done"]) == (0, False)
+
+
 @pytest.mark.parametrize("role", ["operator", "vehicle"])
 def test_only_annotators_lease(
     client: TestClient,
