@@ -1,11 +1,19 @@
 // The annotator page: lease a task, show one queried pixel at a time, send answers in
 // batches to the same REST API the oracle annotators use, then lease the next task.
+//
+// Every answer goes to an outbox in the browser's storage first and leaves it only when the
+// server has acknowledged it, so answers survive a pause, a reload and an outage; the server
+// acknowledges a re-sent batch it already has, so sending one twice is harmless. Nothing
+// says "saved" before the server did.
 "use strict";
 
 const TOKEN_KEY = "ipp.labeling.token";
+const OUTBOX_PREFIX = "ipp.labeling.outbox."; // + the annotator's id: {task id: {query id: class}}
 const BATCH = 20;            // answers per POST; the end of a task sends the rest
+const MAX_BATCH = 500;       // the most answers one request may carry
 const IDLE_POLL_MS = 10000;  // how often to look for new tasks when the queue is empty
-const SAVE_EVERY_MS = 30000; // pending answers are saved (and the lease renewed) this often
+const SAVE_EVERY_MS = 30000; // unsent answers are sent (and the lease renewed) this often
+const RETRY_MS = [2000, 5000, 10000, 30000]; // waits between tries while the server is away
 const ZOOM_RADIUS = 15;      // the inset shows (2r+1)² image pixels around the query
 
 const $ = (id) => document.getElementById(id);
@@ -16,11 +24,16 @@ const state = {
   image: null,       // its frame, decoded
   queue: [],         // the task's open queries, in order
   index: 0,          // the query shown now; everything before it has been answered here
-  pending: new Map(),// query id -> class id (null: unsure), not yet sent
-  sending: Promise.resolve(),
+  me: null,          // the token's principal (GET /me): whose outbox this is
+  outbox: {},        // task id -> {query id -> class id (null: unsure)}, not acknowledged yet
+  sending: Promise.resolve(true),
   buttons: [],       // class buttons in shortcut order
   pollTimer: null,
+  retryTimer: null,
+  retries: 0,
+  leasing: false,
   paused: false,
+  pausedTask: null,  // the task Pause is handing back once its answers are acknowledged
 };
 
 class ApiError extends Error {
@@ -61,14 +74,68 @@ function show(section) {
   $("pause").hidden = section !== "work";
 }
 
+function showIdle(title, text, { resume = false } = {}) {
+  $("idle-title").textContent = title;
+  $("idle-text").textContent = text;
+  $("resume").hidden = !resume;
+  show("idle");
+}
+
+function plural(n, word) { return `${n} ${word}${n === 1 ? "" : "s"}`; }
+
+// ---- the outbox: answers kept in this browser until the server acknowledges them ----
+
+function outboxKey() { return OUTBOX_PREFIX + state.me.id; }
+
+function loadOutbox() {
+  try {
+    state.outbox = JSON.parse(localStorage.getItem(outboxKey()) || "{}") || {};
+  } catch (_) {
+    state.outbox = {};
+  }
+}
+
+function storeOutbox() {
+  for (const [taskId, answers] of Object.entries(state.outbox)) {
+    if (Object.keys(answers).length === 0) delete state.outbox[taskId];
+  }
+  try {
+    if (Object.keys(state.outbox).length) localStorage.setItem(outboxKey(), JSON.stringify(state.outbox));
+    else localStorage.removeItem(outboxKey());
+  } catch (_) {
+    setStatus("This browser does not keep unsent answers (its storage is full or off).", true);
+  }
+}
+
+function unsent(taskId) { return Object.keys(state.outbox[taskId] || {}).length; }
+
+function unsentTotal() {
+  return Object.values(state.outbox).reduce((n, answers) => n + Object.keys(answers).length, 0);
+}
+
+function keep(taskId, queryId, classId) {
+  (state.outbox[taskId] ||= {})[queryId] = classId;
+  storeOutbox();
+}
+
 // ---- signing in and out ----
 
 function signOut(reason) {
   localStorage.removeItem(TOKEN_KEY);
+  // The outbox stays in storage under the annotator's id: it is sent at their next sign-in.
+  const kept = state.me ? unsentTotal() : 0;
   state.token = null;
+  state.me = null;
+  state.outbox = {};
   state.task = null;
+  state.pausedTask = null;
   clearTimeout(state.pollTimer);
-  $("login-error").textContent = reason || "";
+  clearTimeout(state.retryTimer);
+  state.retryTimer = null;
+  const note = kept
+    ? ` ${plural(kept, "answer")} not saved yet are kept in this browser; they are sent when you sign in again.`
+    : "";
+  $("login-error").textContent = ((reason || "") + note).trim();
   $("who").textContent = "";
   show("login");
   $("token").focus();
@@ -82,39 +149,76 @@ $("login-form").addEventListener("submit", (event) => {
   localStorage.setItem(TOKEN_KEY, token);
   $("token").value = "";
   $("login-error").textContent = "";
-  leaseNext();
+  start();
 });
 
 $("signout").addEventListener("click", async () => {
-  await saveNow();
+  await flush();
   signOut("");
 });
+
+// Who the token is (its outbox is theirs), then its unsent answers, then work.
+async function start() {
+  clearTimeout(state.pollTimer);
+  let me;
+  try {
+    me = await (await api("GET", "/me")).json();
+  } catch (error) {
+    if (error.status === 401 || error.status === 403) return;
+    setStatus(`Server unreachable (${error.message}); trying again in 5 seconds…`, true);
+    state.pollTimer = setTimeout(start, 5000);
+    return;
+  }
+  if (me.role !== "annotator") {
+    const article = /^[aeiou]/.test(me.role) ? "an" : "a";
+    signOut(`This page needs an annotator token; that token is ${article} ${me.role}'s.`);
+    return;
+  }
+  state.me = me;
+  loadOutbox();
+  leaseNext();
+}
 
 // ---- leasing ----
 
 async function leaseNext() {
   clearTimeout(state.pollTimer);
-  if (!state.token || state.paused) return;
-  let response;
+  if (!state.me || state.paused || state.leasing) return;
+  state.leasing = true;
   try {
-    response = await api("POST", "/labeling/tasks/lease");
-  } catch (error) {
-    if (error.status === 401 || error.status === 403) return;
-    setStatus(`Could not lease a task: ${error.message}. Retrying…`, true);
-    state.pollTimer = setTimeout(leaseNext, IDLE_POLL_MS);
-    return;
+    // Answers still in the outbox go first; the next task waits until they are acknowledged.
+    if (unsentTotal() && !(await flush())) {
+      if (state.me && unsentTotal()) {
+        state.task = null;
+        showIdle("Waiting for the server", waitingText());
+      }
+      return;
+    }
+    let response;
+    try {
+      response = await api("POST", "/labeling/tasks/lease");
+    } catch (error) {
+      if (error.status === 401 || error.status === 403) return;
+      setStatus(`Could not lease a task: ${error.message}. Retrying…`, true);
+      state.pollTimer = setTimeout(leaseNext, IDLE_POLL_MS);
+      return;
+    }
+    if (response.status === 204) {
+      state.task = null;
+      showIdle("No open tasks", "Checking again every 10 seconds.");
+      setStatus("All caught up.");
+      state.pollTimer = setTimeout(leaseNext, IDLE_POLL_MS);
+      return;
+    }
+    await loadTask(await response.json());
+  } finally {
+    state.leasing = false;
   }
-  if (response.status === 204) {
-    state.task = null;
-    $("idle-title").textContent = "No open tasks";
-    $("idle-text").textContent = "Checking again every 10 seconds.";
-    $("resume").hidden = true;
-    show("idle");
-    setStatus("All caught up.");
-    state.pollTimer = setTimeout(leaseNext, IDLE_POLL_MS);
-    return;
-  }
-  await loadTask(await response.json());
+}
+
+function waitingText() {
+  return `${plural(unsentTotal(), "answer")} not saved yet: they are kept in this browser and ` +
+    "sent as soon as the server answers. The next task comes after that.";
 }
 
 async function loadTask(task) {
@@ -123,7 +227,6 @@ async function loadTask(task) {
   state.task = task;
   state.queue = task.queries;
   state.index = 0;
-  state.pending.clear();
   $("who").textContent = `task ${task.id} · mission ${task.mission_id} · frame ${task.frame_id}`;
   buildClassButtons(task);
   const dense = task.kind === "dense";
@@ -236,70 +339,144 @@ async function refreshMission() {
 // ---- answering ----
 
 function answer(classId) {
+  const task = state.task;
   const query = state.queue[state.index];
-  if (!state.task || !query || state.task.kind !== "sparse") return;
-  state.pending.set(query.id, classId);
+  if (!task || !query || task.kind !== "sparse") return;
+  keep(task.id, query.id, classId);
   state.index += 1;
   if (state.index >= state.queue.length) {
     finishTask();
     return;
   }
-  if (state.pending.size >= BATCH) saveNow();
+  if (unsent(task.id) >= BATCH) flush();
   render();
 }
 
 function undo() {
-  if (!state.task || state.index === 0) return;
+  const task = state.task;
+  if (!task || state.index === 0) return;
   state.index -= 1;
   const query = state.queue[state.index];
   // Not sent yet: forget it. Sent already: the next answer replaces it (history keeps both).
-  state.pending.delete(query.id);
+  const kept = state.outbox[task.id];
+  if (kept && query.id in kept) {
+    delete kept[query.id];
+    storeOutbox();
+  }
   setStatus(`Undone: pixel row ${query.row}, col ${query.col} — answer it again.`);
   render();
 }
 
-// Sends the pending answers; batches go out one after another so they arrive in order.
-function saveNow({ keepalive = false } = {}) {
-  const task = state.task;
-  if (!task || state.pending.size === 0) return state.sending;
-  const batch = [...state.pending].map(([query_id, class_id]) => ({ query_id, class_id }));
-  state.pending.clear();
-  state.sending = state.sending.then(async () => {
-    try {
-      const response = await api("POST", `/labeling/tasks/${task.id}/answers`, { json: batch, keepalive });
-      const result = await response.json();
-      setStatus(`Saved ${result.answered} / ${result.total} answers of task ${task.id}.`);
-      refreshMission();
-      return result;
-    } catch (error) {
-      if (error.status === 409) {
-        // The lease is gone (expired or taken over): what was saved stays saved; start over.
-        setStatus(`Lease lost: ${error.message}`, true);
-        if (state.task === task) {
-          state.task = null;
-          leaseNext();
-        }
-      } else if (error.status !== 401 && error.status !== 403) {
-        // A network hiccup or a 5xx: put the answers back unless they were changed since.
-        for (const { query_id, class_id } of batch) {
-          if (!state.pending.has(query_id)) state.pending.set(query_id, class_id);
-        }
-        setStatus(`Could not save answers (${error.message}); will retry.`, true);
-      }
-      return null;
-    }
-  });
+// Sends the outbox, the shown task's answers first; one send at a time, so batches arrive in
+// order. Resolves true once nothing is left unsent.
+function flush({ keepalive = false } = {}) {
+  state.sending = state.sending.then(() => sendOutbox(keepalive));
   return state.sending;
+}
+
+async function sendOutbox(keepalive) {
+  if (!state.me) return false;
+  const current = state.task ? String(state.task.id) : null;
+  const order = Object.keys(state.outbox).sort((a, b) => (b === current) - (a === current));
+  const released = new Set(); // tasks leased again for their answers in this send
+  for (const taskId of order) {
+    while (unsent(taskId)) {
+      const entries = Object.entries(state.outbox[taskId]).slice(0, MAX_BATCH);
+      const batch = entries.map(([q, c]) => ({ query_id: Number(q), class_id: c }));
+      let result;
+      try {
+        const response = await api("POST", `/labeling/tasks/${taskId}/answers`, { json: batch, keepalive });
+        result = await response.json();
+      } catch (error) {
+        if (error.status === 401 || error.status === 403) return false; // signed out; kept
+        if (error.status === undefined || error.status >= 500 || error.status === 429) {
+          retrySoon(error);
+          return false;
+        }
+        // The lease ran out during an outage: if nobody took the task since, take it back.
+        if (error.status === 409 && !released.has(taskId)) {
+          released.add(taskId);
+          const back = await leaseAgain(taskId);
+          if (back === null) { retrySoon(error); return false; }
+          if (back) continue;
+        }
+        // Refused for good (the lease went to someone else, the task is gone): say so.
+        dropRefused(taskId, entries, error);
+        break;
+      }
+      const kept = state.outbox[taskId] || {};
+      for (const [q, c] of entries) if (kept[q] === c) delete kept[q]; // unless changed since
+      storeOutbox();
+      setStatus(`Saved ${result.answered} / ${result.total} answers of task ${taskId}.`);
+      if (state.task && String(state.task.id) === taskId) refreshMission();
+    }
+  }
+  state.retries = 0;
+  return unsentTotal() === 0;
+}
+
+// True when leasing gives ``taskId`` back (an annotator holds one lease: the lease call
+// returns the task they hold, else the oldest open one, which is handed back if not it);
+// null when the server could not be reached.
+async function leaseAgain(taskId) {
+  try {
+    const response = await api("POST", "/labeling/tasks/lease?queries_limit=1");
+    if (response.status !== 200) return false;
+    const task = await response.json();
+    if (String(task.id) === taskId) return true;
+    if (!state.task || state.task.id !== task.id) {
+      await api("POST", `/labeling/tasks/${task.id}/release`);
+    }
+  } catch (error) {
+    if (error.status === undefined || error.status >= 500) return null;
+  }
+  return false;
+}
+
+function dropRefused(taskId, entries, error) {
+  const kept = state.outbox[taskId] || {};
+  for (const [q] of entries) delete kept[q];
+  storeOutbox();
+  setStatus(`${plural(entries.length, "answer")} to task ${taskId} could not be saved: ${error.message}`, true);
+  if (state.task && String(state.task.id) === taskId) {
+    state.task = null; // the lease is gone: start over with whatever is open
+    if (!state.paused) setTimeout(leaseNext, 0);
+  }
+}
+
+function retrySoon(error) {
+  const wait = RETRY_MS[Math.min(state.retries, RETRY_MS.length - 1)];
+  setStatus(
+    `Server unreachable (${error.message}): ${plural(unsentTotal(), "answer")} not saved yet, ` +
+    `kept in this browser. Trying again in ${wait / 1000} s.`, true);
+  if (state.retryTimer) return;
+  state.retries += 1;
+  state.retryTimer = setTimeout(async () => {
+    state.retryTimer = null;
+    if (await flush()) afterFlush();
+  }, wait);
+}
+
+// Everything is acknowledged: finish what was waiting for it.
+function afterFlush() {
+  if (state.paused) finishPause();
+  else if (!state.task) leaseNext();
 }
 
 async function finishTask() {
   const task = state.task;
   setStatus(`Saving task ${task.id}…`);
-  const result = await saveNow();
+  const flushed = await flush();
   if (state.task !== task) return; // the lease was lost meanwhile and a new task is loading
-  if (result && result.done) setStatus(`Task ${task.id} done. Next one…`);
-  // Not done (answers failed to save, or queries still open): leasing again returns the same
-  // task with whatever is left open.
+  if (!flushed) {
+    // Kept in the outbox; the retry leases the next task once they are acknowledged.
+    state.task = null;
+    if (!state.paused) showIdle("Waiting for the server", waitingText());
+    return;
+  }
+  setStatus(`Task ${task.id}: answers saved. Next one…`);
+  // Leasing again returns the same task if queries are still open, or the next one.
+  state.task = null;
   await leaseNext();
 }
 
@@ -322,19 +499,37 @@ $("mask-upload").addEventListener("click", async () => {
 // ---- pausing ----
 
 $("pause").addEventListener("click", async () => {
-  const task = state.task;
   state.paused = true;
-  await saveNow();
-  if (task) {
-    try { await api("POST", `/labeling/tasks/${task.id}/release`); } catch (_) { /* expired */ }
-  }
+  state.pausedTask = state.task || state.pausedTask;
   state.task = null;
-  $("idle-title").textContent = "Paused";
-  $("idle-text").textContent = "Your answers are saved and the task is back in the queue.";
-  $("resume").hidden = false;
-  show("idle");
-  setStatus("");
+  clearTimeout(state.pollTimer);
+  showIdle("Paused", "Saving your answers…", { resume: true });
+  if (await flush()) finishPause();
+  else if (state.paused) $("idle-text").textContent = waitingText().replace(" The next task comes after that.", "");
 });
+
+// The answers are acknowledged: hand the task back.
+async function finishPause() {
+  const task = state.pausedTask;
+  state.pausedTask = null;
+  let text = "Your answers are saved.";
+  if (task) {
+    try {
+      await api("POST", `/labeling/tasks/${task.id}/release`);
+      text = "Your answers are saved and the task is back in the queue.";
+    } catch (error) {
+      if (error.status === 401 || error.status === 403) return;
+      text = error.status === undefined
+        ? "Your answers are saved; the task could not be handed back (the server is " +
+          "unreachable), so it goes back to the queue when its lease runs out."
+        : "Your answers are saved.";
+    }
+  }
+  if (state.paused) {
+    $("idle-text").textContent = text;
+    setStatus("");
+  }
+}
 
 $("resume").addEventListener("click", () => {
   state.paused = false;
@@ -363,10 +558,14 @@ document.addEventListener("keydown", (event) => {
 $("unsure").addEventListener("click", () => answer(null));
 $("undo").addEventListener("click", undo);
 window.addEventListener("resize", render);
-setInterval(() => { if (state.pending.size) saveNow(); }, SAVE_EVERY_MS);
-// Leaving the tab: send what is pending (keepalive lets the request outlive the page).
+setInterval(() => { if (unsentTotal() && !state.retryTimer) flush(); }, SAVE_EVERY_MS);
+// Leaving the tab: send what is unsent (keepalive lets the request outlive the page; the
+// outbox keeps the answers until the next visit if it does not arrive).
 document.addEventListener("visibilitychange", () => {
-  if (document.visibilityState === "hidden") saveNow({ keepalive: true });
+  if (document.visibilityState === "hidden" && unsentTotal()) flush({ keepalive: true });
+});
+window.addEventListener("online", async () => {
+  if (unsentTotal() && (await flush())) afterFlush();
 });
 
-if (state.token) leaseNext(); else signOut("");
+if (state.token) start(); else signOut("");

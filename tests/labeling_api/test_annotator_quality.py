@@ -122,12 +122,15 @@ def test_a_repeated_query_goes_to_a_different_annotator_and_training_waits_for_i
     assert lease_or_none(client, a) is None  # nothing A may answer
     assert mission_status(db_sessions, seeded.mission_id) == "labelling"
     assert jobs(db_sessions) == []
-    # A cannot answer them again, not even by posting without a lease.
-    refused = client.post(
-        f"/labeling/tasks/{task_id}/answers",
-        json=[{"query_id": twice[0], "class_id": answers[twice[0]]}],
-        headers=a,
+    # A cannot answer them again, not even by posting without a lease: the same answer
+    # re-sent (a lost response) is acknowledged as the vote it already is, another refused.
+    path = f"/labeling/tasks/{task_id}/answers"
+    again = client.post(
+        path, json=[{"query_id": twice[0], "class_id": answers[twice[0]]}], headers=a
     )
+    assert again.status_code == 200 and again.json()["recorded"] == 0
+    changed = [{"query_id": twice[0], "class_id": other(answers[twice[0]])}]
+    refused = client.post(path, json=changed, headers=a)
     assert "no lease" in error_of(refused, 409)
 
     second = lease_or_none(client, b)

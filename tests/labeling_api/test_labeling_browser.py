@@ -1,16 +1,20 @@
 """The annotator page in a real headless Chromium against a real uvicorn server: sign in
-with a token, answer by clicking and by keys, undo once, and find the answers stored."""
+with a token, answer by clicking and by keys, undo once, and find the answers stored; and
+answers given while the server is unreachable kept through Pause, a reload and an expired
+lease until the server has them."""
 
 from __future__ import annotations
 
+import datetime as dt
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 
-from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery
+from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery, utcnow
 from tests.live_server import LiveServer, live_server
 from tests.seed import seed_labelling_mission
 
@@ -105,3 +109,161 @@ def test_an_annotator_labels_a_task_in_the_browser(server: LiveServer) -> None:
         mission = session.get(Mission, seeded.mission_id)
         assert mission is not None and mission.status == "training"
         assert session.scalar(select(func.count(Job.id)).where(Job.kind == "train")) == 1
+
+
+def _stored_answers(server: LiveServer, task_id: int) -> dict[int, int | None]:
+    with server.session() as session:
+        rows = session.execute(
+            select(PixelQuery.id, PixelQuery.class_id).where(
+                PixelQuery.task_id == task_id, PixelQuery.answered.is_(True)
+            )
+        ).all()
+    return {q: c for q, c in rows}
+
+
+def _lease_holder(server: LiveServer, task_id: int) -> int | None:
+    with server.session() as session:
+        task = session.get(LabelTask, task_id)
+        assert task is not None
+        return task.lease_holder_id
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_answers_given_while_the_server_is_unreachable_survive_pause_and_reload(
+    server: LiveServer,
+) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    with server.session() as session:
+        seeded = seed_labelling_mission(session, tasks=1, queries_per_task=14, size=64)
+        session.commit()
+        task_id = seeded.task_ids[0]
+        queries = list(
+            session.scalars(
+                select(PixelQuery.id).where(PixelQuery.task_id == task_id).order_by(PixelQuery.id)
+            )
+        )
+    token = server.token("annotator", name="offline-annotator")
+    answers_path = "**/labeling/tasks/*/answers"
+
+    def drop(route: Any) -> None:
+        route.abort("connectionrefused")
+
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(f"{server.base_url}/labeling/")
+            page.fill("#token", token)
+            page.click("#start")
+            where = page.locator("#where")
+            idle_text = page.locator("#idle-text")
+            expect(where).to_contain_text("query 1 of 14")
+
+            # Two answers, then the server becomes unreachable, four more, and Pause.
+            page.keyboard.press("2")
+            page.keyboard.press("3")
+            page.route(answers_path, drop)
+            for key in "4561":
+                page.keyboard.press(key)
+            expect(where).to_contain_text("query 7 of 14")
+            page.click("#pause")
+            expect(page.locator("#idle-title")).to_have_text("Paused")
+            expect(idle_text).to_contain_text("6 answers not saved yet")
+            expect(idle_text).not_to_contain_text("are saved")
+            assert _stored_answers(server, task_id) == {}
+
+            # The server is back: the kept answers arrive, and only then is the task handed
+            # back with the words that say so.
+            page.unroute(answers_path)
+            expect(idle_text).to_have_text(
+                "Your answers are saved and the task is back in the queue.", timeout=40_000
+            )
+            first = dict(zip(queries[:6], [2, 3, 4, 5, 6, 1], strict=True))
+            assert _stored_answers(server, task_id) == first
+            assert _lease_holder(server, task_id) is None
+
+            # Resume: the same task, eight open. Three answers, unreachable again, a reload.
+            page.click("#resume")
+            expect(where).to_contain_text("query 1 of 8")
+            page.route(answers_path, drop)
+            for key in "222":
+                page.keyboard.press(key)
+            expect(where).to_contain_text("query 4 of 8")
+            page.reload()
+            expect(page.locator("#idle-title")).to_have_text("Waiting for the server")
+            # (The unloading page's keepalive send may have reached the server; unacknowledged,
+            # the answers stay in the outbox all the same, and sending them again is harmless.)
+            expect(idle_text).to_contain_text("3 answers not saved yet")
+
+            page.unroute(answers_path)
+            expect(where).to_contain_text("query 1 of 5", timeout=40_000)
+            assert _stored_answers(server, task_id) == first | dict.fromkeys(queries[6:9], 2)
+            with server.session() as session:  # one history row per answer: no doubles
+                assert session.scalar(select(func.count(PixelAnswer.id))) == 9
+            # Nothing is left in the page's outbox once the server has it all.
+            outboxes = "Object.keys(localStorage).filter((k) => k.includes('outbox'))"
+            assert page.evaluate(outboxes) == []
+        finally:
+            browser.close()
+    assert errors == []
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_answers_kept_past_their_lease_are_sent_when_nobody_took_the_task(
+    server: LiveServer,
+) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    with server.session() as session:
+        seeded = seed_labelling_mission(session, tasks=2, queries_per_task=4, size=64)
+        session.commit()
+        task_id = seeded.task_ids[0]
+    annotator = server.token("annotator", name="slow-annotator")
+    operator = server.token("operator", name="console-operator")
+
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(f"{server.base_url}/labeling/")
+            # Only annotators label: another role's token is refused at sign-in, by name.
+            page.fill("#token", operator)
+            page.click("#start")
+            expect(page.locator("#login-error")).to_contain_text(
+                "needs an annotator token; that token is an operator's"
+            )
+            page.fill("#token", annotator)
+            page.click("#start")
+            expect(page.locator("#where")).to_contain_text("query 1 of 4")
+            page.keyboard.press("2")
+            page.keyboard.press("5")
+            with server.session() as session:  # the lease runs out before they are sent
+                session.execute(
+                    update(LabelTask)
+                    .where(LabelTask.id == task_id)
+                    .values(lease_expires_at=utcnow() - dt.timedelta(seconds=1))
+                )
+                session.commit()
+            page.click("#pause")
+            expect(page.locator("#idle-text")).to_have_text(
+                "Your answers are saved and the task is back in the queue."
+            )
+        finally:
+            browser.close()
+    assert errors == []
+    assert sorted(_stored_answers(server, task_id).values()) == [2, 5]
+    assert _lease_holder(server, task_id) is None
+    with server.session() as session:  # the other task was not left leased
+        other = session.get(LabelTask, seeded.task_ids[1])
+        assert other is not None and other.lease_holder_id is None
