@@ -6,10 +6,8 @@ GFLOP/s over all cores (cgroup v1 ``cpu`` controller; needs root).
 
 The default target is the issue-12 machine: 53 GFLOP/s per core on 2 cores, no native bf16.
 The group gets 10x the default CPU shares, so other processes on the machine take only what
-its quota leaves (the figures still mean most on a quiet machine). The command's processes get
-the GFLOP/s measured inside the group in ``IPP_MACHINE_GFLOPS``, the figure the service sizes
-its budgets by. It prints the GFLOP/s measured inside the group (the same probe the service
-uses to size its budgets) before running the command, and the command's wall time after;
+its quota leaves (the figures still mean most on a quiet machine). It prints the GFLOP/s
+measured inside the group before running the command, and the command's wall time after;
 the command's exit status is passed on. The group is removed at the end.
 """
 
@@ -22,8 +20,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-from service.perception.hardware import GFLOPS_ENV
 
 CGROUP_CPU = Path("/sys/fs/cgroup/cpu")
 PERIOD_US = 20_000  # short periods: a throttled group runs in small slices, not 100 ms bursts
@@ -88,10 +84,6 @@ def main() -> None:
             f"{args.gflops:.0f}); native bf16: {'yes' if bf16 else 'no'}",
             flush=True,
         )
-        # The service sizes its budgets by a 1 s best-of probe, which a quota lets run
-        # unthrottled for a period or two; the machine emulated measures what the quota
-        # averages to, so that is the figure the command's processes are given.
-        env[GFLOPS_ENV] = f"{inside:.1f}"
         start = time.perf_counter()
         child = subprocess.Popen(command, env=env, preexec_fn=lambda: join(cgroup))
         # SIGTERM / SIGINT go to the command (which ends what it started), then the group goes.

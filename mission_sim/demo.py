@@ -17,6 +17,7 @@ import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -38,6 +39,13 @@ from mission_sim.vehicle import MissionSpec, Planner
 from mission_sim.world import World, generate_world, save_world
 
 ROLES = ("operator", "vehicle", "annotator")
+
+
+class Budget(StrEnum):
+    """The service's training budgets (``ipp profile show --budget``)."""
+
+    fast = "fast"
+    full = "full"
 
 
 @dataclass(frozen=True)
@@ -68,12 +76,18 @@ class DemoProfile:
     eval_val_images: int
     altitude_m: float
     alpha: int
+    training_budget: str  # fast | full: ``fields`` hold the budgets it resolved to
     fields: dict[str, Any]
 
     @classmethod
     def from_show(cls, shown: dict[str, Any]) -> DemoProfile:
         fields = shown["profile"]
-        values = {**fields, "altitude_m": shown["altitude_m"], "alpha": shown["alpha"]}
+        values = {
+            **fields,
+            "altitude_m": shown["altitude_m"],
+            "alpha": shown["alpha"],
+            "training_budget": shown["training_budget"],
+        }
         names = {f.name for f in dataclasses.fields(cls)} - {"fields"}
         return cls(**{k: values[k] for k in names}, fields=fields)
 
@@ -108,10 +122,15 @@ class DemoResult:
 
 
 def resolve_profile(
-    name: str, *, config: Path | None = None, missions: int | None = None
+    name: str,
+    *,
+    config: Path | None = None,
+    missions: int | None = None,
+    budget: Budget | str = Budget.fast,
 ) -> DemoProfile:
-    """The service's own reading of a preset and its overrides (``ipp profile show``)."""
-    args = ["profile", "show", "--profile", name]
+    """The service's own reading of a preset and its overrides under a training budget
+    (``ipp profile show``)."""
+    args = ["profile", "show", "--profile", name, "--budget", str(Budget(budget))]
     if config is not None:
         args += ["--config", str(config)]
     if missions is not None:
@@ -119,23 +138,12 @@ def resolve_profile(
     return DemoProfile.from_show(json.loads(ipp(args, {})))
 
 
-def _retrain_epochs(profile: DemoProfile, max_steps: int) -> int:
-    """The re-training epoch cap the service runs at: the service scales its budgets to the
-    machine, and the pretraining step cap it reports shows by how much."""
-    full = int(profile.fields.get("pretrain_steps") or 0)
-    epochs = int(profile.fields.get("max_epochs") or 0)
-    if full <= 0 or max_steps <= 0:
-        return epochs
-    return max(1, round(epochs * min(1.0, max_steps / full)))
-
-
 def _pretrain(
     client: GroundStation, env_id: int, dataset: Path, console: Console, profile: DemoProfile
-) -> tuple[int | None, int]:
+) -> int | None:
     """Upload the pretraining dataset, queue version 0 and follow it, with the time left;
     the service's worker runs it, from its cache when this dataset was pretrained on before.
-    Returns the pretraining step cap (None when it came from the cache) and the re-training
-    epoch cap the service runs at: both scaled to the machine by the service."""
+    Returns the pretraining step cap it ran to (None when it came from the cache)."""
     with console.status("uploading the pretraining dataset"):
         upload_dataset(client, env_id, dataset)
     run_id = int(client.queue_pretraining(env_id)["id"])
@@ -158,7 +166,6 @@ def _pretrain(
             step, max_steps = info.get("step"), info.get("max_steps")
             if step is not None and max_steps:
                 step_cap = int(max_steps)
-                retrain_epochs = _retrain_epochs(profile, step_cap)
                 miou = info.get("val_miou")
                 left = estimate_remaining_s(
                     missions_left=profile.missions,
@@ -179,7 +186,7 @@ def _pretrain(
             time.sleep(0.5)
     if status != "succeeded":
         raise StationError(f"pretraining {status}: {run['error']}")
-    return step_cap, retrain_epochs
+    return step_cap
 
 
 def _prepare(profile: DemoProfile, out: Path, console: Console) -> tuple[World, Path]:
@@ -216,6 +223,7 @@ def _station_env(profile: DemoProfile, out: Path, keep_data: bool) -> dict[str, 
         "IPP_DATA_DIR": str(data_dir),
         "IPP_PROFILE": profile.name,
         "IPP_PROFILE_FILE": str(out / "profile.json"),
+        "IPP_TRAINING_BUDGET": profile.training_budget,
         "IPP_EMBEDDED_WORKER": "true",
     }
 
@@ -283,7 +291,7 @@ def run_demo(
                     seed=profile.world_seed,
                 )
             phase = time.monotonic()
-            budgets = budget_line(profile, *_pretrain(operator, env_id, dataset, console, profile))
+            budgets = budget_line(profile, _pretrain(operator, env_id, dataset, console, profile))
             phases = {"setup": phase - started, "pretraining": time.monotonic() - phase}
             console.print(f"pretraining took {phases['pretraining']:.0f} s. {budgets}")
             phase = time.monotonic()
@@ -333,6 +341,13 @@ def demo_command(
     missions: Annotated[int | None, typer.Option(help="Missions to fly")] = None,
     out: Annotated[Path, typer.Option(help="Report folder")] = Path("demo-out"),
     config: Annotated[Path | None, typer.Option(help="YAML/TOML file of profile fields")] = None,
+    budget: Annotated[
+        Budget,
+        typer.Option(
+            help="Training budget: fast (quick: 3/8 of the pretraining steps, epochs and "
+            "patience; within 10 minutes on a slow 2-core machine) or full"
+        ),
+    ] = Budget.fast,
     annotators: Annotated[
         int, typer.Option(min=1, help="Simulated annotators (one token each)")
     ] = 1,
@@ -358,7 +373,7 @@ def demo_command(
     console = Console()
     logging.basicConfig(level=logging.WARNING)
     try:
-        chosen = resolve_profile(profile, config=config, missions=missions)
+        chosen = resolve_profile(profile, config=config, missions=missions, budget=budget)
     except StationError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None

@@ -1,5 +1,5 @@
-"""The demo's report: what the service's machine scaling left of the training budgets, the
-per-mission table (pretrained first) and each mission's maps, written as ``report.md``."""
+"""The demo's report: the training budget it ran under, the per-mission table (pretrained
+first) and each mission's maps, written as ``report.md``."""
 
 from __future__ import annotations
 
@@ -14,19 +14,20 @@ if TYPE_CHECKING:
     from mission_sim.demo import DemoProfile
 
 
-def budget_line(profile: DemoProfile, step_cap: int | None, retrain_epochs: int) -> str:
-    """What the service's machine scaling left of the profile's training budgets."""
-    full_steps = int(profile.fields.get("pretrain_steps") or 0)
-    full_epochs = int(profile.fields.get("max_epochs") or 0)
-    steps = (
-        f"pretraining at most {step_cap} of the profile's {full_steps} steps"
+def budget_line(profile: DemoProfile, step_cap: int | None) -> str:
+    """The training budget the service ran under and the caps it resolved to."""
+    fields = profile.fields
+    pretraining = (
+        f"pretraining at most {step_cap} steps"
         if step_cap is not None
         else "pretraining from the cache"
     )
-    scaled = retrain_epochs < full_epochs or (step_cap is not None and step_cap < full_steps)
+    name = f"`{profile.training_budget}`"
+    if profile.training_budget == "fast":
+        name += " (`--budget full` trains the profile's whole budgets)"
     return (
-        f"Budgets {'scaled to this machine' if scaled else 'in full'}: {steps}, re-training "
-        f"at most {retrain_epochs} of {full_epochs} epochs per mission."
+        f"Training budget {name}: {pretraining}, re-training at most "
+        f"{fields.get('max_epochs')} epochs per mission (patience {fields.get('patience')})."
     )
 
 

@@ -24,7 +24,7 @@ from rich.table import Table
 from sqlalchemy.orm import Session
 
 from service.core.errors import AppError
-from service.core.settings import Settings
+from service.core.settings import Settings, TrainingBudget
 
 if TYPE_CHECKING:
     from service.core.schemas import HistoryRow, ModelActivationOut
@@ -60,13 +60,10 @@ def serve(
     from service.app import Server, create_app
     from service.core.processes import watch_parent
     from service.jobs.supervisor import WorkerSupervisor
-    from service.profiles import machine_settings
 
     settings = _settings()
     updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
-    # Measured once here (where the profile scales to the machine) and handed to the worker
-    # and its jobs with the other settings.
-    settings = machine_settings(settings.model_copy(update=updates))
+    settings = settings.model_copy(update=updates)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     application = create_app(settings)
     server = Server(
@@ -417,18 +414,26 @@ def profile_show(
     profile: Annotated[str, typer.Option(help="tiny | quick | paper")] = "quick",
     config: Annotated[Path | None, typer.Option(help="YAML/TOML file of profile fields")] = None,
     missions: Annotated[int | None, typer.Option(help="Override: missions to fly")] = None,
+    budget: Annotated[
+        TrainingBudget,
+        typer.Option(help="Training budget: fast (the profile's fast_share) or full"),
+    ] = TrainingBudget.fast,
 ) -> None:
-    """Print a profile as JSON: ``profile`` (the fields, loadable as IPP_PROFILE_FILE) and
-    the figures derived from them (``altitude_m``, ``alpha``)."""
-    from service.profiles import load_profile
+    """Print a profile as JSON under a training budget: ``profile`` (the fields with the
+    budget applied, loadable as IPP_PROFILE_FILE), ``training_budget`` and the figures
+    derived from them (``altitude_m``, ``alpha``)."""
+    from service.profiles import load_profile, with_budget
 
     try:
-        chosen = load_profile(profile, file=config, overrides={"missions": missions})
+        chosen = with_budget(
+            load_profile(profile, file=config, overrides={"missions": missions}), budget
+        )
     except (ValueError, OSError) as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None
     derived = {"altitude_m": chosen.altitude_m, "alpha": chosen.alpha}
-    print(json.dumps({"profile": chosen.model_dump(mode="json"), **derived}, indent=2))
+    shown = {"profile": chosen.model_dump(mode="json"), "training_budget": str(budget)}
+    print(json.dumps({**shown, **derived}, indent=2))
 
 
 @app.command("settings")

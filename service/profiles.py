@@ -3,6 +3,10 @@
 Every figure of the method (docs/design.md §6) is a field here, so a profile is the whole
 experiment: world, camera, flight, model, selection and training. Profiles can be
 overridden field by field from the CLI or from a YAML/TOML file (:func:`load_profile`).
+
+A profile may carry two training budgets, named ``full`` and ``fast`` (the setting
+``training_budget``; :func:`with_budget`): the choice is a name, never a measurement, so the
+same command trains the same budgets on any machine at any load.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.core.settings import ProfileName, Settings
+from service.core.settings import ProfileName, Settings, TrainingBudget
 
 
 class Profile(BaseModel):
@@ -76,11 +80,9 @@ class Profile(BaseModel):
     pretrain_eval_every: int = Field(default=0, ge=0)
     pretrain_patience: int = Field(default=10_000, gt=0)
     pretrain_min_steps: int = Field(default=0, ge=0)
-    # Budgets scaled to the machine (see scaled_to_machine): pretrain_steps, max_epochs and
-    # patience are sized for a machine of reference_gflops fp32 matmul GFLOP/s (all threads);
-    # None: fixed budgets.
-    reference_gflops: float | None = Field(default=None, gt=0)
-    min_budget_share: float = Field(default=0.25, gt=0, le=1)
+    # The `fast` training budget (with_budget): this share of pretrain_steps, max_epochs and
+    # patience; None: the profile has one budget, which both names train.
+    fast_share: float | None = Field(default=None, gt=0, le=1)
     # Evaluation set, sampled at mission altitude
     eval_test_images: int = Field(gt=0)
     eval_val_images: int = Field(gt=0)
@@ -142,15 +144,11 @@ PROFILES: dict[str, Profile] = {
         pretrain_eval_every=50,
         pretrain_patience=6,
         pretrain_min_steps=200,
-        # The budgets scale with the machine (see scaled_to_machine): full on a machine of
-        # >= 250 fp32 GFLOP/s over its threads (this project's 2-core AMX machine measures
-        # 290-320 when quiet, 233 at worst under a little load: 7/8 then), 3/8 from 94 to 124
-        # GFLOP/s, which holds the issue-12 machine (2 x 53, no bf16). In an emulation of
-        # that machine (benchmarks/slow_machine.py, quiet) the full budgets took 14.9 min,
-        # half of them 10.5 min and 3/8 of them 8.8 min, against the demo's 10 (README).
-        # Studies pin fixed budgets (reference_gflops: null), so their runs compare
-        # configurations, not machines.
-        reference_gflops=250.0,
+        # The `fast` budget (the demo's default) is 3/8 of these: in an emulation of the
+        # README's slow machine (2 x 53 fp32 GFLOP/s, no bf16; benchmarks/slow_machine.py,
+        # quiet) the full budgets took 14.9 min, half of them 10.5 min and 3/8 of them
+        # 8.8 min, against the demo's 10. Studies train the full budgets.
+        fast_share=0.375,
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
         # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
         # images picks lucky spikes.
@@ -203,61 +201,39 @@ def load_profile(
     return Profile.model_validate(values)
 
 
-def budget_share(profile: Profile, gflops: float) -> float:
-    """The share of its budgets a profile runs at on a machine of ``gflops`` fp32 GFLOP/s:
-    gflops / reference_gflops, rounded down to eighths (so measurement noise rarely moves it),
-    within [min_budget_share, 1]; 1 for a profile without a reference."""
-    if profile.reference_gflops is None:
-        return 1.0
-    share = math.floor(8.0 * gflops / profile.reference_gflops) / 8.0
-    return min(1.0, max(profile.min_budget_share, share))
-
-
-def scaled_to_machine(profile: Profile, gflops: float) -> Profile:
-    """The profile with its dominant budgets (pretraining step cap, re-training epochs and
-    patience) scaled by :func:`budget_share`; the world, α, β and the method are untouched."""
-    share = budget_share(profile, gflops)
-    if share >= 1.0:
-        return profile
-    max_epochs = max(1, profile.min_epochs, round(profile.max_epochs * share))
-    return profile.model_copy(
+def with_budget(profile: Profile, budget: TrainingBudget | str) -> Profile:
+    """The profile as a run trains it under the named training budget: ``full`` its budgets,
+    ``fast`` ``fast_share`` of the dominant ones (pretraining step cap, re-training epochs
+    and patience), their floors kept; the world, α, β and the method untouched. The result
+    has one budget (``fast_share`` None), so naming a budget again changes nothing."""
+    budget = TrainingBudget(budget)
+    share = profile.fast_share
+    one = profile.model_copy(update={"fast_share": None})
+    if budget is TrainingBudget.full or share is None or share >= 1.0:
+        return one
+    return one.model_copy(
         update={
             "pretrain_steps": max(
                 1, profile.pretrain_min_steps, round(profile.pretrain_steps * share)
             ),
-            "max_epochs": max_epochs,
+            "max_epochs": max(1, profile.min_epochs, round(profile.max_epochs * share)),
             "patience": min(profile.patience, max(2, round(profile.patience * share))),
         }
     )
 
 
-def _machine_gflops(settings: Settings) -> float:
-    """The setting ``machine_gflops``, else this machine's figure measured now (once a process)."""
-    if settings.machine_gflops is not None:
-        return settings.machine_gflops
-    from service.perception.hardware import fp32_gflops  # torch: only where it is needed
-
-    return fp32_gflops()
+def budget_summary(profile: Profile, budget: TrainingBudget | str) -> dict[str, Any]:
+    """What a job records of its training budget: the name and the caps it resolved to."""
+    return {
+        "name": str(TrainingBudget(budget)),
+        "pretrain_steps": profile.pretrain_steps,
+        "max_epochs": profile.max_epochs,
+        "patience": profile.patience,
+    }
 
 
 def settings_profile(settings: Settings) -> Profile:
-    """The profile a service or job runs with: the preset, updated from its file, with its
-    budgets scaled to this machine's fp32 GFLOP/s (profiles with a reference only): the
-    setting ``machine_gflops`` where given, else measured."""
+    """The profile a service or job runs with: the preset, updated from its file, under the
+    setting ``training_budget``."""
     profile = load_profile(settings.profile, file=settings.profile_file)
-    if profile.reference_gflops is None:
-        return profile
-    return scaled_to_machine(profile, _machine_gflops(settings))
-
-
-def machine_settings(settings: Settings) -> Settings:
-    """``settings`` with ``machine_gflops`` filled in (measured now, once a process, where it is
-    unset) when the profile scales its budgets to the machine; unchanged otherwise. A process
-    hands these to its children (``as_env()``), so that its worker and job processes size
-    their budgets by the same figure, without measuring again."""
-    if settings.machine_gflops is not None:
-        return settings
-    profile = load_profile(settings.profile, file=settings.profile_file)
-    if profile.reference_gflops is None:
-        return settings
-    return settings.model_copy(update={"machine_gflops": _machine_gflops(settings)})
+    return with_budget(profile, settings.training_budget)

@@ -117,10 +117,9 @@ class StudyConfig(BaseModel):
         return self
 
     def profile_values(self) -> dict[str, Any]:
-        """The profile fields every run sets: the overrides and the mission count. Budgets
-        are fixed (``reference_gflops`` null) unless the overrides set a reference: a study
-        compares configurations, and a machine-scaled budget would move with the load."""
-        values = {"reference_gflops": None, **self.overrides}
+        """The profile fields every run sets: the overrides and the mission count. Runs train
+        the profile's full budgets (``service_profile``) unless the overrides set them."""
+        values = dict(self.overrides)
         if self.missions is not None:
             values["missions"] = self.missions
         return values

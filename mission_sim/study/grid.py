@@ -67,14 +67,16 @@ _resolved: dict[str, DemoProfile] = {}
 
 
 def service_profile(name: str, values: dict[str, Any]) -> DemoProfile:
-    """The preset ``name`` with ``values`` applied, as the service validates and reads it
-    (memoised: one ``ipp profile show`` per distinct configuration and process)."""
+    """The preset ``name`` with ``values`` applied, as the service validates and reads it,
+    under the full training budget: a study compares configurations, each trained to the
+    profile's budgets (memoised: one ``ipp profile show`` per distinct configuration and
+    process)."""
     key = json.dumps([name, values], sort_keys=True, default=str)
     if key not in _resolved:
         with tempfile.TemporaryDirectory(prefix="ipp-study-") as tmp:
             path = Path(tmp) / "profile.yaml"
             path.write_text(yaml.safe_dump(values))
-            _resolved[key] = resolve_profile(name, config=path)
+            _resolved[key] = resolve_profile(name, config=path, budget="full")
     return _resolved[key]
 
 

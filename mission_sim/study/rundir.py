@@ -30,6 +30,9 @@ __all__ = [
 ]
 
 DONE = "done.json"
+# Profile fields that finished runs recorded and profiles no longer have: the budgets' old
+# scaling to the machine, which studies always turned off (reference_gflops null).
+RETIRED_FIELDS = frozenset({"reference_gflops", "min_budget_share"})
 
 
 class StaleRunError(RuntimeError):
@@ -69,10 +72,10 @@ def read_done(out: Path, run: RunSpec) -> RunRecord | None:
         return None
     record = RunRecord.model_validate_json(path.read_text())
     wanted = run.fields
-    if record.profile != wanted:
-        differ = sorted(
-            k for k in set(wanted) | set(record.profile) if record.profile.get(k) != wanted.get(k)
-        )
+    # A field one side lacks reads as None (a field added since with a None default).
+    keys = (set(wanted) | set(record.profile)) - RETIRED_FIELDS
+    differ = sorted(k for k in keys if record.profile.get(k) != wanted.get(k))
+    if differ:
         raise StaleRunError(
             f"run {run.run_id} in {path.parent} finished with another configuration "
             f"(profile fields {differ} differ); delete that directory to redo it, or give "

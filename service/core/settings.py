@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 from typing import Literal
 
@@ -9,6 +10,13 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ProfileName = Literal["tiny", "quick", "paper"]
+
+
+class TrainingBudget(StrEnum):
+    """A profile's two training budgets (service.profiles.with_budget)."""
+
+    fast = "fast"
+    full = "full"
 
 
 class Settings(BaseSettings):
@@ -42,12 +50,13 @@ class Settings(BaseSettings):
     profile_file: Path | None = Field(
         default=None, description="YAML/TOML/JSON of profile fields overriding the preset."
     )
-    machine_gflops: float | None = Field(
-        default=None,
-        description="This machine's fp32 matmul GFLOP/s over all threads, by which a profile "
-        "with a `reference_gflops` (quick) scales its training budgets. Unset (or not a "
-        "positive number): measured (1 s) by the process that needs it; `ipp serve` and a job "
-        "pass their figure on to their worker and job processes.",
+    training_budget: TrainingBudget = Field(
+        default=TrainingBudget.fast,
+        description="`fast` or `full`: the profile's training budgets (pretraining steps, "
+        "re-training epochs and patience) in full, or its `fast_share` of them (quick: 3/8, "
+        "which keeps the demo within 10 minutes on a slow 2-core machine; tiny and paper "
+        "have one budget). A name, never measured: the same command trains the same budgets "
+        "on any machine.",
     )
 
     max_upload_bytes: int = Field(
@@ -213,16 +222,6 @@ class Settings(BaseSettings):
     @classmethod
     def _absolute(cls, value: Path) -> Path:
         return value.expanduser().resolve()
-
-    @field_validator("machine_gflops", mode="before")
-    @classmethod
-    def _measured_unless_positive(cls, value: object) -> float | None:
-        """Anything but a positive number (empty, garbage, 0) leaves the figure to be measured."""
-        try:
-            number = float(value)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            return None
-        return number if number > 0 else None
 
     def as_env(self) -> dict[str, str]:
         """These settings as IPP_* variables, for a child process (worker, job, server)."""

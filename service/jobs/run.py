@@ -24,7 +24,7 @@ from service.core.processes import keep_freed_memory, watch_parent
 from service.core.settings import Settings
 from service.jobs.tasks import HANDLERS, JobCancelled
 from service.jobs.versions import JobRun
-from service.profiles import machine_settings, settings_profile
+from service.profiles import budget_summary, settings_profile
 
 log = logging.getLogger("service.jobs.run")
 
@@ -89,6 +89,8 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
             )
         return 1
     if rank_zero:
+        # What it trained with, so that a reader can tell a fast run from a full one.
+        result = {**result, "training_budget": budget_summary(profile, settings.training_budget)}
         retry_transaction(
             sessions,
             lambda s: queue.finish(s, job_id, worker, status="succeeded", result=result),
@@ -103,12 +105,7 @@ def main() -> None:
     job_id, worker = int(sys.argv[1]), sys.argv[2]
     watch_parent(lambda: os._exit(1))  # the worker is gone: so is this job's claim
     keep_freed_memory()  # one fit per process: reuse its freed activations, no page faults
-    settings = machine_settings(Settings())
-    # A DDP fit re-executes this script for its other ranks, which Lightning's launcher starts
-    # with this process's environment: the settings go there, so that every rank sizes its
-    # budgets by the machine figure this one was given or measured.
-    os.environ.update(settings.as_env())
-    sys.exit(run_job(settings, job_id, worker))
+    sys.exit(run_job(Settings(), job_id, worker))
 
 
 if __name__ == "__main__":

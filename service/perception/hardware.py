@@ -1,5 +1,5 @@
 """Which number formats the hardware computes natively (bf16 on CPU AMX / AVX512-BF16, CUDA),
-and how fast it multiplies fp32 matrices (what the quick profile sizes its budgets by)."""
+and how fast it multiplies fp32 matrices (the machine line every benchmark prints)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,7 @@ import time
 import torch
 from torch import nn
 
-__all__ = ["GFLOPS_ENV", "bf16_supported", "fp32_gflops", "matmul_gflops", "model_device"]
-
-# The environment name of the setting ``machine_gflops`` (service.core.settings), which stands in
-# for fp32_gflops(): a process that measured passes its figure on to its children as that
-# setting (service.profiles.machine_settings), and tools that pin it for a whole process tree
-# (benchmarks/slow_machine.py) name it from here.
-GFLOPS_ENV = "IPP_MACHINE_GFLOPS"
+__all__ = ["bf16_supported", "matmul_gflops", "model_device"]
 
 
 @functools.cache
@@ -86,11 +80,3 @@ def matmul_gflops(threads: int | None = None, n: int = 1024, seconds: float = 0.
         return 2 * n**3 / best / 1e9
     finally:
         torch.set_num_threads(before)
-
-
-@functools.cache
-def fp32_gflops() -> float:
-    """This machine's fp32 matmul GFLOP/s on all of torch's threads, measured once per process
-    (1 s). Where the setting ``machine_gflops`` is given (a parent process measured it), that
-    figure is used instead and this is never called (service.profiles)."""
-    return matmul_gflops(seconds=1.0)  # the best of a second: a busy host moves it less

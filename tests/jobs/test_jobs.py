@@ -178,6 +178,10 @@ def test_train_evaluate_promote_rebuild(file_settings: Settings,
             __import__("service.core.models", fromlist=["PixelQuery"]).PixelQuery).where(
             __import__("service.core.models", fromlist=["PixelQuery"]).PixelQuery.class_id.is_not(None)))
         assert train.result["test_miou"] == pytest.approx(evaluation.miou)
+        # The budget it trained with, by name and caps (tiny: one budget).
+        assert train.result["training_budget"] == {
+            "name": "fast", "pretrain_steps": 20, "max_epochs": 3, "patience": 2
+        }
         rebuild = session.scalar(select(Job).where(Job.kind == "rebuild_maps"))
         assert rebuild is not None and rebuild.status == "succeeded", rebuild.error
         assert session.scalar(select(MapSnapshot).where(MapSnapshot.kind == "rebuild"))

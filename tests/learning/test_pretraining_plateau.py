@@ -20,7 +20,6 @@ from mission_sim.eta import (
     format_duration,
 )
 from service.learning.train import TrainConfig, fit
-from service.profiles import PROFILES, budget_share, scaled_to_machine
 from tests.learning.test_learning import grid_image
 
 
@@ -111,42 +110,6 @@ def test_without_a_plateau_the_cap_ends_the_fit(tmp_path: Path) -> None:
     assert [s for s, _ in reported] == sorted({*range(2, 31, 2), *range(5, 31, 5)})
     assert [m is None for s, m in reported if s < 5] == [True, True]
     assert all(m is not None for s, m in reported if s >= 5)
-
-
-SCALED_QUICK = PROFILES["quick"]  # the demo's profile scales its budgets with the machine
-
-
-def test_quick_scales_with_the_machine_and_the_others_keep_fixed_budgets() -> None:
-    assert PROFILES["quick"].reference_gflops is not None
-    assert budget_share(PROFILES["tiny"], 1.0) == 1.0  # no reference: fixed budgets
-    assert budget_share(PROFILES["paper"], 1.0) == 1.0
-    assert scaled_to_machine(SCALED_QUICK, 4000.0) == SCALED_QUICK  # a fast machine loses nothing
-    # This project's 2-core AMX machine measures 290-320 GFLOP/s: the full budgets.
-    assert scaled_to_machine(SCALED_QUICK, 255.0) == SCALED_QUICK
-    assert budget_share(SCALED_QUICK, 233.0) == 0.875  # the same under a little load
-    # The issue-12 machine (2 x 53 GFLOP/s) and its emulation (116) run 3/8 of them.
-    for gflops in (96.0, 106.0, 112.0, 116.0, 124.0):
-        slow = scaled_to_machine(SCALED_QUICK, gflops)
-        assert budget_share(SCALED_QUICK, gflops) == 0.375
-        assert slow.pretrain_steps == round(SCALED_QUICK.pretrain_steps * 0.375)
-        assert slow.max_epochs == round(SCALED_QUICK.max_epochs * 0.375)
-    fixed = SCALED_QUICK.model_copy(update={"reference_gflops": None})
-    assert scaled_to_machine(fixed, 1.0) == fixed
-
-
-@given(st.floats(1.0, 5000.0), st.floats(1.0, 5000.0))
-def test_budgets_shrink_with_the_machine_never_below_their_floors(a: float, b: float) -> None:
-    quick = SCALED_QUICK
-    slow, fast = sorted((a, b))
-    s, f = scaled_to_machine(quick, slow), scaled_to_machine(quick, fast)
-    assert s.pretrain_steps <= f.pretrain_steps <= quick.pretrain_steps
-    assert s.max_epochs <= f.max_epochs <= quick.max_epochs
-    assert s.pretrain_steps >= max(quick.pretrain_min_steps, quick.pretrain_steps // 4)
-    assert s.max_epochs >= round(quick.max_epochs * quick.min_budget_share)
-    assert 2 <= s.patience <= quick.patience
-    # The world, α, β and the method stay as they are.
-    same = ("world_size_px", "camera_px", "alpha_per_400", "beta", "mc_samples", "missions")
-    assert all(getattr(s, k) == getattr(quick, k) for k in same)
 
 
 def test_the_estimate_runs_the_steps_left_at_the_rate_so_far_and_prices_missions() -> None:

@@ -62,20 +62,21 @@ def test_shipped_studies_load_and_expand() -> None:
         assert {r.world_seed for r in runs} == set(config.world_seeds)
 
 
-def test_study_runs_train_fixed_budgets_whatever_the_machine() -> None:
-    """The quick preset scales its budgets with the machine (the demo); a study's runs pin
-    them, so the committed runs still match the configuration they were flown with."""
+def test_study_runs_train_the_full_budgets() -> None:
+    """The demo trains the quick preset's fast budget by default; a study's runs train the
+    full one, so the committed runs still match the configuration they were flown with."""
     config = load_study_config(REPO / "studies" / "quick.yaml")
     runs = expand(config)
-    assert all(r.fields["reference_gflops"] is None for r in runs)
-    assert run_profile(config, runs[0]).fields["reference_gflops"] is None
+    full = (1200, 25, 6)  # quick's pretraining steps, epochs and patience
+    assert all((r.fields["pretrain_steps"], r.fields["max_epochs"], r.fields["patience"]) == full
+               for r in runs)
+    assert run_profile(config, runs[0]).training_budget == "full"
+    assert all(r.fields["fast_share"] is None for r in runs)  # one budget: the one it ran
     # read_done raises for a committed run of another configuration than the study's
     done = [r for r in runs if read_done(REPO / "results" / "quick", r) is not None]
     assert len(runs) == 22 and len(done) >= 12  # docs/study.md says which are finished
-    scaled = load_study_config(REPO / "studies" / "quick.yaml").model_copy(
-        update={"overrides": {"reference_gflops": 400.0}}
-    )
-    assert {r.fields["reference_gflops"] for r in expand(scaled)} == {400.0}
+    shorter = config.model_copy(update={"overrides": {"max_epochs": 10}})
+    assert {r.fields["max_epochs"] for r in expand(shorter)} == {10}
 
 
 def test_quick_study_covers_the_three_claims_on_two_worlds() -> None:
@@ -432,13 +433,13 @@ def test_ipp_study_refuses_a_bad_file_with_exit_2(tmp_path: Path) -> None:
     assert "'up'" in done.stdout and "planner" in done.stdout
 
 
-def test_the_demo_report_says_how_far_the_budgets_were_scaled() -> None:
+def test_the_demo_report_names_its_training_budget() -> None:
     from mission_sim.demo import resolve_profile
     from mission_sim.report import budget_line as _budget_line
 
-    quick = resolve_profile("quick")
-    assert _budget_line(quick, 1200, 25).startswith("Budgets in full: pretraining at most 1200")
-    half = _budget_line(quick, 600, 12)
-    assert half.startswith("Budgets scaled to this machine:")
-    assert "600 of the profile's 1200 steps" in half and "at most 12 of 25 epochs" in half
-    assert "from the cache" in _budget_line(quick, None, 25)
+    fast = _budget_line(resolve_profile("quick"), 450)
+    assert fast.startswith("Training budget `fast` (`--budget full` trains")
+    assert "pretraining at most 450 steps, re-training at most 9 epochs" in fast
+    full = _budget_line(resolve_profile("quick", budget="full"), None)
+    assert full.startswith("Training budget `full`: pretraining from the cache")
+    assert "at most 25 epochs per mission (patience 6)" in full
