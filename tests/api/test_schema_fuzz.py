@@ -1,13 +1,18 @@
 """Schemathesis against the service's own OpenAPI schema, over real HTTP to a uvicorn server
 on loopback, with each role's token and with none: no response is a 5xx, and every response
-(status code, body, content type, headers) matches the schema.
+(status code, body, content type, headers) matches the schema. Two phases: every operation
+alone, and stateful sequences that feed one response's ids to the next request (the links
+between operations that schemathesis infers from the schema: the area a POST made, its
+missions, their frames, runs and tasks).
 
 In the suite each operation gets ``IPP_FUZZ_EXAMPLES`` examples per role (default 2, about a
-thousand requests in all); ``scripts/fuzz_api`` runs it with more before a release and
-checks that at least 2000 requests were sent."""
+thousand requests in all) and each role ``IPP_FUZZ_SCENARIOS`` sequences (default 8) of up to
+``IPP_FUZZ_STEPS`` calls (default 6); ``scripts/fuzz_api`` runs both with more before a
+release and checks that at least 2000 requests were sent, some of them in sequences."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections import Counter
@@ -17,7 +22,8 @@ from typing import Any
 
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, Phase, settings
+from hypothesis.errors import FlakyStrategyDefinition
 from schemathesis.checks import (
     content_type_conformance,
     not_a_server_error,
@@ -34,6 +40,8 @@ from tests.live_server import LiveServer, live_server
 pytestmark = pytest.mark.fuzz
 
 EXAMPLES = int(os.environ.get("IPP_FUZZ_EXAMPLES", "2"))
+SCENARIOS = int(os.environ.get("IPP_FUZZ_SCENARIOS", "8"))
+STEPS = int(os.environ.get("IPP_FUZZ_STEPS", "6"))
 ROLES = ["operator", "vehicle", "annotator", None]
 CHECKS = [
     not_a_server_error,
@@ -83,13 +91,67 @@ def tokens(server: LiveServer) -> dict[str | None, dict[str, str]]:
 def test_no_5xx_and_every_response_matches_the_schema(
     case: Any, role: str | None, server: LiveServer, tokens: dict[str | None, dict[str, str]]
 ) -> None:
-    headers = dict(case.headers or {})
-    headers.pop("Authorization", None)
-    headers.update(tokens[role])
-    if case.path == "/events":
-        # The stream never ends by itself; its JSON page (the same reads) is fuzzed instead.
-        case.query["format"] = "json"
-    response = case.call(base_url=server.base_url, headers=headers, timeout=120)
-    SENT["requests"] += 1
-    SENT[str(response.status_code)] += 1
+    _as_sent(case)
+    response = case.call(base_url=server.base_url, headers=tokens[role], timeout=120)
+    _count(response)
     case.validate_response(response, checks=CHECKS)
+
+
+@pytest.mark.parametrize("role", ROLES, ids=[r or "no-token" for r in ROLES])
+def test_sequences_of_linked_calls_get_no_5xx(
+    role: str | None, server: LiveServer, tokens: dict[str | None, dict[str, str]]
+) -> None:
+    headers = tokens[role]
+    failures: list[str] = []
+
+    class Sequences(schema.as_state_machine()):  # type: ignore[misc]
+        def before_call(self, case: Any) -> None:
+            _as_sent(case)
+
+        def get_call_kwargs(self, case: Any) -> dict[str, Any]:
+            return {"base_url": server.base_url, "headers": headers, "timeout": 120}
+
+        def after_call(self, response: Any, case: Any) -> None:
+            _count(response, stateful=True)
+
+        def validate_response(self, response: Any, case: Any, **_kwargs: Any) -> None:
+            # Each response is checked as it comes and its failure kept: replaying a
+            # sequence against a server whose state has moved on is not a finding.
+            try:
+                case.validate_response(response, checks=CHECKS)
+            except Exception as exc:  # collected, asserted below
+                text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                failures.append(f"{case.method} {case.path} -> {response.status_code}: {text}")
+
+    before = SENT["stateful"]
+    # Hypothesis stops with FlakyStrategyDefinition where the live server's state differs
+    # from the first run of a prefix it replays (an id made then is refused now); every
+    # response up to there was checked.
+    with contextlib.suppress(FlakyStrategyDefinition):
+        Sequences.run(
+            settings=settings(
+                max_examples=SCENARIOS,
+                stateful_step_count=STEPS,
+                deadline=None,
+                derandomize=True,
+                database=None,
+                phases=[Phase.generate],
+                suppress_health_check=list(HealthCheck),
+            )
+        )
+    assert SENT["stateful"] > before  # the sequences ran
+    assert failures == []
+
+
+def _as_sent(case: Any) -> None:
+    """The role's token replaces any generated Authorization header; the event stream never
+    ends by itself, so its JSON page (the same reads) is fuzzed instead."""
+    case.headers = {k: v for k, v in (case.headers or {}).items() if k.lower() != "authorization"}
+    if case.path == "/events":
+        case.query = {**(case.query or {}), "format": "json"}
+
+
+def _count(response: Any, *, stateful: bool = False) -> None:
+    SENT["requests"] += 1
+    SENT["stateful"] += stateful
+    SENT[str(response.status_code)] += 1
