@@ -215,21 +215,24 @@ def fly_with_bar(
     world: World,
     spec: MissionSpec,
     label: str,
+    mission_id: int | None = None,
 ) -> FlightLog:
-    """Fly one mission; the bar counts budget seconds spent, as the service accounts them."""
+    """Fly one mission (``mission_id``: that one, else a new one of ``spec``); the bar counts
+    budget seconds spent, as the service accounts them."""
     flight = bars.add_task(label, total=spec.budget_s, info="")
 
     def on_frame(event: FlightEvent) -> None:
         bars.update(
             flight,
+            total=event.budget_s,
             completed=event.budget_s - event.budget_left_s,
             info=f"mission {event.mission_id} seq {event.seq} {event.kind}",
         )
 
-    log = fly_mission(vehicle, env_id, world, spec, progress=on_frame)
+    log = fly_mission(vehicle, env_id, world, spec, progress=on_frame, mission_id=mission_id)
     bars.update(
         flight,
-        completed=spec.budget_s,
+        completed=log.budget_s,
         info=f"{log.waypoint_frames} waypoint + {log.in_between_frames} in-between frames",
     )
     return log

@@ -321,6 +321,10 @@ class GroundStation:
     def complete_mission(self, mission_id: int) -> JSONObject:
         return self._json("POST", f"/missions/{mission_id}/complete", idempotent=False)
 
+    def abort_mission(self, mission_id: int) -> JSONObject:
+        """End a flying mission without labelling or training it."""
+        return self._json("POST", f"/missions/{mission_id}/abort", idempotent=False)
+
     def get_frame(self, frame_id: int) -> JSONObject:
         return self._json("GET", f"/frames/{frame_id}")
 

@@ -20,6 +20,7 @@ from mission_sim.world import World
 __all__ = [
     "FlightEvent",
     "FlightLog",
+    "FlightRefused",
     "HumanStrategy",
     "MissionSpec",
     "Planner",
@@ -34,6 +35,11 @@ HumanStrategy = Literal[
     "impurity_random", "impurity_top", "uncertainty_random", "random_uncertainty", "random", "dense"
 ]
 PseudoStrategy = Literal["uncertainty_random", "random", "dist_align", "none"]
+
+
+class FlightRefused(ValueError):
+    """The mission named to fly is not one this vehicle can fly (another area's, not flying,
+    or flown already)."""
 
 
 @dataclass(frozen=True)
@@ -117,15 +123,22 @@ def fly_mission(
     mission_spec: MissionSpec,
     *,
     progress: Callable[[FlightEvent], None] | None = None,
+    mission_id: int | None = None,
 ) -> FlightLog:
-    """Create a mission, fly it until the planner says done, complete it; return the log.
+    """Create a mission (or take ``mission_id``, one an operator started, unflown), fly it
+    until the planner says done, complete it; return the log. The camera and the spacing of
+    the in-between frames are the mission's, as the service stored them.
 
     A dropped connection or a 5xx is retried by the client with the same seq and bytes; a
     4xx raises :class:`~mission_sim.client.ServiceError` with the service's message (the
     mission stays ``flying`` so an operator can inspect it)."""
-    mission = client.create_mission(env_id, mission_spec.to_json())
+    if mission_id is None:
+        mission = client.create_mission(env_id, mission_spec.to_json())
+    else:
+        mission = _unflown(client.get_mission(mission_id), env_id)
     mission_id = int(mission["id"])
-    camera = Camera(mission_spec.camera_px, mission_spec.half_fov_deg)
+    camera = Camera(int(mission["camera_px"]), float(mission["half_fov_deg"]))
+    spacing_m = float(mission["capture_spacing_m"])
     log = FlightLog(
         mission_id=mission_id,
         start_pose=Pose.from_json(mission["start_pose"]),
@@ -163,9 +176,7 @@ def fly_mission(
             log.waypoints.append(target)
             # The altitude is constant within a mission; the segment's images take the
             # target's, so every frame of the hop sees the ground at the same scale.
-            for x, y in in_between_points(
-                (here.x, here.y), (target.x, target.y), mission_spec.capture_spacing_m
-            ):
+            for x, y in in_between_points((here.x, here.y), (target.x, target.y), spacing_m):
                 capture(Pose(float(x), float(y), target.z), "in_between")
             capture(target, "waypoint")
             here = target
@@ -177,3 +188,24 @@ def fly_mission(
         log.retries = client.retried - retried_before
     log.budget_used_s = float(log.mission.get("budget_used_s", log.budget_s - budget_left))
     return log
+
+
+def _unflown(mission: JSONObject, env_id: int) -> JSONObject:
+    """The mission to fly: of ``env_id``, flying, and without a frame yet (a flight that
+    was started elsewhere is not resumed here)."""
+    mission_id = mission["id"]
+    if int(mission["environment_id"]) != env_id:
+        raise FlightRefused(
+            f"mission {mission_id} belongs to environment {mission['environment_id']}, not {env_id}"
+        )
+    if mission["status"] != "flying":
+        raise FlightRefused(
+            f"mission {mission_id} is {mission['status']!r}; only a flying mission can be flown"
+        )
+    if int(mission["frames"]) > 0:
+        raise FlightRefused(
+            f"mission {mission_id} has {mission['frames']} frame(s) already: a flight started "
+            "elsewhere is not resumed; complete or abort it (console, or POST "
+            f"/missions/{mission_id}/complete or /abort)"
+        )
+    return mission

@@ -86,11 +86,19 @@ def fly(
     token: Token,
     env_id: EnvId,
     world_dir: WorldDir,
+    mission_id: Annotated[
+        int | None,
+        typer.Option(
+            "--mission",
+            help="Fly this mission (started in the console or over REST, not flown yet) "
+            "instead of creating one; its own budget, altitude, camera and strategies apply.",
+        ),
+    ] = None,
 ) -> None:
     """Fly one mission (vehicle or operator token) and complete it."""
     loaded = load_world_verbose(world_dir)
     with GroundStation(url, token) as client, progress_bars(console) as bars:
-        log = fly_with_bar(bars, client, env_id, loaded, spec, "flight")
+        log = fly_with_bar(bars, client, env_id, loaded, spec, "flight", mission_id=mission_id)
     table = Table(title=f"Mission {log.mission_id}", show_header=False)
     table.add_column("")
     table.add_column("", justify="right")
@@ -101,7 +109,7 @@ def fly(
         ("in-between frames", str(log.in_between_frames)),
         ("budget used", f"{log.budget_used_s:.1f} s of {log.budget_s:.0f} s"),
         ("labelling tasks", str(log.mission.get("tasks", "–"))),
-        ("why it ended", log.done_reason or "–"),
+        ("why it ended", log.mission.get("end_reason") or log.done_reason or "–"),
         ("retried requests", str(log.retries)),
     ):
         table.add_row(label, value)

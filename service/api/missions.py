@@ -249,6 +249,18 @@ def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVeh
         return missions.mission_out(session, lookup.get_mission(session, mission_id))
 
 
+@router.post("/missions/{mission_id}/abort")
+def abort_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle) -> MissionOut:
+    """End a flying mission without labelling or training it (its frames stay in the map),
+    so that the area can fly the next one. Its vehicle or an operator only; 409 unless it is
+    flying."""
+    with runtime.unit_of_work() as session:
+        mission = lookup.get_mission(session, mission_id, for_update=True)
+        missions.fly_as(session, mission, who)
+        missions.abort_mission(session, mission, who)
+        return missions.mission_out(session, mission)
+
+
 @router.get("/frames/{frame_id}")
 def get_frame(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> FrameOut:
     """A frame's metadata: seq, kind, pose (annotators and tools use the pose)."""

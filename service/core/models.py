@@ -136,6 +136,8 @@ class Mission(Base):
     # The vehicle that flies it: the one that created it, else the first to fly it.
     vehicle_id: Mapped[int | None] = mapped_column(ForeignKey("principal.id"))
     error: Mapped[str | None] = mapped_column(Text)
+    # Why the flight ended: the planner's reason, a completion on request, or an abort.
+    end_reason: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     completed_at: Mapped[dt.datetime | None] = mapped_column()
 

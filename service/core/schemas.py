@@ -209,6 +209,12 @@ class MissionOut(BaseModel):
         default=None, description="the vehicle that flies it (null until one does)"
     )
     error: str | None
+    end_reason: str | None = Field(
+        default=None,
+        description="why the flight ended: the planner's reason (no candidate pose reachable "
+        "within the budget left), completed on request before that, or aborted by whom; "
+        "null while it flies",
+    )
 
 
 class FrameMeta(Strict):

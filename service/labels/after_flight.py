@@ -151,6 +151,8 @@ def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
         )
         session.add(snap)
         mission.status, mission.completed_at = "labelling", utcnow()
+        # The planner's reason where it said done; else the vehicle or an operator ended it.
+        mission.end_reason = mission.end_reason or COMPLETED_EARLY
         session.flush()
         n_tasks, n_queries = session.execute(
             select(
@@ -346,6 +348,9 @@ def _release(deps: CompletionDeps, claim: _Claim) -> None:
                 record_mission_status(session, mission)
     except Exception:  # taken over, or the database is gone: the claim goes stale instead
         log.exception("mission %s: could not undo a failed completion", claim.mission_id)
+
+
+COMPLETED_EARLY = "completed on request before the planner was done"
 
 
 def _check_flying(mission: Mission) -> None:

@@ -41,6 +41,20 @@ def fly_as(session: Session, mission: Mission, who: Principal) -> None:
         )
 
 
+def abort_mission(session: Session, mission: Mission, who: Principal) -> None:
+    """End a flying mission (held under its row lock) without labelling or training it: its
+    frames stay in the map they were fused into, and the area is free for the next mission.
+    409 for a mission that is not flying (one being completed finishes first)."""
+    if mission.status != "flying":
+        raise Conflict(
+            f"Mission {mission.id} is {mission.status!r}; only a flying mission can be aborted."
+        )
+    mission.status, mission.completed_at = "aborted", utcnow()
+    mission.end_reason = f"aborted by {who.role} {who.name!r}"
+    session.flush()
+    record_mission_status(session, mission)
+
+
 def refuse_waypoint(mission: Mission) -> None:
     """409 where the mission can have no next waypoint: asked before the planner waits for the
     mission's frames to be fused (a refusal must not wait), and again under its lock."""
@@ -350,7 +364,9 @@ def next_waypoint(
                 done=True,
                 budget_left_s=max(0.0, budget_left),
             )
-        return None, 0.0, "no candidate pose is reachable within the remaining budget"
+        reason = "no candidate pose is reachable within the remaining budget"
+        mission.end_reason = reason
+        return None, 0.0, reason
     x, y = rc_to_xy(env, result.row, result.col, side)
     mission.budget_used_s += result.eta_s
     mission.pose_x, mission.pose_y = x, y

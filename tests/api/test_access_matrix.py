@@ -43,6 +43,7 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("POST", "/missions/{mission_id}/frames"): OP_VEHICLE,
     ("GET", "/missions/{mission_id}/next-waypoint"): OP_VEHICLE,
     ("POST", "/missions/{mission_id}/complete"): OP_VEHICLE,
+    ("POST", "/missions/{mission_id}/abort"): OP_VEHICLE,
     ("GET", "/frames/{frame_id}"): ANY,
     ("GET", "/frames/{frame_id}/image"): ANY,
     ("POST", "/environments/{env_id}/training-runs"): OP,

@@ -144,6 +144,59 @@ def test_completed_mission_refuses_frames(
     assert db_state(db_session) == before
 
 
+def test_an_aborted_mission_frees_its_area_and_says_who_ended_it(
+    client: TestClient,
+    operator: Headers,
+    vehicle: Headers,
+    env_id: int,
+    mission: dict[str, Any],
+    db_session: Session,
+) -> None:
+    assert mission["end_reason"] is None  # flying
+    assert post_frame(client, vehicle, mission["id"], png(), meta(0)).status_code == 201
+    # The area takes no second mission while this one flies.
+    second = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION, headers=operator)
+    assert_error(second, 409, "still flying")
+    aborted = client.post(f"/missions/{mission['id']}/abort", headers=operator)
+    assert aborted.status_code == 200, aborted.text
+    body = aborted.json()
+    assert body["status"] == "aborted" and body["completed_at"] is not None
+    assert body["end_reason"].startswith("aborted by operator")
+    assert body["frames"] == 1 and body["tasks"] == 0  # nothing to label, nothing trains
+    # Nothing more of it: no frames, no waypoint, no completion, no second abort.
+    before = db_state(db_session)
+    assert_error(post_frame(client, vehicle, mission["id"], png(seed=5), meta(1)), 409)
+    assert_error(client.get(f"/missions/{mission['id']}/next-waypoint", headers=vehicle), 409)
+    assert_error(client.post(f"/missions/{mission['id']}/complete", headers=vehicle), 409)
+    assert_error(
+        client.post(f"/missions/{mission['id']}/abort", headers=operator), 409, "'aborted'"
+    )
+    assert db_state(db_session) == before
+    # The area is free again.
+    again = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION, headers=operator)
+    assert again.status_code == 201, again.text
+
+
+def test_a_mission_completed_before_the_planner_was_done_says_so(
+    client: TestClient, vehicle: Headers, mission: dict[str, Any]
+) -> None:
+    assert post_frame(client, vehicle, mission["id"], png(), meta(0)).status_code == 201
+    done = client.post(f"/missions/{mission['id']}/complete", headers=vehicle).json()
+    assert done["end_reason"] == "completed on request before the planner was done"
+
+
+def test_another_vehicle_may_not_abort_a_mission(
+    client: TestClient,
+    vehicle: Headers,
+    make_token: Callable[[str], str],
+    mission: dict[str, Any],
+) -> None:
+    assert post_frame(client, vehicle, mission["id"], png(), meta(0)).status_code == 201
+    other = {"Authorization": f"Bearer {make_token('vehicle')}"}
+    assert_error(client.post(f"/missions/{mission['id']}/abort", headers=other), 403)
+    assert client.get(f"/missions/{mission['id']}", headers=vehicle).json()["status"] == "flying"
+
+
 @pytest.mark.parametrize(
     ("role", "method", "path", "status"),
     [

@@ -3,6 +3,7 @@ with the same seq after a lost answer or a 503, and a 4xx that stops the flight.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,8 +15,16 @@ import pytest
 from sqlalchemy import select
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from mission_sim.camera import Camera
 from mission_sim.client import GroundStation, Pose, ServiceError
-from mission_sim.vehicle import FlightEvent, FlightLog, MissionSpec, fly_mission
+from mission_sim.vehicle import (
+    FlightEvent,
+    FlightLog,
+    FlightRefused,
+    MissionSpec,
+    encode_png,
+    fly_mission,
+)
 from mission_sim.world import World, generate_world
 from service.core.models import Frame
 from tests.live_server import LiveServer, live_server
@@ -202,6 +211,55 @@ def test_flight_spacing_and_seq_numbering(server: LiveServer, world: World) -> N
             assert f.x == pytest.approx(a.x + t * (b.x - a.x), abs=1e-6)
             assert f.y == pytest.approx(a.y + t * (b.y - a.y), abs=1e-6)
             assert f.z == pytest.approx(b.z)
+
+
+def test_a_mission_an_operator_started_is_flown_as_it_was_made(
+    server: LiveServer, world: World
+) -> None:
+    env_id = new_env(server, world, "console-started")
+    with GroundStation(server.base_url, server.token("operator")) as operator:
+        # Started in the console (over REST): its own budget and spacing, not the vehicle's.
+        made = operator.create_mission(
+            env_id, {**SPEC.to_json(), "budget_s": 45.0, "capture_spacing_m": 6.0}
+        )
+    other_env = new_env(server, world, "console-other")
+    spec = dataclasses.replace(SPEC, budget_s=500.0, capture_spacing_m=50.0)
+    with GroundStation(server.base_url, server.token("vehicle")) as vehicle:
+        with pytest.raises(FlightRefused, match="belongs to environment"):
+            fly_mission(vehicle, other_env, world, spec, mission_id=made["id"])
+        log = fly_mission(vehicle, env_id, world, spec, mission_id=made["id"])
+        mission = vehicle.get_mission(made["id"])
+        # Flown once: a second vehicle run on it is refused, naming what to do instead.
+        with pytest.raises(FlightRefused, match="only a flying mission can be flown"):
+            fly_mission(vehicle, env_id, world, spec, mission_id=made["id"])
+    assert log.mission_id == made["id"] and log.budget_s == 45.0
+    assert 0 < log.budget_used_s <= 45.0
+    assert mission["status"] in ("labelling", "training")
+    # The planner's reason is the mission's, as the console shows it.
+    assert log.done_reason is not None and mission["end_reason"] == log.done_reason
+    frames = check_flight_as_stored(server, world, log)
+    first_hop = [f for f in frames[1:] if f.kind == "in_between"]
+    assert first_hop, "6 m spacing puts in-between frames on every hop"
+    gap = math.hypot(first_hop[0].x - frames[0].x, first_hop[0].y - frames[0].y)
+    assert gap == pytest.approx(6.0, abs=1e-6)
+
+
+def test_a_mission_flown_elsewhere_is_not_resumed_but_can_be_aborted(
+    server: LiveServer, world: World
+) -> None:
+    env_id = new_env(server, world, "half-flown")
+    with GroundStation(server.base_url, server.token("vehicle")) as vehicle:
+        made = vehicle.create_mission(env_id, SPEC.to_json())
+        start = Pose.from_json(made["start_pose"])
+        rgb, _ = Camera(CAMERA_PX, 45.0).capture(world, start.x, start.y, start.z)
+        vehicle.upload_frame(
+            made["id"], image_png=encode_png(rgb), seq=0, kind="waypoint", pose=start
+        )
+        with pytest.raises(FlightRefused, match=r"1 frame\(s\) already.*complete or abort"):
+            fly_mission(vehicle, env_id, world, SPEC, mission_id=made["id"])
+        aborted = vehicle.abort_mission(made["id"])
+    assert aborted["status"] == "aborted"
+    assert aborted["end_reason"].startswith("aborted by vehicle")
 
 
 def test_lost_answer_is_retried_with_the_same_seq(server: LiveServer, world: World) -> None:
