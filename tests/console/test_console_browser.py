@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 from rich.console import Console
 from sqlalchemy import select
@@ -29,8 +30,9 @@ from mission_sim.client import GroundStation
 from mission_sim.evalset import upload_evaluation_set
 from mission_sim.vehicle import MissionSpec
 from mission_sim.world import generate_world
-from service.core.models import Environment, Job, ModelActivation, ModelVersion
+from service.core.models import Environment, Job, Mission, ModelActivation, ModelVersion
 from service.jobs.worker import Worker
+from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 from tests.live_server import LiveServer, live_server
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -335,3 +337,83 @@ def test_signed_out_nothing_of_an_area_stays_and_other_roles_are_refused(
         finally:
             browser.close()
     assert errors == []
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_an_operator_completes_and_aborts_flying_missions_and_sees_why_they_ended(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    """A mission started in the console could be neither completed nor aborted there, so
+    the area stayed blocked; and no mission said why it ended."""
+    from playwright.sync_api import expect, sync_playwright
+
+    operator = server.token("operator", name="console-operator")
+    op = {"Authorization": f"Bearer {operator}"}
+    with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+        env = http.post("/environments", json=TINY_ENV).json()
+
+    def flying_mission() -> int:
+        with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+            made = http.post(f"/environments/{env['id']}/missions", json=TINY_MISSION).json()
+            stored = http.post(f"/missions/{made['id']}/frames",
+                               files={"image": ("f.png", png(), "image/png")},
+                               data={"meta": meta(0)})
+            assert stored.status_code == 201, stored.text
+        return int(made["id"])
+
+    first = flying_mission()
+    errors: list[str] = []
+    dialogs: list[str] = []
+    answer = {"accept": False}
+
+    def on_dialog(dialog: Any) -> None:
+        dialogs.append(dialog.message)
+        if answer["accept"]:
+            dialog.accept()
+        else:
+            dialog.dismiss()
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.on("dialog", on_dialog)
+            page.goto(f"{server.base_url}/console/")
+            page.fill("#token", operator)
+            page.click("#signin")
+            row = page.locator(f'#missions tr[data-mission-id="{first}"]')
+            expect(row).to_have_attribute("data-status", "flying")
+
+            # Abort asks first: dismissed, nothing happens; accepted, the mission ends.
+            row.locator("button.abort").click()
+            assert "Abort mission 1" in dialogs[-1] and "without labelling" in dialogs[-1]
+            expect(row).to_have_attribute("data-status", "flying")
+            answer["accept"] = True
+            row.locator("button.abort").click()
+            expect(row).to_have_attribute("data-status", "aborted")
+            expect(row.locator("td.ended")).to_have_text("aborted by operator 'console-operator'")
+            expect(row.locator("button")).to_have_count(0)
+
+            # The area is free: the next one flies, and Complete turns it into labelling.
+            second = flying_mission()
+            page.reload()
+            row = page.locator(f'#missions tr[data-mission-id="{second}"]')
+            expect(row).to_have_attribute("data-status", "flying")
+            row.locator("button.complete").click()
+            assert "Complete mission 2" in dialogs[-1]
+            expect(row).not_to_have_attribute("data-status", "flying", timeout=30_000)
+            expect(row.locator("td.ended")).to_have_text(
+                "completed on request before the planner was done"
+            )
+            expect(page.locator("#status")).to_contain_text(f"(#{second}) is")
+            _shoot(page, tmp_path, "console-missions-ended.png")
+        finally:
+            browser.close()
+    assert errors == []
+    with server.session() as session:
+        statuses = dict(session.execute(select(Mission.id, Mission.status)).all())
+    assert statuses[first] == "aborted" and statuses[second] in ("labelling", "training")

@@ -296,8 +296,47 @@ async function refreshMissions() {
       el("td", {}, el("progress", { max: "1", value: String(done) }),
         ` ${m.tasks_done} / ${m.tasks} tasks`),
       el("td", {}, `${m.human_strategy} (${m.human_alpha}, ${m.human_beta}), ` +
-        `${m.pseudo_strategy} (${m.pseudo_alpha}, ${m.pseudo_beta})`));
+        `${m.pseudo_strategy} (${m.pseudo_alpha}, ${m.pseudo_beta})`),
+      el("td", { class: "ended" }, endedText(m)),
+      el("td", {}, ...(m.status === "flying" ? [
+        el("button", { type: "button", class: "small complete", onclick: () => endMission(m, "complete") },
+          "Complete"),
+        el("button", { type: "button", class: "small secondary abort", onclick: () => endMission(m, "abort") },
+          "Abort"),
+      ] : [])));
   }));
+}
+
+// Why a mission's flight ended: the service's reason, or the error it failed with.
+function endedText(m) {
+  if (m.status === "failed" && m.error) return `error: ${m.error.slice(0, 120)}`;
+  return m.end_reason || "";
+}
+
+const END_WORDS = {
+  complete: "Its flight ends here: its waypoint frames get labelling tasks, and the model " +
+    "re-trains once they are answered.",
+  abort: "Its flight ends without labelling or training (its frames stay in the map), and the " +
+    "area can fly the next mission.",
+};
+
+// Complete or abort a flying mission, after the operator confirms.
+async function endMission(m, action) {
+  const verb = action === "complete" ? "Complete" : "Abort";
+  if (!window.confirm(`${verb} mission ${m.index} (#${m.id})? ${END_WORDS[action]}`)) return;
+  $("mission-error").textContent = "";
+  for (const button of $("missions").querySelectorAll(`tr[data-mission-id="${m.id}"] button`)) {
+    button.disabled = true;
+  }
+  setStatus(`${verb === "Complete" ? "Completing" : "Aborting"} mission ${m.index} (#${m.id})…`);
+  try {
+    const done = await postJson(`/missions/${m.id}/${action}`);
+    setStatus(`Mission ${done.index} (#${done.id}) is ${done.status}: ${done.end_reason}.`);
+  } catch (error) {
+    $("mission-error").textContent = error.message;
+  }
+  await refreshMissions();
+  refreshMaps(true);
 }
 
 $("mission-form").addEventListener("submit", async (event) => {
