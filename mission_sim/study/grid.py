@@ -32,8 +32,10 @@ __all__ = [
     "RunSpec",
     "expand",
     "extra_axes",
+    "parse_shard",
     "run_profile",
     "service_profile",
+    "shard_of",
 ]
 
 # Repeat r flies its missions with seeds 1000 r + k: other label and path draws, same world.
@@ -78,6 +80,26 @@ def service_profile(name: str, values: dict[str, Any]) -> DemoProfile:
             path.write_text(yaml.safe_dump(values))
             _resolved[key] = resolve_profile(name, config=path, budget="full")
     return _resolved[key]
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``K/N`` (1 <= K <= N): the K-th of N shards. ValueError naming the value otherwise."""
+    try:
+        k, n = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard {text!r} is not K/N (e.g. 1/4)") from None
+    if not 1 <= k <= n:
+        raise ValueError(f"--shard {text!r}: K must be 1..N (got K={k}, N={n})")
+    return k, n
+
+
+def shard_of(runs: list[RunSpec], shard: tuple[int, int] | None) -> list[RunSpec]:
+    """Every N-th run from the K-th, in the study's stable order (all runs for None): N
+    shards together fly each run exactly once."""
+    if shard is None:
+        return runs
+    k, n = shard
+    return runs[k - 1 :: n]
 
 
 def _slug(value: Any) -> str:

@@ -44,6 +44,7 @@ from mission_sim.study.grid import (
     extra_axes,
     run_profile,
     service_profile,
+    shard_of,
 )
 from mission_sim.study.results import Row, write_runs_csv
 from mission_sim.study.rundir import (
@@ -72,7 +73,7 @@ class RunFailed(RuntimeError):
 @dataclass
 class StudyOutcome:
     out: Path
-    runs: list[RunSpec]
+    runs: list[RunSpec]  # this invocation's: the shard's, or all of them
     ran: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # finished before this invocation
     failed: dict[str, str] = field(default_factory=dict)
@@ -237,10 +238,13 @@ def run_study(
     out: Path | None = None,
     console: Console | None = None,
     resolve: Resolver = service_profile,
+    shard: tuple[int, int] | None = None,
 ) -> StudyOutcome:
-    """Run every unfinished run of the study; returns what ran, what was kept, what failed.
-    A KeyboardInterrupt (Ctrl-C, or SIGTERM) ends the current run and returns with
-    ``interrupted`` set; the summary then covers the runs finished so far."""
+    """Run every unfinished run of the study (of ``shard`` (K, N): every N-th from the K-th,
+    so that N processes sharing ``out`` fly the grid once); returns what ran, what was kept,
+    what failed. A KeyboardInterrupt (Ctrl-C, or SIGTERM) ends the current run and returns
+    with ``interrupted`` set. The summary covers every run finished in ``out`` so far, the
+    other shards' included (``--summary-only`` once they are all done writes the final one)."""
     console = console or Console()
     out = (out or config.results_dir()).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -249,13 +253,15 @@ def run_study(
         out / "study.yaml", yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
     )
     runs, records = study_state(config, out, resolve)
-    outcome = StudyOutcome(out=out, runs=runs)
-    outcome.skipped = [r.run_id for r in runs if records[r.run_id] is not None]
-    pending = [r for r in runs if records[r.run_id] is None]
+    mine = shard_of(runs, shard)
+    outcome = StudyOutcome(out=out, runs=mine)
+    outcome.skipped = [r.run_id for r in mine if records[r.run_id] is not None]
+    pending = [r for r in mine if records[r.run_id] is None]
     durations = [rec.seconds for rec in records.values() if rec is not None]
+    part = "" if shard is None else f" (shard {shard[0]}/{shard[1]}: {len(mine)} of them)"
     console.print(
-        f"study [bold]{config.name}[/bold]: {len(runs)} runs, {len(outcome.skipped)} finished "
-        f"before, {len(pending)} to run; results in {out}"
+        f"study [bold]{config.name}[/bold]: {len(runs)} runs{part}, {len(outcome.skipped)} "
+        f"finished before, {len(pending)} to run; results in {out}"
     )
     bars = Progress(
         SpinnerColumn(),
@@ -269,7 +275,7 @@ def run_study(
     )
     with _sigterm_interrupts(), bars:
         task = bars.add_task(
-            "runs", total=len(runs), completed=len(outcome.skipped), durations=durations
+            "runs", total=len(mine), completed=len(outcome.skipped), durations=durations
         )
         try:
             for run in pending:
@@ -291,7 +297,7 @@ def run_study(
                     f"finished {run.run_id} in {_duration(record.seconds)}: final mIoU "
                     f"{100 * record.history[-1]['miou']:.1f} %"
                 )
-                write_summary(config, out, runs, records)
+                write_summary(config, out, runs, _with_others(out, runs, records))
         except KeyboardInterrupt:
             outcome.interrupted = True
             bars.console.print(
@@ -299,5 +305,15 @@ def run_study(
                 "command again to resume (finished runs are kept)[/yellow]"
             )
         bars.update(task, description="study", run_started=None)
-    outcome.rows = write_summary(config, out, runs, records)
+    outcome.rows = write_summary(config, out, runs, _with_others(out, runs, records))
     return outcome
+
+
+def _with_others(
+    out: Path, runs: list[RunSpec], records: dict[str, RunRecord | None]
+) -> dict[str, RunRecord | None]:
+    """``records`` with the runs other shards have finished in ``out`` since they were read."""
+    for run in runs:
+        if records.get(run.run_id) is None:
+            records[run.run_id] = read_done(out, run)
+    return records

@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from mission_sim.study.config import StudyConfig, StudyConfigError, load_study_config
 from mission_sim.study.grid import RunSpec, expand, run_profile
@@ -443,3 +445,36 @@ def test_the_demo_report_names_its_training_budget() -> None:
     full = _budget_line(resolve_profile("quick", budget="full"), None)
     assert full.startswith("Training budget `full`: pretraining from the cache")
     assert "at most 25 epochs per mission (patience 6)" in full
+
+
+@given(st.integers(0, 40), st.integers(1, 9))
+def test_the_shards_of_a_study_cover_every_run_exactly_once(count: int, n: int) -> None:
+    from mission_sim.study.grid import shard_of
+
+    runs = [f"run-{i}" for i in range(count)]
+    flown = [run for k in range(1, n + 1) for run in shard_of(runs, (k, n))]  # type: ignore[arg-type]
+    assert sorted(flown) == sorted(runs)
+    assert shard_of(runs, None) == runs  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"), [("3/2", "K must be 1..N"), ("0/2", "K must be 1..N"), ("a/b", "not K/N"),
+                         ("1", "not K/N"), ("1/2/3", "not K/N")],
+)
+def test_a_bad_shard_is_refused_naming_it(text: str, needle: str, tmp_path: Path) -> None:
+    from mission_sim.study.grid import parse_shard
+
+    with pytest.raises(ValueError, match=needle):
+        parse_shard(text)
+    done = _ipp("study", str(REPO / "studies" / "tiny.yaml"), "--shard", text, cwd=tmp_path)
+    assert done.returncode == 2 and repr(text) in done.stdout
+
+
+def test_list_shows_one_shards_runs(tmp_path: Path) -> None:
+    runs = expand(load_study_config(REPO / "studies" / "tiny.yaml"))
+    listed = _ipp(
+        "study", str(REPO / "studies" / "tiny.yaml"), "--list", "--shard", "2/2", cwd=tmp_path
+    )
+    assert listed.returncode == 0, listed.stdout + listed.stderr
+    assert "0 of 1 runs finished" in listed.stdout and "(shard 2/2)" in listed.stdout
+    assert runs[1].run_id in listed.stdout and runs[0].run_id not in listed.stdout

@@ -132,3 +132,43 @@ def test_sigterm_ends_the_runs_service_and_worker(tmp_path: Path) -> None:
     assert b"interrupted" in output
     assert _processes_using(runs) == []
     assert not list(runs.glob("*/done.json"))  # the interrupted run is not finished
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(2400)
+def test_two_shards_sharing_a_folder_fly_the_grid_once_and_merge(tmp_path: Path) -> None:
+    """`--shard K/N` as a cluster's job array would run it: two processes at once on one
+    results folder, each flying its half; `--summary-only` merges what they wrote."""
+    study = tmp_path / "study.yaml"
+    out = tmp_path / "results"
+    study.write_text((REPO / "studies" / "tiny.yaml").read_text() + f"output_dir: {out}\n")
+    env = {**os.environ, "IPP_CACHE_DIR": str(tmp_path / "cache"), "COLUMNS": "200"}
+    shards = [
+        subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "study", str(study), "--shard", f"{k}/2"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for k in (1, 2)
+    ]
+    outputs = [proc.communicate(timeout=1800)[0] for proc in shards]
+    assert [proc.returncode for proc in shards] == [0, 0], outputs
+    runs = load_study_config(study).model_copy(update={"output_dir": out})
+    from mission_sim.study.grid import expand
+
+    first, second = expand(runs)
+    # Each shard flew its own run and only that one.
+    assert "1 run(s) flown" in outputs[0] and "1 run(s) flown" in outputs[1]
+    assert f"finished {first.run_id}" in outputs[0] and first.run_id not in outputs[1]
+    assert f"finished {second.run_id}" in outputs[1]
+    merged = subprocess.run(
+        [sys.executable, "-m", "service.cli", "study", str(study), "--summary-only"],
+        env=env, capture_output=True, text=True, timeout=300, check=False,
+    )
+    assert merged.returncode == 0, merged.stdout + merged.stderr
+    with (out / "runs.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert {r["run_id"] for r in rows} == {first.run_id, second.run_id}
+    assert len(rows) == 2 * 3
