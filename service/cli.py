@@ -287,7 +287,7 @@ def pretrain(
     from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
     from service.jobs.pretraining import INITS, uploaded_dataset_dir
     from service.jobs.worker import Worker
-    from service.learning.datasets import DatasetError, dataset_files
+    from service.learning.datasets import DatasetError, dataset_files, read_class_table
 
     if init not in INITS:
         console.print(f"[red]--init {init!r} is not one of {list(INITS)}[/red]")
@@ -298,6 +298,7 @@ def pretrain(
         folder = dataset.resolve() if dataset else uploaded_dataset_dir(settings, env)
         try:
             dataset_files(folder)
+            read_class_table(folder)  # its own taxonomy, if it has one: checked before queueing
         except DatasetError as exc:
             console.print(f"[red]{exc}[/red]")
             raise typer.Exit(2) from None
@@ -328,6 +329,15 @@ def _print_job(settings: Settings, job_id: int) -> None:
         console.print(
             f"job {job.id} ({job.kind}): {job.status} {job.result or ''} {job.error or ''}"
         )
+        classes = (job.result or {}).get("classes")
+        if classes:  # a dataset with its own taxonomy: what the area's head took from it
+            mapped = ", ".join(f"{a} <- {d}" for a, d in classes["mapped"].items()) or "none"
+            fresh = ", ".join(classes["reinitialised"]) or "none"
+            console.print(
+                f"classifier head for the area's classes: from the dataset {mapped}; "
+                f"re-initialised {fresh}; dataset classes unused: "
+                f"{', '.join(classes['unused']) or 'none'}"
+            )
     engine.dispose()
 
 

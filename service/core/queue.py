@@ -212,10 +212,13 @@ def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
     return True
 
 
-def fail_attempt(session: Session, job_id: int, worker: str, *, error: str) -> str | None:
+def fail_attempt(
+    session: Session, job_id: int, worker: str, *, error: str, retry: bool = True
+) -> str | None:
     """One attempt of a job this worker runs has failed (its handler raised, or its process
     died: a signal, the OOM killer). The job goes back to the queue, or after its last attempt
-    fails, and its mission with it (the mission records why). A job whose model version was
+    (or at once where ``retry`` is false: its input is wrong, another attempt fails the same
+    way) fails, and its mission with it (the mission records why). A job whose model version was
     promoted before its process died did its work: it succeeds, whatever the attempt (the
     promotion and the rebuild it queues commit together). Returns the job's new status, or
     None when the job was no longer this worker's."""
@@ -231,7 +234,7 @@ def fail_attempt(session: Session, job_id: int, worker: str, *, error: str) -> s
         }
         finish(session, job_id, worker, status="succeeded", result=result)
         return "succeeded"
-    if job.attempts < job.max_attempts:
+    if retry and job.attempts < job.max_attempts:
         requeue(session, job_id, worker, error=error)
         return "queued"
     finish(session, job_id, worker, status="failed", error=error)

@@ -1,6 +1,9 @@
 """Model version 0 of an area: pretrained on a labelled dataset (the paper's Cityscapes
 weights; any folder of RGB and label PNGs, see service.learning.datasets), or a random
-initialisation; cached by the dataset's content and the training configuration."""
+initialisation; cached by the dataset's content and the training configuration. A dataset
+with a class table of its own pretrains on its classes, and the area's model gets a head
+re-initialised for the area's classes but where a dataset class maps to one
+(service.learning.transfer)."""
 
 from __future__ import annotations
 
@@ -17,9 +20,15 @@ from service.core.models import Environment
 from service.core.settings import Settings
 from service.jobs.training_data import evaluation_images
 from service.jobs.versions import JobRun, LabelsUsed, Progress, evaluate_and_promote
-from service.learning.datasets import DatasetError, LabelledDataset, read_dataset
+from service.learning.datasets import (
+    DatasetError,
+    LabelledDataset,
+    read_class_table,
+    read_dataset,
+)
 from service.learning.train import TrainConfig, fit
-from service.perception.registry import initial_model, save_checkpoint
+from service.learning.transfer import HeadTransfer, map_classes, transfer_head
+from service.perception.registry import initial_model, load_checkpoint, save_checkpoint
 from service.profiles import Profile
 
 INITS = ("dataset", "random")
@@ -32,7 +41,11 @@ def uploaded_dataset_dir(settings: Settings, env_id: int) -> Path:
 
 
 def pretrain_cache_key(
-    profile: Profile, num_classes: int, init: str, dataset_hash: str | None
+    profile: Profile,
+    num_classes: int,
+    init: str,
+    dataset_hash: str | None,
+    class_table: str | None = None,
 ) -> str:
     fields: dict[str, Any] = {
         k: getattr(profile, k)
@@ -51,11 +64,18 @@ def pretrain_cache_key(
     }
     # v: the fit itself changed (4: the steps bound it whatever the dataset size).
     fields.update(num_classes=num_classes, init=init, dataset=dataset_hash, v=4)
+    if class_table is not None:  # the dataset's own taxonomy (absent: the keys stay as they were)
+        fields["class_table"] = class_table
     return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def pretrain_config(
-    settings: Settings, profile: Profile, num_classes: int, n_train: int, out_dir: Path
+    settings: Settings,
+    profile: Profile,
+    num_classes: int,
+    n_train: int,
+    out_dir: Path,
+    void_id: int = 0,
 ) -> TrainConfig:
     """The pretraining fit: at most ``pretrain_steps`` optimizer steps whatever the dataset's
     size (the one-cycle schedule spans them), validating every ``pretrain_eval_every`` steps,
@@ -66,6 +86,7 @@ def pretrain_config(
     return TrainConfig(
         width=profile.model_width,
         num_classes=num_classes,
+        void_id=void_id,
         dropout_p=profile.dropout_p,
         batch_size=profile.batch_size,
         max_epochs=max(1, math.ceil(steps / batches_per_epoch)),
@@ -91,9 +112,10 @@ def _fit_dataset(
     data: LabelledDataset,
     out_dir: Path,
     progress: Progress,
+    void_id: int = 0,
 ) -> Path:
     batches_per_epoch = math.ceil(len(data.train) / profile.batch_size)
-    config = pretrain_config(settings, profile, num_classes, len(data.train), out_dir)
+    config = pretrain_config(settings, profile, num_classes, len(data.train), out_dir, void_id)
     every = config.val_every_steps
     started = time.monotonic()
     max_steps = config.max_steps
@@ -130,36 +152,72 @@ def pretrained_checkpoint(
     init: str,
     dataset: Path | None,
     progress: Progress,
-) -> Path:
-    """A checkpoint trained densely on ``dataset`` (or a random init), cached by the
-    dataset's content and the configuration so the same data pretrains once."""
-    num_classes = len(env.classes)
-    data = None
+) -> tuple[Path, HeadTransfer | None]:
+    """A checkpoint for the area trained densely on ``dataset`` (or a random init), cached by
+    the dataset's content and the configuration so the same data pretrains once; with the
+    head transfer where the dataset has a class table of its own."""
+    area_ids = {int(c["id"]) for c in env.classes}
+    data, table, transfer = None, None, None
     if init == "dataset":
         if dataset is None:
             raise Unprocessable("pretraining with init 'dataset' needs a dataset folder")
         try:
-            data = read_dataset(dataset, {int(c["id"]) for c in env.classes})
+            table = read_class_table(dataset)
+            # Before the fit: a table that names a class the area lacks fails at once.
+            transfer = map_classes(table, env.classes, env.void_id) if table else None
+            data = read_dataset(dataset, table.label_ids if table else area_ids)
         except DatasetError as exc:
             raise Unprocessable(str(exc)) from exc
-    key = pretrain_cache_key(profile, num_classes, init, data.content_hash if data else None)
+    num_classes = table.num_classes if table else len(env.classes)
+    key = pretrain_cache_key(
+        profile,
+        num_classes,
+        init,
+        data.content_hash if data else None,
+        table.fingerprint() if table else None,
+    )
     cached = settings.cache_dir.expanduser() / f"pretrained-{profile.name}-{init}-{key}.ckpt"
-    if cached.exists():
-        return cached
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    partial = cached.with_suffix(".partial")
-    if data is None:
-        model = initial_model(
-            profile.model_width, num_classes, profile.dropout_p, seed=profile.source_seed
-        )
-        save_checkpoint(model, partial)
-    else:
-        # One run folder per cache entry: another dataset never finds this one's checkpoints.
-        out_dir = settings.runs_dir / f"pretrain-{profile.name}-{key}"
-        trained = _fit_dataset(settings, profile, num_classes, data, out_dir, progress)
-        shutil.copyfile(trained, partial)
-    partial.replace(cached)  # atomic: a crash never leaves a half-written cache entry
-    return cached
+    if not cached.exists():
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        partial = cached.with_suffix(".partial")
+        if data is None:
+            model = initial_model(
+                profile.model_width, num_classes, profile.dropout_p, seed=profile.source_seed
+            )
+            save_checkpoint(model, partial)
+        else:
+            # One run folder per cache entry: another dataset never finds its checkpoints.
+            out_dir = settings.runs_dir / f"pretrain-{profile.name}-{key}"
+            void_id = table.void_id if table else 0
+            trained = _fit_dataset(settings, profile, num_classes, data, out_dir, progress, void_id)
+            shutil.copyfile(trained, partial)
+        partial.replace(cached)  # atomic: a crash never leaves a half-written cache entry
+    if transfer is None:
+        return cached, None
+    return _for_the_area(settings, profile, env, cached, key, transfer), transfer
+
+
+def _for_the_area(
+    settings: Settings,
+    profile: Profile,
+    env: Environment,
+    pretrained: Path,
+    key: str,
+    transfer: HeadTransfer,
+) -> Path:
+    """The pretrained network with a head for the area's classes (cached beside it)."""
+    classes = hashlib.sha256(json.dumps(env.classes, sort_keys=True).encode()).hexdigest()[:12]
+    adapted = pretrained.with_name(f"{pretrained.stem}-area-{classes}.ckpt")
+    if adapted.exists():
+        return adapted
+    target = initial_model(
+        profile.model_width, len(env.classes), profile.dropout_p, seed=profile.source_seed
+    )
+    transfer_head(load_checkpoint(pretrained), target, transfer.rows)
+    partial = adapted.with_suffix(".partial")
+    save_checkpoint(target, partial)
+    partial.replace(adapted)
+    return adapted
 
 
 def run_pretrain(run: JobRun) -> dict[str, Any]:
@@ -176,7 +234,7 @@ def run_pretrain(run: JobRun) -> dict[str, Any]:
         assert env is not None
         test = evaluation_images(session, env.id, "test")
         session.expunge(env)
-    checkpoint = pretrained_checkpoint(settings, profile, env, init, dataset, progress)
+    checkpoint, transfer = pretrained_checkpoint(settings, profile, env, init, dataset, progress)
     # The starting point of the history: what the model scores before any mission.
     progress({"stage": "evaluating"})
     promoted = evaluate_and_promote(
@@ -196,4 +254,6 @@ def run_pretrain(run: JobRun) -> dict[str, Any]:
         "dataset": str(dataset) if init == "dataset" else None,
         "checkpoint": str(checkpoint),
         "test_miou": promoted.scores.miou if promoted.scores else None,
+        # The dataset's own taxonomy: which head rows came from it, which are new.
+        "classes": transfer.as_json() if transfer else None,
     }

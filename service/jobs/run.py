@@ -18,6 +18,7 @@ from service.core.db import (
     retry_transaction,
     unit_of_work,
 )
+from service.core.errors import AppError
 from service.core.events import record_job
 from service.core.models import Job
 from service.core.processes import keep_freed_memory, watch_parent
@@ -82,9 +83,12 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
         log.exception("job %s failed", job_id)
         if rank_zero:
             detail = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+            # A 4xx-kind error (a dataset or class table that is wrong) fails the same way
+            # every time: no retry.
+            retry = not (isinstance(exc, AppError) and exc.status_code < 500)
             retry_transaction(
                 sessions,
-                lambda s: queue.fail_attempt(s, job_id, worker, error=detail),
+                lambda s: queue.fail_attempt(s, job_id, worker, error=detail, retry=retry),
                 what=f"recording the failed attempt of job {job_id}",
             )
         return 1

@@ -8,16 +8,32 @@ Layout (the shape of Cityscapes-like sets and of tiles users cut themselves)::
 or, with an explicit validation split, ``DIR/train/images``, ``DIR/train/labels``,
 ``DIR/val/images``, ``DIR/val/labels``. Without one, every 16th image (by name) is held out
 for validation. Images of one split share one size (they are batched together).
+
+A dataset with a taxonomy of its own (the paper pretrains on Cityscapes' classes) carries a
+class table beside the images, ``DIR/classes.yaml`` (or ``.json``)::
+
+    void: 255                      # optional: the id of unlabelled pixels
+    classes:
+      - {id: 0, name: road, area: impervious surfaces}   # area: the area class it is
+      - {id: 1, name: building}    # no area: the area class of the same name, if any
+      - {id: 2, name: sky, area: null}                   # explicitly none
+
+Its labels then hold those ids; the network pretrains on those classes, and the area's model
+takes everything but the classifier head, whose rows are copied for the area classes a
+dataset class maps to and freshly initialised for the rest (service.learning.transfer).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+from collections import Counter
 from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from service.core.errors import AppError, Unprocessable
 from service.core.images import MAX_DECODE_PIXELS, decode_label_png, decode_rgb_png
@@ -25,11 +41,15 @@ from service.core.models import Environment
 from service.learning.data import LabelledImage
 
 __all__ = [
+    "CLASS_TABLE_NAMES",
     "SPLITS",
+    "ClassTable",
+    "DatasetClass",
     "DatasetError",
     "LabelledDataset",
     "dataset_files",
     "labelled_pair",
+    "read_class_table",
     "read_dataset",
     "validate_pair",
 ]
@@ -47,6 +67,108 @@ class LabelledDataset:
     train: list[LabelledImage]
     val: list[LabelledImage]
     content_hash: str
+
+
+CLASS_TABLE_NAMES = ("classes.yaml", "classes.yml", "classes.json")
+
+
+@dataclass(frozen=True)
+class DatasetClass:
+    id: int
+    name: str
+    area: str | None  # the area class it is (by name); None: none
+    explicit: bool  # ``area`` was given in the table (else: matched by name)
+
+
+@dataclass(frozen=True)
+class ClassTable:
+    """A dataset's own classes (``classes.yaml``); ``void`` the id of unlabelled pixels."""
+
+    classes: tuple[DatasetClass, ...]
+    void: int | None
+    source: Path
+
+    @property
+    def label_ids(self) -> set[int]:
+        """The ids its labels may hold."""
+        return {c.id for c in self.classes} | ({self.void} if self.void is not None else set())
+
+    @property
+    def num_classes(self) -> int:
+        """The width of a head over these ids, void included (one past the largest id)."""
+        return max(self.label_ids) + 1
+
+    @property
+    def void_id(self) -> int:
+        """The id training ignores: the table's void, else one no label holds."""
+        if self.void is not None:
+            return self.void
+        return next(i for i in range(self.num_classes + 1) if i not in self.label_ids)
+
+    def fingerprint(self) -> str:
+        """What the pretraining fit depends on (its cache key)."""
+        return json.dumps([[c.id, c.name] for c in self.classes] + [self.void])
+
+
+def read_class_table(root: Path) -> ClassTable | None:
+    """The dataset's own class table, or None where it has none (its labels are then the
+    area's ids). DatasetError naming the file and the bad entry."""
+    found = [root / name for name in CLASS_TABLE_NAMES if (root / name).is_file()]
+    if not found:
+        return None
+    if len(found) > 1:
+        raise DatasetError(f"{root} has {[p.name for p in found]}: give one class table")
+    path = found[0]
+    try:
+        loaded = yaml.safe_load(path.read_text())  # YAML reads JSON too
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path} is not YAML or JSON: {exc}") from None
+    if not isinstance(loaded, dict) or not isinstance(loaded.get("classes"), list):
+        raise DatasetError(f"{path} must hold a mapping with a `classes` list")
+    unknown = sorted(set(loaded) - {"classes", "void"})
+    if unknown:
+        raise DatasetError(f"{path}: unknown key(s) {unknown}; it takes `classes` and `void`")
+    void = _label_id(loaded.get("void"), path, "void", optional=True)
+    classes: list[DatasetClass] = []
+    for i, entry in enumerate(loaded["classes"]):
+        where = f"classes[{i}]"
+        if not isinstance(entry, dict) or set(entry) - {"id", "name", "area"}:
+            raise DatasetError(f"{path} {where}: give {{id, name}} and optionally area")
+        name = entry.get("name")
+        if not isinstance(name, str) or not name.strip():
+            raise DatasetError(f"{path} {where}: name {name!r} is not a non-empty string")
+        explicit = "area" in entry
+        target = entry["area"] if explicit else name
+        if target is not None and not isinstance(target, str):
+            raise DatasetError(f"{path} {where}: area {target!r} is not a class name or null")
+        class_id = _label_id(entry.get("id"), path, f"{where}.id")
+        assert class_id is not None  # not optional
+        classes.append(
+            DatasetClass(
+                id=class_id,
+                name=name.strip(),
+                area=target.strip() if target else None,
+                explicit=explicit,
+            )
+        )
+    if not classes:
+        raise DatasetError(f"{path}: `classes` is empty")
+    ids = [c.id for c in classes]
+    for label, values in (("id", ids), ("name", [c.name.lower() for c in classes])):
+        twice = [v for v, n in Counter(values).items() if n > 1]
+        if twice:
+            raise DatasetError(f"{path}: class {label} {twice[0]!r} appears twice")
+    if void is not None and void in ids:
+        raise DatasetError(f"{path}: void {void} is also a class id")
+    return ClassTable(tuple(classes), void, path)
+
+
+def _label_id(value: object, path: Path, where: str, *, optional: bool = False) -> int | None:
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
+        raise DatasetError(f"{path} {where}: {value!r} is not a label id (an integer 0..255)")
+    return value
 
 
 def dataset_files(root: Path) -> dict[str, list[tuple[Path, Path]]]:
@@ -130,7 +252,8 @@ def labelled_pair(
 
 
 def read_dataset(root: Path, class_ids: Collection[int]) -> LabelledDataset:
-    """Every image of the folder, checked, and a hash of its content (the cache key)."""
+    """Every image of the folder, checked (its labels hold ``class_ids``), and a hash of its
+    content (the cache key)."""
     digest = hashlib.sha256()
     splits: dict[str, list[LabelledImage]] = {}
     for split, pairs in dataset_files(root).items():

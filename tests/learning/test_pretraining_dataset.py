@@ -196,12 +196,17 @@ def test_pretrained_checkpoint_is_cached_by_dataset_content(tmp_path: Path) -> N
         write_pair(tmp_path / "ds" / "train", f"t{i}", seed=i)
     write_pair(tmp_path / "ds" / "val", "v", seed=9)
     progress: Callable[[dict[str, Any]], None] = lambda _: None  # noqa: E731
-    first = pretrained_checkpoint(settings, profile, env, "dataset", tmp_path / "ds", progress)
+    first, transfer = pretrained_checkpoint(
+        settings, profile, env, "dataset", tmp_path / "ds", progress
+    )
+    assert transfer is None  # the area's own ids: no class table, the head as trained
     stamp = first.stat().st_mtime_ns
-    again = pretrained_checkpoint(settings, profile, env, "dataset", tmp_path / "ds", progress)
+    again, _ = pretrained_checkpoint(settings, profile, env, "dataset", tmp_path / "ds", progress)
     assert again == first and again.stat().st_mtime_ns == stamp  # read from the cache
     write_pair(tmp_path / "ds" / "val", "v", seed=10)
-    changed = pretrained_checkpoint(settings, profile, env, "dataset", tmp_path / "ds", progress)
+    changed, _ = pretrained_checkpoint(
+        settings, profile, env, "dataset", tmp_path / "ds", progress
+    )
     assert changed != first and changed.exists()
 
 
