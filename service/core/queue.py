@@ -9,7 +9,8 @@ from sqlalchemy import func, or_, select, update
 from sqlalchemy.orm import Session
 
 from service.core.errors import Conflict, TooManyRequests
-from service.core.events import JOB_FINAL, record_job, record_job_by_id, record_mission_status
+from service.core.events import JOB_FINAL, record_job, record_job_by_id
+from service.core.lifecycle import MissionStatus, move_mission
 from service.core.models import Job, LabelTask, Mission, ModelVersion, utcnow
 from service.core.settings import Settings
 
@@ -111,8 +112,7 @@ def mission_labels_done(session: Session, mission: Mission) -> Job | None:
     )
     if open_task is not None:
         return None
-    mission.status = "training"
-    record_mission_status(session, mission)
+    move_mission(session, mission, MissionStatus.TRAINING)
     if active_training(session, mission.environment_id) is not None:
         return None  # a hand-queued run will include these labels
     return enqueue(
@@ -251,8 +251,7 @@ def _fail_mission(session: Session, job: Job, error: str) -> None:
     mission = session.get(Mission, job.mission_id)
     if mission is not None and mission.status == "training":
         why = f"{job.kind} job {job.id} failed after {job.attempts} attempts: {error}"
-        mission.status, mission.error = "failed", why[:2000]
-        record_mission_status(session, mission)
+        move_mission(session, mission, MissionStatus.FAILED, error=why[:2000])
 
 
 def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:

@@ -16,7 +16,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db import read_only, unit_of_work
-from service.core.events import record_event, record_mission_status
+from service.core.events import record_event
+from service.core.lifecycle import MissionStatus, move_mission
 from service.core.models import Environment, Job, Mission, ModelVersion
 from service.core.queue import enqueue
 from service.core.settings import Settings
@@ -272,9 +273,8 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
 def _finish_mission(session: Session, mission_id: int, after_training: bool) -> None:
     """The mission a rebuild after its training was for is done (locked, still 'training')."""
     live = session.get(Mission, mission_id, with_for_update=True)
-    if after_training and live is not None and live.status == "training":
-        live.status = "done"
-        record_mission_status(session, live)
+    if after_training and live is not None and live.status == MissionStatus.TRAINING:
+        move_mission(session, live, MissionStatus.DONE)
 
 
 def _skip_superseded(

@@ -18,8 +18,9 @@ from torch import nn
 
 from service.core.db import read_only, unit_of_work
 from service.core.errors import Conflict
-from service.core.events import record_event, record_mission_status
+from service.core.events import record_event
 from service.core.images import decode_rgb_png
+from service.core.lifecycle import MissionStatus, move_mission
 from service.core.lookup import get_environment, get_mission
 from service.core.models import (
     Environment,
@@ -150,16 +151,19 @@ def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
             .values(status="open")
         )
         session.add(snap)
-        mission.status, mission.completed_at = "labelling", utcnow()
-        # The planner's reason where it said done; else the vehicle or an operator ended it.
-        mission.end_reason = mission.end_reason or COMPLETED_EARLY
-        session.flush()
+        move_mission(
+            session,
+            mission,
+            MissionStatus.LABELLING,
+            completed_at=utcnow(),
+            # The planner's reason where it said done; else the vehicle or an operator did.
+            end_reason=mission.end_reason or COMPLETED_EARLY,
+        )
         n_tasks, n_queries = session.execute(
             select(
                 func.count(LabelTask.id), func.coalesce(func.sum(LabelTask.query_count), 0)
             ).where(LabelTask.mission_id == mission_id)
         ).one()
-        record_mission_status(session, mission)
         record_event(
             session,
             kind="tasks.created",
@@ -188,8 +192,7 @@ def _claim(deps: CompletionDeps, mission_id: int) -> _Claim:
             )
         else:
             _check_flying(mission)
-        mission.status, mission.completed_at = "completing", now
-        record_mission_status(session, mission)
+        move_mission(session, mission, MissionStatus.COMPLETING, completed_at=now)
     return _Claim(mission_id, now, time.monotonic())
 
 
@@ -338,14 +341,11 @@ def _release(deps: CompletionDeps, claim: _Claim) -> None:
         _discard_partial(deps, claim)
         with unit_of_work(deps.sessions) as session:
             claim.renew(session)
-            session.execute(
-                update(Mission)
-                .where(Mission.id == claim.mission_id)
-                .values(status="flying", completed_at=None)
+            mission = session.get(
+                Mission, claim.mission_id, populate_existing=True, with_for_update=True
             )
-            mission = session.get(Mission, claim.mission_id, populate_existing=True)
             if mission is not None:
-                record_mission_status(session, mission)
+                move_mission(session, mission, MissionStatus.FLYING, completed_at=None)
     except Exception:  # taken over, or the database is gone: the claim goes stale instead
         log.exception("mission %s: could not undo a failed completion", claim.mission_id)
 

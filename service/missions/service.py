@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from service.core.errors import Conflict, Forbidden, Unprocessable
 from service.core.events import record_event, record_mission_status, waypoints_done_recorded
 from service.core.images import PngInfo
+from service.core.lifecycle import MissionStatus, move_mission
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, from_row, scale_alpha
 from service.maps.area import AreaMap, area_shape
@@ -45,14 +46,17 @@ def abort_mission(session: Session, mission: Mission, who: Principal) -> None:
     """End a flying mission (held under its row lock) without labelling or training it: its
     frames stay in the map they were fused into, and the area is free for the next mission.
     409 for a mission that is not flying (one being completed finishes first)."""
-    if mission.status != "flying":
+    if mission.status != MissionStatus.FLYING:
         raise Conflict(
             f"Mission {mission.id} is {mission.status!r}; only a flying mission can be aborted."
         )
-    mission.status, mission.completed_at = "aborted", utcnow()
-    mission.end_reason = f"aborted by {who.role} {who.name!r}"
-    session.flush()
-    record_mission_status(session, mission)
+    move_mission(
+        session,
+        mission,
+        MissionStatus.ABORTED,
+        completed_at=utcnow(),
+        end_reason=f"aborted by {who.role} {who.name!r}",
+    )
 
 
 def refuse_waypoint(mission: Mission) -> None:
@@ -87,7 +91,8 @@ def create_mission(
 ) -> Mission:
     flying = session.scalar(
         select(Mission.id).where(
-            Mission.environment_id == env.id, Mission.status.in_(("flying", "completing"))
+            Mission.environment_id == env.id,
+            Mission.status.in_((MissionStatus.FLYING, MissionStatus.COMPLETING)),
         )
     )
     if flying is not None:
@@ -116,7 +121,7 @@ def create_mission(
     mission = Mission(
         environment_id=env.id,
         index=index,
-        status="flying",
+        status=MissionStatus.FLYING.value,
         planner=spec.planner,
         budget_s=spec.budget_s,
         budget_used_s=0.0,
