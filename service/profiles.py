@@ -211,12 +211,13 @@ def with_budget(profile: Profile, budget: TrainingBudget | str) -> Profile:
     one = profile.model_copy(update={"fast_share": None})
     if budget is TrainingBudget.full or share is None or share >= 1.0:
         return one
+    # The share, within its floors, and never above the full budget.
+    steps = max(1, profile.pretrain_min_steps, round(profile.pretrain_steps * share))
+    epochs = max(1, profile.min_epochs, round(profile.max_epochs * share))
     return one.model_copy(
         update={
-            "pretrain_steps": max(
-                1, profile.pretrain_min_steps, round(profile.pretrain_steps * share)
-            ),
-            "max_epochs": max(1, profile.min_epochs, round(profile.max_epochs * share)),
+            "pretrain_steps": min(profile.pretrain_steps, steps),
+            "max_epochs": min(profile.max_epochs, epochs),
             "patience": min(profile.patience, max(2, round(profile.patience * share))),
         }
     )

@@ -73,9 +73,9 @@ def test_the_fast_budget_is_a_share_within_its_floors_and_resolves_once(
         }
     )
     fast = with_budget(profile, "fast")
-    assert fast.pretrain_steps <= max(steps, profile.pretrain_min_steps)
-    assert fast.pretrain_steps >= profile.pretrain_min_steps and fast.pretrain_steps >= 1
-    assert max(1, profile.min_epochs) <= fast.max_epochs <= max(epochs, profile.min_epochs)
+    # Never above the full budget, never below its floor (or the full budget, if lower).
+    assert 1 <= min(steps, profile.pretrain_min_steps) <= fast.pretrain_steps <= steps
+    assert min(epochs, max(1, profile.min_epochs)) <= fast.max_epochs <= epochs
     assert fast.patience <= patience
     assert fast.fast_share is None
     assert with_budget(fast, "fast") == fast == with_budget(fast, "full")  # applied once
