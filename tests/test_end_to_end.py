@@ -48,8 +48,9 @@ def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.Monke
     assert mission_evals[1].human_pixels == sum(q.class_id is not None for q in answered)
     report = result.report.read_text()
     assert "| 1 |" in report and "| 2 |" in report
-    # tiny keeps fixed budgets; the report says what the service trained with
-    assert "Budgets in full:" in report and "re-training at most 3 of 3 epochs" in report
+    # tiny has one budget; the report names the budget and what the service trained with
+    assert "Training budget `fast`" in report
+    assert "re-training at most 3 epochs per mission (patience 2)" in report
     for mission in (1, 2):
         for layer in ("semantics", "uncertainty", "coverage"):
             picture = result.report.parent / "maps" / f"mission{mission}-{layer}.png"
