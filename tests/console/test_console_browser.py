@@ -417,3 +417,57 @@ def test_an_operator_completes_and_aborts_flying_missions_and_sees_why_they_ende
     with server.session() as session:
         statuses = dict(session.execute(select(Mission.id, Mission.status)).all())
     assert statuses[first] == "aborted" and statuses[second] in ("labelling", "training")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_stale_messages_go_when_what_they_said_is_over(server: LiveServer, tmp_path: Path) -> None:
+    """"Mission 1 … is still flying" stayed red after the mission ended; the raw "Failed to
+    fetch" stayed after the server was back; the sign-in card named a command that fails."""
+    from playwright.sync_api import expect, sync_playwright
+
+    operator = server.token("operator", name="console-operator")
+    op = {"Authorization": f"Bearer {operator}"}
+    with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+        env = http.post("/environments", json=TINY_ENV).json()
+        flying = http.post(f"/environments/{env['id']}/missions", json=TINY_MISSION).json()
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(f"{server.base_url}/console/")
+            expect(page.locator("#login")).to_contain_text(
+                "ipp token create --role operator --name NAME"
+            )
+            page.fill("#token", operator)
+            page.click("#signin")
+            expect(page.locator("#missions tbody tr")).to_have_count(1)
+
+            # Starting a second mission while the first flies: refused, and said so...
+            page.click("#mission-details summary")
+            page.click("#mission-form button[type=submit]")
+            expect(page.locator("#mission-error")).to_contain_text("still flying")
+            # ...until the first one ends (here over REST, as a vehicle or script would).
+            with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+                assert http.post(f"/missions/{flying['id']}/abort").status_code == 200
+            expect(page.locator("#mission-error")).to_have_text("", timeout=15_000)
+
+            # The server unreachable: a banner in words, not "Failed to fetch"; both go when
+            # it answers again.
+            page.route("**/training-runs", lambda route: route.abort("connectionrefused"))
+            page.click("#train-queue")
+            expect(page.locator("#unreachable")).to_be_visible()
+            expect(page.locator("#train-error")).to_contain_text("server is unreachable")
+            assert "Failed to fetch" not in page.locator("body").inner_text()
+            _shoot(page, tmp_path, "console-unreachable.png")
+            page.unroute("**/training-runs")
+            page.click("#train-queue")
+            expect(page.locator("#unreachable")).to_be_hidden()
+            expect(page.locator("#status")).to_contain_text("queued")
+        finally:
+            browser.close()
+    assert errors == []

@@ -47,7 +47,16 @@ async function api(method, path, { json, signal, headers = {} } = {}) {
     init.body = JSON.stringify(json);
     init.headers["Content-Type"] = "application/json";
   }
-  const response = await fetch(path, init);
+  let response;
+  try {
+    response = await fetch(path, init);
+  } catch (error) {
+    if (error.name === "AbortError") throw error;
+    // No answer at all: say so once, in words, until the server answers again.
+    setUnreachable(true);
+    throw new ApiError(undefined, { detail: "the server is unreachable; retrying" });
+  }
+  setUnreachable(false);
   if (response.ok) return response;
   let body = null;
   try { body = await response.json(); } catch (_) { /* not JSON: keep the status */ }
@@ -63,6 +72,16 @@ function setStatus(text, isError = false) {
   const el = $("status");
   el.textContent = text;
   el.classList.toggle("error", isError);
+  delete el.dataset.unreachable;
+  if (isError && state.unreachable) el.dataset.unreachable = "1"; // goes when it answers
+}
+
+// The banner while no request gets an answer; an error said meanwhile goes with it.
+function setUnreachable(unreachable) {
+  if (state.unreachable === unreachable) return;
+  state.unreachable = unreachable;
+  $("unreachable").hidden = !unreachable;
+  if (!unreachable && $("status").dataset.unreachable) setStatus("");
 }
 
 function el(tag, attrs = {}, ...children) {
@@ -285,6 +304,12 @@ function drawPath(canvas, env, mission, frames) {
 
 async function refreshMissions() {
   state.missions = await getJson(`/environments/${state.env.id}/missions?limit=${PAGE}`);
+  // "Mission N is still flying" goes once no mission of the area flies any more.
+  const blocking = state.missions.some((m) => m.status === "flying" || m.status === "completing");
+  if ($("mission-error").dataset.flying && !blocking) {
+    $("mission-error").textContent = "";
+    delete $("mission-error").dataset.flying;
+  }
   $("missions").tBodies[0].replaceChildren(...[...state.missions].reverse().map((m) => {
     const done = m.tasks ? m.tasks_done / m.tasks : 0;
     return el("tr", { dataset: { missionId: m.id, status: m.status } },
@@ -362,6 +387,7 @@ $("mission-form").addEventListener("submit", async (event) => {
     refreshMaps(true);
   } catch (error) {
     $("mission-error").textContent = error.message;
+    if (error.status === 409) $("mission-error").dataset.flying = "1";
   }
 });
 
@@ -375,6 +401,11 @@ function noteEpoch(runId, epoch, valMiou) {
 
 async function refreshRuns() {
   state.runs = await getJson(`/environments/${state.env.id}/training-runs?limit=${PAGE}`);
+  const cancelled = state.runs.find((r) => r.id === state.cancelling && r.status !== "running");
+  if (cancelled) {
+    setStatus(`Training run ${cancelled.id}: ${cancelled.status}.`);
+    state.cancelling = null;
+  }
   for (const run of state.runs) noteEpoch(run.id, run.progress.epoch, run.progress.val_miou);
   $("runs").tBodies[0].replaceChildren(...[...state.runs].reverse().slice(0, 12).map((run) => {
     const active = run.status === "queued" || run.status === "running";
@@ -407,7 +438,11 @@ $("train-queue").addEventListener("click", async () => {
 async function cancelRun(runId) {
   try {
     const run = await postJson(`/training-runs/${runId}/cancel`);
-    setStatus(`Training run ${runId}: ${run.status}.`);
+    // A running job stops at its next step: until then it is running, cancel requested.
+    setStatus(run.status === "running"
+      ? `Training run ${runId}: cancel requested; it stops at its next step.`
+      : `Training run ${runId}: ${run.status}.`);
+    if (run.status === "running") state.cancelling = runId;
   } catch (error) {
     $("train-error").textContent = error.message;
   }
