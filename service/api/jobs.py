@@ -1,9 +1,13 @@
-"""Training runs: queue one by hand, watch it, cancel it."""
+"""Training runs: queue one by hand, watch it, cancel it; and every job of an area (training,
+pretraining, map rebuilds), numbered per kind."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
-from sqlalchemy import select
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from service.api.deps import AnyRole, IdPath, Operator, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
@@ -16,8 +20,34 @@ from service.core.schemas import JobOut, from_row
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 
 
-def job_out(job: Job) -> JobOut:
-    return from_row(JobOut, job, progress=job.progress or {}, result=job.result or {})
+def job_numbers(session: Session, env_id: int, ids: list[int]) -> dict[int, int]:
+    """Each job's number among its area's jobs of its kind (1, 2, ...), in one query."""
+    numbered = (
+        select(
+            Job.id,
+            func.row_number().over(partition_by=Job.kind, order_by=Job.id).label("number"),
+        )
+        .where(Job.environment_id == env_id)
+        .subquery()
+    )
+    rows = session.execute(
+        select(numbered.c.id, numbered.c.number).where(numbered.c.id.in_(ids))
+    ).all()
+    return {int(i): int(n) for i, n in rows}
+
+
+def job_out(session: Session, job: Job, number: int | None = None) -> JobOut:
+    if number is None:
+        session.flush()  # a job queued in this transaction is counted
+        number = job_numbers(session, job.environment_id, [job.id])[job.id]
+    return from_row(
+        JobOut, job, number=number, progress=job.progress or {}, result=job.result or {}
+    )
+
+
+def jobs_out(session: Session, env_id: int, jobs: list[Job]) -> list[JobOut]:
+    numbers = job_numbers(session, env_id, [j.id for j in jobs]) if jobs else {}
+    return [job_out(session, j, numbers[j.id]) for j in jobs]
 
 
 def _training_run(session: SessionDep, run_id: int) -> Job:
@@ -31,7 +61,7 @@ def _training_run(session: SessionDep, run_id: int) -> Job:
 def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Re-train the area's model on every label so far (409 if a run is queued or running)."""
     env = get_environment(session, env_id)
-    return job_out(queue.enqueue_training(session, environment_id=env.id, mission_id=None))
+    return job_out(session, queue.enqueue_training(session, environment_id=env.id, mission_id=None))
 
 
 @router.get("/environments/{env_id}/training-runs", responses=PAGE_RESPONSES)
@@ -41,17 +71,37 @@ def list_training_runs(
     """The area's training runs, oldest first, one page at a time (`Link` names the next)."""
     env = get_environment(session, env_id)
     query = select(Job).where(Job.environment_id == env.id, Job.kind == "train").order_by(Job.id)
-    return [job_out(j) for j in paging.of_query(session, query)]
+    return jobs_out(session, env.id, paging.of_query(session, query))
+
+
+JobKind = Literal["train", "pretrain", "rebuild_maps"]
+
+
+@router.get("/environments/{env_id}/jobs", responses=PAGE_RESPONSES, tags=["jobs"])
+def list_jobs(
+    env_id: IdPath,
+    paging: PageDep,
+    session: SessionDep,
+    _who: AnyRole,
+    kind: Annotated[JobKind | None, Query(description="only jobs of this kind")] = None,
+) -> list[JobOut]:
+    """Every job of the area (training runs, pretraining, map rebuilds), oldest first, a page
+    at a time: status, progress, result, error, and its `number` among its kind."""
+    env = get_environment(session, env_id)
+    query = select(Job).where(Job.environment_id == env.id).order_by(Job.id)
+    if kind is not None:
+        query = query.where(Job.kind == kind)
+    return jobs_out(session, env.id, paging.of_query(session, query))
 
 
 @router.get("/training-runs/{run_id}")
 def get_training_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
     """Status (queued/running/succeeded/failed/cancelled), attempts, progress (epoch, val
     mIoU), result and error."""
-    return job_out(_training_run(session, run_id))
+    return job_out(session, _training_run(session, run_id))
 
 
 @router.post("/training-runs/{run_id}/cancel")
 def cancel_training_run(run_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Cancel a queued run at once, or ask a running one to stop; the previous model stays."""
-    return job_out(queue.cancel(session, _training_run(session, run_id)))
+    return job_out(session, queue.cancel(session, _training_run(session, run_id)))

@@ -101,7 +101,7 @@ def queue_pretraining_run(
         payload={"init": spec.init},
         requested=True,
     )
-    return job_out(job)
+    return job_out(session, job)
 
 
 def _pretraining_run(session: Session, run_id: int) -> Job:
@@ -114,11 +114,11 @@ def _pretraining_run(session: Session, run_id: int) -> Job:
 @router.get("/pretraining-runs/{run_id}")
 def get_pretraining_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
     """Status, progress (epoch, val mIoU), result and error of a pretraining run."""
-    return job_out(_pretraining_run(session, run_id))
+    return job_out(session, _pretraining_run(session, run_id))
 
 
 @router.post("/pretraining-runs/{run_id}/cancel")
 def cancel_pretraining_run(run_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
     """Cancel a queued run at once, or ask a running one to stop (within a few steps); no
     version is made and the area keeps its model. 409 once the run has ended."""
-    return job_out(queue.cancel(session, _pretraining_run(session, run_id)))
+    return job_out(session, queue.cancel(session, _pretraining_run(session, run_id)))

@@ -265,6 +265,10 @@ class EvaluationImageOut(BaseModel):
 class JobOut(BaseModel):
     id: int
     kind: str
+    number: int = Field(
+        description="its place among the area's jobs of its kind, from 1 (training run 3, "
+        "map rebuild 2): ids count every kind together"
+    )
     environment_id: int
     mission_id: int | None
     status: str

@@ -48,6 +48,7 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/frames/{frame_id}/image"): ANY,
     ("POST", "/environments/{env_id}/training-runs"): OP,
     ("GET", "/environments/{env_id}/training-runs"): ANY,
+    ("GET", "/environments/{env_id}/jobs"): ANY,
     ("GET", "/training-runs/{run_id}"): ANY,
     ("POST", "/training-runs/{run_id}/cancel"): OP,
     ("POST", "/pretraining-runs/{run_id}/cancel"): OP,

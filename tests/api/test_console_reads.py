@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
 
+from service.core import queue
 from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 
 pytestmark = pytest.mark.postgres
@@ -57,3 +59,44 @@ def test_the_console_page_and_its_files_are_served(client: TestClient) -> None:
     assert style.status_code == 200 and "text/css" in style.headers["content-type"]
     unknown = client.get("/console/static/..%2Fconsole.py")
     assert unknown.status_code == 404 and unknown.json()["error"] == "NotFound"
+
+
+def test_every_job_of_an_area_is_listed_and_numbered_within_its_kind(
+    client: TestClient, operator: dict[str, str], db_session: Session
+) -> None:
+    """Training runs were numbered by job id, which rebuilds and pretraining share: the
+    console showed runs 2, 4, 7. Each kind now counts from 1."""
+    env = client.post("/environments", json=TINY_ENV, headers=operator).json()
+    other = client.post("/environments", json={**TINY_ENV, "name": "other"},
+                        headers=operator).json()
+    made = []
+    for env_id, kind in ((env["id"], "pretrain"), (env["id"], "train"), (other["id"], "train"),
+                         (env["id"], "rebuild_maps"), (env["id"], "train")):
+        job = queue.enqueue(db_session, kind=kind, environment_id=env_id)
+        if kind == "train":  # one at a time: the first is done before the next is queued
+            job.status = "succeeded"
+        made.append(job.id)
+    db_session.commit()
+
+    listed = client.get(f"/environments/{env['id']}/jobs", headers=operator)
+    assert listed.status_code == 200, listed.text
+    assert [(j["kind"], j["number"]) for j in listed.json()] == [
+        ("pretrain", 1), ("train", 1), ("rebuild_maps", 1), ("train", 2)
+    ]
+    assert [j["id"] for j in listed.json()] == [made[0], made[1], made[3], made[4]]
+    trains = client.get(f"/environments/{env['id']}/jobs", params={"kind": "train"},
+                        headers=operator).json()
+    assert [j["number"] for j in trains] == [1, 2]
+    # The same numbers wherever a job is shown.
+    runs = client.get(f"/environments/{env['id']}/training-runs", headers=operator).json()
+    assert [(r["id"], r["number"]) for r in runs] == [(made[1], 1), (made[4], 2)]
+    assert client.get(f"/training-runs/{made[4]}", headers=operator).json()["number"] == 2
+    assert client.get(f"/pretraining-runs/{made[0]}", headers=operator).json()["number"] == 1
+    theirs = client.get(f"/environments/{other['id']}/jobs", headers=operator).json()
+    assert [(j["kind"], j["number"]) for j in theirs] == [("train", 1)]
+    page = client.get(f"/environments/{env['id']}/jobs", params={"limit": 2, "offset": 2},
+                      headers=operator)
+    assert [j["number"] for j in page.json()] == [1, 2]  # numbered whatever the page
+    bad = client.get(f"/environments/{env['id']}/jobs", params={"kind": "fly"},
+                     headers=operator)
+    assert bad.status_code == 422 and "kind" in bad.json()["detail"]

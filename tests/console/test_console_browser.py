@@ -471,3 +471,57 @@ def test_stale_messages_go_when_what_they_said_is_over(server: LiveServer, tmp_p
         finally:
             browser.close()
     assert errors == []
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+def test_every_job_shows_with_its_progress_time_left_and_number(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    """While `ipp pretrain` ran, the Training card was empty; runs were numbered by job id,
+    so they jumped 2 -> 4 -> 7 between the rebuilds."""
+    from playwright.sync_api import expect, sync_playwright
+
+    from service.core import queue
+
+    operator = server.token("operator", name="console-operator")
+    with httpx.Client(base_url=server.base_url, timeout=60,
+                      headers={"Authorization": f"Bearer {operator}"}) as http:
+        env = http.post("/environments", json=TINY_ENV).json()
+    with server.session() as session:
+        rebuild = queue.enqueue(session, kind="rebuild_maps", environment_id=env["id"])
+        rebuild.status = "succeeded"
+        pretrain = queue.enqueue(session, kind="pretrain", environment_id=env["id"])
+        pretrain.status = "running"
+        pretrain.progress = {"stage": "pretraining", "step": 100, "max_steps": 450,
+                             "elapsed_s": 50.0, "val_miou": 0.25}
+        session.commit()
+        rebuild_id, pretrain_id = rebuild.id, pretrain.id
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(f"{server.base_url}/console/")
+            page.fill("#token", operator)
+            page.click("#signin")
+            row = page.locator(f'#runs tr[data-job-id="{pretrain_id}"]')
+            expect(row).to_contain_text("pretraining 1")
+            expect(row.locator("td.progress")).to_have_text("step 100 / 450")
+            expect(row.locator("td.left")).to_have_text("3 min")  # 0.5 s a step, 350 to go: 175 s
+            expect(row).to_contain_text("25.0 %")
+            expect(row.locator("button.cancel")).to_have_count(1)
+            expect(page.locator(f'#runs tr[data-job-id="{rebuild_id}"]')).to_contain_text(
+                "map rebuild 1")
+            page.click("#train-queue")  # job 3 of the area, its first training
+            expect(page.locator("#status")).to_contain_text("Training 1 queued")
+            expect(page.locator('#runs tr[data-kind="train"]')).to_contain_text("training 1")
+            _shoot(page, tmp_path, "console-jobs.png")
+            row.locator("button.cancel").click()
+            expect(page.locator("#status")).to_contain_text("pretraining 1: cancel requested")
+        finally:
+            browser.close()
+    assert errors == []

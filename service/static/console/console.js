@@ -399,26 +399,57 @@ function noteEpoch(runId, epoch, valMiou) {
   state.epochs.get(runId).set(epoch, valMiou);
 }
 
+const JOB_NAMES = { train: "training", pretrain: "pretraining", rebuild_maps: "map rebuild" };
+const CANCEL_PATHS = { train: "training-runs", pretrain: "pretraining-runs" };
+
+// How far a job is, in its own unit: pretraining steps, training epochs, fused frames.
+function jobProgress(job) {
+  const p = job.progress || {};
+  if (p.step !== undefined && p.max_steps) return `step ${p.step} / ${p.max_steps}`;
+  if (p.epoch !== undefined) return `epoch ${p.epoch + 1}${p.max_epochs ? ` / ${p.max_epochs}` : ""}`;
+  if (p.frames !== undefined) return `${p.frames} frames fused`;
+  if (job.result && job.result.epochs) return `${job.result.epochs} epochs`;
+  return p.stage || "–";
+}
+
+// The time left of a running job at its rate so far (training: at most; it may stop early).
+function jobTimeLeft(job) {
+  if (job.status !== "running") return "–";
+  const p = job.progress || {};
+  let left = null;
+  if (p.step && p.max_steps && p.elapsed_s) left = (p.elapsed_s / p.step) * (p.max_steps - p.step);
+  else if (p.epoch !== undefined && p.max_epochs && job.started_at) {
+    const elapsed = (Date.now() - Date.parse(job.started_at)) / 1000;
+    left = (elapsed / (p.epoch + 1)) * (p.max_epochs - p.epoch - 1);
+  }
+  if (left === null || !Number.isFinite(left)) return "–";
+  const text = left < 90 ? `${Math.round(left)} s` : `${Math.round(left / 60)} min`;
+  return job.kind === "train" ? `≤ ${text}` : text;
+}
+
 async function refreshRuns() {
-  state.runs = await getJson(`/environments/${state.env.id}/training-runs?limit=${PAGE}`);
-  const cancelled = state.runs.find((r) => r.id === state.cancelling && r.status !== "running");
+  state.jobs = await getJson(`/environments/${state.env.id}/jobs?limit=${PAGE}`);
+  state.runs = state.jobs.filter((j) => j.kind === "train");
+  const cancelled = state.jobs.find((r) => r.id === state.cancelling && r.status !== "running");
   if (cancelled) {
-    setStatus(`Training run ${cancelled.id}: ${cancelled.status}.`);
+    setStatus(`${JOB_NAMES[cancelled.kind]} ${cancelled.number}: ${cancelled.status}.`);
     state.cancelling = null;
   }
   for (const run of state.runs) noteEpoch(run.id, run.progress.epoch, run.progress.val_miou);
-  $("runs").tBodies[0].replaceChildren(...[...state.runs].reverse().slice(0, 12).map((run) => {
-    const active = run.status === "queued" || run.status === "running";
-    const p = run.progress || {};
-    const epoch = p.epoch !== undefined ? `${p.epoch}${p.max_epochs ? ` / ${p.max_epochs}` : ""}`
-      : (run.result && run.result.epochs) || "–";
-    return el("tr", { dataset: { runId: run.id, status: run.status } },
-      el("td", {}, run.id), el("td", {}, run.mission_id ?? "by hand"),
-      el("td", {}, el("span", { class: `badge ${run.status}` }, run.status), run.error ? ` ${run.error.slice(0, 80)}` : ""),
-      el("td", {}, epoch),
-      el("td", {}, pct(p.val_miou ?? (run.result && run.result.best_val_miou))),
-      el("td", {}, active ? el("button", {
-        type: "button", class: "small secondary cancel", onclick: () => cancelRun(run.id),
+  $("runs").tBodies[0].replaceChildren(...[...state.jobs].reverse().slice(0, 12).map((job) => {
+    const active = job.status === "queued" || job.status === "running";
+    const p = job.progress || {};
+    const cancellable = active && CANCEL_PATHS[job.kind];
+    return el("tr", { dataset: { jobId: job.id, kind: job.kind, status: job.status,
+                                 ...(job.kind === "train" ? { runId: job.id } : {}) } },
+      el("td", { title: `job ${job.id}` }, `${JOB_NAMES[job.kind] || job.kind} ${job.number}`),
+      el("td", {}, job.mission_id ?? (job.kind === "train" ? "by hand" : "–")),
+      el("td", {}, el("span", { class: `badge ${job.status}` }, job.status), job.error ? ` ${job.error.slice(0, 80)}` : ""),
+      el("td", { class: "progress" }, jobProgress(job)),
+      el("td", {}, pct(p.val_miou ?? (job.result && (job.result.best_val_miou ?? job.result.test_miou)))),
+      el("td", { class: "left" }, jobTimeLeft(job)),
+      el("td", {}, cancellable ? el("button", {
+        type: "button", class: "small secondary cancel", onclick: () => cancelRun(job),
       }, "Cancel") : ""));
   }));
   drawEpochChart();
@@ -428,21 +459,22 @@ $("train-queue").addEventListener("click", async () => {
   $("train-error").textContent = "";
   try {
     const run = await postJson(`/environments/${state.env.id}/training-runs`);
-    setStatus(`Training run ${run.id} queued.`);
+    setStatus(`Training ${run.number} queued (job ${run.id}).`);
     await refreshRuns();
   } catch (error) {
     $("train-error").textContent = error.message;
   }
 });
 
-async function cancelRun(runId) {
+async function cancelRun(job) {
+  const name = `${JOB_NAMES[job.kind]} ${job.number}`;
   try {
-    const run = await postJson(`/training-runs/${runId}/cancel`);
+    const run = await postJson(`/${CANCEL_PATHS[job.kind]}/${job.id}/cancel`);
     // A running job stops at its next step: until then it is running, cancel requested.
     setStatus(run.status === "running"
-      ? `Training run ${runId}: cancel requested; it stops at its next step.`
-      : `Training run ${runId}: ${run.status}.`);
-    if (run.status === "running") state.cancelling = runId;
+      ? `${name}: cancel requested; it stops at its next step.`
+      : `${name}: ${run.status}.`);
+    if (run.status === "running") state.cancelling = job.id;
   } catch (error) {
     $("train-error").textContent = error.message;
   }
@@ -484,7 +516,7 @@ function drawEpochChart() {
     chart.append(svg("circle", { cx: x(e), cy: y(v), r: 3, class: "dot epoch" }));
   }
   const best = points.length ? Math.max(...points.map(([, v]) => v)) : null;
-  $("epoch-caption").textContent = `run ${run.id} (${run.status}): ${points.length} epoch(s), ` +
+  $("epoch-caption").textContent = `training ${run.number} (${run.status}): ${points.length} epoch(s), ` +
     `best val mIoU ${pct(best)}`;
   chart.dataset.runId = run.id;
   chart.dataset.epochs = points.length;
