@@ -370,7 +370,11 @@ function undo() {
 // Sends the outbox, the shown task's answers first; one send at a time, so batches arrive in
 // order. Resolves true once nothing is left unsent.
 function flush({ keepalive = false } = {}) {
-  state.sending = state.sending.then(() => sendOutbox(keepalive));
+  // A send that threw must not stop every later one (nor reject a caller): "not sent".
+  state.sending = state.sending.then(() => sendOutbox(keepalive)).catch((error) => {
+    setStatus(`Could not send answers (${error.message}); they are kept in this browser.`, true);
+    return false;
+  });
   return state.sending;
 }
 
@@ -378,7 +382,7 @@ async function sendOutbox(keepalive) {
   if (!state.me) return false;
   const current = state.task ? String(state.task.id) : null;
   const order = Object.keys(state.outbox).sort((a, b) => (b === current) - (a === current));
-  const released = new Set(); // tasks leased again for their answers in this send
+  const leasedAgain = new Set(); // tasks leased again for their answers in this send
   for (const taskId of order) {
     while (unsent(taskId)) {
       const entries = Object.entries(state.outbox[taskId]).slice(0, MAX_BATCH);
@@ -394,8 +398,8 @@ async function sendOutbox(keepalive) {
           return false;
         }
         // The lease ran out during an outage: if nobody took the task since, take it back.
-        if (error.status === 409 && !released.has(taskId)) {
-          released.add(taskId);
+        if (error.status === 409 && !leasedAgain.has(taskId)) {
+          leasedAgain.add(taskId);
           const back = await leaseAgain(taskId);
           if (back === null) { retrySoon(error); return false; }
           if (back) continue;
