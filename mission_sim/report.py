@@ -58,6 +58,28 @@ def _report_table(history: list[JSONObject], rows: list[CampaignRow]) -> list[st
     return lines
 
 
+def _wait_table(history: list[JSONObject]) -> list[str]:
+    """Per mission, the wait from its last answer to the model that plans the next one."""
+    waited = [h for h in history if h.get("mission_id") is not None and h.get("wait")]
+    if not waited:
+        return []
+    lines = [
+        "Seconds from each mission's last answer to its training job queued, started, past "
+        "its first epoch, and its model promoted (the wait before the next mission plans):",
+        "",
+        "| mission | queued | started | first epoch | promoted |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for h in waited:
+        w = h["wait"]
+        cells = [
+            "-" if w.get(k) is None else f"{float(w[k]):.1f}"
+            for k in ("queued_s", "started_s", "first_epoch_s", "promoted_s")
+        ]
+        lines.append(f"| {h['mission_index']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _mission_maps(client: GroundStation, env_id: int, r: CampaignRow, pictures: Path) -> list[str]:
     lines = [f"## Mission {r.mission_index}", ""]
     for layer in ("semantics", "uncertainty", "coverage"):
@@ -96,7 +118,9 @@ def write_report(
         f"T = {profile.mc_samples}; α = {profile.alpha}, β = {profile.beta:.0%}. "
         f"{budgets} Wall time {seconds / 60:.1f} min. Every number below comes from this run.",
         "",
-        *_report_table(client.history(env_id), rows),
+        *_report_table(history := client.history(env_id), rows),
+        "",
+        *_wait_table(history),
         "",
         "![mIoU over missions and labelled pixels](miou.png)",
         "",

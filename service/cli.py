@@ -318,6 +318,14 @@ def pretrain(
     _print_job(settings, job_id)
 
 
+_WAIT_STEPS = ("queued_s", "started_s", "first_epoch_s", "promoted_s")
+
+
+def _median_s(values: list[float | None]) -> str:
+    known = sorted(v for v in values if v is not None)
+    return f"{known[len(known) // 2]:.1f}" if known else "-"
+
+
 def _print_job(settings: Settings, job_id: int) -> None:
     from service.core.db import engine_from_settings, make_sessionmaker
     from service.core.models import Job
@@ -372,6 +380,7 @@ def history(
         "pseudo px",
         "mIoU [95 % CI]",
         "accuracy",
+        "wait s",
     ):
         table.add_column(column, justify="right")
     for r, change in _between(history_rows, changes):
@@ -383,6 +392,7 @@ def history(
                 f"by {change.principal}",
                 f"{change.created_at:%Y-%m-%d}",  # a separator row: the date and time
                 f"{change.created_at:%H:%M} UTC",
+                "",
                 "",
                 "",
             )
@@ -399,8 +409,17 @@ def history(
                 f" [{r.miou_ci_low:.3f}, {r.miou_ci_high:.3f}]" if r.miou_ci_low is not None else ""
             ),
             f"{r.accuracy:.3f}",
+            # From the mission's last answer to this model: the wait before the next mission.
+            f"{r.wait.promoted_s:.0f}" if r.wait and r.wait.promoted_s is not None else "-",
         )
     console.print(table)
+    waited = [r.wait for r in history_rows if r.wait and r.wait.promoted_s is not None]
+    if waited:
+        console.print(
+            "wait s: from a mission's last answer to its model (queued, started, first epoch, "
+            "promoted, median over missions): "
+            + " / ".join(_median_s([getattr(w, k) for w in waited]) for k in _WAIT_STEPS)
+        )
     if plot is not None:
         from service.learning.plots import plot_history
 

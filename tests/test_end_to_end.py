@@ -48,6 +48,13 @@ def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.Monke
     assert mission_evals[1].human_pixels == sum(q.class_id is not None for q in answered)
     report = result.report.read_text()
     assert "| 1 |" in report and "| 2 |" in report
+    # The wait from each mission's last answer to its model, step by step, in order.
+    for row in [h for h in result.history if h["mission_id"] is not None]:
+        wait = row["wait"]
+        steps = [wait[k] for k in ("queued_s", "started_s", "first_epoch_s", "promoted_s")]
+        assert all(s is not None for s in steps), wait
+        assert 0 <= steps[0] <= steps[1] <= steps[2] <= steps[3] < 600, wait
+    assert "| mission | queued | started | first epoch | promoted |" in report
     # tiny has one budget; the report names the budget and what the service trained with
     assert "Training budget `fast`" in report
     assert "re-training at most 3 epochs per mission (patience 2)" in report

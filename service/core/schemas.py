@@ -282,6 +282,18 @@ class JobOut(BaseModel):
     finished_at: dt.datetime | None
 
 
+class WaitTimes(BaseModel):
+    """From a mission's last answer (its last labelling task done) to the model trained on
+    it: seconds until its training job was queued, started, finished its first epoch, and
+    until the evaluated model was promoted (null where a step has no time)."""
+
+    labels_done_at: dt.datetime
+    queued_s: float | None
+    started_s: float | None
+    first_epoch_s: float | None
+    promoted_s: float | None
+
+
 class HistoryRow(BaseModel):
     mission_id: int | None
     mission_index: int | None
@@ -300,6 +312,10 @@ class HistoryRow(BaseModel):
     mission_started_at: dt.datetime | None
     mission_completed_at: dt.datetime | None
     evaluated_at: dt.datetime
+    wait: WaitTimes | None = Field(
+        default=None,
+        description="the wait from the mission's last answer to this model (missions only)",
+    )
 
 
 class ModelVersionOut(BaseModel):

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import datetime as dt
+
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
 from service.core.models import (
     Environment,
     Evaluation,
+    Event,
     Frame,
+    Job,
+    LabelTask,
     Mission,
     ModelActivation,
     ModelVersion,
     Principal,
 )
-from service.core.schemas import HistoryRow, ModelActivationOut, from_row
+from service.core.schemas import HistoryRow, ModelActivationOut, WaitTimes, from_row
 
 
 def rows(session: Session, env: Environment) -> list[HistoryRow]:
@@ -26,12 +31,13 @@ def rows(session: Session, env: Environment) -> list[HistoryRow]:
     ).all()
     waypoint_counts = {mission_id: count for mission_id, count in counted}
     result = session.execute(
-        select(Evaluation, ModelVersion.version, Mission)
+        select(Evaluation, ModelVersion.version, ModelVersion.created_at, Mission)
         .join(ModelVersion, Evaluation.model_version_id == ModelVersion.id)
         .outerjoin(Mission, Evaluation.mission_id == Mission.id)
         .where(Evaluation.environment_id == env.id)
         .order_by(Evaluation.id)
     ).all()
+    waits = _waits(session, env, [(e, promoted) for e, _v, promoted, _m in result])
     return [
         from_row(
             HistoryRow,
@@ -44,9 +50,64 @@ def rows(session: Session, env: Environment) -> list[HistoryRow]:
             mission_started_at=mission.created_at if mission else None,
             mission_completed_at=mission.completed_at if mission else None,
             evaluated_at=evaluation.created_at,
+            wait=waits.get(evaluation.id),
         )
-        for evaluation, version, mission in result
+        for evaluation, version, _promoted, mission in result
     ]
+
+
+def _waits(
+    session: Session, env: Environment, evaluations: list[tuple[Evaluation, dt.datetime]]
+) -> dict[int, WaitTimes]:
+    """Per evaluation of a mission's model: the wait from the mission's last answer (its
+    last task done) to its training job queued, started, past its first epoch, promoted."""
+    labels_done = dict(
+        session.execute(
+            select(LabelTask.mission_id, func.max(LabelTask.completed_at))
+            .join(Mission, LabelTask.mission_id == Mission.id)
+            .where(Mission.environment_id == env.id)
+            .group_by(LabelTask.mission_id)
+        ).all()
+    )
+    job_ids = [e.job_id for e, _ in evaluations if e.job_id is not None]
+    jobs = (
+        {j.id: j for j in session.scalars(select(Job).where(Job.id.in_(job_ids))).all()}
+        if job_ids
+        else {}
+    )
+    first_epochs: dict[int, dt.datetime] = {}
+    if job_ids:
+        for event in session.scalars(
+            select(Event)
+            .where(Event.environment_id == env.id, Event.kind == "job.epoch")
+            .order_by(Event.id)
+        ):
+            job_id = event.data.get("job_id")
+            if job_id in jobs and job_id not in first_epochs:
+                first_epochs[job_id] = event.created_at
+    out = {}
+    for evaluation, promoted in evaluations:
+        done = labels_done.get(evaluation.mission_id) if evaluation.mission_id else None
+        if done is None:
+            continue
+        job = jobs.get(evaluation.job_id) if evaluation.job_id is not None else None
+
+        def since(at: dt.datetime | None, done: dt.datetime = done) -> float | None:
+            return None if at is None else round(_utc(at).timestamp() - _utc(done).timestamp(), 3)
+
+        out[evaluation.id] = WaitTimes(
+            labels_done_at=done,
+            queued_s=since(job.created_at) if job else None,
+            started_s=since(job.started_at) if job else None,
+            first_epoch_s=since(first_epochs.get(job.id)) if job else None,
+            promoted_s=since(promoted),
+        )
+    return out
+
+
+def _utc(at: dt.datetime) -> dt.datetime:
+    """SQLite hands back naive datetimes (stored as UTC)."""
+    return at if at.tzinfo is not None else at.replace(tzinfo=dt.UTC)
 
 
 def activation_rows(
