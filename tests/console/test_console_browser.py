@@ -155,6 +155,9 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
                 _shoot(page, tmp_path, "console-after-mission-1.png")
                 expect(page.locator("#history-chart circle.miou")).to_have_count(
                     2, timeout=240_000)
+                # A mission's point says how long its model took after its last answer.
+                expect(page.locator("#history-chart circle.miou title").last).to_contain_text(
+                    "s from its last answer to this model")
                 campaign.join(timeout=240)
                 assert not campaign.is_alive() and campaign.error is None, campaign.error
                 assert [r.status for r in campaign.result] == ["done", "done"]

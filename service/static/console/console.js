@@ -556,8 +556,13 @@ async function refreshHistory() {
   chart.append(svg("polyline", { class: "line", points: rows.map((r, i) => `${cx(i)},${yMiou(r.miou)}`).join(" ") }));
   rows.forEach((r, i) => {
     const dot = svg("circle", { cx: cx(i), cy: yMiou(r.miou), r: 4, class: "dot miou" });
+    // The wait from the mission's last answer to this model (what delays the next mission).
+    const w = r.wait;
+    const wait = w && w.promoted_s !== null ? `; ${w.promoted_s.toFixed(0)} s from its last answer ` +
+      `to this model (job started ${w.started_s?.toFixed(1) ?? "–"} s, first epoch ` +
+      `${w.first_epoch_s?.toFixed(1) ?? "–"} s)` : "";
     dot.append(svg("title", {}, `mission ${r.mission_index ?? "–"}, v${r.model_version}: mIoU ${pct(r.miou)}, ` +
-      `${r.human_pixels} human px, ${r.pseudo_pixels} pseudo px`));
+      `${r.human_pixels} human px, ${r.pseudo_pixels} pseudo px` + wait));
     chart.append(dot, svg("text", { x: cx(i), y: yMiou(r.miou) - 8, class: "tick", "text-anchor": "middle" },
       (100 * r.miou).toFixed(1)));
   });
