@@ -380,7 +380,6 @@ def history(
         "pseudo px",
         "mIoU [95 % CI]",
         "accuracy",
-        "wait s",
     ):
         table.add_column(column, justify="right")
     for r, change in _between(history_rows, changes):
@@ -392,7 +391,6 @@ def history(
                 f"by {change.principal}",
                 f"{change.created_at:%Y-%m-%d}",  # a separator row: the date and time
                 f"{change.created_at:%H:%M} UTC",
-                "",
                 "",
                 "",
             )
@@ -409,16 +407,19 @@ def history(
                 f" [{r.miou_ci_low:.3f}, {r.miou_ci_high:.3f}]" if r.miou_ci_low is not None else ""
             ),
             f"{r.accuracy:.3f}",
-            # From the mission's last answer to this model: the wait before the next mission.
-            f"{r.wait.promoted_s:.0f}" if r.wait and r.wait.promoted_s is not None else "-",
         )
     console.print(table)
-    waited = [r.wait for r in history_rows if r.wait and r.wait.promoted_s is not None]
+    # From each mission's last answer to its model: the wait before the next mission plans
+    # (a line of its own, so that the table keeps to 80 columns).
+    waited = [r for r in history_rows if r.wait and r.wait.promoted_s is not None]
     if waited:
+        each = ", ".join(f"m{r.mission_index} {r.wait.promoted_s:.1f}" for r in waited if r.wait)
+        medians = " / ".join(
+            _median_s([getattr(r.wait, k) for r in waited if r.wait]) for k in _WAIT_STEPS
+        )
         console.print(
-            "wait s: from a mission's last answer to its model (queued, started, first epoch, "
-            "promoted, median over missions): "
-            + " / ".join(_median_s([getattr(w, k) for w in waited]) for k in _WAIT_STEPS)
+            f"seconds from a mission's last answer to its model: {each}; median queued / "
+            f"started / first epoch / promoted: {medians}"
         )
     if plot is not None:
         from service.learning.plots import plot_history

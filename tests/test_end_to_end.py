@@ -8,8 +8,10 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import select
+from typer.testing import CliRunner
 
 from mission_sim.demo import resolve_profile, run_demo
+from service.cli import app as ipp_app
 from service.core.db import make_engine, make_sessionmaker
 from service.core.models import Evaluation, Job, Mission, ModelVersion, PixelQuery
 
@@ -55,6 +57,11 @@ def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.Monke
         assert all(s is not None for s in steps), wait
         assert 0 <= steps[0] <= steps[1] <= steps[2] <= steps[3] < 600, wait
     assert "| mission | queued | started | first epoch | promoted |" in report
+    monkeypatch.setenv("IPP_DATA_DIR", str(tmp_path / "out" / "data"))
+    shown = CliRunner().invoke(ipp_app, ["history", "1"])
+    said = " ".join(shown.output.split())
+    assert shown.exit_code == 0, shown.output
+    assert "seconds from a mission's last answer to its model: m1 " in said and ", m2 " in said
     # tiny has one budget; the report names the budget and what the service trained with
     assert "Training budget `fast`" in report
     assert "re-training at most 3 epochs per mission (patience 2)" in report
