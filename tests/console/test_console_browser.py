@@ -32,12 +32,12 @@ from mission_sim.vehicle import MissionSpec
 from mission_sim.world import generate_world
 from service.core.models import Environment, Job, Mission, ModelActivation, ModelVersion
 from service.jobs.worker import Worker
+from tests.browser import chromium_page, needs_chromium
 from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
 from tests.live_server import LiveServer, live_server
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-CHROMIUM = shutil.which("chromium")
 RES, CAMERA_PX = 0.6, 48
 ALTITUDE = CAMERA_PX * RES / (2 * math.tan(math.radians(45)))  # one image px = one cell
 SPEC = MissionSpec(budget_s=60.0, altitude_m=ALTITUDE, camera_px=CAMERA_PX,
@@ -74,11 +74,11 @@ def _shoot(page: Any, tmp_path: Path, name: str) -> None:
         shutil.copyfile(tmp_path / name, Path(target) / name)
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_an_operator_watches_a_campaign_and_rolls_back(
     server: LiveServer, tmp_path: Path
 ) -> None:
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     world = generate_world(size=192, seed=3, resolution_m=RES)
     operator = server.token("operator", name="console-operator")
@@ -90,152 +90,143 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
     errors: list[str] = []
     campaign: Background | None = None
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM,
-                args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-            )
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 900})
-                page.on("pageerror", lambda exc: errors.append(str(exc)))
-                page.goto(f"{server.base_url}/console/")
+        with chromium_page(errors) as page:
+            page.goto(f"{server.base_url}/console/")
 
-                # 1. sign in (a wrong token is refused and named), then create the area
-                expect(page.locator("#login")).to_be_visible()
-                page.fill("#token", "not-a-token")
-                page.click("#signin")
-                expect(page.locator("#login-error")).not_to_be_empty()
-                page.fill("#token", operator)
-                page.click("#signin")
-                expect(page.locator("#app")).to_be_visible()
-                page.fill("#area-name", "console-field")
-                page.fill("#area-width", str(world.width_m))
-                page.fill("#area-height", str(world.height_m))
-                page.fill("#area-res", str(world.resolution_m))
-                page.click("#area-create")
-                expect(page.locator("#area-title")).to_contain_text("console-field")
-                expect(page.locator("#history-chart")).to_have_attribute("data-rows", "0")
-                with server.session() as session:
-                    env = session.scalar(
-                        select(Environment).where(Environment.name == "console-field")
-                    )
-                    assert env is not None and (env.width_m, env.resolution_m) == (
-                        world.width_m, world.resolution_m,
-                    )
-                    env_id = env.id
-                semantics_img = page.locator('figure[data-layer="semantics"] img')
-                expect(semantics_img).to_have_attribute("src", re.compile(r"^blob:"))
-                blank = semantics_img.get_attribute("src")
+            # 1. sign in (a wrong token is refused and named), then create the area
+            expect(page.locator("#login")).to_be_visible()
+            page.fill("#token", "not-a-token")
+            page.click("#signin")
+            expect(page.locator("#login-error")).not_to_be_empty()
+            page.fill("#token", operator)
+            page.click("#signin")
+            expect(page.locator("#app")).to_be_visible()
+            page.fill("#area-name", "console-field")
+            page.fill("#area-width", str(world.width_m))
+            page.fill("#area-height", str(world.height_m))
+            page.fill("#area-res", str(world.resolution_m))
+            page.click("#area-create")
+            expect(page.locator("#area-title")).to_contain_text("console-field")
+            expect(page.locator("#history-chart")).to_have_attribute("data-rows", "0")
+            with server.session() as session:
+                env = session.scalar(
+                    select(Environment).where(Environment.name == "console-field")
+                )
+                assert env is not None and (env.width_m, env.resolution_m) == (
+                    world.width_m, world.resolution_m,
+                )
+                env_id = env.id
+            semantics_img = page.locator('figure[data-layer="semantics"] img')
+            expect(semantics_img).to_have_attribute("src", re.compile(r"^blob:"))
+            blank = semantics_img.get_attribute("src")
 
-                # 2. a tiny campaign of two missions, flown over REST beside the page
-                with GroundStation(server.base_url, operator) as client:
-                    upload_evaluation_set(client, env_id, world,
-                                          Camera(CAMERA_PX, 45.0), ALTITUDE, 2, 1, 0)
+            # 2. a tiny campaign of two missions, flown over REST beside the page
+            with GroundStation(server.base_url, operator) as client:
+                upload_evaluation_set(client, env_id, world,
+                                      Camera(CAMERA_PX, 45.0), ALTITUDE, 2, 1, 0)
 
-                def fly() -> list[CampaignRow]:
-                    return run_campaign(
-                        base_url=server.base_url, operator_token=operator,
-                        vehicle_token=vehicle, annotator_tokens=annotator, world=world,
-                        mission_spec=SPEC, missions=2, env_id=env_id, poll_s=0.5,
-                        label_timeout_s=240, training_timeout_s=400,
-                        console=Console(file=io.StringIO()),
-                    )
+            def fly() -> list[CampaignRow]:
+                return run_campaign(
+                    base_url=server.base_url, operator_token=operator,
+                    vehicle_token=vehicle, annotator_tokens=annotator, world=world,
+                    mission_spec=SPEC, missions=2, env_id=env_id, poll_s=0.5,
+                    label_timeout_s=240, training_timeout_s=400,
+                    console=Console(file=io.StringIO()),
+                )
 
-                campaign = Background("campaign", fly)
-                campaign.start()
+            campaign = Background("campaign", fly)
+            campaign.start()
 
-                # the map fills in while the first mission flies (frames, path drawn)
-                semantics = page.locator('figure[data-layer="semantics"]')
-                expect(semantics).not_to_have_attribute("data-frames", "0", timeout=60_000)
-                expect(page.locator("#missions tbody tr")).to_have_count(1)
-                # the history chart gets a point per mission, the epoch chart a line
-                expect(page.locator("#history-chart circle.miou")).to_have_count(
-                    1, timeout=240_000)
-                expect(page.locator("#epoch-chart circle.epoch").first).to_be_visible()
-                _shoot(page, tmp_path, "console-after-mission-1.png")
-                expect(page.locator("#history-chart circle.miou")).to_have_count(
-                    2, timeout=240_000)
-                # A mission's point says how long its model took after its last answer.
-                expect(page.locator("#history-chart circle.miou title").last).to_contain_text(
-                    "s from its last answer to this model")
-                campaign.join(timeout=240)
-                assert not campaign.is_alive() and campaign.error is None, campaign.error
-                assert [r.status for r in campaign.result] == ["done", "done"]
-                assert semantics_img.get_attribute("src") != blank
-                expect(page.locator('#missions tbody tr[data-status="done"]')).to_have_count(2)
+            # the map fills in while the first mission flies (frames, path drawn)
+            semantics = page.locator('figure[data-layer="semantics"]')
+            expect(semantics).not_to_have_attribute("data-frames", "0", timeout=60_000)
+            expect(page.locator("#missions tbody tr")).to_have_count(1)
+            # the history chart gets a point per mission, the epoch chart a line
+            expect(page.locator("#history-chart circle.miou")).to_have_count(
+                1, timeout=240_000)
+            expect(page.locator("#epoch-chart circle.epoch").first).to_be_visible()
+            _shoot(page, tmp_path, "console-after-mission-1.png")
+            expect(page.locator("#history-chart circle.miou")).to_have_count(
+                2, timeout=240_000)
+            # A mission's point says how long its model took after its last answer.
+            expect(page.locator("#history-chart circle.miou title").last).to_contain_text(
+                "s from its last answer to this model")
+            campaign.join(timeout=240)
+            assert not campaign.is_alive() and campaign.error is None, campaign.error
+            assert [r.status for r in campaign.result] == ["done", "done"]
+            assert semantics_img.get_attribute("src") != blank
+            expect(page.locator('#missions tbody tr[data-status="done"]')).to_have_count(2)
 
-                # 3. roll back to the first trained model with its button
-                with server.session() as session:
-                    versions = session.scalars(
-                        select(ModelVersion).where(ModelVersion.environment_id == env_id)
-                        .order_by(ModelVersion.version)
-                    ).all()
-                    first, newest = versions[0], versions[-1]
-                assert len(versions) == 2
-                expect(page.locator("#versions tbody tr")).to_have_count(2)
-                row = page.locator(f'#versions tr[data-version="{first.version}"]')
-                expect(row.locator("button.activate")).to_have_text("Roll back")
-                row.locator("button.activate").click()
-                expect(row).to_have_attribute("data-current", "true")
-                expect(page.locator("#area-info")).to_have_attribute(
-                    "data-model-version", str(first.version))
-                expect(page.locator('#activations li[data-reason="rollback"]')).to_contain_text(
-                    f"v{first.version} rollback (was v{newest.version}) by console-operator")
-                with server.session() as session:
-                    activation = session.scalars(
-                        select(ModelActivation).where(ModelActivation.reason == "rollback")
-                    ).one()
-                    assert activation.model_version_id == first.id
-                    assert activation.previous_model_version_id == newest.id
-                    rebuild_id = activation.job_id
-                    assert rebuild_id is not None
-                deadline_ms = 120_000
-                page.wait_for_function(
-                    "async ([id, token]) => { const r = await fetch('/training-runs/' + id, "
-                    "{headers: {Authorization: 'Bearer ' + token}}); return r.status === 404; }",
-                    arg=[rebuild_id, operator], timeout=5_000,
-                )  # a rebuild is no training run: the page's list never shows it
-                _wait_job(server, rebuild_id, deadline_ms)
-                page.reload()  # the token is kept for the tab: straight back to the area
-                expect(page.locator("#app")).to_be_visible()
-                expect(page.locator(f'#versions tr[data-version="{first.version}"]')
-                       ).to_have_attribute("data-current", "true")
-                for layer in ("semantics", "uncertainty", "coverage"):
-                    img = page.locator(f'figure[data-layer="{layer}"] img')
-                    expect(img).to_have_attribute("src", re.compile(r"^blob:"))
-                    page.wait_for_function("img => img.complete && img.naturalWidth > 0",
-                                           arg=img.element_handle())
-                # With the event stream, a fresh page replays it: the epoch line comes back
-                # (without one, the page polls, and epochs are known only while a run runs).
-                expect(page.locator("#live")).to_have_text(re.compile("^(live|polling)$"))
-                if page.locator("#live").inner_text() == "live":
-                    expect(page.locator("#epoch-chart")).to_have_attribute(
-                        "data-run-id", str(newest_run_id(server, env_id)))
-                    expect(page.locator("#epoch-chart circle.epoch")).not_to_have_count(0)
-                _shoot(page, tmp_path, "console.png")
+            # 3. roll back to the first trained model with its button
+            with server.session() as session:
+                versions = session.scalars(
+                    select(ModelVersion).where(ModelVersion.environment_id == env_id)
+                    .order_by(ModelVersion.version)
+                ).all()
+                first, newest = versions[0], versions[-1]
+            assert len(versions) == 2
+            expect(page.locator("#versions tbody tr")).to_have_count(2)
+            row = page.locator(f'#versions tr[data-version="{first.version}"]')
+            expect(row.locator("button.activate")).to_have_text("Roll back")
+            row.locator("button.activate").click()
+            expect(row).to_have_attribute("data-current", "true")
+            expect(page.locator("#area-info")).to_have_attribute(
+                "data-model-version", str(first.version))
+            expect(page.locator('#activations li[data-reason="rollback"]')).to_contain_text(
+                f"v{first.version} rollback (was v{newest.version}) by console-operator")
+            with server.session() as session:
+                activation = session.scalars(
+                    select(ModelActivation).where(ModelActivation.reason == "rollback")
+                ).one()
+                assert activation.model_version_id == first.id
+                assert activation.previous_model_version_id == newest.id
+                rebuild_id = activation.job_id
+                assert rebuild_id is not None
+            deadline_ms = 120_000
+            page.wait_for_function(
+                "async ([id, token]) => { const r = await fetch('/training-runs/' + id, "
+                "{headers: {Authorization: 'Bearer ' + token}}); return r.status === 404; }",
+                arg=[rebuild_id, operator], timeout=5_000,
+            )  # a rebuild is no training run: the page's list never shows it
+            _wait_job(server, rebuild_id, deadline_ms)
+            page.reload()  # the token is kept for the tab: straight back to the area
+            expect(page.locator("#app")).to_be_visible()
+            expect(page.locator(f'#versions tr[data-version="{first.version}"]')
+                   ).to_have_attribute("data-current", "true")
+            for layer in ("semantics", "uncertainty", "coverage"):
+                img = page.locator(f'figure[data-layer="{layer}"] img')
+                expect(img).to_have_attribute("src", re.compile(r"^blob:"))
+                page.wait_for_function("img => img.complete && img.naturalWidth > 0",
+                                       arg=img.element_handle())
+            # With the event stream, a fresh page replays it: the epoch line comes back
+            # (without one, the page polls, and epochs are known only while a run runs).
+            expect(page.locator("#live")).to_have_text(re.compile("^(live|polling)$"))
+            if page.locator("#live").inner_text() == "live":
+                expect(page.locator("#epoch-chart")).to_have_attribute(
+                    "data-run-id", str(newest_run_id(server, env_id)))
+                expect(page.locator("#epoch-chart circle.epoch")).not_to_have_count(0)
+            _shoot(page, tmp_path, "console.png")
 
-                # 4. queue a training and cancel it (the worker is stopped: it stays queued)
-                worker.stop()
-                worker_thread.join(timeout=60)
-                page.click("#train-queue")
-                queued = page.locator('#runs tbody tr[data-status="queued"]')
-                expect(queued).to_have_count(1)
-                queued.locator("button.cancel").click()
-                expect(page.locator("#runs tbody tr").first).to_have_attribute(
-                    "data-status", "cancelled")
+            # 4. queue a training and cancel it (the worker is stopped: it stays queued)
+            worker.stop()
+            worker_thread.join(timeout=60)
+            page.click("#train-queue")
+            queued = page.locator('#runs tbody tr[data-status="queued"]')
+            expect(queued).to_have_count(1)
+            queued.locator("button.cancel").click()
+            expect(page.locator("#runs tbody tr").first).to_have_attribute(
+                "data-status", "cancelled")
 
-                # 5. start a mission from the form
-                page.click("#mission-details summary")
-                page.fill("#m-budget", "90")
-                page.select_option("#m-planner", "coverage")
-                page.select_option("#m-human", "random")
-                page.fill("#m-alpha", "30")
-                page.fill("#m-beta", "0.1")
-                page.click("#mission-start")
-                expect(page.locator('#missions tbody tr[data-status="flying"]')).to_have_count(1)
-                expect(page.locator("#mission-error")).to_be_empty()
-            finally:
-                browser.close()
+            # 5. start a mission from the form
+            page.click("#mission-details summary")
+            page.fill("#m-budget", "90")
+            page.select_option("#m-planner", "coverage")
+            page.select_option("#m-human", "random")
+            page.fill("#m-alpha", "30")
+            page.fill("#m-beta", "0.1")
+            page.click("#mission-start")
+            expect(page.locator('#missions tbody tr[data-status="flying"]')).to_have_count(1)
+            expect(page.locator("#mission-error")).to_be_empty()
     finally:
         worker.stop()
         worker_thread.join(timeout=60)
@@ -290,65 +281,56 @@ def _wait_job(server: LiveServer, job_id: int, timeout_ms: int) -> None:
     raise AssertionError(f"job {job_id} did not finish in {timeout_ms} ms")
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_signed_out_nothing_of_an_area_stays_and_other_roles_are_refused(
     server: LiveServer, tmp_path: Path
 ) -> None:
     """Before sign-in the app (areas list, create form) showed: `#app{display:flex}` beat
     `hidden`. After a sign-out the area's maps and missions stayed in the page. An annotator
     token signed in to an empty list."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     operator = server.token("operator", name="console-operator")
     annotator = server.token("annotator", name="ann-1")
     errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-        )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(f"{server.base_url}/console/")
-            expect(page.locator("#login")).to_be_visible()
-            expect(page.locator("#app")).to_be_hidden()
-            expect(page.locator("#area-form")).to_be_hidden()
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/console/")
+        expect(page.locator("#login")).to_be_visible()
+        expect(page.locator("#app")).to_be_hidden()
+        expect(page.locator("#area-form")).to_be_hidden()
 
-            page.fill("#token", annotator)
-            page.click("#signin")
-            expect(page.locator("#login-error")).to_contain_text("needs an operator token")
-            expect(page.locator("#login-error")).to_contain_text("annotator ann-1")
-            expect(page.locator("#app")).to_be_hidden()
+        page.fill("#token", annotator)
+        page.click("#signin")
+        expect(page.locator("#login-error")).to_contain_text("needs an operator token")
+        expect(page.locator("#login-error")).to_contain_text("annotator ann-1")
+        expect(page.locator("#app")).to_be_hidden()
 
-            page.fill("#token", operator)
-            page.click("#signin")
-            expect(page.locator("#app")).to_be_visible()
-            page.fill("#area-name", "secret-field")
-            page.fill("#area-width", "115.2")
-            page.fill("#area-height", "115.2")
-            page.fill("#area-res", "0.6")
-            page.click("#area-create")
-            expect(page.locator("#area-title")).to_contain_text("secret-field")
-            _shoot(page, tmp_path, "console-signed-in.png")
+        page.fill("#token", operator)
+        page.click("#signin")
+        expect(page.locator("#app")).to_be_visible()
+        page.fill("#area-name", "secret-field")
+        page.fill("#area-width", "115.2")
+        page.fill("#area-height", "115.2")
+        page.fill("#area-res", "0.6")
+        page.click("#area-create")
+        expect(page.locator("#area-title")).to_contain_text("secret-field")
+        _shoot(page, tmp_path, "console-signed-in.png")
 
-            page.click("#signout")
-            expect(page.locator("#login")).to_be_visible()
-            expect(page.locator("#app")).to_be_hidden()
-            assert "secret-field" not in page.content()
-            _shoot(page, tmp_path, "console-signed-out.png")
-        finally:
-            browser.close()
+        page.click("#signout")
+        expect(page.locator("#login")).to_be_visible()
+        expect(page.locator("#app")).to_be_hidden()
+        assert "secret-field" not in page.content()
+        _shoot(page, tmp_path, "console-signed-out.png")
     assert errors == []
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_an_operator_completes_and_aborts_flying_missions_and_sees_why_they_ended(
     server: LiveServer, tmp_path: Path
 ) -> None:
     """A mission started in the console could be neither completed nor aborted there, so
     the area stayed blocked; and no mission said why it ended."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     operator = server.token("operator", name="console-operator")
     op = {"Authorization": f"Bearer {operator}"}
@@ -376,57 +358,48 @@ def test_an_operator_completes_and_aborts_flying_missions_and_sees_why_they_ende
         else:
             dialog.dismiss()
 
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+    with chromium_page(errors) as page:
+        page.on("dialog", on_dialog)
+        page.goto(f"{server.base_url}/console/")
+        page.fill("#token", operator)
+        page.click("#signin")
+        row = page.locator(f'#missions tr[data-mission-id="{first}"]')
+        expect(row).to_have_attribute("data-status", "flying")
+
+        # Abort asks first: dismissed, nothing happens; accepted, the mission ends.
+        row.locator("button.abort").click()
+        assert "Abort mission 1" in dialogs[-1] and "without labelling" in dialogs[-1]
+        expect(row).to_have_attribute("data-status", "flying")
+        answer["accept"] = True
+        row.locator("button.abort").click()
+        expect(row).to_have_attribute("data-status", "aborted")
+        expect(row.locator("td.ended")).to_have_text("aborted by operator 'console-operator'")
+        expect(row.locator("button")).to_have_count(0)
+
+        # The area is free: the next one flies, and Complete turns it into labelling.
+        second = flying_mission()
+        page.reload()
+        row = page.locator(f'#missions tr[data-mission-id="{second}"]')
+        expect(row).to_have_attribute("data-status", "flying")
+        row.locator("button.complete").click()
+        assert "Complete mission 2" in dialogs[-1]
+        expect(row).not_to_have_attribute("data-status", "flying", timeout=30_000)
+        expect(row.locator("td.ended")).to_have_text(
+            "completed on request before the planner was done"
         )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.on("dialog", on_dialog)
-            page.goto(f"{server.base_url}/console/")
-            page.fill("#token", operator)
-            page.click("#signin")
-            row = page.locator(f'#missions tr[data-mission-id="{first}"]')
-            expect(row).to_have_attribute("data-status", "flying")
-
-            # Abort asks first: dismissed, nothing happens; accepted, the mission ends.
-            row.locator("button.abort").click()
-            assert "Abort mission 1" in dialogs[-1] and "without labelling" in dialogs[-1]
-            expect(row).to_have_attribute("data-status", "flying")
-            answer["accept"] = True
-            row.locator("button.abort").click()
-            expect(row).to_have_attribute("data-status", "aborted")
-            expect(row.locator("td.ended")).to_have_text("aborted by operator 'console-operator'")
-            expect(row.locator("button")).to_have_count(0)
-
-            # The area is free: the next one flies, and Complete turns it into labelling.
-            second = flying_mission()
-            page.reload()
-            row = page.locator(f'#missions tr[data-mission-id="{second}"]')
-            expect(row).to_have_attribute("data-status", "flying")
-            row.locator("button.complete").click()
-            assert "Complete mission 2" in dialogs[-1]
-            expect(row).not_to_have_attribute("data-status", "flying", timeout=30_000)
-            expect(row.locator("td.ended")).to_have_text(
-                "completed on request before the planner was done"
-            )
-            expect(page.locator("#status")).to_contain_text(f"(#{second}) is")
-            _shoot(page, tmp_path, "console-missions-ended.png")
-        finally:
-            browser.close()
+        expect(page.locator("#status")).to_contain_text(f"(#{second}) is")
+        _shoot(page, tmp_path, "console-missions-ended.png")
     assert errors == []
     with server.session() as session:
         statuses = dict(session.execute(select(Mission.id, Mission.status)).all())
     assert statuses[first] == "aborted" and statuses[second] in ("labelling", "training")
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_stale_messages_go_when_what_they_said_is_over(server: LiveServer, tmp_path: Path) -> None:
     """"Mission 1 … is still flying" stayed red after the mission ended; the raw "Failed to
     fetch" stayed after the server was back; the sign-in card named a command that fails."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     operator = server.token("operator", name="console-operator")
     op = {"Authorization": f"Bearer {operator}"}
@@ -434,55 +407,46 @@ def test_stale_messages_go_when_what_they_said_is_over(server: LiveServer, tmp_p
         env = http.post("/environments", json=TINY_ENV).json()
         flying = http.post(f"/environments/{env['id']}/missions", json=TINY_MISSION).json()
     errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/console/")
+        expect(page.locator("#login")).to_contain_text(
+            "ipp token create --role operator --name NAME"
         )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(f"{server.base_url}/console/")
-            expect(page.locator("#login")).to_contain_text(
-                "ipp token create --role operator --name NAME"
-            )
-            page.fill("#token", operator)
-            page.click("#signin")
-            expect(page.locator("#missions tbody tr")).to_have_count(1)
+        page.fill("#token", operator)
+        page.click("#signin")
+        expect(page.locator("#missions tbody tr")).to_have_count(1)
 
-            # Starting a second mission while the first flies: refused, and said so...
-            page.click("#mission-details summary")
-            page.click("#mission-form button[type=submit]")
-            expect(page.locator("#mission-error")).to_contain_text("still flying")
-            # ...until the first one ends (here over REST, as a vehicle or script would).
-            with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
-                assert http.post(f"/missions/{flying['id']}/abort").status_code == 200
-            expect(page.locator("#mission-error")).to_have_text("", timeout=15_000)
+        # Starting a second mission while the first flies: refused, and said so...
+        page.click("#mission-details summary")
+        page.click("#mission-form button[type=submit]")
+        expect(page.locator("#mission-error")).to_contain_text("still flying")
+        # ...until the first one ends (here over REST, as a vehicle or script would).
+        with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+            assert http.post(f"/missions/{flying['id']}/abort").status_code == 200
+        expect(page.locator("#mission-error")).to_have_text("", timeout=15_000)
 
-            # The server unreachable: a banner in words, not "Failed to fetch"; both go when
-            # it answers again.
-            page.route("**/training-runs", lambda route: route.abort("connectionrefused"))
-            page.click("#train-queue")
-            expect(page.locator("#unreachable")).to_be_visible()
-            expect(page.locator("#train-error")).to_contain_text("server is unreachable")
-            assert "Failed to fetch" not in page.locator("body").inner_text()
-            _shoot(page, tmp_path, "console-unreachable.png")
-            page.unroute("**/training-runs")
-            page.click("#train-queue")
-            expect(page.locator("#unreachable")).to_be_hidden()
-            expect(page.locator("#status")).to_contain_text("queued")
-        finally:
-            browser.close()
+        # The server unreachable: a banner in words, not "Failed to fetch"; both go when
+        # it answers again.
+        page.route("**/training-runs", lambda route: route.abort("connectionrefused"))
+        page.click("#train-queue")
+        expect(page.locator("#unreachable")).to_be_visible()
+        expect(page.locator("#train-error")).to_contain_text("server is unreachable")
+        assert "Failed to fetch" not in page.locator("body").inner_text()
+        _shoot(page, tmp_path, "console-unreachable.png")
+        page.unroute("**/training-runs")
+        page.click("#train-queue")
+        expect(page.locator("#unreachable")).to_be_hidden()
+        expect(page.locator("#status")).to_contain_text("queued")
     assert errors == []
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_every_job_shows_with_its_progress_time_left_and_number(
     server: LiveServer, tmp_path: Path
 ) -> None:
     """While `ipp pretrain` ran, the Training card was empty; runs were numbered by job id,
     so they jumped 2 -> 4 -> 7 between the rebuilds."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     from service.core import queue
 
@@ -500,31 +464,22 @@ def test_every_job_shows_with_its_progress_time_left_and_number(
         session.commit()
         rebuild_id, pretrain_id = rebuild.id, pretrain.id
     errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-        )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(f"{server.base_url}/console/")
-            page.fill("#token", operator)
-            page.click("#signin")
-            row = page.locator(f'#runs tr[data-job-id="{pretrain_id}"]')
-            expect(row).to_contain_text("pretraining 1")
-            expect(row.locator("td.progress")).to_have_text("step 100 / 450")
-            expect(row.locator("td.left")).to_have_text("3 min")  # 0.5 s a step, 350 to go: 175 s
-            expect(row).to_contain_text("25.0 %")
-            expect(row.locator("button.cancel")).to_have_count(1)
-            expect(page.locator(f'#runs tr[data-job-id="{rebuild_id}"]')).to_contain_text(
-                "map rebuild 1")
-            page.click("#train-queue")  # job 3 of the area, its first training
-            expect(page.locator("#status")).to_contain_text("Training 1 queued")
-            expect(page.locator('#runs tr[data-kind="train"]')).to_contain_text("training 1")
-            _shoot(page, tmp_path, "console-jobs.png")
-            row.locator("button.cancel").click()
-            expect(page.locator("#status")).to_contain_text("pretraining 1: cancel requested")
-        finally:
-            browser.close()
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/console/")
+        page.fill("#token", operator)
+        page.click("#signin")
+        row = page.locator(f'#runs tr[data-job-id="{pretrain_id}"]')
+        expect(row).to_contain_text("pretraining 1")
+        expect(row.locator("td.progress")).to_have_text("step 100 / 450")
+        expect(row.locator("td.left")).to_have_text("3 min")  # 0.5 s a step, 350 to go: 175 s
+        expect(row).to_contain_text("25.0 %")
+        expect(row.locator("button.cancel")).to_have_count(1)
+        expect(page.locator(f'#runs tr[data-job-id="{rebuild_id}"]')).to_contain_text(
+            "map rebuild 1")
+        page.click("#train-queue")  # job 3 of the area, its first training
+        expect(page.locator("#status")).to_contain_text("Training 1 queued")
+        expect(page.locator('#runs tr[data-kind="train"]')).to_contain_text("training 1")
+        _shoot(page, tmp_path, "console-jobs.png")
+        row.locator("button.cancel").click()
+        expect(page.locator("#status")).to_contain_text("pretraining 1: cancel requested")
     assert errors == []

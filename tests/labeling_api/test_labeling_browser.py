@@ -6,7 +6,6 @@ lease until the server has them."""
 from __future__ import annotations
 
 import datetime as dt
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,12 +14,12 @@ import pytest
 from sqlalchemy import func, select, update
 
 from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery, utcnow
+from tests.browser import chromium_page, needs_chromium
 from tests.live_server import LiveServer, live_server
 from tests.seed import seed_labelling_mission
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = shutil.which("chromium")
 
 
 @pytest.fixture
@@ -29,9 +28,9 @@ def server(tmp_path: Path) -> Iterator[LiveServer]:
         yield live
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_an_annotator_labels_a_task_in_the_browser(server: LiveServer) -> None:
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     with server.session() as session:
         seeded = seed_labelling_mission(session, tasks=1, queries_per_task=5, size=64)
@@ -45,48 +44,39 @@ def test_an_annotator_labels_a_task_in_the_browser(server: LiveServer) -> None:
     token = server.token("annotator", name="browser-annotator")
 
     errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-        )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(f"{server.base_url}/labeling/")
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/labeling/")
 
-            expect(page.locator("#login")).to_be_visible()
-            page.fill("#token", token)
-            page.click("#start")
+        expect(page.locator("#login")).to_be_visible()
+        page.fill("#token", token)
+        page.click("#start")
 
-            where = page.locator("#where")
-            expect(where).to_contain_text("query 1 of 5")
-            expect(page.locator("#classes button")).to_have_count(6)  # void is no answer
-            assert page.evaluate("document.getElementById('view').width") >= 64
+        where = page.locator("#where")
+        expect(where).to_contain_text("query 1 of 5")
+        expect(page.locator("#classes button")).to_have_count(6)  # void is no answer
+        assert page.evaluate("document.getElementById('view').width") >= 64
 
-            page.click('#classes button[data-class-id="2"]')  # query 1: building, by click
-            expect(where).to_contain_text("query 2 of 5")
-            page.keyboard.press("3")  # query 2: low vegetation...
-            expect(where).to_contain_text("query 3 of 5")
-            page.keyboard.press("z")  # ...undone,
-            expect(where).to_contain_text("query 2 of 5")
-            page.keyboard.press("4")  # ...and answered tree instead
-            expect(where).to_contain_text("query 3 of 5")
-            page.keyboard.press("0")  # query 3: unsure
-            expect(where).to_contain_text("query 4 of 5")
-            page.click("#unsure")  # query 4: unsure, by click
-            expect(where).to_contain_text("query 5 of 5")
-            page.keyboard.press("6")  # query 5: clutter; the end of the task sends the batch
+        page.click('#classes button[data-class-id="2"]')  # query 1: building, by click
+        expect(where).to_contain_text("query 2 of 5")
+        page.keyboard.press("3")  # query 2: low vegetation...
+        expect(where).to_contain_text("query 3 of 5")
+        page.keyboard.press("z")  # ...undone,
+        expect(where).to_contain_text("query 2 of 5")
+        page.keyboard.press("4")  # ...and answered tree instead
+        expect(where).to_contain_text("query 3 of 5")
+        page.keyboard.press("0")  # query 3: unsure
+        expect(where).to_contain_text("query 4 of 5")
+        page.click("#unsure")  # query 4: unsure, by click
+        expect(where).to_contain_text("query 5 of 5")
+        page.keyboard.press("6")  # query 5: clutter; the end of the task sends the batch
 
-            expect(page.locator("#idle")).to_be_visible(timeout=15_000)
-            expect(page.locator("#idle-title")).to_have_text("No open tasks")
+        expect(page.locator("#idle")).to_be_visible(timeout=15_000)
+        expect(page.locator("#idle-title")).to_have_text("No open tasks")
 
-            # The token is kept: a reload goes straight back to work, not to the sign-in form.
-            page.reload()
-            expect(page.locator("#idle")).to_be_visible()
-            expect(page.locator("#login")).to_be_hidden()
-        finally:
-            browser.close()
+        # The token is kept: a reload goes straight back to work, not to the sign-in form.
+        page.reload()
+        expect(page.locator("#idle")).to_be_visible()
+        expect(page.locator("#login")).to_be_hidden()
     assert errors == []
 
     with server.session() as session:
@@ -128,11 +118,11 @@ def _lease_holder(server: LiveServer, task_id: int) -> int | None:
         return task.lease_holder_id
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_answers_given_while_the_server_is_unreachable_survive_pause_and_reload(
     server: LiveServer,
 ) -> None:
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     with server.session() as session:
         seeded = seed_labelling_mission(session, tasks=1, queries_per_task=14, size=64)
@@ -150,75 +140,66 @@ def test_answers_given_while_the_server_is_unreachable_survive_pause_and_reload(
         route.abort("connectionrefused")
 
     errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/labeling/")
+        page.fill("#token", token)
+        page.click("#start")
+        where = page.locator("#where")
+        idle_text = page.locator("#idle-text")
+        expect(where).to_contain_text("query 1 of 14")
+
+        # Two answers, then the server becomes unreachable, four more, and Pause.
+        page.keyboard.press("2")
+        page.keyboard.press("3")
+        page.route(answers_path, drop)
+        for key in "4561":
+            page.keyboard.press(key)
+        expect(where).to_contain_text("query 7 of 14")
+        page.click("#pause")
+        expect(page.locator("#idle-title")).to_have_text("Paused")
+        expect(idle_text).to_contain_text("6 answers not saved yet")
+        expect(idle_text).not_to_contain_text("are saved")
+        assert _stored_answers(server, task_id) == {}
+
+        # The server is back: the kept answers arrive, and only then is the task handed
+        # back with the words that say so.
+        page.unroute(answers_path)
+        expect(idle_text).to_have_text(
+            "Your answers are saved and the task is back in the queue.", timeout=40_000
         )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(f"{server.base_url}/labeling/")
-            page.fill("#token", token)
-            page.click("#start")
-            where = page.locator("#where")
-            idle_text = page.locator("#idle-text")
-            expect(where).to_contain_text("query 1 of 14")
+        first = dict(zip(queries[:6], [2, 3, 4, 5, 6, 1], strict=True))
+        assert _stored_answers(server, task_id) == first
+        assert _lease_holder(server, task_id) is None
 
-            # Two answers, then the server becomes unreachable, four more, and Pause.
-            page.keyboard.press("2")
-            page.keyboard.press("3")
-            page.route(answers_path, drop)
-            for key in "4561":
-                page.keyboard.press(key)
-            expect(where).to_contain_text("query 7 of 14")
-            page.click("#pause")
-            expect(page.locator("#idle-title")).to_have_text("Paused")
-            expect(idle_text).to_contain_text("6 answers not saved yet")
-            expect(idle_text).not_to_contain_text("are saved")
-            assert _stored_answers(server, task_id) == {}
+        # Resume: the same task, eight open. Three answers, unreachable again, a reload.
+        page.click("#resume")
+        expect(where).to_contain_text("query 1 of 8")
+        page.route(answers_path, drop)
+        for key in "222":
+            page.keyboard.press(key)
+        expect(where).to_contain_text("query 4 of 8")
+        page.reload()
+        expect(page.locator("#idle-title")).to_have_text("Waiting for the server")
+        # (The unloading page's keepalive send may have reached the server; unacknowledged,
+        # the answers stay in the outbox all the same, and sending them again is harmless.)
+        expect(idle_text).to_contain_text("3 answers not saved yet")
 
-            # The server is back: the kept answers arrive, and only then is the task handed
-            # back with the words that say so.
-            page.unroute(answers_path)
-            expect(idle_text).to_have_text(
-                "Your answers are saved and the task is back in the queue.", timeout=40_000
-            )
-            first = dict(zip(queries[:6], [2, 3, 4, 5, 6, 1], strict=True))
-            assert _stored_answers(server, task_id) == first
-            assert _lease_holder(server, task_id) is None
-
-            # Resume: the same task, eight open. Three answers, unreachable again, a reload.
-            page.click("#resume")
-            expect(where).to_contain_text("query 1 of 8")
-            page.route(answers_path, drop)
-            for key in "222":
-                page.keyboard.press(key)
-            expect(where).to_contain_text("query 4 of 8")
-            page.reload()
-            expect(page.locator("#idle-title")).to_have_text("Waiting for the server")
-            # (The unloading page's keepalive send may have reached the server; unacknowledged,
-            # the answers stay in the outbox all the same, and sending them again is harmless.)
-            expect(idle_text).to_contain_text("3 answers not saved yet")
-
-            page.unroute(answers_path)
-            expect(where).to_contain_text("query 1 of 5", timeout=40_000)
-            assert _stored_answers(server, task_id) == first | dict.fromkeys(queries[6:9], 2)
-            with server.session() as session:  # one history row per answer: no doubles
-                assert session.scalar(select(func.count(PixelAnswer.id))) == 9
-            # Nothing is left in the page's outbox once the server has it all.
-            outboxes = "Object.keys(localStorage).filter((k) => k.includes('outbox'))"
-            assert page.evaluate(outboxes) == []
-        finally:
-            browser.close()
+        page.unroute(answers_path)
+        expect(where).to_contain_text("query 1 of 5", timeout=40_000)
+        assert _stored_answers(server, task_id) == first | dict.fromkeys(queries[6:9], 2)
+        with server.session() as session:  # one history row per answer: no doubles
+            assert session.scalar(select(func.count(PixelAnswer.id))) == 9
+        # Nothing is left in the page's outbox once the server has it all.
+        outboxes = "Object.keys(localStorage).filter((k) => k.includes('outbox'))"
+        assert page.evaluate(outboxes) == []
     assert errors == []
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no `chromium` on PATH (apt-get install chromium)")
+@needs_chromium
 def test_answers_kept_past_their_lease_are_sent_when_nobody_took_the_task(
     server: LiveServer,
 ) -> None:
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     with server.session() as session:
         seeded = seed_labelling_mission(session, tasks=2, queries_per_task=4, size=64)
@@ -228,39 +209,30 @@ def test_answers_kept_past_their_lease_are_sent_when_nobody_took_the_task(
     operator = server.token("operator", name="console-operator")
 
     errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/labeling/")
+        # Only annotators label: another role's token is refused at sign-in, by name.
+        page.fill("#token", operator)
+        page.click("#start")
+        expect(page.locator("#login-error")).to_contain_text(
+            "needs an annotator token; that token is an operator's"
         )
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda exc: errors.append(str(exc)))
-            page.goto(f"{server.base_url}/labeling/")
-            # Only annotators label: another role's token is refused at sign-in, by name.
-            page.fill("#token", operator)
-            page.click("#start")
-            expect(page.locator("#login-error")).to_contain_text(
-                "needs an annotator token; that token is an operator's"
+        page.fill("#token", annotator)
+        page.click("#start")
+        expect(page.locator("#where")).to_contain_text("query 1 of 4")
+        page.keyboard.press("2")
+        page.keyboard.press("5")
+        with server.session() as session:  # the lease runs out before they are sent
+            session.execute(
+                update(LabelTask)
+                .where(LabelTask.id == task_id)
+                .values(lease_expires_at=utcnow() - dt.timedelta(seconds=1))
             )
-            page.fill("#token", annotator)
-            page.click("#start")
-            expect(page.locator("#where")).to_contain_text("query 1 of 4")
-            page.keyboard.press("2")
-            page.keyboard.press("5")
-            with server.session() as session:  # the lease runs out before they are sent
-                session.execute(
-                    update(LabelTask)
-                    .where(LabelTask.id == task_id)
-                    .values(lease_expires_at=utcnow() - dt.timedelta(seconds=1))
-                )
-                session.commit()
-            page.click("#pause")
-            expect(page.locator("#idle-text")).to_have_text(
-                "Your answers are saved and the task is back in the queue."
-            )
-        finally:
-            browser.close()
+            session.commit()
+        page.click("#pause")
+        expect(page.locator("#idle-text")).to_have_text(
+            "Your answers are saved and the task is back in the queue."
+        )
     assert errors == []
     assert sorted(_stored_answers(server, task_id).values()) == [2, 5]
     assert _lease_holder(server, task_id) is None
