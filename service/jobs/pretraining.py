@@ -194,20 +194,18 @@ def pretrained_checkpoint(
         partial.replace(cached)  # atomic: a crash never leaves a half-written cache entry
     if transfer is None:
         return cached, None
-    return _for_the_area(settings, profile, env, cached, key, transfer), transfer
+    return _for_the_area(profile, env, cached, transfer), transfer
 
 
 def _for_the_area(
-    settings: Settings,
-    profile: Profile,
-    env: Environment,
-    pretrained: Path,
-    key: str,
-    transfer: HeadTransfer,
+    profile: Profile, env: Environment, pretrained: Path, transfer: HeadTransfer
 ) -> Path:
-    """The pretrained network with a head for the area's classes (cached beside it)."""
-    classes = hashlib.sha256(json.dumps(env.classes, sort_keys=True).encode()).hexdigest()[:12]
-    adapted = pretrained.with_name(f"{pretrained.stem}-area-{classes}.ckpt")
+    """The pretrained network with a head for the area's classes, cached beside it by the
+    area's classes and which dataset class each head row comes from."""
+    made_of = json.dumps([env.classes, sorted(transfer.rows.items())], sort_keys=True)
+    adapted = pretrained.with_name(
+        f"{pretrained.stem}-area-{hashlib.sha256(made_of.encode()).hexdigest()[:12]}.ckpt"
+    )
     if adapted.exists():
         return adapted
     target = initial_model(

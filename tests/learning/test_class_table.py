@@ -165,6 +165,16 @@ def test_pretraining_on_another_taxonomy_gives_the_area_a_new_head(tmp_path: Pat
     again, _ = pretrained_checkpoint(settings, profile, env, "dataset", tmp_path / "street",
                                      progress)
     assert again == checkpoint and again.stat().st_mtime_ns == stamp
+    # Another mapping of the same classes: the same fit, another head.
+    table_at(tmp_path / "street", STREET.replace("area: tree", "area: low vegetation"))
+    remapped, moved = pretrained_checkpoint(
+        settings, profile, env, "dataset", tmp_path / "street", progress
+    )
+    assert moved is not None and moved.rows[3] == 2 and 4 not in moved.rows
+    assert remapped != checkpoint
+    head = load_checkpoint(remapped).state_dict()[HEAD + "weight"]
+    assert torch.equal(head[:, 3], pretrained.state_dict()[HEAD + "weight"][:, 2])
+    assert len([p for p in (tmp_path / "cache").glob("*.ckpt") if "-area-" not in p.name]) == 1
 
 
 def test_labels_outside_the_table_are_named(tmp_path: Path) -> None:
