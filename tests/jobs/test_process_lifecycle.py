@@ -180,8 +180,14 @@ def test_a_killed_worker_is_restarted_by_serve(
         def workers() -> list[int]:
             return [p for p in marked(mark) if p != serve.pid and parent_of(p) == serve.pid]
 
-        wait_for(lambda: len(workers()) == 1, 60, "serve started no worker")
-        (first,) = workers()
+        seen: list[int] = []
+
+        def one_worker() -> bool:
+            seen[:] = workers()  # the pid checked is the pid killed: one look, not two
+            return len(seen) == 1
+
+        wait_for(one_worker, 60, "serve started no worker")
+        (first,) = seen
         os.kill(first, signal.SIGKILL)
         wait_for(lambda: workers() not in ([], [first]), 30, "the worker was not restarted")
         # The new worker really works: it takes a job.
