@@ -1,0 +1,5 @@
+"""``python -m service.cli``: the `ipp` CLI."""
+
+from service.cli import main
+
+main()
