@@ -76,15 +76,23 @@ def _waits(
         else {}
     )
     first_epochs: dict[int, dt.datetime] = {}
-    if job_ids:
+    if jobs:
+        # Only the epochs after the oldest of these jobs was queued, up to the last one's first.
+        oldest = min(j.created_at for j in jobs.values())
         for event in session.scalars(
             select(Event)
-            .where(Event.environment_id == env.id, Event.kind == "job.epoch")
+            .where(
+                Event.environment_id == env.id,
+                Event.kind == "job.epoch",
+                Event.created_at >= oldest,
+            )
             .order_by(Event.id)
         ):
             job_id = event.data.get("job_id")
             if job_id in jobs and job_id not in first_epochs:
                 first_epochs[job_id] = event.created_at
+                if len(first_epochs) == len(jobs):
+                    break
     out = {}
     for evaluation, promoted in evaluations:
         done = labels_done.get(evaluation.mission_id) if evaluation.mission_id else None
