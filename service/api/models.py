@@ -4,15 +4,13 @@ a stored version current again (roll back, or forward), which rebuilds the maps 
 from __future__ import annotations
 
 from fastapi import APIRouter
-from sqlalchemy import select
 
 from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, QUEUE_FULL
 from service.core.lookup import get_environment
-from service.core.models import ModelVersion
-from service.core.schemas import ModelActivationOut, ModelVersionOut, from_row
-from service.jobs.versions import activate_version
+from service.core.schemas import ModelActivationOut, ModelVersionOut
+from service.jobs.versions import activate_version, version_rows
 from service.learning.history import activation_rows
 
 router = APIRouter(tags=["models"], responses=ERROR_RESPONSES)
@@ -22,15 +20,11 @@ router = APIRouter(tags=["models"], responses=ERROR_RESPONSES)
 def list_model_versions(
     env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
 ) -> list[ModelVersionOut]:
-    """The area's model versions, oldest first; `current` marks the one served now."""
+    """The area's model versions, oldest first; `current` marks the one served now, and
+    `promoted_because` says why each became current when it was made (every training's
+    model is promoted, whatever its val mIoU)."""
     env = get_environment(session, env_id)
-    query = (
-        select(ModelVersion).where(ModelVersion.environment_id == env.id).order_by(ModelVersion.id)
-    )
-    return [
-        from_row(ModelVersionOut, v, current=v.id == env.current_model_id)
-        for v in paging.of_query(session, query)
-    ]
+    return paging.of(version_rows(session, env, offset=paging.offset, limit=paging.limit + 1))
 
 
 @router.post(

@@ -328,6 +328,13 @@ class ModelVersionOut(BaseModel):
     width: str
     created_at: dt.datetime
     current: bool = Field(description="whether this is the area's current model")
+    parent_version: int | None = Field(description="the parent's version number")
+    promotion_rule: Literal["pretrained", "newest_labels", "stored"] = Field(
+        description="why it became current when it was made: `pretrained` (the area's "
+        "starting model), `newest_labels` (every training's model is promoted, whatever its "
+        "val mIoU), `stored` (made by no job)"
+    )
+    promoted_because: str = Field(description="the promotion rule in a sentence")
 
 
 class ModelActivationOut(BaseModel):

@@ -9,13 +9,21 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from service.core.db import retry_transaction
 from service.core.errors import Conflict, NotFound, Unprocessable
 from service.core.events import record_event
-from service.core.models import Environment, Evaluation, Job, ModelActivation, ModelVersion
+from service.core.models import (
+    Environment,
+    Evaluation,
+    Job,
+    Mission,
+    ModelActivation,
+    ModelVersion,
+)
 from service.core.queue import enqueue
+from service.core.schemas import ModelVersionOut, from_row
 from service.core.settings import Settings
 from service.learning.data import LabelledImage
 from service.learning.evaluation import EvalResult, evaluate
@@ -68,6 +76,57 @@ def store_model_version(
     session.add(row)
     session.flush()
     return row
+
+
+def promotion(job: Job | None, mission_index: int | None) -> tuple[str, str]:
+    """Why a version became current when it was made, as (rule, sentence). The rule is
+    :func:`evaluate_and_promote`'s: a training's model is always promoted, never gated on
+    its val mIoU, since it is the only model that has seen the newest labels (so a version
+    may be current with a lower val mIoU than its parent)."""
+    if job is None:
+        return "stored", "stored without a job"
+    if job.kind == "pretrain":
+        init = job.payload.get("init", "dataset")
+        made = "pretrained on a labelled dataset" if init == "dataset" else "random init"
+        return "pretrained", f"{made}: the area's starting model"
+    after = f"after mission {mission_index}" if mission_index is not None else "by hand"
+    return "newest_labels", (
+        f"trained {after} on every label so far; a training's model always replaces the "
+        "current one, whatever its val mIoU, as the only one that has seen the newest labels"
+    )
+
+
+def version_rows(
+    session: Session, env: Environment, *, offset: int = 0, limit: int | None = None
+) -> list[ModelVersionOut]:
+    """The area's versions, oldest first, each with its parent's number and why it was
+    promoted."""
+    parent = aliased(ModelVersion)
+    query = (
+        select(ModelVersion, parent.version, Job, Mission.index)
+        .outerjoin(parent, ModelVersion.parent_id == parent.id)
+        .outerjoin(Job, ModelVersion.job_id == Job.id)
+        .outerjoin(Mission, Job.mission_id == Mission.id)
+        .where(ModelVersion.environment_id == env.id)
+        .order_by(ModelVersion.id)
+        .offset(offset)
+    )
+    if limit is not None:
+        query = query.limit(limit)
+    out = []
+    for row, parent_version, job, mission_index in session.execute(query).all():
+        rule, because = promotion(job, mission_index)
+        out.append(
+            from_row(
+                ModelVersionOut,
+                row,
+                current=row.id == env.current_model_id,
+                parent_version=parent_version,
+                promotion_rule=rule,
+                promoted_because=because,
+            )
+        )
+    return out
 
 
 def activate_version(

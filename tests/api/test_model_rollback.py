@@ -341,3 +341,53 @@ def test_the_rebuild_of_an_activation_leaves_a_training_mission_training(
     with db_sessions() as session:
         mission = session.get(Mission, seeded.mission_id)
         assert mission is not None and mission.status == "done"
+
+
+def test_each_version_names_its_parent_and_why_it_was_promoted(
+    client: TestClient, operator: dict[str, str], db_sessions: sessionmaker[Session],
+    settings: Settings, tmp_path: Path,
+) -> None:
+    """The console showed the parent's id, and nothing said why v2 was promoted with a
+    lower val mIoU than v1: the rule (every training's model is promoted) is in the list."""
+    from tests.helpers import TINY_MISSION
+
+    env_id = _area(client, operator)
+    mission = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION,
+                          headers=operator).json()
+
+    def promote(kind: str, payload: dict[str, Any], mission_id: int | None,
+                val_miou: float | None) -> int:
+        with db_sessions() as session:
+            env = session.get(Environment, env_id)
+            assert env is not None
+            job = Job(kind=kind, environment_id=env_id, status="running", payload=payload,
+                      progress={}, result={}, mission_id=mission_id)
+            session.add(job)
+            session.commit()
+            parent_id = env.current_model_id
+            session.expunge_all()
+        checkpoint = tmp_path / f"job{job.id}.ckpt"
+        save_checkpoint(initial_model("tiny", 7, seed=job.id), checkpoint)
+        run = JobRun(settings, settings_profile(settings), db_sessions, job, lambda _p: None)
+        return evaluate_and_promote(
+            run, env, checkpoint, test=[], val_miou=val_miou, parent_id=parent_id,
+            labels=LabelsUsed(), pretrained=kind == "pretrain",
+        ).model_version_id
+
+    ids = [promote("pretrain", {"init": "random"}, None, None),
+           promote("train", {}, mission["id"], 0.5),
+           promote("train", {}, None, 0.3)]  # lower val mIoU than its parent, promoted
+    body = client.get(f"/environments/{env_id}/model-versions", headers=operator).json()
+    assert [v["id"] for v in body] == ids
+    assert [(v["version"], v["parent_version"], v["current"]) for v in body] == [
+        (0, None, False), (1, 0, False), (2, 1, True)]
+    assert [v["promotion_rule"] for v in body] == ["pretrained", "newest_labels",
+                                                  "newest_labels"]
+    assert body[0]["promoted_because"] == "random init: the area's starting model"
+    assert body[1]["promoted_because"].startswith(
+        f"trained after mission {mission['index']} on every label so far")
+    assert body[2]["promoted_because"].startswith("trained by hand")
+    assert "whatever its val mIoU" in body[2]["promoted_because"]
+    page = client.get(f"/environments/{env_id}/model-versions", params={"limit": 1,
+                      "offset": 1}, headers=operator).json()
+    assert [(v["version"], v["parent_version"]) for v in page] == [(1, 0)]

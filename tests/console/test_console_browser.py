@@ -91,6 +91,7 @@ def test_an_operator_watches_a_campaign_and_rolls_back(
     campaign: Background | None = None
     try:
         with chromium_page(errors) as page:
+            page.on("dialog", lambda dialog: dialog.accept())  # Roll back and Cancel ask
             page.goto(f"{server.base_url}/console/")
 
             # 1. sign in (a wrong token is refused and named), then create the area
@@ -483,3 +484,110 @@ def test_every_job_shows_with_its_progress_time_left_and_number(
         row.locator("button.cancel").click()
         expect(page.locator("#status")).to_contain_text("pretraining 1: cancel requested")
     assert errors == []
+
+
+def _stored_versions(server: LiveServer, env_id: int, mission_id: int) -> list[int]:
+    """v0 pretrained (random init), v1 trained after the mission (val 50 %), v2 trained by
+    hand with a lower val mIoU (30 %), current: the rows a pretraining and two trainings
+    leave, with real checkpoints (the server loads the current one)."""
+    from service.perception.registry import initial_model, save_checkpoint
+
+    ids: list[int] = []
+    with server.session() as session:
+        for version, kind, mission, val in ((0, "pretrain", None, None),
+                                             (1, "train", mission_id, 0.5),
+                                             (2, "train", None, 0.3)):
+            job = Job(kind=kind, environment_id=env_id, status="succeeded", mission_id=mission,
+                      payload={"init": "random"} if kind == "pretrain" else {},
+                      progress={}, result={})
+            session.add(job)
+            session.flush()
+            path = server.settings.checkpoints_dir / f"env{env_id}-v{version}.ckpt"
+            save_checkpoint(initial_model("tiny", 7, seed=version), path)
+            row = ModelVersion(environment_id=env_id, version=version, job_id=job.id,
+                               parent_id=ids[-1] if ids else None, checkpoint_path=str(path),
+                               width="tiny", val_miou=val)
+            session.add(row)
+            session.flush()
+            ids.append(row.id)
+        env = session.get(Environment, env_id)
+        assert env is not None
+        env.current_model_id, env.pretrained_model_id = ids[-1], ids[0]
+        session.commit()
+    return ids
+
+
+@needs_chromium
+def test_versions_name_their_parent_and_rule_and_a_rollback_asks_first(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    """The parent column showed an id; Roll back and Cancel acted on one click; nothing said
+    why v2 was promoted with a lower val mIoU than v1, nor that the next training replaces
+    a rolled-back version."""
+    from playwright.sync_api import expect
+
+    from service.core import queue
+
+    operator = server.token("operator", name="console-operator")
+    op = {"Authorization": f"Bearer {operator}"}
+    with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+        env = http.post("/environments", json=TINY_ENV).json()
+        mission = http.post(f"/environments/{env['id']}/missions", json=TINY_MISSION).json()
+        assert http.post(f"/missions/{mission['id']}/abort").status_code == 200
+    ids = _stored_versions(server, env["id"], mission["id"])
+    with server.session() as session:
+        queued = queue.enqueue(session, kind="train", environment_id=env["id"])
+        session.commit()
+        queued_id = queued.id
+    errors: list[str] = []
+    dialogs: list[str] = []
+    answer = {"accept": False}
+
+    def on_dialog(dialog: Any) -> None:
+        dialogs.append(dialog.message)
+        dialog.accept() if answer["accept"] else dialog.dismiss()
+
+    with chromium_page(errors) as page:
+        page.on("dialog", on_dialog)
+        page.goto(f"{server.base_url}/console/")
+        page.fill("#token", operator)
+        page.click("#signin")
+        rows = page.locator("#versions tbody tr")
+        expect(rows).to_have_count(3)
+        expect(page.locator("#versions tbody td.parent")).to_have_text(["v1", "v0", "–"])
+        v2, v1 = (page.locator(f'#versions tr[data-version="{n}"]') for n in (2, 1))
+        expect(v2.locator("td.why")).to_contain_text("trained by hand on every label so far")
+        expect(v2.locator("td.why")).to_contain_text("whatever its val mIoU")
+        expect(v1.locator("td.why")).to_contain_text(
+            f"trained after mission {mission['index']}")
+        expect(page.locator('#versions tr[data-version="0"] td.why')).to_have_text(
+            "random init: the area's starting model")
+        expect(page.locator("#versions-note")).to_be_hidden()
+
+        # Roll back asks first: dismissed, v2 stays; accepted, v1 is current and the page
+        # says that the next training replaces it.
+        v1.locator("button.activate").click()
+        assert "Roll back to v1 (current: v2)?" in dialogs[-1]
+        assert "the next training replaces it" in dialogs[-1]
+        expect(v2).to_have_attribute("data-current", "true")
+        answer["accept"] = True
+        v1.locator("button.activate").click()
+        expect(v1).to_have_attribute("data-current", "true")
+        expect(page.locator("#versions-note")).to_have_text(
+            "v1 is current, not the newest (v2): the next training (after the next mission, "
+            "or Queue training) replaces it with v3, since every training's model is promoted.")
+        _shoot(page, tmp_path, "console-versions-rolled-back.png")
+
+        # Cancel asks first too.
+        answer["accept"] = False
+        queued_row = page.locator(f'#runs tr[data-job-id="{queued_id}"]')
+        queued_row.locator("button.cancel").click()
+        assert dialogs[-1] == f"Cancel training 3 (job {queued_id})? It never runs."
+        expect(queued_row).to_have_attribute("data-status", "queued")
+        answer["accept"] = True
+        queued_row.locator("button.cancel").click()
+        expect(queued_row).to_have_attribute("data-status", "cancelled")
+    assert errors == []
+    with server.session() as session:
+        env_row = session.get(Environment, env["id"])
+        assert env_row is not None and env_row.current_model_id == ids[1]

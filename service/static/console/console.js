@@ -96,6 +96,10 @@ function el(tag, attrs = {}, ...children) {
   return node;
 }
 
+// One row across a table that has nothing to list yet, saying what to do next.
+const emptyRow = (columns, kind, text) =>
+  el("tr", { class: "empty", dataset: { empty: kind } }, el("td", { colspan: String(columns) }, text));
+
 const pct = (v) => (v === null || v === undefined ? "–" : `${(100 * v).toFixed(1)} %`);
 const when = (iso) => (iso ? new Date(iso).toLocaleTimeString() : "–");
 
@@ -468,6 +472,9 @@ $("train-queue").addEventListener("click", async () => {
 
 async function cancelRun(job) {
   const name = `${JOB_NAMES[job.kind]} ${job.number}`;
+  const lost = job.status === "running" ? " It stops at its next step and its work so far is " +
+    "lost." : " It never runs.";
+  if (!window.confirm(`Cancel ${name} (job ${job.id})?${lost}`)) return;
   try {
     const run = await postJson(`/${CANCEL_PATHS[job.kind]}/${job.id}/cancel`);
     // A running job stops at its next step: until then it is running, cancel requested.
@@ -583,14 +590,36 @@ async function refreshVersions() {
   ]);
   state.versions = versions;
   const current = versions.find((v) => v.current);
+  const madeBy = (jobId) => {
+    const job = (state.jobs || []).find((j) => j.id === jobId);
+    return job ? `${JOB_NAMES[job.kind] || job.kind} ${job.number}` : `job ${jobId}`;
+  };
   $("versions").tBodies[0].replaceChildren(...[...versions].reverse().map((v) => {
     const label = current && v.version < current.version ? "Roll back" : "Activate";
     return el("tr", { dataset: { versionId: v.id, version: v.version, current: v.current } },
-      el("td", {}, `v${v.version}`), el("td", {}, v.id), el("td", {}, v.parent_id ?? "–"),
-      el("td", {}, v.job_id ?? "–"), el("td", {}, pct(v.val_miou)), el("td", {}, when(v.created_at)),
+      el("td", { title: `model version id ${v.id}` }, `v${v.version}`),
+      el("td", { class: "parent" }, v.parent_version === null ? "–" : `v${v.parent_version}`),
+      el("td", { title: v.job_id === null ? "" : `job ${v.job_id}` },
+        v.job_id === null ? "–" : madeBy(v.job_id)),
+      el("td", {}, pct(v.val_miou)),
+      el("td", { class: "why", dataset: { rule: v.promotion_rule } }, v.promoted_because),
+      el("td", {}, when(v.created_at)),
       el("td", {}, v.current ? el("span", { class: "badge current" }, "current")
         : el("button", { type: "button", class: "small activate", onclick: () => activate(v) }, label)));
   }));
+  if (!versions.length) {
+    const id = state.env.id;
+    $("versions").tBodies[0].replaceChildren(emptyRow(7, "no-model", "No model yet: Pretrain " +
+      `or upload a model: \`ipp pretrain --env ${id}\` on a labelled dataset (yours, or one ` +
+      `uploaded to POST /environments/${id}/pretraining-images), or \`--init random\`.`));
+  }
+  // Rolled back (or activated) below the newest version: the next training replaces it.
+  const newest = versions.reduce((a, v) => (a && a.version > v.version ? a : v), null);
+  const note = $("versions-note");
+  note.hidden = !(current && newest && current.version < newest.version);
+  note.textContent = note.hidden ? "" : `v${current.version} is current, not the newest ` +
+    `(v${newest.version}): the next training (after the next mission, or Queue training) ` +
+    `replaces it with v${newest.version + 1}, since every training's model is promoted.`;
   $("activations").replaceChildren(...[...activations].reverse().slice(0, 20).map((a) =>
     el("li", { dataset: { reason: a.reason } },
       `${when(a.created_at)}: v${a.version} ${a.reason}` +
@@ -599,10 +628,15 @@ async function refreshVersions() {
 }
 
 async function activate(version) {
+  const current = state.versions.find((v) => v.current);
+  const verb = current && version.version < current.version ? "Roll back to" : "Activate";
+  if (!window.confirm(`${verb} v${version.version}` +
+      (current ? ` (current: v${current.version})` : "") + "? It is served at once and the " +
+      "maps are rebuilt with it; the next training replaces it with a new version.")) return;
   try {
     const a = await postJson(`/environments/${state.env.id}/model-versions/${version.id}/activate`);
     setStatus(`v${a.version} is current (${a.reason} from v${a.previous_version}); ` +
-      `maps are rebuilt by job ${a.job_id}.`);
+      `maps are rebuilt by job ${a.job_id}; the next training replaces it.`);
   } catch (error) {
     setStatus(error.message, true);
   }
