@@ -481,12 +481,13 @@ def test_every_job_shows_with_its_progress_time_left_and_number(
         expect(page.locator("#status")).to_contain_text("Training 1 queued")
         expect(page.locator('#runs tr[data-kind="train"]')).to_contain_text("training 1")
         _shoot(page, tmp_path, "console-jobs.png")
+        page.once("dialog", lambda dialog: dialog.accept())  # Cancel asks first
         row.locator("button.cancel").click()
         expect(page.locator("#status")).to_contain_text("pretraining 1: cancel requested")
     assert errors == []
 
 
-def _stored_versions(server: LiveServer, env_id: int, mission_id: int) -> list[int]:
+def _stored_versions(server: LiveServer, env_id: int, mission_id: int | None) -> list[int]:
     """v0 pretrained (random init), v1 trained after the mission (val 50 %), v2 trained by
     hand with a lower val mIoU (30 %), current: the rows a pretraining and two trainings
     leave, with real checkpoints (the server loads the current one)."""
@@ -591,3 +592,66 @@ def test_versions_name_their_parent_and_rule_and_a_rollback_asks_first(
     with server.session() as session:
         env_row = session.get(Environment, env["id"])
         assert env_row is not None and env_row.current_model_id == ids[1]
+
+
+@needs_chromium
+def test_empty_states_say_what_to_do_next(server: LiveServer, tmp_path: Path) -> None:
+    """A new area showed blank tables and three black maps: each now says what to do next
+    (no model: pretrain or upload one; no missions: start one), until there is something."""
+    from playwright.sync_api import expect
+
+    operator = server.token("operator", name="console-operator")
+    op = {"Authorization": f"Bearer {operator}"}
+    errors: list[str] = []
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/console/")
+        page.fill("#token", operator)
+        page.click("#signin")
+        expect(page.locator('#areas li[data-empty="no-areas"]')).to_contain_text(
+            "No areas yet: create one below")
+        page.fill("#area-name", "empty-field")
+        page.click("#area-create")
+        expect(page.locator("#area-title")).to_contain_text("empty-field")
+        expect(page.locator('#areas li[data-empty]')).to_have_count(0)
+        env_id = int(page.locator("#areas button.area").get_attribute("data-env-id") or 0)
+
+        maps_empty = page.locator("#maps-empty")
+        expect(maps_empty).to_have_attribute("data-empty", "no-model")
+        expect(maps_empty).to_contain_text("No model yet: Pretrain or upload a model")
+        expect(maps_empty).to_contain_text("No frames yet: Start a mission")
+        expect(page.locator(".maps")).to_be_hidden()  # no black squares
+        expect(page.locator("#area-info")).to_contain_text("Pretrain or upload a model")
+        expect(page.locator('#versions tr[data-empty="no-model"]')).to_contain_text(
+            f"No model yet: Pretrain or upload a model: `ipp pretrain --env {env_id}`")
+        expect(page.locator('#runs tr[data-empty="no-jobs"]')).to_contain_text(
+            "No jobs yet: Pretrain or upload a model first")
+        missions_empty = page.locator('#missions tr[data-empty="no-missions"]')
+        expect(missions_empty).to_contain_text("No missions yet: Start a mission")
+        _shoot(page, tmp_path, "console-empty-area.png")
+
+        # With a model, the maps' note is only about frames; its button opens the form.
+        _stored_versions(server, env_id, mission_id=None)
+        page.reload()
+        expect(maps_empty).to_have_attribute("data-empty", "no-frames")
+        expect(maps_empty).not_to_contain_text("No model yet")
+        expect(page.locator('#versions tr[data-empty]')).to_have_count(0)
+        expect(page.locator('#runs tr[data-empty]')).to_have_count(0)
+        expect(page.locator("#mission-details")).not_to_have_attribute("open", "")
+        missions_empty.locator("button.start-first").click()
+        expect(page.locator("#mission-details")).to_have_attribute("open", "")
+        expect(page.locator("#m-budget")).to_be_focused()
+        page.click("#mission-start")
+        expect(page.locator('#missions tbody tr[data-status="flying"]')).to_have_count(1)
+        expect(page.locator("#missions tr[data-empty]")).to_have_count(0)
+        expect(maps_empty).to_be_visible()  # a mission, but still no frame
+
+        # The first frame: the maps show, the note goes.
+        mission_id = page.locator("#missions tbody tr").get_attribute("data-mission-id")
+        with httpx.Client(base_url=server.base_url, headers=op, timeout=60) as http:
+            stored = http.post(f"/missions/{mission_id}/frames",
+                               files={"image": ("f.png", png(), "image/png")},
+                               data={"meta": meta(0)})
+            assert stored.status_code == 201, stored.text
+        expect(page.locator(".maps")).to_be_visible(timeout=15_000)
+        expect(maps_empty).to_be_hidden()
+    assert errors == []

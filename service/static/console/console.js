@@ -97,8 +97,8 @@ function el(tag, attrs = {}, ...children) {
 }
 
 // One row across a table that has nothing to list yet, saying what to do next.
-const emptyRow = (columns, kind, text) =>
-  el("tr", { class: "empty", dataset: { empty: kind } }, el("td", { colspan: String(columns) }, text));
+const emptyRow = (columns, kind, ...content) =>
+  el("tr", { class: "empty", dataset: { empty: kind } }, el("td", { colspan: String(columns) }, ...content));
 
 const pct = (v) => (v === null || v === undefined ? "–" : `${(100 * v).toFixed(1)} %`);
 const when = (iso) => (iso ? new Date(iso).toLocaleTimeString() : "–");
@@ -169,6 +169,10 @@ async function loadAreas() {
       dataset: { envId: env.id },
       onclick: () => selectArea(env.id),
     }, env.name, el("small", {}, ` #${env.id}`)))));
+  if (!state.envs.length) {
+    list.replaceChildren(el("li", { class: "empty", dataset: { empty: "no-areas" } },
+      "No areas yet: create one below (its size in metres and the size of a map cell)."));
+  }
 }
 
 $("area-form").addEventListener("submit", async (event) => {
@@ -206,7 +210,9 @@ async function refreshArea() {
   const env = await getJson(`/environments/${state.env.id}`);
   state.env = env;
   $("area-title").textContent = `${env.name} (#${env.id})`;
-  const model = env.current_model_version === null ? "no model yet" : `model v${env.current_model_version}`;
+  const model = env.current_model_version === null
+    ? "no model yet (Pretrain or upload a model: see Model versions)"
+    : `model v${env.current_model_version}`;
   const m = (v) => Number(v.toFixed(3));
   $("area-info").textContent = `${m(env.width_m)} × ${m(env.height_m)} m, ${env.rows} × ${env.cols} cells ` +
     `of ${m(env.resolution_m)} m, ${env.classes.length} classes; ${model}` +
@@ -245,6 +251,7 @@ async function refreshMaps(force = false) {
         (await api("GET", `/environments/${env.id}/maps/${layer}.png?paths=false`)).blob()),
     ]);
     if (!state.env || state.env.id !== env.id) return;
+    showMapsOrWhatToDo(env);
     ["semantics", "uncertainty", "coverage"].forEach((layer, i) => {
       const figure = document.querySelector(`figure[data-layer="${layer}"]`);
       const img = figure.querySelector("img");
@@ -262,6 +269,22 @@ async function refreshMaps(force = false) {
   } finally {
     state.mapBusy = false;
   }
+}
+
+// Until a frame is stored the maps are one flat colour: say what fills them instead.
+function showMapsOrWhatToDo(env) {
+  const frames = state.missions.reduce((sum, m) => sum + m.frames, 0);
+  const empty = $("maps-empty");
+  document.querySelector(".maps").hidden = frames === 0;
+  empty.hidden = frames > 0;
+  if (frames > 0) return;
+  const noModel = env.current_model_version === null;
+  empty.dataset.empty = noModel ? "no-model" : "no-frames";
+  empty.textContent = (noModel
+    ? "No model yet: Pretrain or upload a model (see Model versions), then start a mission. "
+    : "") + "No frames yet: Start a mission (under Missions) and fly it " +
+    "(`mission-sim fly --mission ID`, or any vehicle on the REST API); the semantic, " +
+    "uncertainty and coverage maps fill in as its frames arrive.";
 }
 
 function drawPath(canvas, env, mission, frames) {
@@ -334,6 +357,18 @@ async function refreshMissions() {
           "Abort"),
       ] : [])));
   }));
+  if (!state.missions.length) {
+    $("missions").tBodies[0].replaceChildren(emptyRow(10, "no-missions", "No missions yet: ",
+      el("button", { type: "button", class: "small start-first", onclick: openMissionForm },
+        "Start a mission"),
+      " (then fly it with `mission-sim fly --mission ID`, or any vehicle on the REST API)."));
+  }
+  showMapsOrWhatToDo(state.env);
+}
+
+function openMissionForm() {
+  $("mission-details").open = true;
+  $("m-budget").focus();
 }
 
 // Why a mission's flight ended: the service's reason, or the error it failed with.
@@ -456,6 +491,12 @@ async function refreshRuns() {
         type: "button", class: "small secondary cancel", onclick: () => cancelRun(job),
       }, "Cancel") : ""));
   }));
+  if (!state.jobs.length) {
+    $("runs").tBodies[0].replaceChildren(emptyRow(7, "no-jobs", "No jobs yet: " +
+      (state.env.current_model_version === null ? "Pretrain or upload a model first " +
+        `(\`ipp pretrain --env ${state.env.id}\`); ` : "") +
+      "a training runs by itself once a mission's labels are in, or now with Queue training."));
+  }
   drawEpochChart();
 }
 
@@ -503,7 +544,8 @@ function drawEpochChart() {
   chart.replaceChildren(svg("line", { x1: L, y1: H - B, x2: W - 6, y2: H - B, class: "axis" }),
     svg("line", { x1: L, y1: 6, x2: L, y2: H - B, class: "axis" }));
   if (!run) {
-    $("epoch-caption").textContent = "val mIoU per epoch (no training run yet)";
+    $("epoch-caption").textContent = "val mIoU per epoch (no training run yet: one runs " +
+      "after each labelled mission)";
     return;
   }
   const points = [...state.epochs.get(run.id)].filter(([, v]) => v !== null).sort((a, b) => a[0] - b[0]);
