@@ -118,15 +118,17 @@ def history(
         raise typer.Exit(2) from None
     finally:
         engine.dispose()
-    table = Table(title=f"Environment {env}: mIoU per mission")
+    table = Table(title=f"Environment {env}: mIoU per mission (pixel counts cumulative)")
+    # Two-line headers and percent with the interval's half-width: 80 columns hold a
+    # rollback row (its date and time) beside the widest scores.
     for column in (
         "mission",
         "model",
-        "waypoint frames",
-        "human px",
-        "pseudo px",
-        "mIoU [95 % CI]",
-        "accuracy",
+        "waypoint\nframes",
+        "human\npx",
+        "pseudo\npx",
+        "mIoU %\n± 95 % CI",
+        "acc.\n%",
     ):
         table.add_column(column, justify="right")
     for r, change in _between(history_rows, changes):
@@ -149,11 +151,13 @@ def history(
             str(r.waypoint_frames),
             str(r.human_pixels),
             str(r.pseudo_pixels),
-            f"{r.miou:.3f}"
+            f"{100 * r.miou:.1f}"
             + (
-                f" [{r.miou_ci_low:.3f}, {r.miou_ci_high:.3f}]" if r.miou_ci_low is not None else ""
+                f" ± {50 * (r.miou_ci_high - r.miou_ci_low):.1f}"
+                if r.miou_ci_low is not None and r.miou_ci_high is not None
+                else ""
             ),
-            f"{r.accuracy:.3f}",
+            f"{100 * r.accuracy:.1f}",
         )
     console.print(table)
     # From each mission's last answer to its model: the wait before the next mission plans

@@ -270,6 +270,7 @@ def test_ipp_history_lists_rollbacks_between_the_missions(
             versions.append(version)
             session.add(Evaluation(environment_id=env.id, mission_id=mission.id,
                                    model_version_id=version.id, miou=0.25 + k / 10,
+                                   miou_ci_low=0.231 + k / 10, miou_ci_high=0.269 + k / 10,
                                    accuracy=0.5, per_class_iou={}, human_pixels=10 * (k + 1),
                                    pseudo_pixels=0, created_at=t0 + dt.timedelta(hours=2 * k)))
             session.add(ModelActivation(environment_id=env.id, model_version_id=version.id,
@@ -281,15 +282,21 @@ def test_ipp_history_lists_rollbacks_between_the_missions(
         session.commit()
         env_id = env.id
     engine.dispose()
-    # evaluation 2 was at t0+2h, the rollback at t0+3h: it is listed after both missions
-    result = CliRunner().invoke(app, ["history", str(env_id)], terminal_width=200)
+    # evaluation 2 was at t0+2h, the rollback at t0+3h: it is listed after both missions;
+    # at 80 columns every cell keeps to one line (the rollback row wrapped), in percent
+    # (0.350 here, 35.0 % in the console) with the interval the API returns.
+    result = CliRunner().invoke(app, ["history", str(env_id)], terminal_width=80)
     assert result.exit_code == 0, result.output
+    assert max(len(line) for line in result.output.splitlines()) <= 80, result.output
     rows = [[cell.strip() for cell in line.split("│")[1:-1]]
             for line in result.output.splitlines() if "│" in line]
     assert [r[:3] for r in rows] == [
         ["1", "v0", "0"], ["2", "v1", "0"], ["rollback", "v1→v0", "by alice"],
     ], result.output
     assert rows[2][3:5] == ["2026-12-16", "15:00 UTC"]
+    assert rows[-2][5:] == ["35.0 ± 1.9", "50.0"], result.output
+    assert "mIoU %" in result.output and "acc." in result.output
+    assert "pixel counts cumulative" in " ".join(result.output.split())
     assert "promoted" not in result.output  # promotions are the mission rows themselves
 
 
