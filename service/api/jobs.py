@@ -15,7 +15,8 @@ from service.core import queue
 from service.core.errors import ERROR_RESPONSES, QUEUE_FULL, NotFound
 from service.core.lookup import get_environment
 from service.core.models import Job
-from service.core.schemas import JobOut, from_row
+from service.core.schemas import EpochOut, JobOut, from_row
+from service.learning.history import epoch_curve
 
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 
@@ -99,6 +100,14 @@ def get_training_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobO
     """Status (queued/running/succeeded/failed/cancelled), attempts, progress (epoch, val
     mIoU), result and error."""
     return job_out(session, _training_run(session, run_id))
+
+
+@router.get("/training-runs/{run_id}/epochs")
+def get_training_run_epochs(run_id: IdPath, session: SessionDep, _who: AnyRole) -> list[EpochOut]:
+    """The run's val mIoU after each epoch so far, epochs from 1 (a retried run: its last
+    attempt's). With validation images, as many as its `progress.epoch + 1` while it runs
+    and its `result.epochs` once it is done (the console's chart and runs table)."""
+    return epoch_curve(session, _training_run(session, run_id))
 
 
 @router.post("/training-runs/{run_id}/cancel")

@@ -282,6 +282,13 @@ class JobOut(BaseModel):
     finished_at: dt.datetime | None
 
 
+class EpochOut(BaseModel):
+    """One validated epoch of a training run."""
+
+    epoch: int = Field(ge=1, description="counted from 1, as the runs table counts them")
+    val_miou: float | None = Field(description="validation mIoU after it, 0..1")
+
+
 class WaitTimes(BaseModel):
     """From a mission's last answer (its last labelling task done) to the model trained on
     it: seconds until its training job was queued, started, finished its first epoch, and

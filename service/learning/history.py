@@ -19,7 +19,7 @@ from service.core.models import (
     ModelVersion,
     Principal,
 )
-from service.core.schemas import HistoryRow, ModelActivationOut, WaitTimes, from_row
+from service.core.schemas import EpochOut, HistoryRow, ModelActivationOut, WaitTimes, from_row
 
 
 def rows(session: Session, env: Environment) -> list[HistoryRow]:
@@ -111,6 +111,31 @@ def _waits(
             promoted_s=since(promoted),
         )
     return out
+
+
+def epoch_curve(session: Session, job: Job) -> list[EpochOut]:
+    """The val mIoU after each epoch of a training run, from its ``job.epoch`` events
+    (epochs from 1). A retried run starts its epochs again: only its last attempt's count."""
+    query = (
+        select(Event)
+        .where(
+            Event.environment_id == job.environment_id,
+            Event.kind == "job.epoch",
+            Event.created_at >= job.created_at,
+        )
+        .order_by(Event.id)
+    )
+    if job.finished_at is not None:
+        query = query.where(Event.created_at <= job.finished_at)
+    curve: dict[int, float | None] = {}
+    for event in session.scalars(query):
+        epoch = event.data.get("epoch")
+        if event.data.get("job_id") != job.id or not isinstance(epoch, int):
+            continue
+        if curve and epoch <= max(curve):
+            curve = {}  # the next attempt, from its first epoch
+        curve[epoch] = event.data.get("val_miou")
+    return [EpochOut(epoch=epoch + 1, val_miou=value) for epoch, value in curve.items()]
 
 
 def _utc(at: dt.datetime) -> dt.datetime:

@@ -50,6 +50,7 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/environments/{env_id}/training-runs"): ANY,
     ("GET", "/environments/{env_id}/jobs"): ANY,
     ("GET", "/training-runs/{run_id}"): ANY,
+    ("GET", "/training-runs/{run_id}/epochs"): ANY,
     ("POST", "/training-runs/{run_id}/cancel"): OP,
     ("POST", "/pretraining-runs/{run_id}/cancel"): OP,
     ("POST", "/labeling/tasks/lease"): ANNOTATOR,

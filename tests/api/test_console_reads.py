@@ -100,3 +100,30 @@ def test_every_job_of_an_area_is_listed_and_numbered_within_its_kind(
     bad = client.get(f"/environments/{env['id']}/jobs", params={"kind": "fly"},
                      headers=operator)
     assert bad.status_code == 422 and "kind" in bad.json()["detail"]
+
+
+def test_a_training_runs_epochs_are_counted_from_1_and_only_its_last_attempts(
+    client: TestClient, operator: dict[str, str], db_session: Session
+) -> None:
+    """The epoch chart drew the epochs the page happened to see, from 0: now the run's own
+    curve, as many points as the runs table's epochs."""
+    from service.core.events import record_job
+
+    env = client.post("/environments", json=TINY_ENV, headers=operator).json()
+    run = queue.enqueue(db_session, kind="train", environment_id=env["id"])
+    run.status = "running"
+    other = queue.enqueue(db_session, kind="rebuild_maps", environment_id=env["id"])
+    for epoch, val in ((0, 0.1), (1, 0.2)):  # attempt 1, then the worker died
+        record_job(db_session, "job.epoch", run, epoch=epoch, epochs=3, val_miou=val)
+    record_job(db_session, "job.epoch", other, epoch=5, epochs=9, val_miou=0.9)
+    for epoch, val in ((0, 0.15), (1, 0.25), (2, 0.3)):  # attempt 2, all three epochs
+        record_job(db_session, "job.epoch", run, epoch=epoch, epochs=3, val_miou=val)
+    db_session.commit()
+
+    got = client.get(f"/training-runs/{run.id}/epochs", headers=operator)
+    assert got.status_code == 200, got.text
+    assert got.json() == [{"epoch": 1, "val_miou": 0.15}, {"epoch": 2, "val_miou": 0.25},
+                          {"epoch": 3, "val_miou": 0.3}]
+    missing = client.get(f"/training-runs/{other.id}/epochs", headers=operator)
+    assert missing.status_code == 404
+    assert missing.json()["detail"] == f"Training run {other.id} does not exist."

@@ -655,3 +655,86 @@ def test_empty_states_say_what_to_do_next(server: LiveServer, tmp_path: Path) ->
         expect(page.locator(".maps")).to_be_visible(timeout=15_000)
         expect(maps_empty).to_be_hidden()
     assert errors == []
+
+
+@needs_chromium
+def test_charts_say_their_units_epochs_from_1_the_baseline_interval_and_each_class(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    """The epoch chart had no y unit, counted epochs from 0 and drew only the epochs the page
+    happened to see; the history had no baseline, no interval and no per-class IoU, and did
+    not say its pixel counts are cumulative."""
+    from playwright.sync_api import expect
+
+    from service.core.events import record_job
+    from service.core.models import Evaluation
+    from tests.seed import new_mission
+
+    operator = server.token("operator", name="console-operator")
+    with httpx.Client(base_url=server.base_url, timeout=60,
+                      headers={"Authorization": f"Bearer {operator}"}) as http:
+        env = http.post("/environments", json=TINY_ENV).json()
+    with server.session() as session:
+        mission = new_mission(session, env["id"], index=1, status="done")
+        mission_id = mission.id
+        session.commit()
+    ids = _stored_versions(server, env["id"], mission_id)
+    with server.session() as session:
+        pre, trained = (session.get(ModelVersion, i) for i in ids[:2])
+        assert pre is not None and trained is not None
+        for version, mission_of, miou, ci, human, per_class in (
+            (pre, None, 0.324, (0.312, 0.336), 0, {"1": 0.5, "2": 0.25, "6": 0.0}),
+            (trained, mission_id, 0.468, (0.456, 0.48), 4960, {"1": 0.7, "2": 0.4, "6": 0.05}),
+        ):
+            session.add(Evaluation(environment_id=env["id"], mission_id=mission_of,
+                                   model_version_id=version.id, job_id=version.job_id,
+                                   miou=miou, miou_ci_low=ci[0], miou_ci_high=ci[1],
+                                   accuracy=0.6, per_class_iou=per_class, human_pixels=human,
+                                   pseudo_pixels=2 * human, test_images=40))
+        # The newest run (training 2, v2's) ran 3 epochs, all before the page was opened.
+        newest = session.get(ModelVersion, ids[2])
+        assert newest is not None
+        run = session.get(Job, newest.job_id)
+        assert run is not None
+        run.result = {"epochs": 3, "best_val_miou": 0.5}
+        for epoch, val in ((0, 0.2), (1, 0.45), (2, 0.5)):
+            record_job(session, "job.epoch", run, epoch=epoch, epochs=9, val_miou=val)
+        session.commit()
+        run_id, run_number = run.id, 2
+    errors: list[str] = []
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/console/")
+        page.fill("#token", operator)
+        page.click("#signin")
+        chart = page.locator("#epoch-chart")
+        expect(chart).to_have_attribute("data-run-id", str(run_id))
+        expect(chart.locator("circle.epoch")).to_have_count(3)  # the row's "3 epochs"
+        expect(page.locator(f'#runs tr[data-job-id="{run_id}"] td.progress')).to_have_text(
+            "3 epochs")
+        expect(chart.locator("text.xtick")).to_have_text(["1", "3"])
+        expect(chart).to_contain_text("val mIoU (%)")
+        expect(chart).to_contain_text("50 %")
+        expect(chart.locator("circle.epoch title").first).to_have_text(
+            "epoch 1: val mIoU 20.0 %")
+        expect(page.locator("#epoch-caption")).to_have_text(
+            f"training {run_number} (succeeded): 3 of 3 epoch(s), best val mIoU 50.0 %")
+
+        history = page.locator("#history-chart")
+        expect(history).to_have_attribute("data-rows", "2")
+        expect(history.locator("line.baseline")).to_have_count(1)
+        expect(history.locator("text.baseline-label")).to_have_text("pretrained 32.4 %")
+        expect(history.locator("path.ci")).to_have_count(2)
+        expect(history.locator("circle.miou title").last).to_contain_text(
+            "mIoU 46.8 % (95 % interval 45.6 % – 48.0 %), 4960 human px")
+        expect(history).to_contain_text("46.8 %")
+        expect(page.locator("figure.chart figcaption").last).to_contain_text(
+            "pixel counts are cumulative")
+        per_class = page.locator("#per-class")
+        expect(per_class.locator("th")).to_have_text(
+            ["mission", "model", "impervious surfaces", "building", "clutter", "mIoU"])
+        expect(per_class.locator("tbody tr").nth(0).locator("td")).to_have_text(
+            ["pretrained", "v0", "50.0 %", "25.0 %", "0.0 %", "32.4 %"])
+        expect(per_class.locator("tbody tr").nth(1).locator("td")).to_have_text(
+            ["1", "v1", "70.0 %", "40.0 %", "5.0 %", "46.8 %"])
+        _shoot(page, tmp_path, "console-charts.png")
+    assert errors == []

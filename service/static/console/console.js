@@ -22,7 +22,7 @@ const state = {
   missions: [],
   runs: [],
   versions: [],
-  epochs: new Map(),  // training run id -> Map(epoch -> val mIoU)
+  curves: new Map(),  // finished training run id -> its epochs [{epoch (from 1), val_miou}]
   lastEventId: null,  // resume the stream from here
   stream: null,       // AbortController of the open event stream
   poller: null,
@@ -197,7 +197,7 @@ $("area-form").addEventListener("submit", async (event) => {
 async function selectArea(envId) {
   stopLive();
   state.env = state.envs.find((e) => e.id === envId) || (await getJson(`/environments/${envId}`));
-  state.epochs = new Map();
+  state.curves = new Map();
   state.lastEventId = null;
   history.replaceState(null, "", `#env=${envId}`);
   $("area").hidden = false;
@@ -432,12 +432,6 @@ $("mission-form").addEventListener("submit", async (event) => {
 
 // ---- training runs and their val-mIoU line ----
 
-function noteEpoch(runId, epoch, valMiou) {
-  if (epoch === undefined || epoch === null) return;
-  if (!state.epochs.has(runId)) state.epochs.set(runId, new Map());
-  state.epochs.get(runId).set(epoch, valMiou);
-}
-
 const JOB_NAMES = { train: "training", pretrain: "pretraining", rebuild_maps: "map rebuild" };
 const CANCEL_PATHS = { train: "training-runs", pretrain: "pretraining-runs" };
 
@@ -474,7 +468,6 @@ async function refreshRuns() {
     setStatus(`${JOB_NAMES[cancelled.kind]} ${cancelled.number}: ${cancelled.status}.`);
     state.cancelling = null;
   }
-  for (const run of state.runs) noteEpoch(run.id, run.progress.epoch, run.progress.val_miou);
   $("runs").tBodies[0].replaceChildren(...[...state.jobs].reverse().slice(0, 12).map((job) => {
     const active = job.status === "queued" || job.status === "running";
     const p = job.progress || {};
@@ -497,7 +490,7 @@ async function refreshRuns() {
         `(\`ipp pretrain --env ${state.env.id}\`); ` : "") +
       "a training runs by itself once a mission's labels are in, or now with Queue training."));
   }
-  drawEpochChart();
+  await refreshEpochs();
 }
 
 $("train-queue").addEventListener("click", async () => {
@@ -536,39 +529,66 @@ function svg(tag, attrs = {}, text) {
   return node;
 }
 
-function drawEpochChart() {
+// The newest training run that has started, with its own epoch curve (the server's, so
+// as many points as its row's epochs whenever the page was opened).
+async function refreshEpochs() {
+  const started = state.runs.filter((r) => r.status !== "queued");
+  const run = started[started.length - 1];
+  let points = [];
+  if (run) {
+    points = state.curves.get(run.id);
+    if (!points) {
+      points = await getJson(`/training-runs/${run.id}/epochs`);
+      if (run.status !== "running") state.curves.set(run.id, points);
+    }
+  }
+  drawEpochChart(run, points);
+}
+
+function drawEpochChart(run, curve) {
   const chart = $("epoch-chart");
-  const [W, H, L, B] = [360, 180, 36, 22];
-  const withEpochs = state.runs.filter((r) => state.epochs.has(r.id));
-  const run = withEpochs[withEpochs.length - 1];
-  chart.replaceChildren(svg("line", { x1: L, y1: H - B, x2: W - 6, y2: H - B, class: "axis" }),
-    svg("line", { x1: L, y1: 6, x2: L, y2: H - B, class: "axis" }));
+  const [W, H, L, B] = [360, 180, 48, 32];
+  chart.replaceChildren(svg("line", { x1: L, y1: H - B, x2: W - 10, y2: H - B, class: "axis" }),
+    svg("line", { x1: L, y1: 6, x2: L, y2: H - B, class: "axis" }),
+    svg("text", { x: 12, y: (H - B) / 2, class: "tick", "text-anchor": "middle",
+      transform: `rotate(-90 12 ${(H - B) / 2})` }, "val mIoU (%)"),
+    svg("text", { x: (L + W) / 2, y: H - 4, class: "tick", "text-anchor": "middle" }, "epoch"));
+  delete chart.dataset.runId;
+  chart.dataset.epochs = "0";
   if (!run) {
     $("epoch-caption").textContent = "val mIoU per epoch (no training run yet: one runs " +
       "after each labelled mission)";
     return;
   }
-  const points = [...state.epochs.get(run.id)].filter(([, v]) => v !== null).sort((a, b) => a[0] - b[0]);
-  const maxEpoch = Math.max(run.progress.max_epochs || 0, ...points.map(([e]) => e), 1);
-  const top = Math.max(0.1, ...points.map(([, v]) => v));
-  const x = (e) => L + (e / maxEpoch) * (W - L - 10);
+  const points = curve.filter((p) => p.val_miou !== null);
+  const last = curve.length ? curve[curve.length - 1].epoch : 0;
+  // A running run's axis reaches its most epochs; a finished one's the epochs it ran.
+  const maxEpoch = Math.max(1, last, run.status === "running" ? run.progress.max_epochs || 0
+    : (run.result && run.result.epochs) || 0);
+  const top = Math.max(0.1, Math.ceil(10 * Math.max(0, ...points.map((p) => p.val_miou))) / 10);
+  const x = (e) => L + (maxEpoch === 1 ? 0.5 : (e - 1) / (maxEpoch - 1)) * (W - L - 16);
   const y = (v) => H - B - (v / top) * (H - B - 10);
   for (const frac of [0, 0.5, 1]) {
     chart.append(svg("text", { x: L - 4, y: y(top * frac) + 4, class: "tick", "text-anchor": "end" },
-      `${(100 * top * frac).toFixed(0)}`));
+      `${(100 * top * frac).toFixed(0)} %`));
   }
-  chart.append(svg("text", { x: W - 6, y: H - 6, class: "tick", "text-anchor": "end" }, `epoch ${maxEpoch}`));
+  for (const e of new Set([1, maxEpoch])) {
+    chart.append(svg("text", { x: x(e), y: H - B + 13, class: "tick xtick", "text-anchor": "middle" },
+      String(e)));
+  }
   chart.append(svg("polyline", {
-    class: "line", points: points.map(([e, v]) => `${x(e)},${y(v)}`).join(" "),
+    class: "line", points: points.map((p) => `${x(p.epoch)},${y(p.val_miou)}`).join(" "),
   }));
-  for (const [e, v] of points) {
-    chart.append(svg("circle", { cx: x(e), cy: y(v), r: 3, class: "dot epoch" }));
+  for (const p of points) {
+    const dot = svg("circle", { cx: x(p.epoch), cy: y(p.val_miou), r: 3, class: "dot epoch" });
+    dot.append(svg("title", {}, `epoch ${p.epoch}: val mIoU ${pct(p.val_miou)}`));
+    chart.append(dot);
   }
-  const best = points.length ? Math.max(...points.map(([, v]) => v)) : null;
-  $("epoch-caption").textContent = `training ${run.number} (${run.status}): ${points.length} epoch(s), ` +
-    `best val mIoU ${pct(best)}`;
+  const best = points.length ? Math.max(...points.map((p) => p.val_miou)) : null;
+  $("epoch-caption").textContent = `training ${run.number} (${run.status}): ${curve.length} of ` +
+    `${maxEpoch} epoch(s), best val mIoU ${pct(best)}`;
   chart.dataset.runId = run.id;
-  chart.dataset.epochs = points.length;
+  chart.dataset.epochs = curve.length;
 }
 
 // ---- the mIoU history per mission ----
@@ -576,11 +596,12 @@ function drawEpochChart() {
 async function refreshHistory() {
   const rows = await getJson(`/environments/${state.env.id}/history?limit=${PAGE}`);
   const chart = $("history-chart");
-  const [W, H, L, R, B] = [720, 220, 40, 60, 34];
+  const [W, H, L, R, B] = [720, 220, 48, 76, 34];
   chart.replaceChildren(svg("line", { x1: L, y1: H - B, x2: W - R, y2: H - B, class: "axis" }),
     svg("line", { x1: L, y1: 8, x2: L, y2: H - B, class: "axis" }),
     svg("line", { x1: W - R, y1: 8, x2: W - R, y2: H - B, class: "axis" }));
   chart.dataset.rows = rows.length;
+  drawPerClass(rows);
   if (!rows.length) {
     chart.append(svg("text", { x: W / 2, y: H / 2, class: "tick", "text-anchor": "middle" },
       "no evaluations yet: fly a mission and label it"));
@@ -588,10 +609,18 @@ async function refreshHistory() {
   }
   const slot = (W - L - R) / rows.length;
   const topPx = Math.max(1, ...rows.map((r) => Math.max(r.human_pixels, r.pseudo_pixels)));
-  const topMiou = Math.max(0.1, ...rows.map((r) => r.miou));
+  const topMiou = Math.max(0.1, ...rows.map((r) => Math.max(r.miou, r.miou_ci_high ?? 0)));
   const yPx = (v) => H - B - (v / topPx) * (H - B - 14);
   const yMiou = (v) => H - B - (v / topMiou) * (H - B - 14);
   const cx = (i) => L + slot * (i + 0.5);
+  // The pretrained model's score, across the chart: what each mission's labels add to it.
+  const baseline = rows.find((r) => r.mission_index === null);
+  if (baseline) {
+    chart.append(svg("line", { x1: L, x2: W - R, y1: yMiou(baseline.miou), y2: yMiou(baseline.miou),
+      class: "baseline" }),
+    svg("text", { x: W - R - 4, y: yMiou(baseline.miou) - 4, class: "tick baseline-label",
+      "text-anchor": "end" }, `pretrained ${pct(baseline.miou)}`));
+  }
   rows.forEach((r, i) => {
     const bw = Math.min(18, slot / 3);
     chart.append(svg("rect", { x: cx(i) - bw - 1, y: yPx(r.human_pixels), width: bw,
@@ -604,16 +633,26 @@ async function refreshHistory() {
   });
   chart.append(svg("polyline", { class: "line", points: rows.map((r, i) => `${cx(i)},${yMiou(r.miou)}`).join(" ") }));
   rows.forEach((r, i) => {
+    // The bootstrap 95 % interval over the test images, where the service has one.
+    if (r.miou_ci_low !== null && r.miou_ci_high !== null) {
+      const [lo, hi] = [yMiou(r.miou_ci_low), yMiou(r.miou_ci_high)];
+      chart.append(svg("path", { class: "ci", d: `M${cx(i) - 4},${lo}H${cx(i) + 4}M${cx(i)},${lo}` +
+        `V${hi}M${cx(i) - 4},${hi}H${cx(i) + 4}` }));
+    }
+  });
+  rows.forEach((r, i) => {
     const dot = svg("circle", { cx: cx(i), cy: yMiou(r.miou), r: 4, class: "dot miou" });
     // The wait from the mission's last answer to this model (what delays the next mission).
     const w = r.wait;
     const wait = w && w.promoted_s !== null ? `; ${w.promoted_s.toFixed(0)} s from its last answer ` +
       `to this model (job started ${w.started_s?.toFixed(1) ?? "–"} s, first epoch ` +
       `${w.first_epoch_s?.toFixed(1) ?? "–"} s)` : "";
-    dot.append(svg("title", {}, `mission ${r.mission_index ?? "–"}, v${r.model_version}: mIoU ${pct(r.miou)}, ` +
-      `${r.human_pixels} human px, ${r.pseudo_pixels} pseudo px` + wait));
-    chart.append(dot, svg("text", { x: cx(i), y: yMiou(r.miou) - 8, class: "tick", "text-anchor": "middle" },
-      (100 * r.miou).toFixed(1)));
+    const ci = r.miou_ci_low !== null && r.miou_ci_high !== null
+      ? ` (95 % interval ${pct(r.miou_ci_low)} – ${pct(r.miou_ci_high)})` : "";
+    dot.append(svg("title", {}, `mission ${r.mission_index ?? "–"}, v${r.model_version}: mIoU ` +
+      `${pct(r.miou)}${ci}, ${r.human_pixels} human px, ${r.pseudo_pixels} pseudo px so far` + wait));
+    chart.append(dot, svg("text", { x: cx(i) + 6, y: yMiou(r.miou) - 6, class: "tick" },
+      pct(r.miou)));
   });
   for (const frac of [0, 0.5, 1]) {
     chart.append(svg("text", { x: L - 4, y: yMiou(topMiou * frac) + 4, class: "tick", "text-anchor": "end" },
@@ -621,6 +660,21 @@ async function refreshHistory() {
     svg("text", { x: W - R + 4, y: yPx(topPx * frac) + 4, class: "tick" },
       `${Math.round(topPx * frac)} px`));
   }
+}
+
+// Each evaluation's IoU per class, in percent (the classes the test images score).
+function drawPerClass(rows) {
+  const table = $("per-class");
+  table.hidden = $("per-class-title").hidden = !rows.length;
+  const ids = [...new Set(rows.flatMap((r) => Object.keys(r.per_class_iou)))]
+    .sort((a, b) => Number(a) - Number(b));
+  const name = (id) => (state.env.classes.find((c) => String(c.id) === id) || { name: `class ${id}` }).name;
+  table.tHead.replaceChildren(el("tr", {}, el("th", {}, "mission"), el("th", {}, "model"),
+    ...ids.map((id) => el("th", { dataset: { classId: id } }, name(id))), el("th", {}, "mIoU")));
+  table.tBodies[0].replaceChildren(...rows.map((r) => el("tr", {},
+    el("td", {}, r.mission_index === null ? "pretrained" : r.mission_index),
+    el("td", {}, `v${r.model_version}`),
+    ...ids.map((id) => el("td", {}, pct(r.per_class_iou[id]))), el("td", {}, pct(r.miou)))));
 }
 
 // ---- model versions and rollback ----
@@ -720,9 +774,6 @@ const REFRESHERS = {
 };
 
 function onEvent(kind, event) {
-  if (kind === "job.epoch" && event.data) {
-    noteEpoch(event.data.job_id, event.data.epoch, event.data.val_miou);
-  }
   for (const name of REFRESH_ON[kind] || []) schedule(name, REFRESHERS[name], name === "maps" ? 300 : 150);
 }
 
