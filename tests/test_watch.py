@@ -140,7 +140,58 @@ def test_a_dropped_stream_is_resumed_without_a_loss_or_a_repeat(tmp_path: Path) 
     assert [re.search(r": epoch (\d+/7),", line).group(1) for line in epochs  # type: ignore[union-attr]
             ] == [f"{i + 1}/7" for i in range(7)]
     assert drops[0].drops >= 3  # every 2 events the connection went, and came back
-    assert sum("connection lost" in line for line in printed) >= 3
+    lost = [line for line in printed if "connection lost" in line]
+    assert len(lost) >= 3
+    assert sum("connection back after" in line for line in printed) == len(lost)
+
+
+def test_an_outage_is_said_once_with_its_time_not_at_every_retry(
+    monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """"connection lost" was printed at every retry (every 5 s), without a time."""
+    import service.watch
+    from tests.live_server import free_port
+
+    monkeypatch.setattr(service.watch, "RECONNECT_S", (0.01,))
+    out = io.StringIO()
+    watcher = Watcher(url=f"http://127.0.0.1:{free_port()}", token="t", environment_id=1,
+                      console=Console(file=out, width=200))
+    try:
+        with pytest.raises(service.watch.WatchError, match="gave up after 5 reconnections"):
+            watcher.follow(max_reconnects=5)
+    finally:
+        watcher.close()
+    (said,) = [line for line in out.getvalue().splitlines() if line.strip()]
+    assert re.match(r"^\d\d:\d\d:\d\d  connection lost \(ConnectError: .*\); reconnecting, "
+                    r"from event 0 on$", said), said
+
+
+def test_watch_names_versions_by_number_from_the_area(server: LiveServer) -> None:
+    """An event before --after promoted the version: its number comes from the area's list."""
+    from service.core.models import Environment, ModelVersion
+
+    with server.session() as session:
+        env = Environment(name="a", width_m=10.0, height_m=10.0, resolution_m=1.0,
+                          classes=[{"id": 0, "name": "void", "color": [0, 0, 0]}])
+        session.add(env)
+        session.flush()
+        version = ModelVersion(environment_id=env.id, version=3, checkpoint_path="x",
+                               width="tiny")
+        session.add(version)
+        session.flush()
+        record_event(session, kind="maps.rebuilt", environment_id=env.id, job_id=2,
+                     model_version_id=version.id)
+        session.commit()
+        env_id, version_id = env.id, version.id
+    assert version_id != 3
+    out = io.StringIO()
+    watcher = Watcher(url=server.base_url, token=server.token("operator"),
+                      environment_id=env_id, console=Console(file=out, width=200))
+    try:
+        assert watcher.once() == 1
+    finally:
+        watcher.close()
+    assert out.getvalue().rstrip().endswith("maps rebuilt with v3 (job 2)"), out.getvalue()
 
 
 def test_ctrl_c_exits_with_130(server: LiveServer) -> None:
@@ -170,13 +221,29 @@ def test_ctrl_c_exits_with_130(server: LiveServer) -> None:
      "no next waypoint (2.0 s left)"),
     ("job.failed", {"job_id": 2, "job_kind": "train", "error": "ValueError: no labels"},
      "job 2 (train) failed: ValueError: no labels"),
-    ("model.promoted", {"model_version_id": 9, "version": 2, "val_miou": 0.41234},
-     "model version 2 (id 9) is current, val mIoU 0.412"),
+    ("model.promoted", {"model_version_id": 9, "version": 2, "val_miou": 0.41234, "job_id": 5},
+     "v2 is current (promoted by job 5), val mIoU 41.2 %"),
+    # versions by number (v3), not "model 4" (its id); a sentence, not JSON
+    ("model.activated", {"model_version_id": 4, "version": 1, "previous_model_version_id": 9,
+                         "reason": "rollback", "job_id": 7},
+     "v1 is current: rolled back from v2 by an operator; the maps are rebuilt with it (job 7)"),
+    ("model.activated", {"model_version_id": 9, "version": 2, "previous_model_version_id": 4,
+                         "reason": "activate", "job_id": 8},
+     "v2 is current: activated; was v1 by an operator; the maps are rebuilt with it (job 8)"),
+    ("maps.rebuilt", {"job_id": 7, "model_version_id": 4}, "maps rebuilt with v1 (job 7)"),
+    ("maps.rebuilt", {"job_id": 7, "model_version_id": 99},
+     "maps rebuilt with model version id 99 (job 7)"),  # not the area's: said as an id
+    ("frame.fused", {"mission_id": 1, "frame_ids": [4], "map_version": 9},
+     "frame 4 fused with v2"),
+    # pretraining's epochs with their total, beside its steps
+    ("job.epoch", {"job_id": 3, "job_kind": "pretrain", "epoch": 2, "epochs": 45, "step": 30,
+                   "max_steps": 450, "val_miou": 0.25}, "job 3: step 30/450 (epoch 3/45), "
+     "val mIoU 25.0 %"),
     ("labeling.progress", {"mission_id": 1, "answered": 3, "total": 10, "tasks": 2,
                            "tasks_done": 0}, "3/10 queries answered, 0/2 tasks done"),
 ])
 def test_summaries(kind: str, data: dict[str, Any], needle: str) -> None:
-    assert summary({"kind": kind, "data": data}).endswith(needle)
+    assert summary({"kind": kind, "data": data}, {4: 1, 9: 2}).endswith(needle)
 
 
 def test_the_watch_line_has_the_local_time() -> None:

@@ -18,7 +18,7 @@ from typing import Annotated
 import httpx
 import typer
 
-from service.cli.base import _settings, app, console
+from service.cli.base import _settings, app, console, open_database
 from service.cli.tokens import token_app
 from service.core.settings import TrainingBudget
 
@@ -150,7 +150,9 @@ def worker_command(
     from service.jobs.worker import Worker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    worker = Worker(_settings())
+    settings = _settings()
+    open_database(settings).dispose()  # a wrong IPP_DATA_DIR: one line, not a traceback
+    worker = Worker(settings)
     signal.signal(signal.SIGTERM, worker.stop)
     signal.signal(signal.SIGINT, worker.stop)
     ran = worker.run(max_jobs=max_jobs, idle_exit_s=idle_exit)

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 from rich.table import Table
 
-from service.cli.base import _settings, app, console
+from service.cli.base import _settings, app, console, open_database
 from service.core.errors import AppError
 from service.core.settings import Settings
 
@@ -31,7 +31,7 @@ def pretrain(
 ) -> None:
     """Store model version 0 of an area: pretrained on a labelled dataset, or random init."""
     from service.core import queue
-    from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
+    from service.core.db import make_sessionmaker, unit_of_work
     from service.jobs.pretraining import INITS, uploaded_dataset_dir
     from service.jobs.worker import Worker
     from service.learning.datasets import DatasetError, dataset_files, read_class_table
@@ -50,7 +50,7 @@ def pretrain(
             console.print(f"[red]{exc}[/red]")
             raise typer.Exit(2) from None
         payload["dataset"] = str(folder)
-    engine = engine_from_settings(settings)
+    engine = open_database(settings)
     with unit_of_work(make_sessionmaker(engine)) as session:
         job = queue.enqueue(session, kind="pretrain", environment_id=env, payload=payload)
         job_id = job.id
@@ -102,12 +102,12 @@ def history(
     plot: Annotated[Path | None, typer.Option(help="Write an mIoU plot (PNG) here")] = None,
 ) -> None:
     """The per-mission mIoU history of an area as a table (and a plot)."""
-    from service.core.db import engine_from_settings, make_sessionmaker
+    from service.core.db import make_sessionmaker
     from service.core.lookup import get_environment
     from service.learning.history import activation_rows, rows
 
     settings = _settings()
-    engine = engine_from_settings(settings)
+    engine = open_database(settings)
     try:
         with make_sessionmaker(engine)() as session:
             history_rows = rows(session, get_environment(session, env))

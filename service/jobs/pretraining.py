@@ -120,6 +120,8 @@ def _fit_dataset(
     started = time.monotonic()
     max_steps = config.max_steps
 
+    max_epochs = math.ceil(max_steps / batches_per_epoch)
+
     def report(at: int, val_miou: float | None) -> None:
         step = at if every else (at + 1) * batches_per_epoch
         progress(
@@ -127,7 +129,9 @@ def _fit_dataset(
                 "stage": "pretraining",
                 "step": step,
                 "max_steps": max_steps,
-                "epoch": step // batches_per_epoch,
+                # the epoch of its last step, from 0 (step 450 of 450 is in the last one)
+                "epoch": max(step - 1, 0) // batches_per_epoch,
+                "max_epochs": max_epochs,
                 "val_miou": val_miou,
                 "elapsed_s": round(time.monotonic() - started, 2),
             }

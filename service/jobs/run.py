@@ -65,6 +65,8 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
                         epoch=epoch,
                         epochs=values.get("max_epochs"),
                         val_miou=values.get("val_miou"),
+                        # pretraining counts steps: its epochs with their total and the step
+                        **{k: values[k] for k in ("step", "max_steps") if k in values},
                     )
             if new_epoch and isinstance(epoch, int):
                 epochs_told.add(epoch)

@@ -424,3 +424,14 @@ def test_pretraining_makes_version_zero_where_the_area_has_test_images(
         assert done.result["model_version"] == 0 and done.result["test_miou"] is not None
         env = session.get(Environment, seeded.env_id)
         assert env is not None and env.current_model_id == done.result["model_version_id"]
+        # Its epochs with their total, beside its steps (`ipp watch`: "step 20/20 (epoch
+        # 5/5)"); the last step is in the last epoch, not one past it.
+        epochs = [e.data for e in events_after(session, 0, seeded.env_id, 1000).events
+                  if e.kind == "job.epoch"]
+    if init == "dataset":
+        assert epochs
+        for told in epochs:
+            assert told["epochs"] >= 1 and 0 <= told["epoch"] < told["epochs"], told
+            assert 0 < told["step"] <= told["max_steps"], told
+        assert epochs[-1]["epoch"] == epochs[-1]["epochs"] - 1 or (
+            epochs[-1]["step"] < epochs[-1]["max_steps"])
