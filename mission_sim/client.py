@@ -209,6 +209,10 @@ class GroundStation:
             f"/environments/{env_id}/evaluation-images", image_png, labels_png, {"split": split}
         )
 
+    def put_pretraining_classes(self, env_id: int, table: JSONObject) -> JSONObject:
+        """The pretraining dataset's own class table (``classes.yaml``), before its images."""
+        return self._json("PUT", f"/environments/{env_id}/pretraining-classes", json=table)
+
     def upload_pretraining_image(
         self,
         env_id: int,

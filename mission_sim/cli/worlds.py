@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.table import Table
 
 from mission_sim.cli.common import Style, app, console, reports_errors
-from mission_sim.dataset import world_crops, write_dataset
+from mission_sim.dataset import oblique_crops, world_crops, write_dataset
 from mission_sim.world import CLASS_NAMES, generate_world, save_world
+from mission_sim.world.oblique import street_class_table
+
+View = Literal["nadir", "oblique"]
 
 
 @app.command()
@@ -49,13 +52,22 @@ def dataset(
     crop_px: Annotated[int, typer.Option("--crop-px", help="Image side in pixels.")] = 160,
     train: Annotated[int, typer.Option("--train", min=1, help="Training images.")] = 256,
     val: Annotated[int, typer.Option("--val", min=1, help="Validation images.")] = 16,
+    view: Annotated[
+        View,
+        typer.Option(
+            "--view",
+            help="nadir: crops in the area's classes; oblique: tilted views with a horizon, "
+            "in a street taxonomy of their own (classes.yaml; the area's head is re-initialised).",
+        ),
+    ] = "nadir",
 ) -> None:
-    """Write a labelled pretraining dataset of random crops of a synthetic world
-    (train|val/images|labels/NAME.png), for `ipp pretrain --dataset`."""
+    """Write a labelled pretraining dataset of a synthetic world (train|val/images|labels/
+    NAME.png, and classes.yaml for oblique views), for `ipp pretrain --dataset`."""
     if crop_px > size:
         raise typer.BadParameter(f"--crop-px {crop_px} is larger than the world (--size {size})")
-    with console.status(f"Cutting {train}+{val} crops of a {size}x{size} {style} world..."):
-        crops = world_crops(
+    oblique = view == "oblique"
+    with console.status(f"Cutting {train}+{val} {view} views of a {size}x{size} {style} world..."):
+        crops = (oblique_crops if oblique else world_crops)(
             style=style,
             size=size,
             seed=seed,
@@ -64,5 +76,5 @@ def dataset(
             train=train,
             val=val,
         )
-        written = write_dataset(crops, out)
+        written = write_dataset(crops, out, street_class_table() if oblique else None)
     console.print(f"{written} labelled images of {crop_px}x{crop_px} px written to {out}.")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -103,14 +104,16 @@ class LabelledUpload:
     labels_png: bytes
     runtime: Runtime
 
-    def checked(self, *, name: str) -> LabelledImage:
-        """The pair decoded and checked against the area's classes: 422 naming ``name``."""
+    def checked(self, *, name: str, class_ids: Collection[int] | None = None) -> LabelledImage:
+        """The pair decoded and checked against the area's classes (or ``class_ids``): 422
+        naming ``name``."""
         return labelled_pair(
             self.env,
             self.image_png,
             self.labels_png,
             name=name,
             max_pixels=self.runtime.settings.max_image_pixels,
+            class_ids=class_ids,
         )
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Annotated, Literal
 
+import yaml
 from fastapi import APIRouter, Form
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
 from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
@@ -22,10 +24,18 @@ from service.core.errors import (
 )
 from service.core.images import sha256
 from service.core.lookup import get_environment
-from service.core.models import Job
+from service.core.models import Environment, Job
 from service.core.schemas import JobOut
 from service.jobs.pretraining import uploaded_dataset_dir
-from service.learning.datasets import DatasetError, dataset_files
+from service.learning.datasets import (
+    CLASS_TABLE_NAMES,
+    ClassTable,
+    DatasetError,
+    dataset_files,
+    parse_class_table,
+    read_class_table,
+)
+from service.learning.transfer import map_classes
 
 router = APIRouter(tags=["pretraining"], responses=ERROR_RESPONSES)
 
@@ -39,6 +49,33 @@ class PretrainingImageOut(BaseModel):
     width_px: int
     height_px: int
     sha256: str
+
+
+class PretrainingClassIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: int = Field(ge=0, le=255, description="the id its label pixels hold")
+    name: str = Field(min_length=1, max_length=100)
+    area: str | None = Field(
+        default=None,
+        description="the area class it is, by name; absent: the area class of the same name, "
+        "if any; null: none (its head row is not used)",
+    )
+
+
+class PretrainingClasses(BaseModel):
+    """A pretraining dataset's own taxonomy (the `classes.yaml` of `ipp pretrain --dataset`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    void: int | None = Field(default=None, ge=0, le=255, description="id of unlabelled pixels")
+    classes: list[PretrainingClassIn] = Field(min_length=1, max_length=256)
+
+
+class PretrainingClassesOut(PretrainingClasses):
+    mapped: dict[str, str]  # area class -> dataset class whose head row it takes
+    reinitialised: list[str]  # area classes with a fresh head row
+    unused: list[str]  # dataset classes no area class takes
 
 
 class PretrainingRunCreate(BaseModel):
@@ -57,8 +94,10 @@ def upload_pretraining_image(
     stem = name.removesuffix(".png") if name is not None else sha256(image_png)[:16]
     if not _NAME.match(stem):
         raise Unprocessable(f"name {name!r} is not a plain file name (letters, digits, _ . -)")
-    pair = upload.checked(name=stem)
-    folder = uploaded_dataset_dir(upload.runtime.settings, env.id) / split
+    root = uploaded_dataset_dir(upload.runtime.settings, env.id)
+    table = _stored_table(root)
+    pair = upload.checked(name=stem, class_ids=table.label_ids if table else None)
+    folder = root / split
     targets = [folder / kind / f"{stem}.png" for kind in ("images", "labels")]
     if targets[0].exists():
         raise Conflict(f"pretraining image {stem!r} exists already in split {split!r}.")
@@ -75,6 +114,77 @@ def upload_pretraining_image(
         height_px=pair.size[0],
         sha256=sha256(image_png),
     )
+
+
+def _stored_table(root: Path) -> ClassTable | None:
+    try:
+        return read_class_table(root)
+    except DatasetError as exc:  # written by this service, so only a hand edit gets here
+        raise Conflict(f"the area's stored pretraining class table is unreadable: {exc}") from exc
+
+
+def _classes_out(table: ClassTable, env: Environment) -> PretrainingClassesOut:
+    transfer = map_classes(table, env.classes, env.void_id)
+    return PretrainingClassesOut.model_validate({**table.as_mapping(), **transfer.as_json()})
+
+
+@router.put("/environments/{env_id}/pretraining-classes")
+def put_pretraining_classes(
+    env_id: IdPath,
+    spec: PretrainingClasses,
+    session: SessionDep,
+    runtime: RuntimeDep,
+    _who: Operator,
+) -> PretrainingClassesOut:
+    """The taxonomy of the area's pretraining dataset, where its labels hold classes of their
+    own (as Cityscapes' for Potsdam): images uploaded after it are checked against these ids,
+    and pretraining re-initialises the head rows of the area classes no dataset class maps
+    to. Put it before the first image; the same table again is harmless, another one is a
+    409 once images are stored."""
+    env = get_environment(session, env_id)
+    root = uploaded_dataset_dir(runtime.settings, env.id)
+    try:
+        table = parse_class_table(spec.model_dump(exclude_unset=True), Path("the class table"))
+        out = _classes_out(table, env)  # a class naming an area class the area lacks: 422
+    except DatasetError as exc:
+        raise Unprocessable(str(exc)) from exc
+    stored = _stored_table(root)
+    if stored is not None and stored.as_mapping() == table.as_mapping():
+        return out
+    images = sum(1 for _ in root.glob("*/images/*.png"))
+    if images:
+        held = "another class table" if stored else "the area's class ids"
+        raise Conflict(
+            f"environment {env.id} holds {images} pretraining image{'s' * (images != 1)} "
+            f"labelled with {held}; "
+            "the class table cannot change under them (use a new area)"
+        )
+    root.mkdir(parents=True, exist_ok=True)
+    for other in CLASS_TABLE_NAMES:
+        (root / other).unlink(missing_ok=True)
+    partial = root / "classes.yaml.partial"
+    partial.write_text(yaml.safe_dump(table.as_mapping(), sort_keys=False))
+    partial.replace(root / "classes.yaml")
+    return out
+
+
+@router.get("/environments/{env_id}/pretraining-classes")
+def get_pretraining_classes(
+    env_id: IdPath, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+) -> PretrainingClassesOut:
+    """The pretraining dataset's class table and the head rows it maps; 404 where the
+    dataset's labels are the area's own ids."""
+    env = get_environment(session, env_id)
+    table = _stored_table(uploaded_dataset_dir(runtime.settings, env.id))
+    if table is None:
+        raise NotFound(
+            f"environment {env.id} has no pretraining class table: its pretraining labels "
+            "hold the area's class ids"
+        )
+    try:
+        return _classes_out(table, env)
+    except DatasetError as exc:
+        raise Unprocessable(str(exc)) from exc
 
 
 @router.post("/environments/{env_id}/pretraining-runs", status_code=201, responses=QUEUE_FULL)

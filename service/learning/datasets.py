@@ -49,6 +49,7 @@ __all__ = [
     "LabelledDataset",
     "dataset_files",
     "labelled_pair",
+    "parse_class_table",
     "read_class_table",
     "read_dataset",
     "validate_pair",
@@ -105,6 +106,16 @@ class ClassTable:
             return self.void
         return next(i for i in range(self.num_classes + 1) if i not in self.label_ids)
 
+    def as_mapping(self) -> dict[str, object]:
+        """The table as ``classes.yaml`` holds it (``area`` only where it was given)."""
+        entries: list[dict[str, object]] = []
+        for c in self.classes:
+            entry: dict[str, object] = {"id": c.id, "name": c.name}
+            if c.explicit:
+                entry["area"] = c.area
+            entries.append(entry)
+        return {"void": self.void, "classes": entries}
+
     def fingerprint(self) -> str:
         """What the pretraining fit depends on (its cache key)."""
         return json.dumps([[c.id, c.name] for c in self.classes] + [self.void])
@@ -123,6 +134,11 @@ def read_class_table(root: Path) -> ClassTable | None:
         loaded = yaml.safe_load(path.read_text())  # YAML reads JSON too
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path} is not YAML or JSON: {exc}") from None
+    return parse_class_table(loaded, path)
+
+
+def parse_class_table(loaded: object, path: Path) -> ClassTable:
+    """A class table from its parsed mapping (``path`` names it in errors)."""
     if not isinstance(loaded, dict) or not isinstance(loaded.get("classes"), list):
         raise DatasetError(f"{path} must hold a mapping with a `classes` list")
     unknown = sorted(set(loaded) - {"classes", "void"})
@@ -236,14 +252,21 @@ def validate_pair(
 
 
 def labelled_pair(
-    env: Environment, image_png: bytes, labels_png: bytes, *, name: str, max_pixels: int
+    env: Environment,
+    image_png: bytes,
+    labels_png: bytes,
+    *,
+    name: str,
+    max_pixels: int,
+    class_ids: Collection[int] | None = None,
 ) -> LabelledImage:
-    """:func:`validate_pair` against an area's classes, for an upload: 422 naming the file."""
+    """:func:`validate_pair` against an area's classes (or ``class_ids``, a dataset's own),
+    for an upload: 422 naming the file."""
     try:
         return validate_pair(
             image_png,
             labels_png,
-            {int(c["id"]) for c in env.classes},
+            {int(c["id"]) for c in env.classes} if class_ids is None else class_ids,
             name=name,
             max_pixels=max_pixels,
         )

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from mission_sim.cli import app
 from mission_sim.cli.common import FLIGHT_OPTIONS, _mission_spec, parse_noise
 from mission_sim.world import NUM_CLASSES
-from service.learning.datasets import read_dataset
+from service.learning.datasets import read_class_table, read_dataset
 
 
 def test_every_command_is_registered() -> None:
@@ -45,6 +45,14 @@ def test_dataset_command_writes_a_readable_dataset(tmp_path: Path) -> None:
     assert (len(data.train), len(data.val)) == (4, 2)
     too_big = CliRunner().invoke(app, [*args[:3], "--size", "16", "--crop-px", "32"])
     assert too_big.exit_code == 2
+    # Oblique views carry their own taxonomy: the service reads them with their table.
+    oblique = tmp_path / "oblique"
+    result = CliRunner().invoke(app, [*args[:1], "--out", str(oblique), *args[3:], "--view",
+                                      "oblique"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    table = read_class_table(oblique)
+    assert table is not None and "sky" in {c.name for c in table.classes}
+    assert len(read_dataset(oblique, table.label_ids).train) == 4
 
 
 def test_repeat_share_and_per_annotator_noise_reach_the_commands(tmp_path: Path) -> None:
