@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import typer
 from rich.console import Console
@@ -29,14 +29,15 @@ from mission_sim.bars import Progress
 from mission_sim.camera import Camera
 from mission_sim.campaign import CampaignRow, run_campaign
 from mission_sim.client import GroundStation, JSONObject
-from mission_sim.dataset import upload_dataset, world_crops, write_dataset
+from mission_sim.dataset import oblique_crops, upload_dataset, world_crops, write_dataset
 from mission_sim.eta import MissionClock, estimate_remaining_s, format_duration
 from mission_sim.evalset import upload_evaluation_set
 from mission_sim.oracle import noise_rates
 from mission_sim.report import budget_line, write_report
 from mission_sim.station import StationError, ipp, running_service
 from mission_sim.vehicle import MissionSpec, Planner
-from mission_sim.world import World, generate_world, save_world
+from mission_sim.world import StyleName, World, generate_world, save_world
+from mission_sim.world.oblique import street_class_table
 
 ROLES = ("operator", "vehicle", "annotator")
 
@@ -57,6 +58,8 @@ class DemoProfile:
     resolution_m: float
     world_seed: int
     source_seed: int
+    world_style: str
+    pretraining_view: str
     camera_px: int
     half_fov_deg: float
     v_max: float
@@ -190,25 +193,27 @@ def _pretrain(
 
 
 def _prepare(profile: DemoProfile, out: Path, console: Console) -> tuple[World, Path]:
-    """The target world the missions fly over and the source-style pretraining dataset."""
-    with console.status("generating the target world and the pretraining dataset"):
+    """The world the missions fly over and the source-style pretraining dataset: nadir crops
+    in the area's classes, or oblique views in a taxonomy of their own."""
+    with console.status(f"generating the {profile.world_style} world and the pretraining dataset"):
         world = generate_world(
             size=profile.world_size_px,
             seed=profile.world_seed,
-            style="target",
+            style=cast(StyleName, profile.world_style),
             resolution_m=profile.resolution_m,
         )
         save_world(world, out / "world")
         dataset = out / "pretraining-dataset"
         shutil.rmtree(dataset, ignore_errors=True)
-        crops = world_crops(
+        oblique = profile.pretraining_view == "oblique"
+        crops = (oblique_crops if oblique else world_crops)(
             style="source",
             size=profile.world_size_px,
             seed=profile.source_seed,
             resolution_m=profile.resolution_m,
             crop_px=profile.camera_px,
         )
-        write_dataset(crops, dataset)
+        write_dataset(crops, dataset, street_class_table() if oblique else None)
     return world, dataset
 
 

@@ -112,8 +112,9 @@ def write_report(
     lines = [
         f"# Demo report: profile `{profile.name}`, {len(rows)} missions",
         "",
-        f"World: synthetic target style, {profile.world_size_px}² cells at "
-        f"{profile.resolution_m} m; camera {profile.camera_px}² px at {profile.altitude_m:.1f} m; "
+        f"World: synthetic {profile.world_style} style, {profile.world_size_px}² cells at "
+        f"{profile.resolution_m} m, pretrained on {profile.pretraining_view} views; "
+        f"camera {profile.camera_px}² px at {profile.altitude_m:.1f} m; "
         f"budget {profile.budget_s:.0f} s per mission; ERFNet `{profile.model_width}`, "
         f"T = {profile.mc_samples}; α = {profile.alpha}, β = {profile.beta:.0%}. "
         f"{budgets} Wall time {seconds / 60:.1f} min. Every number below comes from this run.",

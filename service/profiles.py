@@ -1,4 +1,5 @@
-"""Named presets of the one run configuration: ``tiny`` (tests), ``quick`` (CPU demo), ``paper``.
+"""Named presets of the one run configuration: ``tiny`` (tests), ``quick`` (CPU demo),
+``bench`` (the benchmark world of the study), ``paper``.
 
 Every figure of the method (docs/design.md §6) is a field here, so a profile is the whole
 experiment: world, camera, flight, model, selection and training. Profiles can be
@@ -33,6 +34,11 @@ class Profile(BaseModel):
     resolution_m: float = Field(gt=0)
     world_seed: int = 7
     source_seed: int = 1007
+    # The world's look, and the pretraining set's: nadir crops of the `source` style in the
+    # area's classes, or oblique views of it in a street taxonomy of its own (the head is
+    # re-initialised, as the paper's Cityscapes start for Potsdam).
+    world_style: Literal["target", "bench"] = "target"
+    pretraining_view: Literal["nadir", "oblique"] = "nadir"
     # Camera and flight
     camera_px: int = Field(gt=0)
     half_fov_deg: float = Field(default=45.0, gt=0, lt=90)
@@ -152,6 +158,37 @@ PROFILES: dict[str, Profile] = {
         # A ±1 point bootstrap interval of the test mIoU takes about 400 test images at
         # mIoU 0.42 (about 90 at 0.20; benchmarks/eval_ci.py); selecting on one epoch of 8 val
         # images picks lucky spikes.
+        eval_test_images=400,
+        eval_val_images=16,
+        val_smoothing=3,
+    ),
+    # The benchmark world (docs/study.md): the quick model and images over the harder
+    # `bench` world, pretrained zero-shot on oblique views in another taxonomy, ten missions
+    # as the paper flies over an area they do not exhaust (720 m square against a 48 m
+    # footprint), one training budget sized so one campaign takes about 15 minutes.
+    "bench": Profile(
+        name="bench",
+        world_size_px=2400,
+        resolution_m=0.3,
+        world_seed=21,
+        source_seed=1021,
+        world_style="bench",
+        pretraining_view="oblique",
+        camera_px=160,
+        budget_s=500.0,
+        coverage_lane_spacings_m=(24.0, 40.0, 56.0),
+        step_px=60,
+        missions=10,
+        model_width="lite",
+        dropout_p=0.1,
+        mc_samples=8,
+        max_epochs=20,
+        patience=5,
+        pretrain_steps=1200,
+        pretrain_lr=5e-3,
+        pretrain_eval_every=50,
+        pretrain_patience=6,
+        pretrain_min_steps=200,
         eval_test_images=400,
         eval_val_images=16,
         val_smoothing=3,

@@ -70,3 +70,26 @@ def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.Monke
             picture = result.report.parent / "maps" / f"mission{mission}-{layer}.png"
             assert picture.read_bytes().startswith(b"\x89PNG")
     assert (result.report.parent / "miou.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_a_bench_world_pretrained_on_oblique_views_starts_with_a_new_head(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The benchmark's zero-shot start through the real service: the simulator uploads its
+    oblique street-taxonomy set with its class table over REST, and version 0 is the
+    pretrained network with every area head row re-initialised."""
+    monkeypatch.setenv("IPP_CACHE_DIR", str(tmp_path / "cache"))
+    config = tmp_path / "bench.yaml"
+    config.write_text("world_style: bench\npretraining_view: oblique\n")
+    result = run_demo(resolve_profile("tiny", config=config, missions=1), tmp_path / "out")
+    assert [r.status for r in result.rows] == ["done"]
+    engine = make_engine(f"sqlite:///{tmp_path / 'out' / 'data' / 'ipp.sqlite3'}")
+    with make_sessionmaker(engine)() as session:
+        pretrain = session.scalars(select(Job).where(Job.kind == "pretrain")).one()
+    engine.dispose()
+    assert pretrain.status == "succeeded"
+    classes = pretrain.result["classes"]
+    assert classes["mapped"] == {} and len(classes["reinitialised"]) == 6
+    assert "sky" in classes["unused"]
+    assert "synthetic bench style" in result.report.read_text()

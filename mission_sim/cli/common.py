@@ -30,7 +30,7 @@ errors = Console(stderr=True)
 P = ParamSpec("P")
 R = TypeVar("R")
 
-Style = Literal["target", "source"]
+Style = Literal["target", "source", "bench"]
 
 # ---------------------------------------------------------------- shared options
 Url = Annotated[

@@ -95,7 +95,7 @@ class StudyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=80)
-    profile: Literal["tiny", "quick", "paper"]
+    profile: Literal["tiny", "quick", "bench", "paper"]
     overrides: dict[str, Any] = Field(default_factory=dict)
     missions: PositiveInt | None = None
     world_seeds: list[int] = Field(min_length=1)

@@ -33,6 +33,8 @@ DONE = "done.json"
 # Profile fields that finished runs recorded and profiles no longer have: the budgets' old
 # scaling to the machine, which studies always turned off (reference_gflops null).
 RETIRED_FIELDS = frozenset({"reference_gflops", "min_budget_share"})
+# Profile fields added since runs finished, with the value those runs flew with.
+ADDED_FIELDS: dict[str, Any] = {"world_style": "target", "pretraining_view": "nadir"}
 
 
 class StaleRunError(RuntimeError):
@@ -72,9 +74,10 @@ def read_done(out: Path, run: RunSpec) -> RunRecord | None:
         return None
     record = RunRecord.model_validate_json(path.read_text())
     wanted = run.fields
-    # A field one side lacks reads as None (a field added since with a None default).
+    # A field one side lacks reads as what runs flew before it (ADDED_FIELDS), else None.
     keys = (set(wanted) | set(record.profile)) - RETIRED_FIELDS
-    differ = sorted(k for k in keys if record.profile.get(k) != wanted.get(k))
+    had = {**ADDED_FIELDS, **record.profile}
+    differ = sorted(k for k in keys if had.get(k) != wanted.get(k, ADDED_FIELDS.get(k)))
     if differ:
         raise StaleRunError(
             f"run {run.run_id} in {path.parent} finished with another configuration "

@@ -23,7 +23,7 @@ F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 BoolA = npt.NDArray[np.bool_]
 RGB = tuple[int, int, int]
-StyleName = Literal["target", "source"]
+StyleName = Literal["target", "source", "bench"]
 
 
 class WorldError(ValueError):

@@ -4,6 +4,7 @@ the RGB image from the label layers (texture, relief, shadows, illumination, noi
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ from mission_sim.world.model import (
 from mission_sim.world.styles import (
     _CAR_M,
     _GLASS,
+    _GRASS,
     _TEX_COARSE,
     _TEX_FINE,
     _TEX_HUE,
@@ -36,8 +38,13 @@ class _Render(_State):
     def objects(self) -> None:
         """Cars, then crowns over them: the label is what is seen from above."""
         cv, rng = self.cv, self.rng
+        lengths = self.st.car_length_m
         for c, hd, col in self.cars:
-            ln, wd = 4.5 * rng.uniform(0.92, 1.08), 1.8 * rng.uniform(0.95, 1.05)
+            if lengths is None:
+                ln, wd = 4.5 * rng.uniform(0.92, 1.08), 1.8 * rng.uniform(0.95, 1.05)
+            else:  # small cars to vans, wider as they grow
+                ln = rng.uniform(*lengths)
+                wd = (1.45 + 0.12 * ln) * rng.uniform(0.95, 1.05)
             cv.poly(_rect(c, hd, ln / 2, wd / 2), CAR, _CAR_M, col, 1.5)
             glass = (40, 44, 52)
             cv.poly(_rect(c + hd * ln * 0.17, hd, ln * 0.1, wd * 0.4), CAR, _GLASS, glass, 1.5)
@@ -118,6 +125,28 @@ class _Render(_State):
         flat = mult.reshape(-1)
         flat[idx] *= lam
 
+    def patches(self, scale_m: float, share: float, soft: float = 0.5) -> F32:
+        """A soft 0..1 mask of smooth patches of about ``scale_m`` covering ``share`` of the
+        area (a thresholded unit-variance noise, ramping over ``soft`` of its sd)."""
+        threshold = NormalDist().inv_cdf(1.0 - share)
+        out = self.noise(scale_m)
+        out -= np.float32(threshold)
+        out *= np.float32(1.0 / soft)
+        np.clip(out, 0.0, 1.0, out=out)
+        return out
+
+    def dry_weight(self) -> F32 | None:
+        """Per-pixel blend towards the dry colour: lawns in dry patches fully, crowns half
+        (None where the style has no dry patches)."""
+        if not self.st.veg_dry:
+            return None
+        weight = self.patches(40.0, self.st.veg_dry)
+        mat = self.cv.mat
+        weight *= np.where(mat == _GRASS, np.float32(0.8), np.float32(0.0)) + np.where(
+            mat == _TREE_M, np.float32(0.45), np.float32(0.0)
+        )
+        return weight
+
     def render(self) -> U8:
         st, n, cv = self.st, self.n, self.cv
         mult = np.ones((n, n), np.float32)
@@ -137,6 +166,13 @@ class _Render(_State):
         drift += ramp[None, :] * np.float32(math.cos(ang))
         mult *= drift
         del drift
+        if st.cloud_dark:  # cloud shadows: soft, large, across every boundary
+            cloud = self.patches(60.0, st.cloud_cover, soft=0.8)
+            cloud *= np.float32(-st.cloud_dark)
+            cloud += np.float32(1.0)
+            mult *= cloud
+            del cloud
+        dry = self.dry_weight()
         hue = self.noise(25.0)
         hue *= _TEX_HUE[cv.mat]
         shadow = self.shadows()
@@ -144,6 +180,8 @@ class _Render(_State):
         out = np.empty((n, n, 3), np.uint8)
         for ch in range(3):
             x = cv.col[..., ch].astype(np.float32)
+            if dry is not None:  # x + w (dry - x)
+                x += dry * (np.float32(st.veg_dry_colour[ch]) - x)
             x *= mult
             # Shadow darkening, channel gain and contrast folded into one lookup.
             gain = st.gains[ch] * st.contrast

@@ -102,6 +102,16 @@ class _Style:
     illum_amp: float
     noise_sigma: float
     blur_px: float
+    # What makes a world hard as real orthomosaics are (the `bench` style; the defaults leave
+    # the older styles' bytes unchanged): car lengths (vans to small cars; None: 4.5 m ± 8 %),
+    # patches of dry and shaded vegetation (the share of vegetation turned towards straw or
+    # dark, at about 40 m), and cloud shadows across every boundary (darkening, and the
+    # share of the area under cloud).
+    car_length_m: tuple[float, float] | None = None
+    veg_dry: float = 0.0
+    veg_dry_colour: RGB = (150, 136, 92)
+    cloud_dark: float = 0.0
+    cloud_cover: float = 0.0
 
 
 # Palettes overlap across classes on purpose: grey roofs ~ concrete, light crowns ~
@@ -215,5 +225,78 @@ _SOURCE = _Style(
     blur_px=0.5,
 )  # fmt: skip
 
-_STYLES: Final[dict[str, _Style]] = {"target": _TARGET, "source": _SOURCE}
-_STYLE_IDS: Final[dict[str, int]] = {"target": 1, "source": 2}
+# The benchmark world (harder, as a city orthomosaic is): several looks per class that
+# overlap across classes (moss-green and grey roofs, grey flat roofs like pavement, dark
+# lawns and light crowns, dry grass like soil), rare cars of many sizes and mostly grey,
+# a low sun with long shadows, cloud shadows, dry patches, and a soft lens (boundary
+# pixels mix their neighbours' colours while the labels stay crisp).
+_BENCH = _Style(
+    block_m=(65.0, 120.0),
+    street_m=(6.0, 9.5),
+    sidewalk_m=(1.5, 3.0),
+    drop_edge=0.15,
+    node_jitter_m=3.5,
+    slant=0.08,
+    arterials=1,
+    arterial_m=(10.0, 13.0),
+    block_weights=(0.34, 0.34, 0.12, 0.04, 0.16),
+    street_tree_p=0.65,
+    street_parking_p=0.3,
+    parking_gap_m=(3.0, 14.0),
+    lot_occupancy=(0.2, 0.55),
+    garden_trees=1.2,
+    park_m2_per_tree=90.0,
+    house_w_m=(9.0, 18.0),
+    gable_p=0.6,
+    asphalt=((92, 94, 96), (110, 110, 108), (70, 72, 76), (128, 126, 120), (100, 98, 92)),
+    pavers=((150, 148, 142), (176, 170, 160), (132, 130, 126), (160, 138, 124), (120, 122, 120)),
+    concrete=((160, 160, 156), (186, 184, 178), (138, 138, 136), (122, 124, 124)),
+    roof=(
+        (160, 86, 66), (138, 72, 58), (118, 92, 78), (86, 86, 92), (150, 150, 148),
+        (176, 172, 164), (96, 118, 72), (120, 64, 56), (72, 96, 62), (104, 104, 102),
+        (150, 122, 96),
+    ),
+    flat_roof=(
+        (150, 150, 148), (176, 174, 168), (112, 112, 114), (150, 140, 124), (196, 196, 190),
+        (98, 120, 74), (128, 126, 120), (96, 96, 94), (84, 104, 66), (140, 130, 110),
+    ),
+    grass=(
+        (104, 134, 70), (120, 144, 80), (138, 148, 92), (94, 118, 64), (150, 150, 104),
+        (72, 98, 52), (84, 108, 62), (160, 150, 108),
+    ),
+    tree=(
+        (62, 86, 46), (76, 102, 56), (100, 128, 70), (50, 70, 42), (112, 126, 76),
+        (88, 62, 56), (70, 96, 60), (118, 138, 78), (128, 104, 64), (104, 122, 72),
+    ),
+    car=(
+        (222, 222, 220), (172, 174, 176), (36, 36, 40), (82, 84, 88), (160, 34, 32),
+        (42, 62, 122), (142, 140, 132), (52, 82, 62), (120, 20, 24), (112, 112, 110),
+        (200, 200, 196), (60, 60, 64), (150, 130, 100),
+    ),
+    container=(
+        (168, 62, 42), (52, 82, 140), (140, 140, 140), (88, 110, 78), (200, 200, 196),
+        (180, 140, 60), (110, 110, 108),
+    ),
+    pile=((190, 176, 142), (122, 118, 112), (92, 78, 62), (44, 44, 46), (160, 150, 134),
+          (118, 126, 84)),
+    water=((56, 72, 66), (46, 62, 70), (70, 86, 72)),
+    soil=((132, 112, 84), (150, 128, 98), (112, 96, 76), (128, 124, 90)),
+    sports=((170, 92, 62), (150, 72, 60), (86, 128, 72), (64, 92, 128), (120, 120, 116)),
+    pool=((92, 168, 178), (60, 120, 150), (70, 90, 96)),
+    sun_az_deg=(120.0, 240.0),
+    sun_el_deg=(30.0, 42.0),
+    gains=(1.0, 1.0, 1.0),
+    haze=(6.0, 7.0, 9.0),
+    contrast=0.95,
+    shadow_strength=(0.58, 0.56, 0.50),
+    illum_amp=0.10,
+    noise_sigma=4.0,
+    blur_px=1.3,
+    car_length_m=(3.4, 6.2),
+    veg_dry=0.35,
+    cloud_dark=0.35,
+    cloud_cover=0.3,
+)  # fmt: skip
+
+_STYLES: Final[dict[str, _Style]] = {"target": _TARGET, "source": _SOURCE, "bench": _BENCH}
+_STYLE_IDS: Final[dict[str, int]] = {"target": 1, "source": 2, "bench": 3}

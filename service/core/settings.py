@@ -9,7 +9,7 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-ProfileName = Literal["tiny", "quick", "paper"]
+ProfileName = Literal["tiny", "quick", "bench", "paper"]
 
 
 class TrainingBudget(StrEnum):
@@ -54,8 +54,8 @@ class Settings(BaseSettings):
         default=TrainingBudget.fast,
         description="`fast` or `full`: the profile's training budgets (pretraining steps, "
         "re-training epochs and patience) in full, or its `fast_share` of them (quick: 3/8, "
-        "which keeps the demo within 10 minutes on a slow 2-core machine; tiny and paper "
-        "have one budget). A name, never measured: the same command trains the same budgets "
+        "which keeps the demo within 10 minutes on a slow 2-core machine; tiny, bench and "
+        "paper have one budget). A name, never measured: the same command trains the same budgets "
         "on any machine.",
     )
 

@@ -303,6 +303,18 @@ def test_a_run_finished_under_another_profile_is_refused_not_discarded(tmp_path:
     assert (run_dir(tmp_path, new) / DONE).exists()
 
 
+def test_a_run_finished_before_a_field_was_added_reads_as_its_old_value(tmp_path: Path) -> None:
+    run = expand(_config())[0]
+    record = _record(run, _history(1))
+    older = {k: v for k, v in record.profile.items() if k not in ("world_style",
+             "pretraining_view")}  # fmt: skip
+    write_done(tmp_path, record.model_copy(update={"profile": older}))
+    assert read_done(tmp_path, run) is not None  # it flew the target world, nadir-pretrained
+    bench = expand(_config(overrides={"world_style": "bench"}))[0]
+    with pytest.raises(StaleRunError, match=r"world_style"):
+        read_done(tmp_path, bench)
+
+
 # --- runs.csv ----------------------------------------------------------------------------
 
 

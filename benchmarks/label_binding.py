@@ -1,0 +1,179 @@
+"""Do labels bind on a world? A cheap stand-in for the calibration campaigns, side by side
+for each world seed: a profile's network pretrained as the service would (nadir crops in the
+area's classes, or oblique views in the street taxonomy with the head re-initialised), then
+re-trained from that checkpoint on ``n`` random mission-like frames of the target world with
+dense labels and with α random human pixels per frame, as the service's `train` jobs would.
+
+    PYTHONPATH=. .venv/bin/python -m benchmarks.label_binding --profile bench --seeds 21,22
+    PYTHONPATH=. .venv/bin/python -m benchmarks.label_binding --profile quick --seeds 7,8
+
+Prints per seed: the mission-0 mIoU (the pretrained model on the test crops), and for each
+frame count the dense and random test mIoU and Random / Dense (the paper's Table I: 0.70 /
+0.76 / 0.77 at missions 3 / 6 / 9), with the colour-only classifier's mIoU of the world.
+Frames are random crops, not the planner's: this ranks worlds, the campaigns calibrate them.
+Pretrained checkpoints are cached under ``--cache`` by their inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, cast
+
+import numpy as np
+
+from benchmarks.machine import describe
+from benchmarks.world import colour_only_miou
+from mission_sim.dataset import oblique_crops, world_crops
+from mission_sim.world import REAL_CLASSES, StyleName, World, generate_world
+from mission_sim.world.oblique import STREET_CLASSES, STREET_VOID
+from service.core.settings import Settings
+from service.jobs.pretraining import pretrain_config
+from service.jobs.tasks import train_config
+from service.learning.data import LabelledImage
+from service.learning.evaluation import evaluate
+from service.learning.train import fit
+from service.learning.transfer import transfer_head
+from service.perception.registry import initial_model, load_checkpoint, save_checkpoint
+from service.profiles import Profile, load_profile
+
+AREA_CLASSES = [{"id": i, "name": str(i)} for i in range(7)]
+
+
+def frames(world: World, n: int, px: int, cols: tuple[int, int], seed: int) -> list[LabelledImage]:
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, world.height - px + 1, n)
+    starts = rng.integers(cols[0], cols[1] - px + 1, n)
+    return [
+        LabelledImage(
+            rgb=np.ascontiguousarray(world.rgb[r : r + px, c : c + px]),
+            mask=np.ascontiguousarray(world.labels[r : r + px, c : c + px]),
+        )
+        for r, c in zip(rows, starts, strict=True)
+    ]
+
+
+def sparse(images: list[LabelledImage], alpha: int, seed: int) -> list[LabelledImage]:
+    """α uniformly random labelled pixels per image, void elsewhere (the `random` rule)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for image in images:
+        keep = np.zeros(image.mask.size, bool)
+        keep[rng.choice(image.mask.size, size=alpha, replace=False)] = True
+        mask = np.where(keep.reshape(image.mask.shape), image.mask, 0).astype(np.uint8)
+        out.append(LabelledImage(rgb=image.rgb, mask=mask))
+    return out
+
+
+def pretrained(profile: Profile, cache: Path) -> Path:
+    """The area-ready checkpoint of version 0 (its head re-initialised for oblique views)."""
+    oblique = profile.pretraining_view == "oblique"
+    key_fields = {
+        k: getattr(profile, k)
+        for k in ("world_size_px", "resolution_m", "source_seed", "camera_px", "model_width",
+                  "dropout_p", "pretrain_steps", "pretrain_lr", "batch_size",
+                  "pretrain_eval_every", "pretrain_patience", "pretrain_min_steps",
+                  "val_smoothing", "pretraining_view")
+    }  # fmt: skip
+    key = hashlib.sha256(json.dumps(key_fields, sort_keys=True).encode()).hexdigest()[:12]
+    area_ckpt = cache / f"label-binding-{key}-area.ckpt"
+    if area_ckpt.exists():
+        return area_ckpt
+    crops = list(
+        (oblique_crops if oblique else world_crops)(
+            style="source",
+            size=profile.world_size_px,
+            seed=profile.source_seed,
+            resolution_m=profile.resolution_m,
+            crop_px=profile.camera_px,
+        )
+    )
+    train = [LabelledImage(rgb=c.rgb, mask=c.labels) for c in crops if c.split == "train"]
+    val = [LabelledImage(rgb=c.rgb, mask=c.labels) for c in crops if c.split == "val"]
+    num_classes = len(STREET_CLASSES) + 1 if oblique else 7
+    with tempfile.TemporaryDirectory() as tmp:
+        config = pretrain_config(
+            Settings(), profile, num_classes, len(train), Path(tmp), STREET_VOID
+        )
+        result = fit(config=config, train=train, val=val, init_checkpoint=None, out_dir=Path(tmp))
+        source = load_checkpoint(result.checkpoint_path)
+    target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
+    if oblique:
+        transfer_head(source, target, {})  # no street class is an area class
+    else:
+        target = source
+    cache.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(target, area_ckpt)
+    return area_ckpt
+
+
+def retrain(
+    profile: Profile, init: Path, train: list[LabelledImage], val: list[LabelledImage],
+    test: list[LabelledImage], seed: int,
+) -> tuple[float, dict[int, float], float]:  # fmt: skip
+    env = SimpleNamespace(classes=AREA_CLASSES, void_id=0)
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        config = train_config(Settings(), profile, cast(Any, env), seed, Path(tmp) / "logs")
+        result = fit(config=config, train=train, val=val, init_checkpoint=init, out_dir=Path(tmp))
+        scores = evaluate(checkpoint_or_module=result.checkpoint_path, images=test, num_classes=7)
+    return scores.miou, dict(scores.per_class_iou), time.perf_counter() - started
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--profile", default="bench")
+    parser.add_argument("--seeds", default="21,22")
+    parser.add_argument("--frames", default="45,90,135", help="frames at missions 3 / 6 / 9")
+    parser.add_argument("--test", type=int, default=200)
+    parser.add_argument("--cache", type=Path, default=Path("/tmp/label-binding"))
+    parser.add_argument("--set", nargs="*", default=[], help="profile overrides FIELD=JSON")
+    args = parser.parse_args()
+    overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    print(describe())
+    counts = [int(n) for n in args.frames.split(",")]
+    summary: dict[int, list[float]] = {n: [] for n in counts}
+    for seed in (int(s) for s in args.seeds.split(",")):
+        profile = load_profile(args.profile, overrides={**overrides, "world_seed": seed,
+                                                        "source_seed": 1000 + seed})  # fmt: skip
+        px = profile.camera_px
+        world = generate_world(
+            size=profile.world_size_px,
+            seed=seed,
+            style=cast(StyleName, profile.world_style),
+            resolution_m=profile.resolution_m,
+        )
+        split = int(world.width * 0.7)
+        test = frames(world, args.test, px, (split, world.width), seed=1)
+        val = frames(world, profile.eval_val_images, px, (split, world.width), seed=2)
+        pool = frames(world, max(counts), px, (0, split), seed=3)
+        colour, _ = colour_only_miou(world)
+        started = time.perf_counter()
+        init = pretrained(profile, args.cache)
+        zero = evaluate(checkpoint_or_module=init, images=test, num_classes=7).miou
+        took = time.perf_counter() - started
+        print(f"\n{args.profile} world {seed} ({profile.world_style}, {world.width}², "
+              f"pretrained on {profile.pretraining_view} views, {took:.0f} s): "
+              f"mission 0 {100 * zero:.1f} %, colour-only {colour:.3f}")  # fmt: skip
+        print(f"  {'frames':>6} {'dense':>7} {'random':>7} {'R/D':>6}   per class dense | random")
+        for n in counts:
+            dense, dense_pc, t_d = retrain(profile, init, pool[:n], val, test, seed)
+            rand, rand_pc, t_r = retrain(
+                profile, init, sparse(pool[:n], profile.alpha, seed), val, test, seed
+            )
+            summary[n].append(rand / dense)
+            per = " ".join(f"{100 * dense_pc.get(c, float('nan')):.0f}" for c in REAL_CLASSES)
+            per_r = " ".join(f"{100 * rand_pc.get(c, float('nan')):.0f}" for c in REAL_CLASSES)
+            print(f"  {n:6d} {100 * dense:6.1f} {100 * rand:7.1f} {rand / dense:6.2f}   "
+                  f"{per} | {per_r}   ({t_d:.0f} + {t_r:.0f} s)", flush=True)  # fmt: skip
+    print("\nmean Random / Dense: " + ", ".join(
+        f"{n} frames {np.mean(v):.2f}" for n, v in summary.items()))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
