@@ -13,6 +13,10 @@ repeated query takes no new or changed answer (409). Once the lease holder has a
 everything of the task that is open to them, their lease ends and the task waits in the
 queue for the next annotator (``released`` in the outcome).
 
+The annotator who finished a task may still change their own answers in it (the page's
+Undo across a task boundary) for as long as its lease would have lasted, while its mission
+is labelling: no training has read them yet (the mission's last task moves it on at once).
+
 Re-sending a batch is harmless: a client whose response was lost (a dropped connection, a
 restarted server) sends it again, and a batch that holds only what the caller's answers
 already are is acknowledged (``recorded`` 0) even when the task is done or the lease has
@@ -220,6 +224,55 @@ def _already_answered(
     )
 
 
+def hold_for_correction(
+    session: Session,
+    task_id: int,
+    annotator: Principal,
+    latest: dict[int, int | None],
+    window_s: float,
+) -> HeldTask | None:
+    """A done sparse task whose answers in ``latest`` the caller may still change: all theirs
+    (single-vote queries), done within ``window_s``, its mission still labelling. None when
+    the task is not done (the lease refusal stands); 409 naming why when it is done but the
+    change comes too late."""
+    task = session.scalars(
+        select(LabelTask).where(LabelTask.id == task_id).with_for_update()
+    ).one_or_none()
+    if task is None or task.status != "done" or task.kind != "sparse" or not latest:
+        return None
+    _lock_mission(session, task.mission_id)
+    mission = session.get(Mission, task.mission_id)
+    assert mission is not None
+    rows = session.connection().execute(_CURRENT, {"task": task_id, "ids": list(latest)}).all()
+    theirs = len(rows) == len(latest) and all(
+        r.votes_needed <= 1 and r.answered and r.answered_by_id == annotator.id for r in rows
+    )
+    done_at = task.completed_at
+    since = (utcnow() - _aware(done_at)).total_seconds() if done_at else window_s + 1
+    why = None
+    if not theirs:
+        why = "only your own answers to its single-vote queries can be changed"
+    elif mission.status != "labelling":
+        why = f"its mission {mission.id} is {mission.status} (its labels are being used)"
+    elif since > window_s:
+        why = f"it was done {since:.0f} s ago; answers can be changed for {window_s:.0f} s"
+    if why is not None:
+        raise Conflict(f"Label task {task_id} is done and its answers can't be changed: {why}.")
+    return HeldTask(
+        id=task.id,
+        mission_id=task.mission_id,
+        frame_id=task.frame_id,
+        kind=task.kind,
+        lease_expires_at=utcnow(),
+        repeat_count=task.repeat_count,
+    )
+
+
+def _aware(at: dt.datetime) -> dt.datetime:
+    """SQLite hands back naive datetimes (stored as UTC)."""
+    return at if at.tzinfo is not None else at.replace(tzinfo=dt.UTC)
+
+
 def submit_answers(
     *,
     session: Session,
@@ -231,16 +284,20 @@ def submit_answers(
     """Record answers to the queries of a sparse task the caller holds (the lease renewed).
     A query named twice in one batch takes its last answer. When no query is left open, the
     task is done. 404 unknown task; 409 no live lease (unless the batch is one the server
-    has already: see the module); 422 dense task, a class id that is not a real class of
-    the area, or a query id that is not the task's."""
+    has already, or a change to a task the caller just finished: see the module); 422 dense
+    task, a class id that is not a real class of the area, or a query id not the task's."""
     latest = {a.query_id: a.class_id for a in answers}
+    correcting = False  # a done task's answers, changed by the one who gave them
     try:
         task = hold_lease(session=session, task_id=task_id, annotator=annotator, ttl_s=ttl_s)
     except Conflict:
         resent = _already_answered(session, task_id, annotator, latest)
-        if resent is None:
+        if resent is not None:
+            return resent
+        held = hold_for_correction(session, task_id, annotator, latest, window_s=ttl_s)
+        if held is None:
             raise
-        return resent
+        task, correcting = held, True
     if task.kind != "sparse":
         raise Unprocessable(
             f"Label task {task_id} is {task.kind!r}: send its mask "
@@ -301,7 +358,7 @@ def submit_answers(
     total, answered = task_counts(session, task_id)
     done = answered == total and total > 0
     released = False
-    if done:
+    if done and not correcting:
         _complete(session, task)
         count_task_done(session, task_id=task_id, mission_id=task.mission_id)  # progress
     elif task.repeat_count:

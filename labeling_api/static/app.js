@@ -16,6 +16,18 @@ const SAVE_EVERY_MS = 30000; // unsent answers are sent (and the lease renewed) 
 const RETRY_MS = [2000, 5000, 10000, 30000]; // waits between tries while the server is away
 const ZOOM_RADIUS = 15;      // the inset shows (2r+1)² image pixels around the query
 
+// What each class of the ISPRS Potsdam taxonomy covers (the areas' default classes), seen
+// from above; an area with other class names shows its names only.
+const CLASS_DEFINITIONS = {
+  "impervious surfaces": "Sealed ground: roads, pavements, parking lots, paths and squares.",
+  "building": "Roofs and walls of buildings, sheds and garages included.",
+  "low vegetation": "Grass, lawns, shrubs, hedges and fields: plants below tree height.",
+  "tree": "Tree crowns, their shadowed parts included.",
+  "car": "Cars, vans, lorries and other vehicles, parked or moving.",
+  "clutter": "Anything that is none of the above: water, bare soil, containers, tents, " +
+    "sports courts, scaffolding, bins and other small objects.",
+};
+
 const $ = (id) => document.getElementById(id);
 
 const state = {
@@ -34,6 +46,9 @@ const state = {
   leasing: false,
   paused: false,
   pausedTask: null,  // the task Pause is handing back once its answers are acknowledged
+  previous: null,    // the task finished last ({task, image, queue}): Undo goes back into it
+  given: {},         // task id -> {query id -> class id}: the answers given on this page
+  corrections: new Set(), // done tasks whose answers an Undo changes (no lease to renew)
 };
 
 class ApiError extends Error {
@@ -115,6 +130,7 @@ function unsentTotal() {
 
 function keep(taskId, queryId, classId) {
   (state.outbox[taskId] ||= {})[queryId] = classId;
+  (state.given[taskId] ||= {})[queryId] = classId;
   storeOutbox();
 }
 
@@ -129,6 +145,8 @@ function signOut(reason) {
   state.outbox = {};
   state.task = null;
   state.pausedTask = null;
+  state.previous = null;
+  state.given = {};
   clearTimeout(state.pollTimer);
   clearTimeout(state.retryTimer);
   state.retryTimer = null;
@@ -248,6 +266,7 @@ async function loadTask(task) {
 function buildClassButtons(task) {
   const box = $("classes");
   box.replaceChildren();
+  $("glossary").replaceChildren();
   state.buttons = [];
   const classes = task.classes.filter((c) => c.id !== task.void_id);
   classes.forEach((cls, i) => {
@@ -261,10 +280,32 @@ function buildClassButtons(task) {
     const key = i < 9 ? `<kbd>${i + 1}</kbd> ` : "";
     button.innerHTML = `${key}<span></span>`;
     button.querySelector("span").textContent = cls.name;
+    const definition = CLASS_DEFINITIONS[cls.name.toLowerCase()];
+    if (definition) {
+      button.title = definition;
+      const term = document.createElement("dt");
+      term.textContent = cls.name;
+      const said = document.createElement("dd");
+      said.textContent = definition;
+      $("glossary").append(term, said);
+    }
     button.addEventListener("click", () => answer(cls.id));
     box.appendChild(button);
     state.buttons.push(button);
   });
+  $("glossary-box").hidden = $("glossary").childElementCount === 0;
+}
+
+// The answer given to a query on this page before an Undo went back to it, if any.
+function givenAnswer(task, query) {
+  const given = state.given[task.id] || {};
+  return query.id in given ? { classId: given[query.id] } : null;
+}
+
+function className(task, classId) {
+  if (classId === null) return "unsure";
+  const cls = task.classes.find((c) => c.id === classId);
+  return cls ? cls.name : `class ${classId}`;
 }
 
 function render() {
@@ -304,7 +345,14 @@ function render() {
   $("task-progress").max = Math.max(1, task.total);
   $("task-progress").value = answered;
   $("task-count").textContent = `${answered} / ${task.total}`;
-  $("undo").disabled = state.index === 0;
+  $("undo").disabled = state.index === 0 && !state.previous;
+  // A query gone back to by Undo: its earlier answer is marked, and said.
+  const had = givenAnswer(task, query);
+  for (const button of state.buttons) {
+    button.classList.toggle("was", had !== null && Number(button.dataset.classId) === had.classId);
+  }
+  $("unsure").classList.toggle("was", had !== null && had.classId === null);
+  $("had").textContent = had ? `your answer was: ${className(task, had.classId)}` : "";
 }
 
 function drawCrosshair(ctx, x, y, gap, view) {
@@ -353,8 +401,20 @@ function answer(classId) {
 }
 
 function undo() {
-  const task = state.task;
-  if (!task || state.index === 0) return;
+  let task = state.task;
+  if (!task) return;
+  if (state.index === 0) {
+    // Back across the task boundary: into the task finished last (the server takes a change
+    // to it for a while); this task stays leased, and comes back after it.
+    const previous = state.previous;
+    if (!previous) return;
+    state.previous = null;
+    state.corrections.add(String(previous.task.id));
+    Object.assign(state, { task: previous.task, image: previous.image, queue: previous.queue,
+      index: previous.queue.length });
+    task = previous.task;
+    $("who").textContent = `task ${task.id} · mission ${task.mission_id} · frame ${task.frame_id}`;
+  }
   state.index -= 1;
   const query = state.queue[state.index];
   // Not sent yet: forget it. Sent already: the next answer replaces it (history keeps both).
@@ -363,7 +423,9 @@ function undo() {
     delete kept[query.id];
     storeOutbox();
   }
-  setStatus(`Undone: pixel row ${query.row}, col ${query.col} — answer it again.`);
+  const had = givenAnswer(task, query);
+  setStatus(`Undone: pixel row ${query.row}, col ${query.col}` +
+    (had ? ` (it was ${className(task, had.classId)})` : "") + " — answer it again.");
   render();
 }
 
@@ -398,7 +460,7 @@ async function sendOutbox(keepalive) {
           return false;
         }
         // The lease ran out during an outage: if nobody took the task since, take it back.
-        if (error.status === 409 && !leasedAgain.has(taskId)) {
+        if (error.status === 409 && !leasedAgain.has(taskId) && !state.corrections.has(taskId)) {
           leasedAgain.add(taskId);
           const back = await leaseAgain(taskId);
           if (back === null) { retrySoon(error); return false; }
@@ -479,7 +541,10 @@ async function finishTask() {
     return;
   }
   setStatus(`Task ${task.id}: answers saved. Next one…`);
-  // Leasing again returns the same task if queries are still open, or the next one.
+  state.corrections.delete(String(task.id));
+  if (task.kind === "sparse") state.previous = { task, image: state.image, queue: state.queue };
+  // Leasing again returns the same task if queries are still open, or the next one (or the
+  // one left for an Undo into this one).
   state.task = null;
   await leaseNext();
 }

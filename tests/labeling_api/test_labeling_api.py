@@ -264,11 +264,62 @@ def test_a_re_sent_last_batch_is_acknowledged_once_the_task_is_done(
         assert again["done"] is True
         # Someone else's copy of the batch is not theirs to re-send.
         response = client.post(path, json=body, headers=other_annotator)
-        assert "done already" in error_of(response, 409)
+        assert "only your own answers" in error_of(response, 409)
         other_class = 1 if body[0]["class_id"] != 1 else 2
         changed = [{"query_id": body[0]["query_id"], "class_id": other_class}]
         response = client.post(path, json=changed, headers=annotator)
-        assert "done already" in error_of(response, 409)
+        assert error_of(response, 409) == (  # the mission's last task: it trains on them
+            f"Label task {task['id']} is done and its answers can't be changed: its mission "
+            f"{task['mission_id']} is training (its labels are being used).")
+
+
+def test_the_annotator_may_change_a_just_finished_task_while_its_mission_labels(
+    client: TestClient,
+    annotator: Headers,
+    other_annotator: Headers,
+    seed: Callable[..., SeededMission],
+    db_sessions: Sessions,
+) -> None:
+    """The page's Undo stopped at a task boundary: the finished task took no change."""
+    seeded = seed(tasks=2, queries_per_task=2)
+    first = lease(client, annotator)
+    answers = truth(db_sessions, first["id"])
+    assert answer_all(client, annotator, first["id"], answers)["done"] is True
+    second = lease(client, annotator)
+    assert second["id"] != first["id"]
+    query, was = next(iter(answers.items()))
+    now = 1 if was != 1 else 2
+    path = f"/labeling/tasks/{first['id']}/answers"
+    changed = client.post(path, json=[{"query_id": query, "class_id": now}], headers=annotator)
+    assert changed.status_code == 200, changed.text
+    assert {k: changed.json()[k] for k in ("recorded", "answered", "total", "done")} == {
+        "recorded": 1, "answered": 2, "total": 2, "done": True}
+    with db_sessions() as session:
+        stored = session.get(PixelQuery, query)
+        assert stored is not None and stored.class_id == now
+        history = session.scalars(select(PixelAnswer.class_id).where(
+            PixelAnswer.query_id == query).order_by(PixelAnswer.id)).all()
+        assert list(history) == [was, now]
+        held = session.get(LabelTask, second["id"])
+        assert held is not None and held.lease_holder_id == principal_id(db_sessions, annotator)
+        done = session.get(LabelTask, first["id"])
+        assert done is not None and done.status == "done"
+        assert session.get(Mission, seeded.mission_id).status == "labelling"  # type: ignore[union-attr]
+    progress = client.get(f"/labeling/progress?mission_id={seeded.mission_id}",
+                          headers=annotator).json()["missions"][0]
+    assert (progress["answered"], progress["tasks_done"]) == (2, 1)  # counted once
+
+    with unchanged(db_sessions):
+        theirs = client.post(path, json=[{"query_id": query, "class_id": was}],
+                             headers=other_annotator)
+        assert "only your own answers" in error_of(theirs, 409)
+    with db_sessions() as session:
+        session.execute(update(LabelTask).where(LabelTask.id == first["id"]).values(
+            completed_at=utcnow() - dt.timedelta(seconds=601)))
+        session.commit()
+    with unchanged(db_sessions):
+        late = client.post(path, json=[{"query_id": query, "class_id": was}], headers=annotator)
+        assert "it was done 601 s ago; answers can be changed for 600 s" in error_of(late, 409)
 
 
 def test_a_re_sent_vote_is_acknowledged_after_the_lease_was_handed_on(

@@ -6,6 +6,7 @@ lease until the server has them."""
 from __future__ import annotations
 
 import datetime as dt
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -239,3 +240,79 @@ def test_answers_kept_past_their_lease_are_sent_when_nobody_took_the_task(
     with server.session() as session:  # the other task was not left leased
         other = session.get(LabelTask, seeded.task_ids[1])
         assert other is not None and other.lease_holder_id is None
+
+
+@needs_chromium
+def test_the_page_explains_itself_and_undo_goes_back_into_the_finished_task(
+    server: LiveServer, tmp_path: Path
+) -> None:
+    """No instructions and no word on what each class covers (what counts as clutter?); Undo
+    stopped at the task boundary, and an undone query did not say what its answer had been."""
+    from playwright.sync_api import expect
+
+    with server.session() as session:
+        seeded = seed_labelling_mission(session, tasks=2, queries_per_task=2, size=64)
+        session.commit()
+        queries = {
+            task_id: list(session.scalars(select(PixelQuery.id).where(
+                PixelQuery.task_id == task_id).order_by(PixelQuery.id)))
+            for task_id in seeded.task_ids
+        }
+    token = server.token("annotator", name="browser-annotator")
+    errors: list[str] = []
+    with chromium_page(errors) as page:
+        page.goto(f"{server.base_url}/labeling/")
+        page.fill("#token", token)
+        page.click("#start")
+        where, who = page.locator("#where"), page.locator("#who")
+        expect(where).to_contain_text("query 1 of 2")
+        expect(page.locator("#instructions")).to_have_text(
+            "Which class is the pixel in the crosshair? Press its number (or click it), "
+            "0 if you can't tell, Z to go back one.")  # one line of instructions
+        glossary = page.locator("#glossary")
+        expect(glossary.locator("dt")).to_have_text(
+            ["impervious surfaces", "building", "low vegetation", "tree", "car", "clutter"])
+        expect(glossary.locator("dd").last).to_contain_text("water, bare soil, containers")
+        expect(page.locator('#classes button[data-class-id="6"]')).to_have_attribute(
+            "title", re.compile("^Anything that is none of the above"))
+        expect(page.locator("#undo")).to_be_disabled()
+
+        first, second = seeded.task_ids
+        expect(who).to_contain_text(f"task {first}")
+        page.keyboard.press("2")  # building
+        page.keyboard.press("5")  # car: the task is done, the next one comes
+        expect(who).to_contain_text(f"task {second}", timeout=15_000)
+        expect(where).to_contain_text("query 1 of 2")
+        expect(page.locator("#undo")).to_be_enabled()
+
+        # Undo at the first query of the next task: back to the last one of the first,
+        # its answer said and marked.
+        page.keyboard.press("z")
+        expect(who).to_contain_text(f"task {first}")
+        expect(where).to_contain_text("query 2 of 2")
+        expect(page.locator("#status")).to_contain_text("(it was car) — answer it again")
+        expect(page.locator("#had")).to_have_text("your answer was: car")
+        expect(page.locator("#classes button.was")).to_have_attribute("data-class-id", "5")
+        _shoot(page, tmp_path, "labeling-undo-across-tasks.png")
+        page.keyboard.press("4")  # tree, instead: the first task changes, then back
+        expect(who).to_contain_text(f"task {second}", timeout=15_000)
+        expect(where).to_contain_text("query 1 of 2")
+        expect(page.locator("#had")).to_have_text("")
+        page.keyboard.press("1")
+        page.keyboard.press("1")
+        expect(page.locator("#idle-title")).to_have_text("No open tasks", timeout=15_000)
+    assert errors == []
+    with server.session() as session:
+        answers = dict(session.execute(select(PixelQuery.id, PixelQuery.class_id).where(
+            PixelQuery.task_id.in_(seeded.task_ids))).all())
+        history = session.scalars(select(PixelAnswer.class_id).where(
+            PixelAnswer.query_id == queries[first][1]).order_by(PixelAnswer.id)).all()
+        mission = session.get(Mission, seeded.mission_id)
+    assert answers == {queries[first][0]: 2, queries[first][1]: 4,
+                       queries[second][0]: 1, queries[second][1]: 1}
+    assert list(history) == [5, 4]
+    assert mission is not None and mission.status != "labelling"  # both tasks done
+
+
+def _shoot(page: Any, tmp_path: Path, name: str) -> None:
+    page.screenshot(path=str(tmp_path / name), full_page=True)
