@@ -81,9 +81,17 @@ def _print_job(settings: Settings, job_id: int) -> None:
     with make_sessionmaker(engine)() as session:
         job = session.get(Job, job_id)
         assert job is not None
-        console.print(
-            f"job {job.id} ({job.kind}): {job.status} {job.result or ''} {job.error or ''}"
-        )
+        result = job.result or {}
+        said = [f"job {job.id} ({job.kind}): {job.status}"]
+        if result.get("model_version") is not None:
+            said.append(f"model v{result['model_version']}")
+        if result.get("test_miou") is not None:  # in percent, as everywhere else
+            said.append(f"test mIoU {100 * result['test_miou']:.1f} %")
+        if result.get("checkpoint"):
+            said.append(f"checkpoint {result['checkpoint']}")
+        if job.error:
+            said.append(job.error)
+        console.print(", ".join(said), markup=False, highlight=False)
         classes = (job.result or {}).get("classes")
         if classes:  # a dataset with its own taxonomy: what the area's head took from it
             mapped = ", ".join(f"{a} <- {d}" for a, d in classes["mapped"].items()) or "none"
