@@ -532,6 +532,7 @@ function svg(tag, attrs = {}, text) {
 // The newest training run that has started, with its own epoch curve (the server's, so
 // as many points as its row's epochs whenever the page was opened).
 async function refreshEpochs() {
+  const envId = state.env.id;
   const started = state.runs.filter((r) => r.status !== "queued");
   const run = started[started.length - 1];
   let points = [];
@@ -542,7 +543,7 @@ async function refreshEpochs() {
       if (run.status !== "running") state.curves.set(run.id, points);
     }
   }
-  drawEpochChart(run, points);
+  if (state.env && state.env.id === envId) drawEpochChart(run, points); // not another area's
 }
 
 function drawEpochChart(run, curve) {
