@@ -28,9 +28,9 @@ from typing import Any, cast
 import numpy as np
 
 from benchmarks.machine import describe
-from benchmarks.world import colour_only_miou
 from mission_sim.dataset import oblique_crops, world_crops
 from mission_sim.world import REAL_CLASSES, StyleName, World, generate_world
+from mission_sim.world.measures import colour_only_miou
 from mission_sim.world.oblique import STREET_CLASSES, STREET_VOID
 from service.core.settings import Settings
 from service.jobs.pretraining import pretrain_config
@@ -129,7 +129,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--profile", default="bench")
     parser.add_argument("--seeds", default="21,22")
-    parser.add_argument("--frames", default="45,90,135", help="frames at missions 3 / 6 / 9")
+    parser.add_argument("--frames", default="45,135", help="frames at missions 3 (and 9)")
     parser.add_argument("--test", type=int, default=200)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/label-binding"))
     parser.add_argument("--set", nargs="*", default=[], help="profile overrides FIELD=JSON")
@@ -139,8 +139,8 @@ def main() -> None:
     counts = [int(n) for n in args.frames.split(",")]
     summary: dict[int, list[float]] = {n: [] for n in counts}
     for seed in (int(s) for s in args.seeds.split(",")):
-        profile = load_profile(args.profile, overrides={**overrides, "world_seed": seed,
-                                                        "source_seed": 1000 + seed})  # fmt: skip
+        # One pretraining for every world seed, as a study's runs share it.
+        profile = load_profile(args.profile, overrides={**overrides, "world_seed": seed})
         px = profile.camera_px
         world = generate_world(
             size=profile.world_size_px,

@@ -1,9 +1,10 @@
 """Synthetic world figures: class mix, colour-only mIoU, generation time and peak memory.
 
 Run: ``.venv/bin/python benchmarks/world.py`` (add ``--quick`` to skip the 6000² run).
-Targets: every real class >= 2 % of a 2000² world (0.15 and 0.3 m/px); a 16³-bin
-colour-only classifier (left half -> right half) scores mIoU <= 0.50 on the target
-world; 2000² in <= 5 s and 6000² in <= 30 s with <= 2 GiB peak RSS.
+Targets: every real class >= 2 % of a 2000² world (0.15 and 0.3 m/px) but the bench
+world's cars (rare on purpose, as in a city: Potsdam 1.7 %); a 16³-bin colour-only classifier
+(left half -> right half) scores mIoU <= 0.50 on the target world and no more than on the
+target on the bench world; 2000² in <= 5 s and 6000² in <= 30 s with <= 2 GiB peak RSS.
 """
 
 from __future__ import annotations
@@ -17,37 +18,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mission_sim.world import CLASS_NAMES, REAL_CLASSES, World, generate_world
-
-
-def colour_only_miou(world: World, bits: int = 4) -> tuple[float, dict[int, float]]:
-    """Majority class per RGB histogram bin, fitted on the left half, scored on the right."""
-    q = (world.rgb >> (8 - bits)).astype(np.int64)
-    key = (q[..., 0] << (2 * bits)) | (q[..., 1] << bits) | q[..., 2]
-    half = world.width // 2
-    nb = 1 << (3 * bits)
-    k_tr, y_tr = key[:, :half].ravel(), world.labels[:, :half].ravel().astype(np.int64)
-    k_te, y_te = key[:, half:].ravel(), world.labels[:, half:].ravel().astype(np.int64)
-    keep = y_tr != 0
-    counts = np.zeros((nb, 7), np.int64)
-    np.add.at(counts, (k_tr[keep], y_tr[keep]), 1)
-    counts[:, 0] = -1  # never predict void
-    fallback = int(np.bincount(y_tr[keep], minlength=7).argmax())
-    pred_bin = counts.argmax(axis=1)
-    pred_bin[counts[:, 1:].sum(axis=1) == 0] = fallback
-    pred = pred_bin[k_te]
-    valid = y_te != 0
-    conf = np.bincount(y_te[valid] * 7 + pred[valid], minlength=49).reshape(7, 7)
-    ious: dict[int, float] = {}
-    for c in REAL_CLASSES:
-        tp = conf[c, c]
-        denom = conf[c, :].sum() + conf[:, c].sum() - tp
-        ious[c] = float(tp / denom) if denom else float("nan")
-    return float(np.nanmean(list(ious.values()))), ious
+from mission_sim.world.measures import colour_only_miou
 
 
 def _child(size: int, res: float, style: str, seed: int) -> None:
@@ -80,7 +54,7 @@ def main() -> None:
     print("class mix (% of cells), seed", args.seed)
     print(f"{'world':28s}" + "".join(f"{n[:10]:>11s}" for n in names) + "   min")
     worlds: dict[tuple[str, float], World] = {}
-    for style in ("target", "source"):
+    for style in ("target", "source", "bench"):
         for res in (0.15, 0.3):
             w = generate_world(size=2000, seed=args.seed, style=style, resolution_m=res)  # type: ignore[arg-type]
             worlds[(style, res)] = w
@@ -104,7 +78,7 @@ def main() -> None:
     print(f"  (load average {load:.1f} on {os.cpu_count()} CPUs; wall time is shared)")
     sizes = [(2000, 0.15), (2000, 0.3)] + ([] if args.quick else [(6000, 0.15)])
     for size, res in sizes:
-        for style in ("target", "source"):
+        for style in ("target", "source", "bench"):
             r = _timed(size, res, style, args.seed)
             print(
                 f"  {style} {size}² @ {res} m: {r['seconds']:6.2f} s wall, "

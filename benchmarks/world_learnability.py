@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.world import colour_only_miou
 from mission_sim.world import World, generate_world
+from mission_sim.world.measures import colour_only_miou
 from service.learning.data import LabelledImage
 from service.learning.evaluation import evaluate
 from service.learning.train import TrainConfig, fit

@@ -35,6 +35,8 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("POST", "/environments/{env_id}/evaluation-images"): OP,
     ("POST", "/environments/{env_id}/pretraining-images"): OP,
     ("POST", "/environments/{env_id}/pretraining-runs"): OP,
+    ("PUT", "/environments/{env_id}/pretraining-classes"): OP,
+    ("GET", "/environments/{env_id}/pretraining-classes"): ANY,
     ("GET", "/pretraining-runs/{run_id}"): ANY,
     ("GET", "/environments/{env_id}/maps/{layer}.png"): ANY,
     ("GET", "/environments/{env_id}/history"): ANY,

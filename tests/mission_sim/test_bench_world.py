@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.world import colour_only_miou
+from mission_sim.world.measures import colour_only_miou
 from mission_sim.world import CAR, REAL_CLASSES, World, generate_world
 from mission_sim.world.oblique import (
     STREET_CLASSES,
