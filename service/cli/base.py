@@ -59,8 +59,10 @@ def open_database(settings: Settings) -> Engine:
         with engine.connect() as connection:
             migrated = inspect(connection).has_table("alembic_version")
     except SQLAlchemyError as exc:
-        engine.dispose()
         first = str(getattr(exc, "orig", None) or exc).splitlines()[0]
+        if "database is locked" in first:  # it is there, and busy: the callers ride that out
+            return engine
+        engine.dispose()
         raise _no_database(where, f"cannot open the database ({first})") from None
     if not migrated:
         engine.dispose()
