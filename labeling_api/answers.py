@@ -46,6 +46,7 @@ from labeling_api.votes import release_when_through, submit_votes
 from service.core.errors import Conflict, Unprocessable
 from service.core.events import insert_event
 from service.core.images import decode_label_png
+from service.core.lifecycle import TaskStatus
 from service.core.models import (
     Base,
     Frame,
@@ -89,7 +90,7 @@ _PROGRESS = select(
     func.coalesce(func.sum(_tasks.c.answered_count), 0),
     func.coalesce(func.sum(_tasks.c.query_count), 0),
     func.count(_tasks.c.id),
-    func.count(_tasks.c.id).filter(_tasks.c.status == "done"),
+    func.count(_tasks.c.id).filter(_tasks.c.status == TaskStatus.DONE),
 ).where(_tasks.c.mission_id == bindparam("mission"))
 
 
@@ -149,7 +150,7 @@ def _complete(session: Session, task: HeldTask, **values: Any) -> None:
         update(LabelTask)
         .where(LabelTask.id == task.id)
         .values(
-            status="done",
+            status=TaskStatus.DONE,
             completed_at=utcnow(),
             lease_holder_id=None,
             lease_expires_at=None,
@@ -219,7 +220,7 @@ def _already_answered(
         total=total,
         answered=answered,
         recorded=0,
-        done=status == "done",
+        done=status == TaskStatus.DONE,
         lease_expires_at=None,
     )
 
@@ -238,7 +239,7 @@ def hold_for_correction(
     task = session.scalars(
         select(LabelTask).where(LabelTask.id == task_id).with_for_update()
     ).one_or_none()
-    if task is None or task.status != "done" or task.kind != "sparse" or not latest:
+    if task is None or task.status != TaskStatus.DONE or task.kind != "sparse" or not latest:
         return None
     _lock_mission(session, task.mission_id)
     mission = session.get(Mission, task.mission_id)

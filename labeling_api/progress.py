@@ -8,6 +8,7 @@ from sqlalchemy import ColumnElement, and_, case, func, select, true
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
 from labeling_api.schemas import AnnotatorProgress, MissionProgress, Progress
+from service.core.lifecycle import TaskStatus
 from service.core.models import AnnotatorCount, LabelTask, Mission, PixelQuery, Principal, utcnow
 
 
@@ -22,7 +23,7 @@ def _in_mission(mission_id: int | None) -> ColumnElement[bool]:
 def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]:
     now = utcnow()
     leased = and_(
-        LabelTask.status == "open",
+        LabelTask.status == TaskStatus.OPEN,
         LabelTask.lease_holder_id.is_not(None),
         LabelTask.lease_expires_at > now,
     )
@@ -32,7 +33,7 @@ def _missions(session: Session, mission_id: int | None) -> list[MissionProgress]
             LabelTask.mission_id,
             Mission.status,
             func.count(LabelTask.id),
-            _count_if(LabelTask.status == "done"),
+            _count_if(LabelTask.status == TaskStatus.DONE),
             _count_if(leased),
             func.coalesce(func.sum(LabelTask.query_count), 0),
             func.coalesce(func.sum(LabelTask.answered_count), 0),

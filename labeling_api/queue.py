@@ -35,6 +35,7 @@ from sqlalchemy.orm import Session
 
 from labeling_api.schemas import ClassOut, LeasedTask, QueryOut
 from service.core.errors import Conflict, NotFound
+from service.core.lifecycle import TaskStatus
 from service.core.models import (
     Base,
     Environment,
@@ -64,7 +65,7 @@ def _is_held_by(principal_id: int, now: dt.datetime) -> ColumnElement[bool]:
     return and_(
         LabelTask.lease_holder_id == principal_id,
         LabelTask.lease_expires_at > now,
-        LabelTask.status == "open",
+        LabelTask.status == TaskStatus.OPEN,
     )
 
 
@@ -121,7 +122,7 @@ def lease_next_task(*, session: Session, annotator: Principal, ttl_s: float) -> 
 
     candidates = (
         select(LabelTask.id)
-        .where(LabelTask.status == "open", _is_free(now), has_work_for(annotator.id))
+        .where(LabelTask.status == TaskStatus.OPEN, _is_free(now), has_work_for(annotator.id))
         .order_by(LabelTask.created_at, LabelTask.id)
         .limit(1)
     )
@@ -134,7 +135,7 @@ def lease_next_task(*, session: Session, annotator: Principal, ttl_s: float) -> 
         if _set_lease(
             session,
             task_id,
-            and_(LabelTask.status == "open", _is_free(now)),
+            and_(LabelTask.status == TaskStatus.OPEN, _is_free(now)),
             {"lease_holder_id": annotator.id, "lease_expires_at": expires},
         ):
             return session.get(LabelTask, task_id, populate_existing=True)
@@ -145,7 +146,7 @@ def _refusal(task: LabelTask | None, task_id: int, annotator: Principal, now: dt
     """Raise the error that says why ``annotator`` does not hold ``task``."""
     if task is None:
         raise NotFound(f"Label task {task_id} does not exist.")
-    if task.status == "done":
+    if task.status == TaskStatus.DONE:
         raise Conflict(f"Label task {task_id} is done already; it takes no more labels.")
     expires = task.lease_expires_at
     live = expires is not None and expires > now
@@ -184,7 +185,7 @@ _RENEW = (
         _tasks.c.id == bindparam("task"),
         _tasks.c.lease_holder_id == bindparam("holder"),
         _tasks.c.lease_expires_at > bindparam("now"),
-        _tasks.c.status == "open",
+        _tasks.c.status == TaskStatus.OPEN,
     )
     .values(lease_expires_at=bindparam("expires"))
     .returning(_tasks.c.mission_id, _tasks.c.frame_id, _tasks.c.kind, _tasks.c.repeat_count)
@@ -232,7 +233,7 @@ def release_task(*, session: Session, task_id: int, annotator: Principal) -> boo
         raise NotFound(f"Label task {task_id} does not exist.")
     expires = task.lease_expires_at
     if (
-        task.status == "open"
+        task.status == TaskStatus.OPEN
         and task.lease_holder_id not in (None, annotator.id)
         and expires is not None
         and expires > now

@@ -18,11 +18,15 @@ from service.core.events import record_mission_status
 from service.core.models import Mission
 
 __all__ = [
+    "JOB_ACTIVE",
+    "JOB_MOVES",
     "MISSION_MOVES",
+    "TASK_MOVES",
     "IllegalTransition",
     "JobStatus",
     "MissionStatus",
     "TaskStatus",
+    "check_job_move",
     "check_mission_move",
     "move_mission",
 ]
@@ -65,16 +69,49 @@ MISSION_MOVES: dict[MissionStatus, frozenset[MissionStatus]] = {
 }
 
 
+J = JobStatus
+# A job is claimed, then finishes, or goes back to the queue (a failed attempt, a stale
+# heartbeat); a queued job may be cancelled at once (a running one is asked to stop).
+JOB_MOVES: dict[JobStatus, frozenset[JobStatus]] = {
+    J.QUEUED: frozenset({J.RUNNING, J.CANCELLED}),
+    J.RUNNING: frozenset({J.SUCCEEDED, J.FAILED, J.CANCELLED, J.QUEUED}),
+    J.SUCCEEDED: frozenset(),
+    J.FAILED: frozenset(),
+    J.CANCELLED: frozenset(),
+}
+JOB_ACTIVE: tuple[JobStatus, ...] = (J.QUEUED, J.RUNNING)
+
+T = TaskStatus
+# A completion makes its tasks pending and opens them when it commits (or makes an empty one
+# done at once); answers finish them.
+TASK_MOVES: dict[TaskStatus, frozenset[TaskStatus]] = {
+    T.PENDING: frozenset({T.OPEN}),
+    T.OPEN: frozenset({T.DONE}),
+    T.DONE: frozenset(),
+}
+
+
 class IllegalTransition(RuntimeError):
     """A status change the lifecycle does not allow: a bug in the caller, not bad input."""
 
 
+def _refuse(what: str, frm: str, to: str, allowed: frozenset[str]) -> IllegalTransition:
+    moves = ", ".join(sorted(str(s) for s in allowed)) or "nothing: it is final"
+    return IllegalTransition(
+        f"{what} cannot go from {str(frm)!r} to {str(to)!r} (from {str(frm)!r}: {moves})"
+    )
+
+
 def check_mission_move(mission_id: int, frm: str, to: MissionStatus) -> None:
-    if to not in MISSION_MOVES[MissionStatus(frm)]:
-        allowed = sorted(MISSION_MOVES[MissionStatus(frm)]) or "nothing: it is final"
-        raise IllegalTransition(
-            f"mission {mission_id} cannot go from {frm!r} to {str(to)!r} (from {frm!r}: {allowed})"
-        )
+    allowed = MISSION_MOVES[MissionStatus(frm)]
+    if to not in allowed:
+        raise _refuse(f"mission {mission_id}", frm, to, allowed)
+
+
+def check_job_move(job_id: int, frm: str, to: JobStatus) -> None:
+    allowed = JOB_MOVES[JobStatus(frm)]
+    if to not in allowed:
+        raise _refuse(f"job {job_id}", frm, to, allowed)
 
 
 def move_mission(session: Session, mission: Mission, to: MissionStatus, **values: Any) -> None:

@@ -10,11 +10,18 @@ from sqlalchemy.orm import Session
 
 from service.core.errors import Conflict, TooManyRequests
 from service.core.events import JOB_FINAL, record_job, record_job_by_id
-from service.core.lifecycle import MissionStatus, move_mission
+from service.core.lifecycle import (
+    JOB_ACTIVE,
+    JobStatus,
+    MissionStatus,
+    TaskStatus,
+    check_job_move,
+    move_mission,
+)
 from service.core.models import Job, LabelTask, Mission, ModelVersion, utcnow
 from service.core.settings import Settings
 
-ACTIVE = ("queued", "running")
+ACTIVE = JOB_ACTIVE
 
 
 def configured_attempts() -> int:
@@ -46,7 +53,7 @@ def enqueue(
         queued = session.scalar(
             select(func.count())
             .select_from(Job)
-            .where(Job.environment_id == environment_id, Job.status == "queued")
+            .where(Job.environment_id == environment_id, Job.status == JobStatus.QUEUED)
         )
         if (queued or 0) >= limit:
             raise TooManyRequests(
@@ -59,7 +66,7 @@ def enqueue(
         kind=kind,
         environment_id=environment_id,
         mission_id=mission_id,
-        status="queued",
+        status=JobStatus.QUEUED,
         payload=payload or {},
         max_attempts=configured_attempts(),
         progress={},
@@ -108,7 +115,9 @@ def mission_labels_done(session: Session, mission: Mission) -> Job | None:
     if mission.status != "labelling":
         return None
     open_task = session.scalar(
-        select(LabelTask.id).where(LabelTask.mission_id == mission.id, LabelTask.status != "done")
+        select(LabelTask.id).where(
+            LabelTask.mission_id == mission.id, LabelTask.status != TaskStatus.DONE
+        )
     )
     if open_task is not None:
         return None
@@ -123,7 +132,7 @@ def mission_labels_done(session: Session, mission: Mission) -> Job | None:
 def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None) -> Job | None:
     """Claim the oldest queued job atomically. PostgreSQL: SELECT ... FOR UPDATE SKIP LOCKED;
     SQLite: a conditional UPDATE (status still 'queued') inside the write transaction."""
-    query = select(Job.id).where(Job.status == "queued").order_by(Job.id).limit(1)
+    query = select(Job.id).where(Job.status == JobStatus.QUEUED).order_by(Job.id).limit(1)
     if kinds:
         query = query.where(Job.kind.in_(kinds))
     if session.get_bind().dialect.name == "postgresql":
@@ -135,9 +144,9 @@ def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None
     # On PostgreSQL the row is locked already; the status condition is SQLite's claim.
     claimed = session.execute(
         update(Job)
-        .where(Job.id == job_id, Job.status == "queued")
+        .where(Job.id == job_id, Job.status == JobStatus.QUEUED)
         .values(
-            status="running",
+            status=JobStatus.RUNNING,
             worker=worker,
             heartbeat_at=now,
             started_at=now,
@@ -156,7 +165,7 @@ def _update_if_held(session: Session, job_id: int, worker: str, values: dict[str
     """Update the job only while this worker still runs it; True when it did."""
     done = session.execute(
         update(Job)
-        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
+        .where(Job.id == job_id, Job.worker == worker, Job.status == JobStatus.RUNNING)
         .values(**values)
     )
     return done.rowcount == 1  # type: ignore[attr-defined,no-any-return]
@@ -179,10 +188,12 @@ def finish(
     job_id: int,
     worker: str,
     *,
-    status: str,
+    status: JobStatus,
     error: str | None = None,
     result: dict[str, Any] | None = None,
 ) -> bool:
+    """End a job this worker runs with ``status``; False when it was no longer its."""
+    check_job_move(job_id, JobStatus.RUNNING, status)
     values: dict[str, Any] = {"status": status, "finished_at": utcnow(), "error": error}
     if result is not None:
         values["result"] = result
@@ -203,8 +214,8 @@ def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
     """Put a job this worker ran back in the queue after a failed attempt (error kept)."""
     done = session.execute(
         update(Job)
-        .where(Job.id == job_id, Job.worker == worker, Job.status == "running")
-        .values(status="queued", worker=None, error=error)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == JobStatus.RUNNING)
+        .values(status=JobStatus.QUEUED, worker=None, error=error)
     )
     if done.rowcount != 1:  # type: ignore[attr-defined]
         return False
@@ -223,7 +234,7 @@ def fail_attempt(
     promotion and the rebuild it queues commit together). Returns the job's new status, or
     None when the job was no longer this worker's."""
     job = session.get(Job, job_id, populate_existing=True)
-    if job is None or job.status != "running" or job.worker != worker:
+    if job is None or job.status != JobStatus.RUNNING or job.worker != worker:
         return None
     made = session.scalar(select(ModelVersion).where(ModelVersion.job_id == job_id))
     if made is not None:
@@ -232,15 +243,15 @@ def fail_attempt(
             "model_version_id": made.id,
             "recovered": f"promoted before the attempt ended: {_short(error)}",
         }
-        finish(session, job_id, worker, status="succeeded", result=result)
-        return "succeeded"
+        finish(session, job_id, worker, status=JobStatus.SUCCEEDED, result=result)
+        return JobStatus.SUCCEEDED
     if retry and job.attempts < job.max_attempts:
         requeue(session, job_id, worker, error=error)
-        return "queued"
-    finish(session, job_id, worker, status="failed", error=error)
+        return JobStatus.QUEUED
+    finish(session, job_id, worker, status=JobStatus.FAILED, error=error)
     _fail_mission(session, job, error)
     session.flush()
-    return "failed"
+    return JobStatus.FAILED
 
 
 def _fail_mission(session: Session, job: Job, error: str) -> None:
@@ -249,7 +260,7 @@ def _fail_mission(session: Session, job: Job, error: str) -> None:
     if job.mission_id is None:
         return
     mission = session.get(Mission, job.mission_id)
-    if mission is not None and mission.status == "training":
+    if mission is not None and mission.status == MissionStatus.TRAINING:
         why = f"{job.kind} job {job.id} failed after {job.attempts} attempts: {error}"
         move_mission(session, mission, MissionStatus.FAILED, error=why[:2000])
 
@@ -259,21 +270,24 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
     cutoff = utcnow() - dt.timedelta(seconds=stale_after_s)
     stale = session.scalars(
         select(Job).where(
-            Job.status == "running", or_(Job.heartbeat_at.is_(None), Job.heartbeat_at < cutoff)
+            Job.status == JobStatus.RUNNING,
+            or_(Job.heartbeat_at.is_(None), Job.heartbeat_at < cutoff),
         )
     ).all()
     moved = []
     for job in stale:
         if job.attempts >= job.max_attempts:
+            check_job_move(job.id, job.status, JobStatus.FAILED)
             job.status, job.error = (
-                "failed",
+                JobStatus.FAILED,
                 (f"worker {job.worker!r} stopped heartbeating; {job.attempts} attempts used"),
             )
             job.finished_at = utcnow()
             record_job(session, "job.failed", job, error=job.error)
             _fail_mission(session, job, job.error)
         else:
-            job.status, job.worker = "queued", None
+            check_job_move(job.id, job.status, JobStatus.QUEUED)
+            job.status, job.worker = JobStatus.QUEUED, None
             record_job(session, "job.queued", job, retry=True, error="stale heartbeat")
         moved.append(job.id)
     session.flush()
@@ -281,10 +295,10 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
 
 
 def cancel(session: Session, job: Job) -> Job:
-    if job.status == "queued":
-        job.status, job.finished_at = "cancelled", utcnow()
+    if job.status == JobStatus.QUEUED:
+        job.status, job.finished_at = JobStatus.CANCELLED, utcnow()
         record_job(session, "job.cancelled", job, error="cancelled while queued")
-    elif job.status == "running":
+    elif job.status == JobStatus.RUNNING:
         job.cancel_requested = True
     else:
         raise Conflict(

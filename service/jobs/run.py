@@ -20,6 +20,7 @@ from service.core.db import (
 )
 from service.core.errors import AppError
 from service.core.events import record_job
+from service.core.lifecycle import JobStatus
 from service.core.models import Job
 from service.core.processes import keep_freed_memory, watch_parent
 from service.core.settings import Settings
@@ -36,7 +37,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
     sessions = make_sessionmaker(engine)
     with sessions() as session:
         job = session.get(Job, job_id)
-        if job is None or job.status != "running" or job.worker != worker:
+        if job is None or job.status != JobStatus.RUNNING or job.worker != worker:
             log.error("job %s is not running under %s", job_id, worker)
             return 2
         session.expunge(job)
@@ -79,7 +80,9 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
         result = HANDLERS[job.kind](JobRun(settings, profile, sessions, job, progress))
     except JobCancelled:
         with unit_of_work(sessions) as session:
-            queue.finish(session, job_id, worker, status="cancelled", error="cancelled by request")
+            queue.finish(
+                session, job_id, worker, status=JobStatus.CANCELLED, error="cancelled by request"
+            )
         return 0
     except Exception as exc:  # a failed job records its error; the model stays as it was
         log.exception("job %s failed", job_id)
@@ -99,7 +102,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
         result = {**result, "training_budget": budget_summary(profile, settings.training_budget)}
         retry_transaction(
             sessions,
-            lambda s: queue.finish(s, job_id, worker, status="succeeded", result=result),
+            lambda s: queue.finish(s, job_id, worker, status=JobStatus.SUCCEEDED, result=result),
             what=f"finishing job {job_id}",
         )
     engine.dispose()

@@ -8,6 +8,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.core.images import decode_label_png, decode_rgb_png
+from service.core.lifecycle import TaskStatus
 from service.core.models import (
     Environment,
     EvaluationImage,
@@ -26,7 +27,7 @@ def human_images(session: Session, env: Environment) -> tuple[list[LabelledImage
         select(LabelTask.id, LabelTask.kind, LabelTask.mask_png, Frame.image_png)
         .join(Frame, LabelTask.frame_id == Frame.id)
         .join(Mission, LabelTask.mission_id == Mission.id)
-        .where(Mission.environment_id == env.id, LabelTask.status == "done")
+        .where(Mission.environment_id == env.id, LabelTask.status == TaskStatus.DONE)
         .order_by(LabelTask.id)
     ).all()
     images, pixels = [], 0

@@ -32,6 +32,7 @@ from service.core.db import (
     retry_transaction,
     unit_of_work,
 )
+from service.core.lifecycle import JobStatus
 from service.core.models import Job
 from service.core.processes import child_env, die_with_parent, stop_process, watch_parent
 from service.core.settings import Settings
@@ -120,7 +121,9 @@ class Worker:
                     if not mine:
                         job = session.get(Job, job_id)
                         cancelled = (
-                            job is not None and job.status == "running" and job.cancel_requested
+                            job is not None
+                            and job.status == JobStatus.RUNNING
+                            and job.cancel_requested
                         )
             except OperationalError as exc:  # busy: the next tick tries again
                 log.warning("heartbeat of job %s met a busy database (%s)", job_id, exc.orig)
@@ -132,7 +135,7 @@ class Worker:
             retry_transaction(
                 self.sessions,
                 lambda s: queue.finish(
-                    s, job_id, self.name, status="cancelled", error="cancelled by request"
+                    s, job_id, self.name, status=JobStatus.CANCELLED, error="cancelled by request"
                 ),
                 what=f"cancelling job {job_id}",
             )

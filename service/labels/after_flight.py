@@ -20,7 +20,7 @@ from service.core.db import read_only, unit_of_work
 from service.core.errors import Conflict
 from service.core.events import record_event
 from service.core.images import decode_rgb_png
-from service.core.lifecycle import MissionStatus, move_mission
+from service.core.lifecycle import MissionStatus, TaskStatus, move_mission
 from service.core.lookup import get_environment, get_mission
 from service.core.models import (
     Environment,
@@ -147,8 +147,8 @@ def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
         claim.renew(session)
         session.execute(
             update(LabelTask)
-            .where(LabelTask.mission_id == mission_id, LabelTask.status == "pending")
-            .values(status="open")
+            .where(LabelTask.mission_id == mission_id, LabelTask.status == TaskStatus.PENDING)
+            .values(status=TaskStatus.OPEN)
         )
         session.add(snap)
         move_mission(
@@ -272,7 +272,7 @@ def _insert_tasks(
             task = LabelTask(
                 mission_id=claim.mission_id,
                 frame_id=frame_id,
-                status="done" if empty else "pending",
+                status=TaskStatus.DONE if empty else TaskStatus.PENDING,
                 kind="dense" if pixels is None else "sparse",
                 completed_at=utcnow() if empty else None,
                 query_count=0 if pixels is None else len(pixels),  # the progress counter

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from service.core.errors import Conflict, Forbidden, Unprocessable
 from service.core.events import record_event, record_mission_status, waypoints_done_recorded
 from service.core.images import PngInfo
-from service.core.lifecycle import MissionStatus, move_mission
+from service.core.lifecycle import MissionStatus, TaskStatus, move_mission
 from service.core.models import Environment, Frame, LabelTask, Mission, Principal, utcnow
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, from_row, scale_alpha
 from service.maps.area import AreaMap, area_shape
@@ -163,7 +163,8 @@ def mission_out(session: Session, mission: Mission) -> MissionOut:
     ).one()
     task_counts = session.execute(
         select(
-            func.count(LabelTask.id), func.count(LabelTask.id).filter(LabelTask.status == "done")
+            func.count(LabelTask.id),
+            func.count(LabelTask.id).filter(LabelTask.status == TaskStatus.DONE),
         ).where(LabelTask.mission_id == mission.id)
     ).one()
     return from_row(
