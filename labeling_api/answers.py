@@ -55,7 +55,7 @@ from service.core.models import (
     Principal,
     utcnow,
 )
-from service.core.queue import mission_labels_done
+from service.missions.lifecycle import labels_done
 
 _queries = Base.metadata.tables["pixel_query"]
 _SET_ANSWER = (
@@ -131,7 +131,7 @@ def _environment(session: Session, mission_id: int) -> tuple[int, set[int], int]
 
 
 def _lock_mission(session: Session, mission_id: int) -> None:
-    """Take the mission's row lock (FOR NO KEY UPDATE, as ``mission_labels_done`` takes it),
+    """Take the mission's row lock (FOR NO KEY UPDATE, as ``labels_done`` takes it),
     before the transaction's first ``annotator_count`` write (they come last, in one order:
     ``write_annotator_counts``). NO KEY UPDATE does not conflict with the KEY SHARE locks that
     rows referring to the mission take (the task and answers written before it); FOR UPDATE
@@ -144,7 +144,7 @@ def _lock_mission(session: Session, mission_id: int) -> None:
 
 def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     """Mark the task done and, in the same transaction, let the mission move on to training
-    once it was its last open task (``mission_labels_done`` queues that run exactly once)."""
+    once it was its last open task (``labels_done`` queues that run exactly once)."""
     _lock_mission(session, task.mission_id)
     session.execute(
         update(LabelTask)
@@ -160,7 +160,7 @@ def _complete(session: Session, task: HeldTask, **values: Any) -> None:
     )
     mission = session.get(Mission, task.mission_id)
     assert mission is not None
-    mission_labels_done(session, mission)
+    labels_done(session, mission)
 
 
 def record_progress(session: Session, env_id: int, mission_id: int) -> None:

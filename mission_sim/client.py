@@ -322,8 +322,39 @@ class GroundStation:
                 )
             time.sleep(retry)
 
-    def complete_mission(self, mission_id: int) -> JSONObject:
-        return self._json("POST", f"/missions/{mission_id}/complete", idempotent=False)
+    def complete_mission(
+        self, mission_id: int, *, wait: bool = True, max_wait_s: float = 3600.0
+    ) -> JSONObject:
+        """End the flight. The service answers 202 at once (asking again while it completes
+        answers the same job, so a retry is safe) and a job makes the labelling tasks; with
+        ``wait`` this returns the mission once that job is done ('labelling', or already
+        'training' where no query was asked), and raises ServiceError where it failed (the
+        mission is 'flying' again, its error saying why)."""
+        path = f"/missions/{mission_id}/complete"
+        mission = self._json("POST", path, idempotent=True)
+        deadline, pause = time.monotonic() + max_wait_s, 0.1
+        while wait and mission["status"] == "completing":
+            if time.monotonic() + pause > deadline:
+                raise ServiceError(
+                    202,
+                    "CompletionPending",
+                    f"mission {mission_id} still completing after {max_wait_s} s "
+                    f"(job {mission.get('completion_job_id')})",
+                    method="POST",
+                    url=path,
+                )
+            time.sleep(pause)
+            pause = min(2.0, pause * 1.5)
+            mission = self.get_mission(mission_id)
+        if wait and mission["status"] == "flying":
+            raise ServiceError(
+                409,
+                "CompletionFailed",
+                f"mission {mission_id} could not be completed: {mission.get('error')}",
+                method="POST",
+                url=path,
+            )
+        return mission
 
     def abort_mission(self, mission_id: int) -> JSONObject:
         """End a flying mission without labelling or training it."""

@@ -16,50 +16,28 @@ from torch import nn
 
 from service.core.db import read_sessions, retry_conflicts, unit_of_work
 from service.core.events import record_event
-from service.core.models import Environment, ModelVersion
+from service.core.models import Environment
 from service.core.settings import Settings
-from service.labels.after_flight import CompletionDeps
 from service.maps.area import (
+    INITIAL_MODEL_SEED,
     AreaMap,
     area_from_snapshot,
     fuse_stored_frames,
     latest_snapshot,
+    load_area_model,
     new_area_map,
 )
 from service.maps.cache import LruBytes, map_bytes
 from service.maps.pipeline import PerceptionPipeline
-from service.perception.registry import (
-    CheckpointError,
-    LoadedModel,
-    ModelRegistry,
-    initial_model,
-    load_checkpoint,
-)
+from service.perception.registry import CheckpointError, LoadedModel, ModelRegistry, initial_model
 from service.profiles import Profile
 
 T = TypeVar("T")
 log = logging.getLogger(__name__)
 
-# A fresh model from a fixed seed stands in until an area has a model version.
-INITIAL_MODEL_SEED = 0
-
 
 def area_bytes(area: AreaMap) -> int:
     return map_bytes(area.map.height, area.map.width, area.map.num_classes)
-
-
-def load_area_model(
-    session: Session, env: Environment, profile: Profile
-) -> tuple[int | None, nn.Module]:
-    """The area's current model, or the fixed-seed initial one when it has none."""
-    if env.current_model_id is not None:
-        version = session.get(ModelVersion, env.current_model_id)
-        assert version is not None
-        return version.id, load_checkpoint(version.checkpoint_path)
-    model = initial_model(
-        profile.model_width, len(env.classes), profile.dropout_p, seed=INITIAL_MODEL_SEED
-    )
-    return None, model
 
 
 @dataclass
@@ -115,16 +93,6 @@ class Runtime:
         or a serialisation failure (db.retry_conflicts)."""
         return retry_conflicts(self.sessions, work)
 
-    def completion(self) -> CompletionDeps:
-        """What completing a mission takes from this process (labels.after_flight)."""
-        return CompletionDeps(
-            sessions=self.sessions,
-            live_area=self.refresh_area,
-            model=self.model,
-            mc_samples=self.profile.mc_samples,
-            stale_after_s=self.settings.complete_stale_after_s,
-        )
-
     def model(self, session: Session, env: Environment) -> tuple[int | None, nn.Module]:
         """The loaded model for ``env``, swapped when a new version was promoted. A checkpoint
         that can't be loaded leaves the previous model in place and is reported."""
@@ -136,7 +104,9 @@ class Runtime:
             self.model_errors.pop(env.id, None)  # the current version is the one held
             return loaded.version, loaded.model
         try:
-            version, model = load_area_model(session, env, self.profile)
+            version, model = load_area_model(
+                session, env, self.profile.model_width, self.profile.dropout_p
+            )
         except CheckpointError as exc:
             # Reported until a model loads (the stand-in below is no loaded version).
             self.model_errors[env.id] = str(exc)
@@ -175,11 +145,11 @@ class Runtime:
     def refresh_area(self, env: Environment) -> AreaMap:
         """The live maps of ``env`` with every stored frame fused (reads in short sessions):
         what the pipeline has not fused yet is fused here, taking turns with it."""
-        with self.sessions() as session:
+        with self.readers() as session:
             area = self.area(session, env)
             _version, model = self.model(session, env)
         fuse_stored_frames(
-            self.sessions,
+            self.readers,
             env,
             area,
             model,

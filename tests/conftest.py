@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -24,9 +25,11 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.app import create_app
 from service.core.auth import Role, create_token
-from service.core.db import make_engine
+from service.core import queue
+from service.core.db import make_engine, unit_of_work
 from service.core.migrate import upgrade
 from service.core.settings import Settings
+from service.jobs.run import run_job
 
 
 
@@ -139,6 +142,43 @@ def client(settings: Settings, db_sessions: sessionmaker[Session]) -> Iterator[T
     app = create_app(settings, sessions=db_sessions)
     with TestClient(app, raise_server_exceptions=False) as test_client:
         yield test_client
+
+
+@pytest.fixture
+def run_jobs(settings: Settings, db_sessions: sessionmaker[Session]) -> Callable[..., list[int]]:
+    """Run the queued jobs of ``kinds`` (default: completions) here, one by one, as a worker's
+    job process runs them (``service.jobs.run.run_job``) but on the test's sessions; returns
+    the ids it ran. What a test with no worker beside its TestClient does after POST
+    .../complete."""
+
+    def run(kinds: tuple[str, ...] = ("complete",)) -> list[int]:
+        ran: list[int] = []
+        while True:
+            with unit_of_work(db_sessions) as session:
+                job = queue.claim(session, worker="test-worker", kinds=kinds)
+                job_id = None if job is None else job.id
+            if job_id is None:
+                return ran
+            run_job(settings, job_id, "test-worker", sessions=db_sessions)
+            ran.append(job_id)
+
+    return run
+
+
+@pytest.fixture
+def complete(client: TestClient, run_jobs: Callable[..., list[int]]) -> Callable[..., Any]:
+    """``complete(mission_id, headers)``: POST the mission's completion (202), run its job,
+    and return the mission after it."""
+
+    def run(mission_id: int, headers: dict[str, str]) -> Any:
+        response = client.post(f"/missions/{mission_id}/complete", headers=headers)
+        assert response.status_code == 202, response.text
+        run_jobs()
+        mission = client.get(f"/missions/{mission_id}", headers=headers)
+        assert mission.status_code == 200, mission.text
+        return mission.json()
+
+    return run
 
 
 @pytest.fixture

@@ -21,8 +21,10 @@ from starlette.types import ASGIApp
 
 from service.app import Server, create_app
 from service.core.auth import Role, create_token
-from service.core.db import make_engine
+from service.core import queue
+from service.core.db import make_engine, make_sessionmaker, unit_of_work
 from service.core.settings import Settings
+from service.jobs.run import run_job
 
 
 @dataclass
@@ -49,12 +51,31 @@ def free_port() -> int:
         return port
 
 
+def _run_completions(settings: Settings, stop: threading.Event) -> None:
+    """Claim and run the ``complete`` jobs as a worker's job process runs them (run_job, on
+    its own engine), in this thread, until ``stop``; other kinds stay queued."""
+    engine = make_engine(settings.effective_database_url)
+    sessions = make_sessionmaker(engine)
+    try:
+        while not stop.wait(0.05):
+            with unit_of_work(sessions) as session:
+                job = queue.claim(session, worker="live-server", kinds=("complete",))
+                job_id = None if job is None else job.id
+            if job_id is not None:
+                run_job(settings, job_id, "live-server")
+    finally:
+        engine.dispose()
+
+
 @contextmanager
 def live_server(
-    data_dir: Path, *, wrap: Callable[[ASGIApp], ASGIApp] | None = None
+    data_dir: Path, *, wrap: Callable[[ASGIApp], ASGIApp] | None = None,
+    completions: bool = True,
 ) -> Iterator[LiveServer]:
     """Serve a fresh 'tiny' service on 127.0.0.1; ``wrap`` puts ASGI middleware in front
-    (to inject faults). Stops the server when the block ends."""
+    (to inject faults). ``completions``: run the missions' completion jobs beside it (there
+    is no worker; training and other jobs stay queued). Stops everything when the block
+    ends."""
     settings = Settings(data_dir=data_dir, profile="tiny", embedded_worker=False)
     service = create_app(settings)
     app: ASGIApp = service if wrap is None else wrap(service)
@@ -75,9 +96,17 @@ def live_server(
             raise RuntimeError("the test server did not start within 60 s")
         time.sleep(0.02)
     engine = make_engine(settings.effective_database_url)
+    stop = threading.Event()
+    runner = threading.Thread(target=_run_completions, args=(settings, stop), daemon=True,
+                              name=f"completions-{port}")
+    if completions:
+        runner.start()
     try:
         yield LiveServer(base_url=f"http://127.0.0.1:{port}", settings=settings, engine=engine)
     finally:
+        stop.set()
+        if completions:
+            runner.join(timeout=60)
         server.should_exit = True
         thread.join(timeout=30)
         engine.dispose()

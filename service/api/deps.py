@@ -33,6 +33,14 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
+def get_read_session(request: Request) -> Iterator[Session]:
+    # For the GET endpoints, which only read: on SQLite a snapshot that takes neither the
+    # process's writer queue nor the write lock, so reads never wait for the uploads and
+    # answers being written (rolled back at the end; a write in it is a bug).
+    with _runtime(request).readers() as session:
+        yield session
+
+
 # Every id in a path or query is checked here, at the edge: the id columns are 32-bit
 # integers on PostgreSQL, and SQLite can't bind an integer of 2^63 or more (a 500 before).
 MAX_ID = 2**31 - 1
@@ -40,6 +48,7 @@ IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description=f"an id, 1..{MAX_ID}")
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+ReadSessionDep = Annotated[Session, Depends(get_read_session, scope="function")]
 
 
 def current_principal(

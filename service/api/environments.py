@@ -10,7 +10,15 @@ from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from service.api.deps import MAX_ID, AnyRole, IdPath, Operator, RuntimeDep, SessionDep
+from service.api.deps import (
+    MAX_ID,
+    AnyRole,
+    IdPath,
+    Operator,
+    ReadSessionDep,
+    RuntimeDep,
+    SessionDep,
+)
 from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, Conflict, Unprocessable
 from service.core.images import sha256
@@ -81,7 +89,7 @@ def create_environment(
 
 @router.get("/environments", responses=PAGE_RESPONSES)
 def list_environments(
-    paging: PageDep, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    paging: PageDep, session: ReadSessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> list[EnvironmentOut]:
     """The areas, oldest first, one page at a time (`Link` names the next page)."""
     envs = paging.of_query(session, select(Environment).order_by(Environment.id))
@@ -90,7 +98,7 @@ def list_environments(
 
 @router.get("/environments/{env_id}")
 def get_environment_endpoint(
-    env_id: IdPath, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    env_id: IdPath, session: ReadSessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> EnvironmentOut:
     return environment_out(session, get_environment(session, env_id), runtime)
 
@@ -178,7 +186,7 @@ def map_picture(
 ) -> Response:
     """A picture of one map layer with the flown paths drawn on top."""
     png = maps_view.render_layer(
-        sessions=runtime.sessions,
+        sessions=runtime.readers,  # it only reads: never behind the writers
         live_area=runtime.refresh_area,
         env_id=env_id,
         layer=layer,
@@ -190,7 +198,7 @@ def map_picture(
 
 @router.get("/environments/{env_id}/history", responses=PAGE_RESPONSES)
 def get_history(
-    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+    env_id: IdPath, paging: PageDep, session: ReadSessionDep, _who: AnyRole
 ) -> list[HistoryRow]:
     """One row per evaluation (one per re-training after a mission): mIoU, accuracy,
     per-class IoU, human and pseudo pixels used, model version; one page at a time."""

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.api.deps import AnyRole, IdPath, Operator, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, ReadSessionDep, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core import queue
 from service.core.errors import ERROR_RESPONSES, QUEUE_FULL, NotFound
@@ -17,6 +17,7 @@ from service.core.lookup import get_environment
 from service.core.models import Job
 from service.core.schemas import EpochOut, JobOut, from_row
 from service.learning.history import epoch_curve
+from service.missions import lifecycle as mission_lifecycle
 
 router = APIRouter(tags=["training"], responses=ERROR_RESPONSES)
 
@@ -67,7 +68,7 @@ def queue_training_run(env_id: IdPath, session: SessionDep, _who: Operator) -> J
 
 @router.get("/environments/{env_id}/training-runs", responses=PAGE_RESPONSES)
 def list_training_runs(
-    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+    env_id: IdPath, paging: PageDep, session: ReadSessionDep, _who: AnyRole
 ) -> list[JobOut]:
     """The area's training runs, oldest first, one page at a time (`Link` names the next)."""
     env = get_environment(session, env_id)
@@ -82,7 +83,7 @@ JobKind = Literal["train", "pretrain", "rebuild_maps"]
 def list_jobs(
     env_id: IdPath,
     paging: PageDep,
-    session: SessionDep,
+    session: ReadSessionDep,
     _who: AnyRole,
     kind: Annotated[JobKind | None, Query(description="only jobs of this kind")] = None,
 ) -> list[JobOut]:
@@ -96,14 +97,16 @@ def list_jobs(
 
 
 @router.get("/training-runs/{run_id}")
-def get_training_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
+def get_training_run(run_id: IdPath, session: ReadSessionDep, _who: AnyRole) -> JobOut:
     """Status (queued/running/succeeded/failed/cancelled), attempts, progress (epoch, val
     mIoU), result and error."""
     return job_out(session, _training_run(session, run_id))
 
 
 @router.get("/training-runs/{run_id}/epochs")
-def get_training_run_epochs(run_id: IdPath, session: SessionDep, _who: AnyRole) -> list[EpochOut]:
+def get_training_run_epochs(
+    run_id: IdPath, session: ReadSessionDep, _who: AnyRole
+) -> list[EpochOut]:
     """The run's val mIoU after each epoch so far, epochs from 1 (a retried run: its last
     attempt's). With validation images, as many as its `progress.epoch + 1` while it runs
     and its `result.epochs` once it is done (the console's chart and runs table)."""
@@ -112,5 +115,8 @@ def get_training_run_epochs(run_id: IdPath, session: SessionDep, _who: AnyRole) 
 
 @router.post("/training-runs/{run_id}/cancel")
 def cancel_training_run(run_id: IdPath, session: SessionDep, _who: Operator) -> JobOut:
-    """Cancel a queued run at once, or ask a running one to stop; the previous model stays."""
-    return job_out(session, queue.cancel(session, _training_run(session, run_id)))
+    """Cancel a queued run at once, or ask a running one to stop; the previous model stays, and
+    the mission waiting on the run fails, saying so (its labels stay for the next run)."""
+    job = queue.cancel(session, _training_run(session, run_id))
+    mission_lifecycle.job_ended(session, job)  # cancelled while queued: at once
+    return job_out(session, job)

@@ -13,7 +13,14 @@ from sqlalchemy import select
 from sqlalchemy.orm import defer
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import AnyRole, IdPath, OperatorOrVehicle, RuntimeDep, SessionDep
+from service.api.deps import (
+    AnyRole,
+    IdPath,
+    OperatorOrVehicle,
+    ReadSessionDep,
+    RuntimeDep,
+    SessionDep,
+)
 from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core import lookup
 from service.core.errors import ERROR_RESPONSES, NotFound, Unprocessable
@@ -29,7 +36,7 @@ from service.core.schemas import (
     NextWaypoint,
     Pose,
 )
-from service.labels import after_flight as labels
+from service.missions import lifecycle as mission_lifecycle
 from service.missions import service as missions
 from service.runtime import Runtime
 
@@ -77,7 +84,7 @@ def create_mission(
 
 @router.get("/environments/{env_id}/missions", responses=PAGE_RESPONSES)
 def list_missions(
-    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+    env_id: IdPath, paging: PageDep, session: ReadSessionDep, _who: AnyRole
 ) -> list[MissionOut]:
     """The area's missions, oldest first: status, budget used, frames, labelling progress
     (`tasks_done` of `tasks`); one page at a time."""
@@ -88,7 +95,7 @@ def list_missions(
 
 @router.get("/missions/{mission_id}/frames", responses=PAGE_RESPONSES)
 def list_frames(
-    mission_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+    mission_id: IdPath, paging: PageDep, session: ReadSessionDep, _who: AnyRole
 ) -> list[FrameOut]:
     """The mission's frames in the order they were stored, with their poses (the flown
     path); one page at a time."""
@@ -103,7 +110,7 @@ def list_frames(
 
 
 @router.get("/missions/{mission_id}")
-def get_mission(mission_id: IdPath, session: SessionDep, _who: AnyRole) -> MissionOut:
+def get_mission(mission_id: IdPath, session: ReadSessionDep, _who: AnyRole) -> MissionOut:
     return missions.mission_out(session, lookup.get_mission(session, mission_id))
 
 
@@ -184,7 +191,7 @@ def next_waypoint(
     ``waypoint_wait_s`` for the mission's frames to be fused (the planner must see them); if
     they are not by then, answers 202 with `{"pending": true, "frames_pending", "retry_after_s"}`
     and charges nothing."""
-    with runtime.sessions() as session:
+    with runtime.readers() as session:
         mission = lookup.get_mission(session, mission_id)
         env = lookup.get_environment(session, mission.environment_id)
         missions.refuse_waypoint(mission)  # before waiting for fusion, not after
@@ -217,7 +224,7 @@ def next_waypoint(
 
 
 def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
-    with runtime.sessions() as session:
+    with runtime.readers() as session:
         mission = lookup.get_mission(session, mission_id)
         env = lookup.get_environment(session, mission.environment_id)
         area = runtime.area(session, env)
@@ -237,16 +244,21 @@ def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
     )
 
 
-@router.post("/missions/{mission_id}/complete")
-def complete_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle) -> MissionOut:
-    """End the flight: pick the human pixels per waypoint frame (Eq. 4) and queue them as
-    labelling tasks, render pseudo labels from the map, and snapshot the maps. Its vehicle
-    or an operator only."""
-    with runtime.unit_of_work() as session:
-        missions.fly_as(session, lookup.get_mission(session, mission_id), who)
-    labels.complete_mission(deps=runtime.completion(), mission_id=mission_id)
-    with runtime.sessions() as session:
-        return missions.mission_out(session, lookup.get_mission(session, mission_id))
+@router.post("/missions/{mission_id}/complete", status_code=202)
+def complete_mission(
+    mission_id: IdPath, session: SessionDep, who: OperatorOrVehicle, response: Response
+) -> MissionOut:
+    """End the flight: the mission is 'completing' and its `complete` job is queued, which
+    picks the human pixels per waypoint frame (Eq. 4) as labelling tasks, renders pseudo
+    labels from the map and snapshots the maps; 202 with the mission and its
+    `completion_job_id`, and the mission moves to 'labelling' when the tasks exist (its
+    events say so). Asking again while it completes answers the same job. Its vehicle or an
+    operator only; 409 once it is past completing."""
+    mission = lookup.get_mission(session, mission_id, for_update=True)
+    missions.fly_as(session, mission, who)
+    mission_lifecycle.start_completion(session, mission)
+    response.headers["Location"] = f"/missions/{mission_id}"
+    return missions.mission_out(session, mission)
 
 
 @router.post("/missions/{mission_id}/abort")
@@ -262,7 +274,7 @@ def abort_mission(mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicl
 
 
 @router.get("/frames/{frame_id}")
-def get_frame(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> FrameOut:
+def get_frame(frame_id: IdPath, session: ReadSessionDep, _who: AnyRole) -> FrameOut:
     """A frame's metadata: seq, kind, pose (annotators and tools use the pose)."""
     frame = session.get(Frame, frame_id)
     if frame is None:
@@ -275,7 +287,7 @@ def get_frame(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> FrameOut:
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-def frame_image(frame_id: IdPath, session: SessionDep, _who: AnyRole) -> Response:
+def frame_image(frame_id: IdPath, session: ReadSessionDep, _who: AnyRole) -> Response:
     frame = session.get(Frame, frame_id)
     if frame is None:
         raise NotFound(f"Frame {frame_id} does not exist.")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, ReadSessionDep, RuntimeDep, SessionDep
 from service.api.pages import PAGE_RESPONSES, PageDep
 from service.core.errors import ERROR_RESPONSES, QUEUE_FULL
 from service.core.lookup import get_environment
@@ -18,7 +18,7 @@ router = APIRouter(tags=["models"], responses=ERROR_RESPONSES)
 
 @router.get("/environments/{env_id}/model-versions", responses=PAGE_RESPONSES)
 def list_model_versions(
-    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+    env_id: IdPath, paging: PageDep, session: ReadSessionDep, _who: AnyRole
 ) -> list[ModelVersionOut]:
     """The area's model versions, oldest first; `current` marks the one served now, and
     `promoted_because` says why each became current when it was made (every training's
@@ -55,7 +55,7 @@ def activate_model_version(
 
 @router.get("/environments/{env_id}/model-activations", responses=PAGE_RESPONSES)
 def list_model_activations(
-    env_id: IdPath, paging: PageDep, session: SessionDep, _who: AnyRole
+    env_id: IdPath, paging: PageDep, session: ReadSessionDep, _who: AnyRole
 ) -> list[ModelActivationOut]:
     """Which version became current when and why (promoted / rollback / activate), by
     whom, oldest first."""

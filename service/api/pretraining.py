@@ -11,7 +11,7 @@ from fastapi import APIRouter, Form
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
-from service.api.deps import AnyRole, IdPath, Operator, RuntimeDep, SessionDep
+from service.api.deps import AnyRole, IdPath, Operator, ReadSessionDep, RuntimeDep, SessionDep
 from service.api.environments import LabelledUploadDep
 from service.api.jobs import job_out
 from service.core import queue
@@ -170,7 +170,7 @@ def put_pretraining_classes(
 
 @router.get("/environments/{env_id}/pretraining-classes")
 def get_pretraining_classes(
-    env_id: IdPath, session: SessionDep, runtime: RuntimeDep, _who: AnyRole
+    env_id: IdPath, session: ReadSessionDep, runtime: RuntimeDep, _who: AnyRole
 ) -> PretrainingClassesOut:
     """The pretraining dataset's class table and the head rows it maps; 404 where the
     dataset's labels are the area's own ids."""
@@ -222,7 +222,7 @@ def _pretraining_run(session: Session, run_id: int) -> Job:
 
 
 @router.get("/pretraining-runs/{run_id}")
-def get_pretraining_run(run_id: IdPath, session: SessionDep, _who: AnyRole) -> JobOut:
+def get_pretraining_run(run_id: IdPath, session: ReadSessionDep, _who: AnyRole) -> JobOut:
     """Status, progress (epoch, val mIoU), result and error of a pretraining run."""
     return job_out(session, _pretraining_run(session, run_id))
 

@@ -21,6 +21,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import Scope
@@ -138,6 +139,9 @@ def _allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
     ]
 
 
+BUSY_RETRY_AFTER_S = 1  # what a write refused for a busy database is told to wait
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(AppError)
     async def _app_error(_request: Request, exc: AppError) -> JSONResponse:
@@ -161,6 +165,22 @@ def install_error_handlers(app: FastAPI) -> None:
             headers["Allow"] = ", ".join(_allowed_methods(app, request.scope))
         return JSONResponse(
             error_body(kind, str(exc.detail)), status_code=exc.status_code, headers=headers
+        )
+
+    @app.exception_handler(OperationalError)
+    async def _busy(_request: Request, exc: OperationalError) -> JSONResponse:
+        # SQLite's write lock held past the busy timeout (another process writing for long):
+        # nothing was stored, and the same request later succeeds.
+        if "database is locked" not in str(exc.orig):
+            return await _unexpected(_request, exc)
+        log.warning("a write waited past the busy timeout: %s", exc.orig)
+        return JSONResponse(
+            error_body(
+                "DatabaseBusy",
+                "the database is busy with another writer; nothing was stored, try again",
+            ),
+            status_code=503,
+            headers={"Retry-After": str(BUSY_RETRY_AFTER_S)},
         )
 
     @app.exception_handler(Exception)

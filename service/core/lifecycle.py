@@ -2,10 +2,10 @@
 place: every change of a mission's status goes through :func:`move_mission`, which refuses a
 move the table does not hold and records the ``mission.status`` event with it.
 
-A mission flies, is claimed for completion (``completing``: its labelling tasks are being
-made; a stale claim, its process dead, is taken over), waits for its labels, trains, and is
-done; or it is aborted while flying, fails when its training fails for good, or flies again
-when a completion fails midway."""
+A mission flies, is completed (``completing``: a ``complete`` job makes its labelling tasks;
+the job queue retries it and takes it over from a dead process), waits for its labels, trains,
+and is done; or it is aborted while flying, fails when its training fails for good or is
+cancelled, or flies again when its completion fails for good."""
 
 from __future__ import annotations
 
@@ -59,8 +59,8 @@ class TaskStatus(StrEnum):
 M = MissionStatus
 MISSION_MOVES: dict[MissionStatus, frozenset[MissionStatus]] = {
     M.FLYING: frozenset({M.COMPLETING, M.ABORTED}),
-    # Done making tasks; or back to flying when it failed; or a stale claim taken over.
-    M.COMPLETING: frozenset({M.LABELLING, M.FLYING, M.COMPLETING}),
+    # Done making tasks; or back to flying when its completion job failed for good.
+    M.COMPLETING: frozenset({M.LABELLING, M.FLYING}),
     M.LABELLING: frozenset({M.TRAINING}),
     M.TRAINING: frozenset({M.DONE, M.FAILED}),
     M.DONE: frozenset(),

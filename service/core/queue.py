@@ -5,20 +5,13 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import case, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from service.core.errors import Conflict, TooManyRequests
 from service.core.events import JOB_FINAL, record_job, record_job_by_id
-from service.core.lifecycle import (
-    JOB_ACTIVE,
-    JobStatus,
-    MissionStatus,
-    TaskStatus,
-    check_job_move,
-    move_mission,
-)
-from service.core.models import Job, LabelTask, Mission, ModelVersion, utcnow
+from service.core.lifecycle import JOB_ACTIVE, JobStatus, check_job_move
+from service.core.models import Job, ModelVersion, utcnow
 from service.core.settings import Settings
 
 ACTIVE = JOB_ACTIVE
@@ -104,35 +97,17 @@ def enqueue_training(session: Session, *, environment_id: int, mission_id: int |
     )
 
 
-def mission_labels_done(session: Session, mission: Mission) -> Job | None:
-    """Call in the transaction that finished one of the mission's tasks. When every task is
-    done and the mission is still 'labelling', it moves to 'training' and its training run
-    is queued — exactly once, because the status change and the check happen under the
-    mission row's lock (SQLite: the write transaction; PostgreSQL: FOR NO KEY UPDATE, which
-    queues other completions but not the KEY SHARE locks that rows referring to the mission
-    take: counters and tasks written earlier in the same transactions)."""
-    session.refresh(mission, with_for_update={"key_share": True})
-    if mission.status != "labelling":
-        return None
-    open_task = session.scalar(
-        select(LabelTask.id).where(
-            LabelTask.mission_id == mission.id, LabelTask.status != TaskStatus.DONE
-        )
-    )
-    if open_task is not None:
-        return None
-    move_mission(session, mission, MissionStatus.TRAINING)
-    if active_training(session, mission.environment_id) is not None:
-        return None  # a hand-queued run will include these labels
-    return enqueue(
-        session, kind="train", environment_id=mission.environment_id, mission_id=mission.id
-    )
+# Kinds claimed before any other: people wait on them (a completion makes the tasks that
+# annotators label), and they are short next to a training.
+FIRST_KINDS = ("complete",)
 
 
 def claim(session: Session, *, worker: str, kinds: tuple[str, ...] | None = None) -> Job | None:
-    """Claim the oldest queued job atomically. PostgreSQL: SELECT ... FOR UPDATE SKIP LOCKED;
-    SQLite: a conditional UPDATE (status still 'queued') inside the write transaction."""
-    query = select(Job.id).where(Job.status == JobStatus.QUEUED).order_by(Job.id).limit(1)
+    """Claim the oldest queued job atomically, ``FIRST_KINDS`` first. PostgreSQL: SELECT ...
+    FOR UPDATE SKIP LOCKED; SQLite: a conditional UPDATE (status still 'queued') inside the
+    write transaction."""
+    first = case((Job.kind.in_(FIRST_KINDS), 0), else_=1)
+    query = select(Job.id).where(Job.status == JobStatus.QUEUED).order_by(first, Job.id).limit(1)
     if kinds:
         query = query.where(Job.kind.in_(kinds))
     if session.get_bind().dialect.name == "postgresql":
@@ -229,7 +204,8 @@ def fail_attempt(
     """One attempt of a job this worker runs has failed (its handler raised, or its process
     died: a signal, the OOM killer). The job goes back to the queue, or after its last attempt
     (or at once where ``retry`` is false: its input is wrong, another attempt fails the same
-    way) fails, and its mission with it (the mission records why). A job whose model version was
+    way) fails (the caller tells its mission: ``missions.lifecycle.job_ended``, in the same
+    transaction). A job whose model version was
     promoted before its process died did its work: it succeeds, whatever the attempt (the
     promotion and the rebuild it queues commit together). Returns the job's new status, or
     None when the job was no longer this worker's."""
@@ -249,24 +225,13 @@ def fail_attempt(
         requeue(session, job_id, worker, error=error)
         return JobStatus.QUEUED
     finish(session, job_id, worker, status=JobStatus.FAILED, error=error)
-    _fail_mission(session, job, error)
     session.flush()
     return JobStatus.FAILED
 
 
-def _fail_mission(session: Session, job: Job, error: str) -> None:
-    """The job failed for good: a mission waiting on it ('training', through its training
-    and the map rebuild after it) fails too, saying why, instead of waiting for ever."""
-    if job.mission_id is None:
-        return
-    mission = session.get(Mission, job.mission_id)
-    if mission is not None and mission.status == MissionStatus.TRAINING:
-        why = f"{job.kind} job {job.id} failed after {job.attempts} attempts: {error}"
-        move_mission(session, mission, MissionStatus.FAILED, error=why[:2000])
-
-
-def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
-    """Jobs whose heartbeat stopped go back to the queue, or fail after their last attempt."""
+def requeue_stale(session: Session, *, stale_after_s: float) -> list[Job]:
+    """Jobs whose heartbeat stopped go back to the queue, or fail after their last attempt;
+    returns them (the caller tells the missions of those that failed)."""
     cutoff = utcnow() - dt.timedelta(seconds=stale_after_s)
     stale = session.scalars(
         select(Job).where(
@@ -284,12 +249,11 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
             )
             job.finished_at = utcnow()
             record_job(session, "job.failed", job, error=job.error)
-            _fail_mission(session, job, job.error)
         else:
             check_job_move(job.id, job.status, JobStatus.QUEUED)
             job.status, job.worker = JobStatus.QUEUED, None
             record_job(session, "job.queued", job, retry=True, error="stale heartbeat")
-        moved.append(job.id)
+        moved.append(job)
     session.flush()
     return moved
 
@@ -316,6 +280,5 @@ __all__ = [
     "fail_attempt",
     "finish",
     "heartbeat",
-    "mission_labels_done",
     "requeue_stale",
 ]

@@ -215,6 +215,11 @@ class MissionOut(BaseModel):
         "within the budget left), completed on request before that, or aborted by whom; "
         "null while it flies",
     )
+    completion_job_id: int | None = Field(
+        default=None,
+        description="while it is 'completing': the job that makes its labelling tasks (the "
+        "mission's events say when they exist: tasks.created, mission.status)",
+    )
 
 
 class FrameMeta(Strict):

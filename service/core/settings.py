@@ -172,12 +172,6 @@ class Settings(BaseSettings):
         description="How often an idle worker looks for a queued job (the first backoff "
         "when the database is busy).",
     )
-    complete_stale_after_s: float = Field(
-        default=300.0,
-        gt=0,
-        description="A mission 'completing' this long without progress (its service "
-        "died mid-way) may be completed again.",
-    )
 
     repeat_share: float = Field(
         default=0.0,

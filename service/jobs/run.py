@@ -10,6 +10,7 @@ import traceback
 from typing import Any
 
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
 
 from service.core import queue
 from service.core.db import (
@@ -24,17 +25,33 @@ from service.core.lifecycle import JobStatus
 from service.core.models import Job
 from service.core.processes import keep_freed_memory, watch_parent
 from service.core.settings import Settings
-from service.jobs.tasks import HANDLERS, JobCancelled
-from service.jobs.versions import JobRun
+from service.jobs.tasks import HANDLERS
+from service.jobs.versions import JobCancelled, JobRun
+from service.missions import lifecycle as mission_lifecycle
 from service.profiles import budget_summary, settings_profile
 
 log = logging.getLogger("service.jobs.run")
 
 
-def run_job(settings: Settings, job_id: int, worker: str) -> int:
+def run_job(
+    settings: Settings, job_id: int, worker: str, sessions: sessionmaker[Session] | None = None
+) -> int:
+    """Run the job ``worker`` claimed; 0 when it ended (done, cancelled), 1 when the attempt
+    failed, 2 when it was not this worker's. ``sessions``: run on these (a process that holds
+    its own; else an engine is made from the settings and disposed of at the end)."""
+    engine = None
+    if sessions is None:
+        engine = engine_from_settings(settings)
+        sessions = make_sessionmaker(engine)
+    try:
+        return _run_job(settings, sessions, job_id, worker)
+    finally:
+        if engine is not None:
+            engine.dispose()
+
+
+def _run_job(settings: Settings, sessions: sessionmaker[Session], job_id: int, worker: str) -> int:
     profile = settings_profile(settings)
-    engine = engine_from_settings(settings)
-    sessions = make_sessionmaker(engine)
     with sessions() as session:
         job = session.get(Job, job_id)
         if job is None or job.status != JobStatus.RUNNING or job.worker != worker:
@@ -80,9 +97,7 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
         result = HANDLERS[job.kind](JobRun(settings, profile, sessions, job, progress))
     except JobCancelled:
         with unit_of_work(sessions) as session:
-            queue.finish(
-                session, job_id, worker, status=JobStatus.CANCELLED, error="cancelled by request"
-            )
+            mission_lifecycle.cancelled(session, job_id, worker)
         return 0
     except Exception as exc:  # a failed job records its error; the model stays as it was
         log.exception("job %s failed", job_id)
@@ -93,7 +108,9 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
             retry = not (isinstance(exc, AppError) and exc.status_code < 500)
             retry_transaction(
                 sessions,
-                lambda s: queue.fail_attempt(s, job_id, worker, error=detail, retry=retry),
+                lambda s: mission_lifecycle.fail_attempt(
+                    s, job_id, worker, error=detail, retry=retry
+                ),
                 what=f"recording the failed attempt of job {job_id}",
             )
         return 1
@@ -105,7 +122,6 @@ def run_job(settings: Settings, job_id: int, worker: str) -> int:
             lambda s: queue.finish(s, job_id, worker, status=JobStatus.SUCCEEDED, result=result),
             what=f"finishing job {job_id}",
         )
-    engine.dispose()
     return 0
 
 

@@ -1,4 +1,4 @@
-"""What each job kind does: train (fit → evaluate → promote), rebuild_maps, pretrain.
+"""What each job kind does: train (fit → evaluate → promote), rebuild_maps, pretrain, complete.
 
 Each function runs in a worker's job process; the database is touched in short
 transactions, and every result is written in one transaction at the end, so a crash at
@@ -21,6 +21,7 @@ from service.core.lifecycle import MissionStatus, move_mission
 from service.core.models import Environment, Job, Mission, ModelVersion
 from service.core.queue import enqueue
 from service.core.settings import Settings
+from service.jobs.completion import run_complete
 from service.jobs.pretraining import run_pretrain
 from service.jobs.training_data import evaluation_images, human_images, pseudo_images
 from service.jobs.versions import (
@@ -38,10 +39,6 @@ from service.perception.registry import initial_model, load_checkpoint
 from service.profiles import Profile
 
 log = logging.getLogger(__name__)
-
-
-class JobCancelled(Exception):
-    """Raised from a progress callback when the job was cancelled."""
 
 
 def training_seed(job_id: int, mission_seed: int) -> int:
@@ -301,4 +298,9 @@ def _skip_superseded(
     return {"superseded": True, "model_version_id": model_id, "current_model_version_id": newer}
 
 
-HANDLERS = {"train": run_train, "rebuild_maps": run_rebuild_maps, "pretrain": run_pretrain}
+HANDLERS = {
+    "train": run_train,
+    "rebuild_maps": run_rebuild_maps,
+    "pretrain": run_pretrain,
+    "complete": run_complete,
+}

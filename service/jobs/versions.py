@@ -32,6 +32,11 @@ from service.profiles import Profile
 Progress = Callable[[dict[str, Any]], None]
 
 
+class JobCancelled(Exception):
+    """Raised from a progress callback (or a completion's hold) when the job was cancelled or
+    is no longer this attempt's."""
+
+
 class JobRun(NamedTuple):
     """What every job handler is given: the service's settings, the run profile, the
     database, its job row (detached) and the progress callback (raises when cancelled)."""

@@ -36,6 +36,7 @@ from service.core.lifecycle import JobStatus
 from service.core.models import Job
 from service.core.processes import child_env, die_with_parent, stop_process, watch_parent
 from service.core.settings import Settings
+from service.missions import lifecycle as mission_lifecycle
 
 log = logging.getLogger(__name__)
 
@@ -94,9 +95,11 @@ class Worker:
 
     def _claim_next(self) -> int | None:
         with unit_of_work(self.sessions) as session:
-            requeued = queue.requeue_stale(session, stale_after_s=self.settings.job_stale_after_s)
-            if requeued:
-                log.warning("requeued stale jobs %s", requeued)
+            stale = mission_lifecycle.requeue_stale(
+                session, stale_after_s=self.settings.job_stale_after_s
+            )
+            if stale:
+                log.warning("requeued or failed stale jobs %s", stale)
         with unit_of_work(self.sessions) as session:
             job = queue.claim(session, worker=self.name)
             return job.id if job else None
@@ -134,9 +137,7 @@ class Worker:
             stop_process(child, timeout_s=30)
             retry_transaction(
                 self.sessions,
-                lambda s: queue.finish(
-                    s, job_id, self.name, status=JobStatus.CANCELLED, error="cancelled by request"
-                ),
+                lambda s: mission_lifecycle.cancelled(s, job_id, self.name),
                 what=f"cancelling job {job_id}",
             )
             return
@@ -175,4 +176,4 @@ def _fail_if_mine(session: Session, job_id: int, worker: str, returncode: int) -
             how = f"was killed by signal {-returncode}"
     else:
         how = f"exited with status {returncode}"
-    queue.fail_attempt(session, job_id, worker, error=f"job process {how}")
+    mission_lifecycle.fail_attempt(session, job_id, worker, error=f"job process {how}")

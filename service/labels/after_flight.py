@@ -4,11 +4,10 @@ module reads frames, runs them, and stores tasks and labels."""
 
 from __future__ import annotations
 
-import datetime as dt
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -32,7 +31,6 @@ from service.core.models import (
     PseudoLabel,
     utcnow,
 )
-from service.core.queue import mission_labels_done
 from service.labels.pseudo import (
     FramePseudo,
     pseudo_spec,
@@ -48,15 +46,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CompletionDeps:
-    """What completing a mission needs from the process: its sessions, the area's live maps
-    (brought up to date with every stored frame), the area's current model, the MC samples of
-    the profile, and when a claim on a completion counts as abandoned."""
+    """What completing a mission needs: sessions, the area's live maps (brought up to date
+    with every stored frame), the area's current model, the MC samples of the profile;
+    ``hold``, called inside each write transaction, checks that this completion still holds
+    the mission (the job attempt is still running: not taken over) and says it is alive, and
+    raises otherwise; ``then`` runs in the transaction that opens the tasks (the mission moves
+    on to training at once where none is open)."""
 
     sessions: sessionmaker[Session]
     live_area: Callable[[Environment], AreaMap]
     model: Callable[[Session, Environment], tuple[int | None, nn.Module]]
     mc_samples: int
-    stale_after_s: float
+    hold: Callable[[Session], None]
+    then: Callable[[Session, Mission], object]
 
 
 def human_queries(
@@ -81,51 +83,26 @@ def human_queries(
 # Rows per write transaction while a flight is completed: bounded, so no transaction holds
 # SQLite's single write lock for long (about 20-50 ms each) and other writers interleave.
 WRITE_CHUNK_ROWS = 20_000
-# A completing claim is renewed at least this often while its selection runs.
-_RENEW_S = 5.0
-
-
-@dataclass
-class _Claim:
-    """This call's hold on a mission being completed: the mission's ``completed_at`` stamp,
-    renewed as the work goes on; a stale stamp (its process died) may be taken over."""
-
-    mission_id: int
-    stamp: dt.datetime
-    renewed: float
-
-    def renew(self, session: Session) -> None:
-        """Check the claim is still this call's and renew it (in the caller's transaction)."""
-        now = utcnow()
-        done = session.execute(
-            update(Mission)
-            .where(
-                Mission.id == self.mission_id,
-                Mission.status == "completing",
-                Mission.completed_at == self.stamp,
-            )
-            .values(completed_at=now)
-        )
-        if done.rowcount != 1:  # type: ignore[attr-defined]
-            raise Conflict(
-                f"Mission {self.mission_id} was taken over by another completion; this one stops."
-            )
-        self.stamp, self.renewed = now, time.monotonic()
+# The completion says it is alive at least this often while its selection runs.
+_HOLD_S = 5.0
 
 
 def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
-    """End a flight: the mission is claimed (``flying`` → ``completing``) in one short
-    transaction, the selection (MC inference, region impurity, pseudo-label rendering) runs
-    outside any transaction, the tasks, queries and pseudo labels are inserted in bounded
-    chunks, and one short transaction opens the tasks and moves the mission to
-    ``labelling``. A failure puts the mission back to ``flying`` with nothing stored; a
-    process that died mid-way leaves a ``completing`` claim that a later call takes over
-    once it is ``complete_stale_after_s`` old."""
-    claim = _claim(deps, mission_id)
+    """Make the labelling tasks of a ``completing`` mission (the ``complete`` job's work): what
+    an interrupted attempt stored goes, the selection (MC inference, region impurity,
+    pseudo-label rendering) runs outside any transaction, the tasks, queries and pseudo labels
+    are inserted in bounded chunks, and one short transaction opens the tasks and moves the
+    mission to ``labelling``. A failure removes what this attempt stored and raises (the job
+    queue retries it; after its last attempt the mission flies again)."""
+    with deps.sessions() as session:
+        mission = get_mission(session, mission_id)
+        env = get_environment(session, mission.environment_id)
+    if mission.status != MissionStatus.COMPLETING:
+        raise Conflict(
+            f"Mission {mission_id} is {mission.status!r}; only a completing mission gets tasks."
+        )
+    claim = _Hold(mission_id, deps.hold)
     try:
-        with deps.sessions() as session:
-            mission = get_mission(session, mission_id)
-            env = get_environment(session, mission.environment_id)
         _discard_partial(deps, claim)
         queries, pseudo, snap, version = _select(deps, env, mission, claim)
         _insert_tasks(deps, claim, queries, repeat_draws(mission, queries))
@@ -140,7 +117,7 @@ def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
                     strategy=mission.pseudo_strategy,
                 )
     except BaseException:
-        _release(deps, claim)
+        _discard_after_failure(deps, claim)
         raise
     with unit_of_work(deps.sessions) as session:
         mission = get_mission(session, mission_id, for_update=True)
@@ -172,32 +149,25 @@ def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
             tasks=int(n_tasks),
             queries=int(n_queries),
         )
-        # Records mission.status 'training' itself when no task is open (all empty).
-        mission_labels_done(session, mission)
+        deps.then(session, mission)  # to training at once where no task is open (all empty)
 
 
-def _claim(deps: CompletionDeps, mission_id: int) -> _Claim:
-    with unit_of_work(deps.sessions) as session:
-        mission = get_mission(session, mission_id, for_update=True)
-        now = utcnow()
-        stale = now - dt.timedelta(seconds=deps.stale_after_s)
-        if mission.status == "completing" and (
-            mission.completed_at is None or mission.completed_at < stale
-        ):
-            log.warning("mission %s: taking over a stale completion", mission_id)
-        elif mission.status == "completing":
-            raise Conflict(
-                f"Mission {mission_id} is being completed already (since "
-                f"{mission.completed_at.isoformat() if mission.completed_at else '?'})."
-            )
-        else:
-            _check_flying(mission)
-        move_mission(session, mission, MissionStatus.COMPLETING, completed_at=now)
-    return _Claim(mission_id, now, time.monotonic())
+@dataclass
+class _Hold:
+    """This attempt's hold on the mission it completes, checked (and told alive) inside each
+    write transaction, and at least every ``_HOLD_S`` while the selection runs."""
+
+    mission_id: int
+    check: Callable[[Session], None]
+    renewed: float = field(default_factory=time.monotonic)
+
+    def renew(self, session: Session) -> None:
+        self.check(session)
+        self.renewed = time.monotonic()
 
 
 def _select(
-    deps: CompletionDeps, env: Environment, mission: Mission, claim: _Claim
+    deps: CompletionDeps, env: Environment, mission: Mission, claim: _Hold
 ) -> tuple[
     list[tuple[int, npt.NDArray[np.int64] | None]], list[FramePseudo], MapSnapshot, int | None
 ]:
@@ -233,7 +203,7 @@ def _select(
                 ),
             )
         )
-        if time.monotonic() - claim.renewed > _RENEW_S:
+        if time.monotonic() - claim.renewed > _HOLD_S:
             with unit_of_work(deps.sessions) as session:
                 claim.renew(session)
     pseudo = render_pseudo_labels(deps.sessions, env, area, pseudo_spec(mission))
@@ -258,7 +228,7 @@ def repeat_draws(
 
 def _insert_tasks(
     deps: CompletionDeps,
-    claim: _Claim,
+    claim: _Hold,
     queries: list[tuple[int, npt.NDArray[np.int64] | None]],
     repeats: list[npt.NDArray[np.bool_] | None],
 ) -> None:
@@ -312,7 +282,7 @@ def pseudo_chunks(pseudo: list[FramePseudo]) -> list[list[FramePseudo]]:
     return [c for c in chunks if c]
 
 
-def _discard_partial(deps: CompletionDeps, claim: _Claim) -> None:
+def _discard_partial(deps: CompletionDeps, claim: _Hold) -> None:
     """Remove what an interrupted completion of the mission stored (a completing mission has
     no rows of its own yet): queries in bounded chunks, then tasks and pseudo labels."""
     mission_id = claim.mission_id
@@ -335,26 +305,12 @@ def _discard_partial(deps: CompletionDeps, claim: _Claim) -> None:
                 return
 
 
-def _release(deps: CompletionDeps, claim: _Claim) -> None:
-    """A completion that failed: what it stored goes, and the mission is flying again."""
+def _discard_after_failure(deps: CompletionDeps, claim: _Hold) -> None:
+    """A failed attempt: what it stored goes (the next attempt would remove it too)."""
     try:
         _discard_partial(deps, claim)
-        with unit_of_work(deps.sessions) as session:
-            claim.renew(session)
-            mission = session.get(
-                Mission, claim.mission_id, populate_existing=True, with_for_update=True
-            )
-            if mission is not None:
-                move_mission(session, mission, MissionStatus.FLYING, completed_at=None)
-    except Exception:  # taken over, or the database is gone: the claim goes stale instead
-        log.exception("mission %s: could not undo a failed completion", claim.mission_id)
+    except Exception:  # taken over, or the database is gone: the next attempt removes it
+        log.exception("mission %s: could not remove a failed completion's rows", claim.mission_id)
 
 
 COMPLETED_EARLY = "completed on request before the planner was done"
-
-
-def _check_flying(mission: Mission) -> None:
-    if mission.status != "flying":
-        raise Conflict(
-            f"Mission {mission.id} is {mission.status!r}; only a flying mission can be completed."
-        )

@@ -19,10 +19,12 @@ from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
 from service.core.images import decode_rgb_png
-from service.core.models import Environment, Frame, MapSnapshot, Mission
+from service.core.models import Environment, Frame, MapSnapshot, Mission, ModelVersion
 from service.maps.score_tables import ScoreTables
 from service.maps.semantic_map import SemanticMap, Window, footprint_window
+from service.perception.erfnet import Width
 from service.perception.mc_dropout import predict_images
+from service.perception.registry import initial_model, load_checkpoint
 
 
 def area_shape(env: Environment) -> tuple[int, int]:
@@ -101,6 +103,40 @@ class AreaMap:
 
 # Told (mission id, frame id) of the frames one batch fused into an area's map.
 FusedFrames = Callable[["AreaMap", list[tuple[int, int]]], None]
+
+
+# A fresh model from a fixed seed stands in until an area has a model version.
+INITIAL_MODEL_SEED = 0
+
+
+def load_area_model(
+    session: Session, env: Environment, width: Width, dropout_p: float
+) -> tuple[int | None, nn.Module]:
+    """The model the area's live maps are made with: its current version, or the fixed-seed
+    initial model of ``width`` when it has none."""
+    if env.current_model_id is not None:
+        version = session.get(ModelVersion, env.current_model_id)
+        assert version is not None
+        return version.id, load_checkpoint(version.checkpoint_path)
+    return None, initial_model(width, len(env.classes), dropout_p, seed=INITIAL_MODEL_SEED)
+
+
+def up_to_date_area(
+    sessions: sessionmaker[Session],
+    env: Environment,
+    model: tuple[int | None, nn.Module],
+    samples: int,
+    progress: Callable[[int], None] | None = None,
+) -> AreaMap:
+    """The live maps of ``env`` made afresh in a process that holds none (a job's): the newest
+    snapshot of its model (or empty maps) with every stored frame after it fused (``progress``
+    is told how many so far, batch by batch)."""
+    version, net = model
+    with sessions() as session:
+        snap = latest_snapshot(session, env.id, version)
+        area = area_from_snapshot(env, snap) if snap is not None else new_area_map(env, version)
+    fuse_stored_frames(sessions, env, area, net, samples, progress=progress)
+    return area
 
 
 def new_area_map(env: Environment, model_id: int | None) -> AreaMap:

@@ -18,7 +18,7 @@ from service.core.models import Environment, Frame, LabelTask, Mission, Principa
 from service.core.schemas import FrameMeta, MissionCreate, MissionOut, Pose, from_row, scale_alpha
 from service.maps.area import AreaMap, area_shape
 from service.maps.semantic_map import footprint_center_xy, footprint_window, pose_cell
-from service.missions import baselines, flight_time, frontier
+from service.missions import baselines, flight_time, frontier, lifecycle
 
 
 def fly_as(session: Session, mission: Mission, who: Principal) -> None:
@@ -155,6 +155,11 @@ def create_mission(
     return mission
 
 
+def completion_job_id(session: Session, mission_id: int) -> int | None:
+    job = lifecycle.completion_job(session, mission_id)
+    return None if job is None else job.id
+
+
 def mission_out(session: Session, mission: Mission) -> MissionOut:
     counts = session.execute(
         select(func.count(Frame.id), func.count(Frame.id).filter(Frame.kind == "waypoint")).where(
@@ -177,6 +182,11 @@ def mission_out(session: Session, mission: Mission) -> MissionOut:
         waypoint_frames=counts[1],
         tasks=task_counts[0],
         tasks_done=task_counts[1],
+        completion_job_id=(
+            completion_job_id(session, mission.id)
+            if mission.status == MissionStatus.COMPLETING
+            else None
+        ),
     )
 
 

@@ -129,12 +129,11 @@ def test_upload_limit_is_413(
 
 
 def test_completed_mission_refuses_frames(
-    client: TestClient, vehicle: Headers, mission: dict[str, Any], db_session: Session
+    client: TestClient, vehicle: Headers, mission: dict[str, Any], db_session: Session,
+    complete: Callable[..., Any],
 ) -> None:
     assert post_frame(client, vehicle, mission["id"], png(), meta(0)).status_code == 201
-    done = client.post(f"/missions/{mission['id']}/complete", headers=vehicle)
-    assert done.status_code == 200, done.text
-    assert done.json()["status"] in ("labelling", "training")
+    assert complete(mission["id"], vehicle)["status"] in ("labelling", "training")
     before = db_state(db_session)
     assert_error(post_frame(client, vehicle, mission["id"], png(seed=5), meta(1)), 409,
                  "accepted only while it is 'flying'")
@@ -178,10 +177,10 @@ def test_an_aborted_mission_frees_its_area_and_says_who_ended_it(
 
 
 def test_a_mission_completed_before_the_planner_was_done_says_so(
-    client: TestClient, vehicle: Headers, mission: dict[str, Any]
+    client: TestClient, vehicle: Headers, mission: dict[str, Any], complete: Callable[..., Any]
 ) -> None:
     assert post_frame(client, vehicle, mission["id"], png(), meta(0)).status_code == 201
-    done = client.post(f"/missions/{mission['id']}/complete", headers=vehicle).json()
+    done = complete(mission["id"], vehicle)
     assert done["end_reason"] == "completed on request before the planner was done"
 
 

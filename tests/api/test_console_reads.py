@@ -3,6 +3,9 @@ flown path), and the console page with its files, served by the service itself."
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
@@ -14,7 +17,8 @@ pytestmark = pytest.mark.postgres
 
 
 def test_missions_and_frame_poses_are_listed_in_order(
-    client: TestClient, operator: dict[str, str], vehicle: dict[str, str]
+    client: TestClient, operator: dict[str, str], vehicle: dict[str, str],
+    complete: Callable[..., Any],
 ) -> None:
     env = client.post("/environments", json=TINY_ENV, headers=operator).json()
     first = client.post(f"/environments/{env['id']}/missions", json=TINY_MISSION,
@@ -26,7 +30,7 @@ def test_missions_and_frame_poses_are_listed_in_order(
                              files={"image": ("f.png", png(seed=seq), "image/png")},
                              data={"meta": meta(seq, x=x, y=y, kind=kind)})
         assert stored.status_code == 201, stored.text
-    client.post(f"/missions/{first['id']}/complete", headers=vehicle)
+    complete(first["id"], vehicle)
 
     listed = client.get(f"/environments/{env['id']}/missions", headers=operator)
     assert listed.status_code == 200

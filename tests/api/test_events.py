@@ -10,7 +10,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,8 @@ def post_frame(client: TestClient, headers: Headers, mission_id: int, seq: int,
 
 
 def test_a_tiny_flight_and_its_labelling_are_told_in_order(
-    client: TestClient, operator: Headers, vehicle: Headers, annotator: Headers
+    client: TestClient, operator: Headers, vehicle: Headers, annotator: Headers,
+    complete: Callable[..., Any],
 ) -> None:
     env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
     other = client.post("/environments", json={**TINY_ENV, "name": "other"},
@@ -62,8 +63,7 @@ def test_a_tiny_flight_and_its_labelling_are_told_in_order(
     again = client.get(f"/missions/{mission['id']}/next-waypoint", headers=vehicle).json()
     assert again == step  # asked twice, granted (and told) once
     second = post_frame(client, vehicle, mission["id"], 1, step["pose"])
-    r = client.post(f"/missions/{mission['id']}/complete", headers=vehicle)
-    assert r.status_code == 200, r.text
+    complete(mission["id"], vehicle)
     task = client.post("/labeling/tasks/lease", headers=annotator).json()
     queries = [q["id"] for q in task["queries"]]
     half = len(queries) // 2

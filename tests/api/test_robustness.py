@@ -427,7 +427,8 @@ def test_evaluation_labels_of_another_size_are_refused_from_the_header(
 
 
 def test_a_mission_is_flown_by_the_vehicle_that_created_it(
-    client: TestClient, make_token: Callable[[str], str], operator: Headers, env_id: int
+    client: TestClient, make_token: Callable[[str], str], operator: Headers, env_id: int,
+    complete: Callable[..., Any],
 ) -> None:
     mine = {"Authorization": f"Bearer {make_token('vehicle')}"}
     other = {"Authorization": f"Bearer {make_token('vehicle')}"}
@@ -441,8 +442,7 @@ def test_a_mission_is_flown_by_the_vehicle_that_created_it(
     assert client.get(f"/missions/{mid}", headers=mine).json()["status"] == "flying"
     assert _post_frame(client, mine, mid, 0).status_code == 201
     assert client.get(f"/missions/{mid}/next-waypoint", headers=mine).status_code == 200
-    done = client.post(f"/missions/{mid}/complete", headers=operator)  # the operator may
-    assert done.status_code == 200, done.text
+    assert complete(mid, operator)["status"] in ("labelling", "training")  # the operator may
 
 
 def test_an_operators_mission_is_bound_to_the_first_vehicle_that_flies_it(
@@ -459,7 +459,7 @@ def test_an_operators_mission_is_bound_to_the_first_vehicle_that_flies_it(
     assert_error(_post_frame(client, second, mid, 1), 403, str(bound))
     assert_error(client.post(f"/missions/{mid}/complete", headers=second), 403)
     assert _post_frame(client, operator, mid, 1).status_code == 201  # the operator may
-    assert client.post(f"/missions/{mid}/complete", headers=first).status_code == 200
+    assert client.post(f"/missions/{mid}/complete", headers=first).status_code == 202
 
 
 # --- pages ------------------------------------------------------------------------------

@@ -30,7 +30,6 @@ ALLOWED = {
     ("flying", "aborted"),
     ("completing", "labelling"),
     ("completing", "flying"),
-    ("completing", "completing"),
     ("labelling", "training"),
     ("training", "done"),
     ("training", "failed"),

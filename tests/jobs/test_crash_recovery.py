@@ -173,7 +173,14 @@ def test_kill_9_of_the_service_mid_burst(settings: Settings,
                 uav.upload_frame(mission_id, image_png=png(48, seed=seq), seq=seq,
                                  kind="waypoint" if seq % 3 == 0 else "in_between",
                                  pose=Pose(14.4 + seq, 14.4, 14.4))
-            assert uav.complete_mission(mission_id)["status"] == "labelling"
+            assert uav.complete_mission(mission_id, wait=False)["status"] == "completing"
+            # A worker runs the completion (claimed before any training queued meanwhile).
+            worker = subprocess.run(
+                [sys.executable, "-m", "service.cli", "worker", "--max-jobs", "1"],
+                env={**os.environ, **settings.as_env()}, timeout=300, check=True,
+            )
+            assert worker.returncode == 0
+            assert uav.get_mission(mission_id)["status"] == "labelling"
         for name in (f"ann-{i}" for i in range(ANNOTATORS)):
             with GroundStation(url, tokens[name]) as client:
                 while (lease := client.lease_task()) is not None:

@@ -30,6 +30,7 @@ from service.core.models import (
 )
 from service.core.settings import Settings
 from service.jobs.worker import Worker
+from service.missions import lifecycle as mission_lifecycle
 from service.learning.history import rows as history_rows
 from tests.seed import seed_labelled_area
 
@@ -57,7 +58,7 @@ def test_stale_job_is_requeued_then_fails_after_its_attempts(
         assert claimed is not None and claimed.attempts == attempt
         claimed.heartbeat_at = claimed.heartbeat_at - dt.timedelta(seconds=120)
         db_session.flush()
-        assert queue.requeue_stale(db_session, stale_after_s=60) == [job.id]
+        assert mission_lifecycle.requeue_stale(db_session, stale_after_s=60) == [job.id]
     db_session.refresh(job)
     assert job.status == "failed" and "stopped heartbeating" in (job.error or "")
     mission = db_session.get(Mission, seeded.mission_id)  # not left 'training' for ever
@@ -91,13 +92,13 @@ def test_a_failed_attempt_is_retried_then_fails_the_job_and_its_mission(
                         mission_id=seeded.mission_id)
     claimed = queue.claim(db_session, worker="w1")
     assert claimed is not None
-    assert queue.fail_attempt(db_session, job.id, "someone-else", error="x") is None
-    assert queue.fail_attempt(db_session, job.id, "w1", error="job process was killed by "
+    assert mission_lifecycle.fail_attempt(db_session, job.id, "someone-else", error="x") is None
+    assert mission_lifecycle.fail_attempt(db_session, job.id, "w1", error="job process was killed by "
                               "SIGKILL") == "queued"
     mission = db_session.get(Mission, seeded.mission_id)
     assert mission is not None and mission.status == "training"  # it is retried
     assert queue.claim(db_session, worker="w2") is not None
-    assert queue.fail_attempt(db_session, job.id, "w2", error="job process was killed by "
+    assert mission_lifecycle.fail_attempt(db_session, job.id, "w2", error="job process was killed by "
                               "SIGKILL") == "failed"
     db_session.refresh(job)
     db_session.refresh(mission)
@@ -118,7 +119,7 @@ def test_an_attempt_killed_after_its_promotion_succeeded(db_session: Session) ->
                            checkpoint_path="unused.ckpt", width="tiny")
     db_session.add(version)
     db_session.flush()
-    assert queue.fail_attempt(db_session, job.id, "w", error="killed") == "succeeded"
+    assert mission_lifecycle.fail_attempt(db_session, job.id, "w", error="killed") == "succeeded"
     db_session.refresh(job)
     assert job.status == "succeeded" and job.result["model_version_id"] == version.id
     assert "killed" in job.result["recovered"]

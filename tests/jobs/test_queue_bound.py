@@ -111,3 +111,31 @@ def test_a_pretraining_run_can_be_cancelled(client: TestClient, operator: Header
     assert client.post(f"/pretraining-runs/{running['id']}/cancel",
                        headers=operator).status_code == 200
     assert not queue.heartbeat(db_session, running["id"], "w")
+
+
+def test_a_cancelled_training_fails_its_mission_saying_so(
+    client: TestClient, operator: Headers, db_session: Session
+) -> None:
+    """A mission waiting on its training is not left 'training' for ever when the run is
+    cancelled: queued (the request cancels it) or running (its process ends it)."""
+    from service.missions import lifecycle
+    from tests.seed import new_mission, seed_labelled_area
+
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    queued = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id,
+                           mission_id=seeded.mission_id)
+    db_session.commit()
+    assert client.post(f"/training-runs/{queued.id}/cancel", headers=operator).status_code == 200
+    mission = client.get(f"/missions/{seeded.mission_id}", headers=operator).json()
+    assert mission["status"] == "failed"
+    assert mission["error"] == f"train job {queued.id} was cancelled"
+
+    second = new_mission(db_session, seeded.env_id, index=2, status="training")
+    running = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id,
+                            mission_id=second.id)
+    assert queue.claim(db_session, worker="w") is not None
+    assert client.post(f"/training-runs/{running.id}/cancel", headers=operator).status_code == 200
+    assert lifecycle.cancelled(db_session, running.id, "w")  # what its process does next
+    db_session.commit()
+    db_session.refresh(second)
+    assert (second.status, second.error) == ("failed", f"train job {running.id} was cancelled")

@@ -1,7 +1,9 @@
-"""Completing a flight never holds the write lock for long: the selection runs outside any
-transaction and the rows go in bounded chunks; a failed completion stores nothing and the
-mission flies again; a completion whose process died is taken over once stale. On a real
-SQLite file (one transaction is one write lock there), counting rows per transaction."""
+"""Completing a flight is a job (``complete``): it never holds the write lock for long (the
+selection runs outside any transaction and the rows go in bounded chunks); a failed attempt
+stores nothing, is retried, and after its last attempt the mission flies again, saying why; a
+completion whose process died is retried by the queue (a vehicle asking again meanwhile gets
+the same job, not a refusal). On a real SQLite file (one transaction is one write lock
+there), counting rows per transaction; each job runs as a worker's job process runs it."""
 
 from __future__ import annotations
 
@@ -15,12 +17,15 @@ import pytest
 from sqlalchemy import Engine, delete, event, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.errors import Conflict
 from service.core.migrate import upgrade
 from service.core.models import Frame, Job, LabelTask, Mission, PixelQuery, utcnow
 from service.core.settings import Settings
+from service.jobs.run import run_job
 from service.labels import after_flight
+from service.missions import lifecycle
 from service.profiles import settings_profile
 from service.runtime import Runtime
 from tests.seed import seed_labelled_area
@@ -87,6 +92,27 @@ class RowsPerTransaction:
         self.current = 0
 
 
+def start(runtime: Runtime, mission_id: int) -> int:
+    """What POST .../complete does: the mission is 'completing' and its job queued."""
+    with unit_of_work(runtime.sessions) as session:
+        mission = session.get(Mission, mission_id, with_for_update=True)
+        assert mission is not None
+        return lifecycle.start_completion(session, mission).id
+
+
+def run_attempts(runtime: Runtime, worker: str = "w") -> list[int]:
+    """Claim and run queued completions one attempt at a time until none is queued; the exit
+    codes (0 done, 1 the attempt failed)."""
+    codes = []
+    while True:
+        with unit_of_work(runtime.sessions) as session:
+            job = queue.claim(session, worker=worker, kinds=("complete",))
+            job_id = None if job is None else job.id
+        if job_id is None:
+            return codes
+        codes.append(run_job(runtime.settings, job_id, worker, sessions=runtime.sessions))
+
+
 def counts(sessions: sessionmaker[Session], mission_id: int) -> tuple[str, int, int]:
     with sessions() as session:
         status = session.scalar(select(Mission.status).where(Mission.id == mission_id))
@@ -107,11 +133,12 @@ def test_completion_writes_in_bounded_transactions(
     engine: Engine, runtime: Runtime, mission_id: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(after_flight, "WRITE_CHUNK_ROWS", 400)
+    start(runtime, mission_id)
     rows = RowsPerTransaction(engine)
-    after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
+    assert run_attempts(runtime) == [0]
     assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
     assert sum(rows.done) >= FRAMES * ALPHA
-    # Every transaction stayed small: a chunk of queries plus the claim's renewal.
+    # Every transaction stayed small: a chunk of queries plus the job's heartbeat.
     assert max(rows.done) <= 400 + 2, sorted(rows.done)[-5:]
     with runtime.sessions() as session:
         statuses = set(session.scalars(
@@ -122,20 +149,41 @@ def test_completion_writes_in_bounded_transactions(
 def test_a_failed_completion_stores_nothing_and_the_mission_flies_again(
     runtime: Runtime, mission_id: int
 ) -> None:
+    """A stored frame that is not an image fails the same way every time: one attempt (no
+    retry of a 4xx kind of error), nothing stored, and the mission says why."""
     with unit_of_work(runtime.sessions) as session:  # the last frame's image is unreadable
         last = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission_id))
         session.execute(update(Frame).where(Frame.id == last).values(image_png=b"not a png"))
-    with pytest.raises(Exception):  # noqa: B017 - whatever the decoder raises
-        after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
+    job_id = start(runtime, mission_id)
+    assert run_attempts(runtime) == [1]
     assert counts(runtime.sessions, mission_id) == ("flying", 0, 0)
+    with runtime.sessions() as session:
+        mission, job = session.get(Mission, mission_id), session.get(Job, job_id)
+        assert mission is not None and job is not None
+        assert (job.status, job.attempts) == ("failed", 1)
+        assert mission.error is not None and "is not a PNG image" in mission.error
+        assert mission.error.startswith(f"complete job {job_id} failed after 1 attempt: ")
+    # It may be completed again: a new job (the image is fixed meanwhile).
+    with unit_of_work(runtime.sessions) as session:
+        good = session.scalar(select(Frame.image_png).where(Frame.id != last).limit(1))
+        session.execute(update(Frame).where(Frame.id == last).values(image_png=good))
+    assert start(runtime, mission_id) != job_id
+    assert run_attempts(runtime) == [0]
+    assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
+    with runtime.sessions() as session:
+        assert session.scalar(select(Mission.error).where(Mission.id == mission_id)) is None
 
 
-def test_a_completing_mission_is_refused_until_its_claim_is_stale(
+def test_a_completion_whose_process_died_is_asked_again_and_retried(
     runtime: Runtime, mission_id: int
 ) -> None:
-    """A completion that died after inserting part of its rows: a second call is refused
-    while the claim is fresh, then takes over, discards the leftovers and completes."""
+    """An attempt died after inserting part of its rows. A vehicle asking again meanwhile
+    gets the same job (it used to get 409 for 300 s); the stale heartbeat puts the job back,
+    and the next attempt discards the leftovers and completes."""
+    job_id = start(runtime, mission_id)
     with unit_of_work(runtime.sessions) as session:
+        claimed = queue.claim(session, worker="dead")
+        assert claimed is not None and claimed.id == job_id
         frame_id = session.scalar(select(Frame.id).where(Frame.mission_id == mission_id))
         task = LabelTask(mission_id=mission_id, frame_id=frame_id, kind="sparse",
                          status="pending")
@@ -143,19 +191,42 @@ def test_a_completing_mission_is_refused_until_its_claim_is_stale(
         session.flush()
         session.execute(insert(PixelQuery), [
             {"task_id": task.id, "row": r, "col": 0, "answered": False} for r in range(40)])
-        session.execute(update(Mission).where(Mission.id == mission_id)
-                        .values(status="completing", completed_at=utcnow()))
-    with pytest.raises(Conflict, match="being completed"):
-        after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
+    assert start(runtime, mission_id) == job_id  # asked again: the same job, no refusal
     assert counts(runtime.sessions, mission_id) == ("completing", 1, 40)
-    stale = utcnow() - dt.timedelta(seconds=runtime.settings.complete_stale_after_s + 1)
+    assert run_attempts(runtime) == []  # the dead attempt still holds it
     with unit_of_work(runtime.sessions) as session:
-        session.execute(update(Mission).where(Mission.id == mission_id)
-                        .values(completed_at=stale))
-    after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
+        session.execute(update(Job).where(Job.id == job_id).values(
+            heartbeat_at=utcnow() - dt.timedelta(seconds=120)))
+    with unit_of_work(runtime.sessions) as session:
+        assert lifecycle.requeue_stale(session, stale_after_s=60) == [job_id]
+    assert run_attempts(runtime) == [0]
     assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
     with runtime.sessions() as session:
-        assert session.scalar(select(func.count()).select_from(Job)) == 0  # nothing answered
+        job = session.get(Job, job_id)
+        assert job is not None and (job.status, job.attempts) == ("succeeded", 2)
+        assert job.result["tasks"] == FRAMES and job.result["queries"] == FRAMES * ALPHA
+        assert session.scalar(select(func.count()).select_from(Job)) == 1  # nothing answered
+
+
+def test_an_attempt_that_lost_its_job_stops_writing(runtime: Runtime, mission_id: int) -> None:
+    """The hold is checked inside each write: an attempt whose job was taken over (another
+    attempt runs it now) stores nothing more and touches nothing of the other's."""
+    job_id = start(runtime, mission_id)
+    with unit_of_work(runtime.sessions) as session:
+        assert queue.claim(session, worker="old") is not None
+        session.execute(update(Job).where(Job.id == job_id).values(worker="new"))
+    assert run_job(runtime.settings, job_id, "old", sessions=runtime.sessions) == 2
+    deps = after_flight.CompletionDeps(
+        sessions=runtime.sessions,
+        live_area=runtime.refresh_area,
+        model=runtime.model,
+        mc_samples=runtime.profile.mc_samples,
+        hold=lambda s: (_ for _ in ()).throw(Conflict("taken over")),
+        then=lifecycle.labels_done,
+    )
+    with pytest.raises(Conflict, match="taken over"):
+        after_flight.complete_mission(deps=deps, mission_id=mission_id)
+    assert counts(runtime.sessions, mission_id) == ("completing", 0, 0)
 
 
 def test_a_new_mission_waits_for_the_completion(runtime: Runtime, mission_id: int) -> None:
@@ -211,7 +282,8 @@ def test_the_repeated_queries_are_a_seeded_draw_of_the_missions_share(
     mission's own (repeat_draws, from its seed) and each task counts its repeated queries."""
     with unit_of_work(runtime.sessions) as session:
         session.execute(update(Mission).where(Mission.id == mission_id).values(repeat_share=0.5))
-    after_flight.complete_mission(deps=runtime.completion(), mission_id=mission_id)
+    start(runtime, mission_id)
+    assert run_attempts(runtime) == [0]
     with runtime.sessions() as session:
         mission = session.get(Mission, mission_id)
         assert mission is not None

@@ -169,14 +169,38 @@ def test_a_restart_fuses_what_was_left_once(data_dir: Path) -> None:
 
 
 def test_completion_sees_every_frame_fused(served: tuple[TestClient, Headers]) -> None:
+    """The completion job (its own process's maps, made afresh from the stored frames) fuses
+    every frame of the flight, into the same maps as the service's pipeline made."""
+    from sqlalchemy import select
+
+    from service.core import queue
+    from service.core.db import unit_of_work
+    from service.core.models import MapSnapshot
+    from service.jobs.run import run_job
+    from service.maps.area import area_from_snapshot
+
     client, headers = served
     runtime: Runtime = client.app.state.runtime  # type: ignore[attr-defined]
     env_id, mission_id = _start(client, headers)
     ids = _upload(client, headers, mission_id, range(6))
+    with runtime.sessions() as session:
+        env = session.get_one(Environment, env_id)
+    live = runtime.refresh_area(env)  # the pipeline's work done: no MC inference runs beside
     r = client.post(f"/missions/{mission_id}/complete", headers=headers)
-    assert r.status_code == 200, r.text
-    assert runtime.areas[env_id].last_frame_id == max(ids)
-    assert r.json()["tasks"] == 3  # one per waypoint frame
+    assert r.status_code == 202, r.text
+    assert r.json()["status"] == "completing" and r.json()["completion_job_id"] is not None
+    with unit_of_work(runtime.sessions) as session:
+        job = queue.claim(session, worker="w")
+        assert job is not None and job.id == r.json()["completion_job_id"]
+    assert run_job(runtime.settings, job.id, "w") == 0  # on its own engine, as a job process
+    mission = client.get(f"/missions/{mission_id}", headers=headers).json()
+    assert (mission["status"], mission["tasks"]) == ("labelling", 3)  # one per waypoint frame
+    with runtime.sessions() as session:
+        snap = session.scalars(select(MapSnapshot).where(
+            MapSnapshot.mission_id == mission_id, MapSnapshot.kind == "mission_end")).one()
+        stored = area_from_snapshot(env, snap)
+    assert stored.last_frame_id == max(ids)
+    assert_same_map(live, stored)
 
 
 def test_read_sessions_do_not_take_the_sqlite_write_lock(tmp_path: Path) -> None:

@@ -5,6 +5,9 @@ service too."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 from fastapi.testclient import TestClient
 from hypothesis import given, settings
@@ -71,8 +74,9 @@ def test_wider_lanes_than_the_footprint_leave_gaps_like_the_authors_70_m() -> No
     assert 0.5 < covered.mean() < 1.0
 
 
-def _fly_coverage(client: TestClient, env_id: int, operator: Headers, vehicle: Headers,
-                  hops: int, seed: int = 5) -> list[tuple[float, float]]:
+def _fly_coverage(client: TestClient, complete: Callable[..., Any], env_id: int,
+                  operator: Headers, vehicle: Headers, hops: int,
+                  seed: int = 5) -> list[tuple[float, float]]:
     body = {**TINY_MISSION, "planner": "coverage", "seed": seed}
     mission = client.post(f"/environments/{env_id}/missions", json=body, headers=operator).json()
     x0, y0 = mission["start_pose"]["x"], mission["start_pose"]["y"]
@@ -93,16 +97,16 @@ def _fly_coverage(client: TestClient, env_id: int, operator: Headers, vehicle: H
                         files={"image": ("f.png", png(seed=seq), "image/png")},
                         data={"meta": meta(seq, x=x, y=y)})
         assert r.status_code == 201, r.text
-    assert client.post(f"/missions/{mission['id']}/complete", headers=vehicle).status_code == 200
+    complete(mission["id"], vehicle)
     return poses
 
 
 def test_the_service_flies_a_different_lawnmower_each_mission(
-    client: TestClient, operator: Headers, vehicle: Headers
+    client: TestClient, operator: Headers, vehicle: Headers, complete: Callable[..., Any]
 ) -> None:
     assert PROFILES["tiny"].coverage_lane_spacings_m is not None
     env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
-    paths = [_fly_coverage(client, env_id, operator, vehicle, hops=3) for _ in range(3)]
+    paths = [_fly_coverage(client, complete, env_id, operator, vehicle, hops=3) for _ in range(3)]
     assert all(len(p) >= 2 for p in paths)
     assert len({tuple(p) for p in paths}) == 3  # three missions, three different paths
     # Orientation alternates: the first hop of consecutive missions runs along different axes.
@@ -114,7 +118,7 @@ def test_the_service_flies_a_different_lawnmower_each_mission(
 
 
 def test_a_campaign_flies_each_spacing_and_alternates_by_mission_index(
-    client: TestClient, operator: Headers, vehicle: Headers
+    client: TestClient, operator: Headers, vehicle: Headers, complete: Callable[..., Any]
 ) -> None:
     # A campaign gives mission k the seed base + k: the pattern must follow the index alone.
     spacings = PROFILES["tiny"].coverage_lane_spacings_m
@@ -122,8 +126,8 @@ def test_a_campaign_flies_each_spacing_and_alternates_by_mission_index(
     env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
     flown = []
     for k in range(4):
-        (x0, y0), (x1, y1), *_ = _fly_coverage(client, env_id, operator, vehicle, hops=2,
-                                               seed=11 + k)
+        (x0, y0), (x1, y1), *_ = _fly_coverage(client, complete, env_id, operator, vehicle,
+                                               hops=2, seed=11 + k)
         along_x = y1 == y0  # lanes along rows: the first hop moves along x
         flown.append((round(abs(x1 - x0) + abs(y1 - y0), 6), along_x))
     assert flown == [
