@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from service.core import queue
 from service.core.models import Job, LabelTask, Mission
 from service.jobs import versions
+from service.missions import lifecycle
 from tests.helpers import TINY_ENV
 from tests.seed import seed_labelled_area, seed_labelling_mission
 
@@ -25,7 +26,7 @@ def five_attempts(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_no_caller_can_pass_its_own_number_of_attempts() -> None:
-    for fn in (queue.enqueue, queue.enqueue_training, queue.mission_labels_done,
+    for fn in (queue.enqueue, queue.enqueue_training, lifecycle.labels_done,
                versions.activate_version):
         assert "max_attempts" not in inspect.signature(fn).parameters, fn.__name__
 
@@ -48,7 +49,7 @@ def test_the_training_the_last_task_queues_takes_the_setting(db_session: Session
         task.status = "done"
     mission = db_session.get(Mission, seeded.mission_id)
     assert mission is not None
-    job = queue.mission_labels_done(db_session, mission)
+    job = lifecycle.labels_done(db_session, mission)
     assert job is not None and job.max_attempts == 5
 
 
