@@ -5,7 +5,12 @@
 // server has acknowledged it, so answers survive a pause, a reload and an outage; the server
 // acknowledges a re-sent batch it already has, so sending one twice is harmless. Nothing
 // says "saved" before the server did.
+//
+// The API call, the token (this tab only), the status line and the 401/403 rule are the
+// shared script's (/static/ipp.js, loaded first), the same as the console's.
 "use strict";
+
+const { api, setStatus } = IPP;
 
 const TOKEN_KEY = "ipp.labeling.token";
 const OUTBOX_PREFIX = "ipp.labeling.outbox."; // + the annotator's id: {task id: {query id: class}}
@@ -31,7 +36,6 @@ const CLASS_DEFINITIONS = {
 const $ = (id) => document.getElementById(id);
 
 const state = {
-  token: localStorage.getItem(TOKEN_KEY),
   task: null,        // the leased task as the API returned it
   image: null,       // its frame, decoded
   queue: [],         // the task's open queries, in order
@@ -50,37 +54,6 @@ const state = {
   given: {},         // task id -> {query id -> class id}: the answers given on this page
   corrections: new Set(), // done tasks whose answers an Undo changes (no lease to renew)
 };
-
-class ApiError extends Error {
-  constructor(status, body) {
-    super((body && body.detail) || `HTTP ${status}`);
-    this.status = status;
-    this.kind = body && body.error;
-  }
-}
-
-async function api(method, path, { json, body, headers = {}, keepalive = false } = {}) {
-  const init = { method, headers: { Authorization: `Bearer ${state.token}`, ...headers }, keepalive };
-  if (json !== undefined) {
-    init.body = JSON.stringify(json);
-    init.headers["Content-Type"] = "application/json";
-  } else if (body !== undefined) {
-    init.body = body;
-  }
-  const response = await fetch(path, init);
-  if (response.ok) return response;
-  let detail = null;
-  try { detail = await response.json(); } catch (_) { /* not JSON: keep the status */ }
-  const error = new ApiError(response.status, detail);
-  if (response.status === 401 || response.status === 403) signOut(error.message);
-  throw error;
-}
-
-function setStatus(text, isError = false) {
-  const el = $("status");
-  el.textContent = text;
-  el.classList.toggle("error", isError);
-}
 
 function show(section) {
   for (const id of ["login", "idle", "work"]) $(id).hidden = id !== section;
@@ -136,11 +109,10 @@ function keep(taskId, queryId, classId) {
 
 // ---- signing in and out ----
 
-function signOut(reason) {
-  localStorage.removeItem(TOKEN_KEY);
+// The token is forgotten (IPP.signOut: the button, a 401, a token of another role).
+function signedOut(reason) {
   // The outbox stays in storage under the annotator's id: it is sent at their next sign-in.
   const kept = state.me ? unsentTotal() : 0;
-  state.token = null;
   state.me = null;
   state.outbox = {};
   state.task = null;
@@ -163,8 +135,7 @@ $("login-form").addEventListener("submit", (event) => {
   event.preventDefault();
   const token = $("token").value.trim();
   if (!token) return;
-  state.token = token;
-  localStorage.setItem(TOKEN_KEY, token);
+  IPP.keepToken(token);
   $("token").value = "";
   $("login-error").textContent = "";
   start();
@@ -172,7 +143,7 @@ $("login-form").addEventListener("submit", (event) => {
 
 $("signout").addEventListener("click", async () => {
   await flush();
-  signOut("");
+  IPP.signOut("");
 });
 
 // Who the token is (its outbox is theirs), then its unsent answers, then work.
@@ -182,14 +153,14 @@ async function start() {
   try {
     me = await (await api("GET", "/me")).json();
   } catch (error) {
-    if (error.status === 401 || error.status === 403) return;
-    setStatus(`Server unreachable (${error.message}); trying again in 5 seconds…`, true);
+    if (error.status === 401) return; // signed out, saying why
+    setStatus(`Could not sign in (${error.message}); trying again in 5 seconds…`, true);
     state.pollTimer = setTimeout(start, 5000);
     return;
   }
   if (me.role !== "annotator") {
     const article = /^[aeiou]/.test(me.role) ? "an" : "a";
-    signOut(`This page needs an annotator token; that token is ${article} ${me.role}'s.`);
+    IPP.signOut(`This page needs an annotator token; that token is ${article} ${me.role}'s.`);
     return;
   }
   state.me = me;
@@ -216,7 +187,14 @@ async function leaseNext() {
     try {
       response = await api("POST", "/labeling/tasks/lease");
     } catch (error) {
-      if (error.status === 401 || error.status === 403) return;
+      if (error.status === 401) return; // signed out, saying why
+      if (error.status === 403) {
+        // Valid, but this token may not label: signed in still, and said so.
+        state.task = null;
+        showIdle("This token may not label", error.message);
+        setStatus(error.message, true);
+        return;
+      }
       setStatus(`Could not lease a task: ${error.message}. Retrying…`, true);
       state.pollTimer = setTimeout(leaseNext, IDLE_POLL_MS);
       return;
@@ -454,7 +432,12 @@ async function sendOutbox(keepalive) {
         const response = await api("POST", `/labeling/tasks/${taskId}/answers`, { json: batch, keepalive });
         result = await response.json();
       } catch (error) {
-        if (error.status === 401 || error.status === 403) return false; // signed out; kept
+        if (error.status === 401) return false; // signed out; kept for the next sign-in
+        if (error.status === 403) {
+          setStatus(`${error.message.replace(/\.$/, "")}: the answers are kept in this ` +
+            "browser.", true);
+          return false;
+        }
         if (error.status === undefined || error.status >= 500 || error.status === 429) {
           retrySoon(error);
           return false;
@@ -513,8 +496,9 @@ function dropRefused(taskId, entries, error) {
 function retrySoon(error) {
   const wait = RETRY_MS[Math.min(state.retries, RETRY_MS.length - 1)];
   setStatus(
-    `Server unreachable (${error.message}): ${plural(unsentTotal(), "answer")} not saved yet, ` +
-    `kept in this browser. Trying again in ${wait / 1000} s.`, true);
+    `The server did not take the answers (${error.message}): ` +
+    `${plural(unsentTotal(), "answer")} not saved yet, kept in this browser. ` +
+    `Trying again in ${wait / 1000} s.`, true);
   if (state.retryTimer) return;
   state.retries += 1;
   state.retryTimer = setTimeout(async () => {
@@ -587,7 +571,7 @@ async function finishPause() {
       await api("POST", `/labeling/tasks/${task.id}/release`);
       text = "Your answers are saved and the task is back in the queue.";
     } catch (error) {
-      if (error.status === 401 || error.status === 403) return;
+      if (error.status === 401) return;
       text = error.status === undefined
         ? "Your answers are saved; the task could not be handed back (the server is " +
           "unreachable), so it goes back to the queue when its lease runs out."
@@ -637,4 +621,5 @@ window.addEventListener("online", async () => {
   if (unsentTotal() && (await flush())) afterFlush();
 });
 
-if (state.token) start(); else signOut("");
+IPP.setUp({ key: TOKEN_KEY, signedOut });
+if (IPP.token()) start(); else signedOut("");

@@ -1,5 +1,8 @@
 """The operator's console: one static page (plain HTML, JS and CSS, no build step) that
-signs in with a bearer token and drives the REST API and the live events from the browser."""
+signs in with a bearer token and drives the REST API and the live events from the browser;
+and the files every page shares (``/static/ipp.js``, ``/static/base.css``: the API call,
+the token rule, the status line, the palettes and the base stylesheet), which the annotator
+page loads too."""
 
 from __future__ import annotations
 
@@ -14,6 +17,8 @@ router = APIRouter(include_in_schema=False)
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static" / "console"
 STATIC_TYPES = {"console.js": "text/javascript", "console.css": "text/css"}
+SHARED_DIR = Path(__file__).resolve().parents[1] / "static" / "shared"
+SHARED_TYPES = {"ipp.js": "text/javascript", "base.css": "text/css"}
 
 
 @router.get("/console")
@@ -34,3 +39,12 @@ def console_static(name: str) -> FileResponse:
     if media_type is None:
         raise NotFound(f"No console file {name!r}; there are {sorted(STATIC_TYPES)}.")
     return FileResponse(STATIC_DIR / name, media_type=media_type)
+
+
+@router.get("/static/{name}")
+def shared_static(name: str) -> FileResponse:
+    """A file both pages load; by name only, like the pages' own."""
+    media_type = SHARED_TYPES.get(name)
+    if media_type is None:
+        raise NotFound(f"No shared file {name!r}; there are {sorted(SHARED_TYPES)}.")
+    return FileResponse(SHARED_DIR / name, media_type=media_type)

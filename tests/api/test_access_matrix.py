@@ -71,6 +71,7 @@ ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
     ("GET", "/console"): PUBLIC,
     ("GET", "/console/"): PUBLIC,
     ("GET", "/console/static/{name}"): PUBLIC,
+    ("GET", "/static/{name}"): PUBLIC,
     ("GET", "/events"): ANY,
 }
 # Query parameters a route is called with here (the event stream: its JSON page, which ends).
@@ -88,7 +89,8 @@ BAD_HEADERS: dict[str, Callable[[str], Headers]] = {
 
 # Routes left out of the OpenAPI schema (the annotator page and its files).
 HIDDEN = [("GET", "/labeling"), ("GET", "/labeling/"), ("GET", "/labeling/static/{name}"),
-          ("GET", "/console"), ("GET", "/console/"), ("GET", "/console/static/{name}")]
+          ("GET", "/console"), ("GET", "/console/"), ("GET", "/console/static/{name}"),
+          ("GET", "/static/{name}")]
 
 
 def routes(client: TestClient) -> list[tuple[str, str]]:

@@ -54,7 +54,9 @@ def test_the_console_page_and_its_files_are_served(client: TestClient) -> None:
     assert client.get("/console", follow_redirects=False).status_code == 307
     script = client.get("/console/static/console.js")
     assert script.status_code == 200 and "text/javascript" in script.headers["content-type"]
-    assert "Authorization" in script.text  # every call the page makes carries the token
+    shared = client.get("/static/ipp.js")  # the API call both pages make, with the token
+    assert shared.status_code == 200 and "Authorization" in shared.text
+    assert "/static/ipp.js" in page.text
     style = client.get("/console/static/console.css")
     assert style.status_code == 200 and "text/css" in style.headers["content-type"]
     unknown = client.get("/console/static/..%2Fconsole.py")

@@ -3,7 +3,11 @@
 // through the same REST API the CLI and the simulator use. Every call sends the bearer
 // token; pictures are fetched into blob URLs (an <img> can't send a header), and the live
 // events are read with fetch() and parsed here (an EventSource can't send one either).
+// The API call, the token (this tab only), the status line and the 401/403 rule are the
+// shared script's (/static/ipp.js, loaded first), the same as the annotator page's.
 "use strict";
+
+const { api, setStatus } = IPP;
 
 const TOKEN_KEY = "ipp.console.token";
 const REASON_KEY = "ipp.console.signed-out"; // why the last sign-out happened, across its reload
@@ -16,7 +20,6 @@ const SVG = "http://www.w3.org/2000/svg";
 const $ = (id) => document.getElementById(id);
 
 const state = {
-  token: sessionStorage.getItem(TOKEN_KEY),
   envs: [],
   env: null,          // the selected area
   missions: [],
@@ -33,56 +36,8 @@ const state = {
   mapLast: 0,
 };
 
-class ApiError extends Error {
-  constructor(status, body) {
-    super((body && body.detail) || `HTTP ${status}`);
-    this.status = status;
-    this.kind = body && body.error;
-  }
-}
-
-async function api(method, path, { json, signal, headers = {} } = {}) {
-  const init = { method, signal, headers: { Authorization: `Bearer ${state.token}`, ...headers } };
-  if (json !== undefined) {
-    init.body = JSON.stringify(json);
-    init.headers["Content-Type"] = "application/json";
-  }
-  let response;
-  try {
-    response = await fetch(path, init);
-  } catch (error) {
-    if (error.name === "AbortError") throw error;
-    // No answer at all: say so once, in words, until the server answers again.
-    setUnreachable(true);
-    throw new ApiError(undefined, { detail: "the server is unreachable; retrying" });
-  }
-  setUnreachable(false);
-  if (response.ok) return response;
-  let body = null;
-  try { body = await response.json(); } catch (_) { /* not JSON: keep the status */ }
-  const error = new ApiError(response.status, body);
-  if (response.status === 401) signOut(error.message);
-  throw error;
-}
-
 const getJson = async (path) => (await api("GET", path)).json();
 const postJson = async (path, json) => (await api("POST", path, { json })).json();
-
-function setStatus(text, isError = false) {
-  const el = $("status");
-  el.textContent = text;
-  el.classList.toggle("error", isError);
-  delete el.dataset.unreachable;
-  if (isError && state.unreachable) el.dataset.unreachable = "1"; // goes when it answers
-}
-
-// The banner while no request gets an answer; an error said meanwhile goes with it.
-function setUnreachable(unreachable) {
-  if (state.unreachable === unreachable) return;
-  state.unreachable = unreachable;
-  $("unreachable").hidden = !unreachable;
-  if (!unreachable && $("status").dataset.unreachable) setStatus("");
-}
 
 function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);
@@ -105,16 +60,15 @@ const when = (iso) => (iso ? new Date(iso).toLocaleTimeString() : "–");
 
 // ---- signing in and out ----
 
-function signOut(reason) {
-  sessionStorage.removeItem(TOKEN_KEY);
-  if (state.token !== null && !$("app").hidden) {
+// The token is forgotten (IPP.signOut: the button, or a 401): show the sign-in form.
+function signedOut(reason) {
+  if (!$("app").hidden) {
     // Signed out, nothing of an area may stay in the page: load it afresh, saying why.
     stopLive();
     sessionStorage.setItem(REASON_KEY, reason || "");
     location.reload();
     return;
   }
-  state.token = null;
   stopLive();
   $("app").hidden = true;
   $("signout").hidden = true;
@@ -124,13 +78,12 @@ function signOut(reason) {
 }
 
 async function signIn(token) {
-  state.token = token;
+  IPP.keepToken(token);
   try {
     const me = await getJson("/me");
     if (me.role !== "operator") {
       // Refused here, not with an empty list: say which role the console needs.
-      state.token = null;
-      sessionStorage.removeItem(TOKEN_KEY);
+      IPP.forgetToken();
       $("login-error").textContent =
         `The console needs an operator token; this one is ${me.role} ${me.name}'s.` +
         (me.role === "annotator" ? " Annotators label at /labeling/." : "");
@@ -141,7 +94,6 @@ async function signIn(token) {
     if (error.status !== 401) $("login-error").textContent = error.message;
     return;
   }
-  sessionStorage.setItem(TOKEN_KEY, token);
   $("login").hidden = true;
   $("app").hidden = false;
   $("signout").hidden = false;
@@ -155,7 +107,7 @@ $("login-form").addEventListener("submit", (event) => {
   const token = $("token").value.trim();
   if (token) signIn(token);
 });
-$("signout").addEventListener("click", () => signOut(""));
+$("signout").addEventListener("click", () => IPP.signOut(""));
 
 // ---- areas ----
 
@@ -871,7 +823,8 @@ function dispatchBlock(block) {
 
 // ---- start ----
 
-const signedOut = sessionStorage.getItem(REASON_KEY);
+IPP.setUp({ key: TOKEN_KEY, signedOut });
+const reason = sessionStorage.getItem(REASON_KEY);
 sessionStorage.removeItem(REASON_KEY);
-if (state.token) signIn(state.token);
-else signOut(signedOut || "");
+if (IPP.token()) signIn(IPP.token());
+else signedOut(reason || "");
