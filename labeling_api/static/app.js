@@ -251,10 +251,10 @@ function buildClassButtons(task) {
     const button = document.createElement("button");
     button.type = "button";
     button.dataset.classId = String(cls.id);
-    const [r, g, b] = cls.color;
+    // The chosen palette's colour, and its label colour (at least 4.5:1 on it).
+    const { color: [r, g, b], ink } = IPP.classStyle(cls);
     button.style.background = `rgb(${r}, ${g}, ${b})`;
-    // Dark text on light class colours, light text on dark ones.
-    button.style.color = 0.299 * r + 0.587 * g + 0.114 * b > 150 ? "#111" : "#fff";
+    button.style.color = ink;
     const key = i < 9 ? `<kbd>${i + 1}</kbd> ` : "";
     button.innerHTML = `${key}<span></span>`;
     button.querySelector("span").textContent = cls.name;
@@ -622,4 +622,9 @@ window.addEventListener("online", async () => {
 });
 
 IPP.setUp({ key: TOKEN_KEY, signedOut });
+IPP.paletteSelect(() => {
+  if (!state.task) return;
+  buildClassButtons(state.task);
+  render();
+});
 if (IPP.token()) start(); else signedOut("");

@@ -204,10 +204,13 @@ async function refreshMaps(force = false) {
     ]);
     if (!state.env || state.env.id !== env.id) return;
     showMapsOrWhatToDo(env);
+    blobs[0] = await inPalette(blobs[0], env);
+    if (!state.env || state.env.id !== env.id) return;
     ["semantics", "uncertainty", "coverage"].forEach((layer, i) => {
       const figure = document.querySelector(`figure[data-layer="${layer}"]`);
       const img = figure.querySelector("img");
       const url = URL.createObjectURL(blobs[i]);
+      if (layer === "semantics") figure.dataset.palette = IPP.paletteName();
       const old = state.mapUrls.get(layer);
       img.onload = () => {
         if (old) URL.revokeObjectURL(old);
@@ -221,6 +224,31 @@ async function refreshMaps(force = false) {
   } finally {
     state.mapBusy = false;
   }
+}
+
+// The semantic map in the chosen palette: the server draws the area's class colours (the
+// PNG is lossless, so each cell is exactly one of them); the display palette swaps each for
+// its own.
+async function inPalette(blob, env) {
+  if (IPP.paletteName() !== "display") return blob;
+  const rgbKey = (r, g, b) => (r << 16) | (g << 8) | b;
+  const swap = new Map(env.classes.map((c) =>
+    [rgbKey(...c.color), IPP.classStyle(c, "display").color]));
+  const bitmap = await createImageBitmap(blob, { colorSpaceConversion: "none",
+    premultiplyAlpha: "none" });
+  const canvas = document.createElement("canvas");
+  canvas.width = bitmap.width;
+  canvas.height = bitmap.height;
+  const ctx = canvas.getContext("2d", { willReadFrequently: true });
+  ctx.drawImage(bitmap, 0, 0);
+  const image = ctx.getImageData(0, 0, canvas.width, canvas.height);
+  const d = image.data;
+  for (let i = 0; i < d.length; i += 4) {
+    const to = swap.get(rgbKey(d[i], d[i + 1], d[i + 2]));
+    if (to) [d[i], d[i + 1], d[i + 2]] = to;
+  }
+  ctx.putImageData(image, 0, 0);
+  return new Promise((resolve) => canvas.toBlob(resolve, "image/png"));
 }
 
 // Until a frame is stored the maps are one flat colour: say what fills them instead.
@@ -824,6 +852,7 @@ function dispatchBlock(block) {
 // ---- start ----
 
 IPP.setUp({ key: TOKEN_KEY, signedOut });
+IPP.paletteSelect(() => refreshMaps(true));
 const reason = sessionStorage.getItem(REASON_KEY);
 sessionStorage.removeItem(REASON_KEY);
 if (IPP.token()) signIn(IPP.token());
