@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import cv2
@@ -10,6 +11,21 @@ import numpy.typing as npt
 
 UNOBSERVED_GREY = (128, 128, 128)
 RGB = tuple[int, int, int]
+
+# The fixed scales of the pictures, the same in every render (a rollback or a new frame
+# never re-colours the cells that did not change) and the same in the console's and the
+# report's colour bars. Uncertainty: the mutual information of the MC-dropout samples, in
+# nats, which for K classes is at most ln K (:func:`uncertainty_bound`). Coverage: views per
+# cell on a log scale, 1 to COVERAGE_MAX_HITS (more saturate).
+COVERAGE_MAX_HITS = 32
+
+
+def uncertainty_bound(num_classes: int) -> float:
+    """The largest mutual information of ``num_classes`` classes, ln K nats: the top of the
+    uncertainty scale."""
+    if num_classes < 2:
+        raise ValueError(f"need at least 2 classes, got {num_classes}")
+    return math.log(num_classes)
 
 
 def colorize_semantics(
@@ -33,25 +49,25 @@ def _colormap(
 def colorize_uncertainty(
     unc: npt.NDArray[np.floating],
     observed: npt.NDArray[np.bool_],
-    vmax: float | None = None,
+    vmax: float,
 ) -> npt.NDArray[np.uint8]:
-    """Uncertainty heat map (inferno, 0..vmax); unobserved cells grey.
-
-    ``vmax`` None scales to the largest observed value, so maps of one mission compare only
-    if the caller passes a common vmax.
-    """
-    if vmax is None:
-        vmax = float(unc[observed].max()) if observed.any() else 1.0
+    """Uncertainty heat map (inferno, 0..``vmax``, higher values saturate); unobserved cells
+    grey. ``vmax`` is a fixed bound (:func:`uncertainty_bound` of the area's classes), never
+    the map's own maximum: a cell's colour depends on its value only."""
+    if not vmax > 0:
+        raise ValueError(f"vmax must be positive, got {vmax}")
     rgb = _colormap(np.asarray(unc, np.float32), vmax, cv2.COLORMAP_INFERNO)
     rgb[~observed] = UNOBSERVED_GREY
     return rgb
 
 
-def colorize_coverage(hits: npt.NDArray[np.integer]) -> npt.NDArray[np.uint8]:
-    """Hit counts on a log scale (viridis); never-observed cells grey."""
-    logh = np.log1p(np.asarray(hits, np.float32))
-    vmax = float(logh.max())
-    rgb = _colormap(logh, vmax if vmax > 0 else 1.0, cv2.COLORMAP_VIRIDIS)
+def colorize_coverage(
+    hits: npt.NDArray[np.integer], max_hits: int = COVERAGE_MAX_HITS
+) -> npt.NDArray[np.uint8]:
+    """Hit counts on a fixed log scale (viridis): 1 view at the bottom, ``max_hits`` or more
+    at the top; never-observed cells grey."""
+    logh = np.log(np.maximum(np.asarray(hits, np.float32), 1.0))
+    rgb = _colormap(logh, math.log(max_hits), cv2.COLORMAP_VIRIDIS)
     rgb[hits == 0] = UNOBSERVED_GREY
     return rgb
 

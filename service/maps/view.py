@@ -77,8 +77,9 @@ def render_layer(
         if layer == "semantics":
             rgb = map_render.colorize_semantics(semantic_map.argmax(real_classes_only=True), colors)
         elif layer == "uncertainty":
+            bound = map_render.uncertainty_bound(len(env.classes))
             rgb = map_render.colorize_uncertainty(
-                semantic_map.uncertainty, semantic_map.observed, None
+                semantic_map.uncertainty, semantic_map.observed, bound
             )
         else:
             rgb = map_render.colorize_coverage(semantic_map.hits)

@@ -275,7 +275,7 @@ def test_colour_helpers() -> None:
     assert tuple(rgb[1, 1]) == (0, 0, 0)
     unc = np.array([[0.0, 0.5], [1.0, 3.0]], np.float32)
     seen = np.array([[True, True], [True, False]])
-    u = colorize_uncertainty(unc, seen, vmax=None)
+    u = colorize_uncertainty(unc, seen, vmax=math.log(7))
     assert u.shape == (2, 2, 3) and tuple(u[1, 1]) == (128, 128, 128)
     assert not np.array_equal(u[0, 0], u[1, 0])  # low vs high uncertainty differ
     cov = colorize_coverage(np.array([[0, 1], [5, 50]], np.uint16))
