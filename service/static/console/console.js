@@ -16,6 +16,13 @@ const MAP_MIN_MS = 1000;      // maps are fetched at most this often
 const POLL_MS = 3000;         // without a live event stream, everything is re-read this often
 const RECONNECT_MS = [1000, 2000, 5000, 10000];
 const SVG = "http://www.w3.org/2000/svg";
+// The maps' fixed scales, the server's (service/maps/render.py): uncertainty 0 to ln K nats
+// for K classes, coverage 1 to COVERAGE_MAX_HITS views on a log scale.
+const COVERAGE_MAX_HITS = 32;
+// One colour per mission's flown path (by its number, so it keeps it), drawn over a black
+// casing so it shows on every map colour.
+const PATH_COLOURS = ["#ff2bd6", "#00e5ff", "#ffea00", "#ff7a00", "#7cff4f", "#ffffff",
+  "#b18cff", "#ff5c5c"];
 
 const $ = (id) => document.getElementById(id);
 
@@ -26,6 +33,7 @@ const state = {
   runs: [],
   versions: [],
   curves: new Map(),  // finished training run id -> its epochs [{epoch (from 1), val_miou}]
+  frames: new Map(),  // mission id -> {frames, final}: a mission done flying keeps its frames
   lastEventId: null,  // resume the stream from here
   stream: null,       // AbortController of the open event stream
   poller: null,
@@ -150,6 +158,7 @@ async function selectArea(envId) {
   stopLive();
   state.env = state.envs.find((e) => e.id === envId) || (await getJson(`/environments/${envId}`));
   state.curves = new Map();
+  state.frames = new Map();
   state.lastEventId = null;
   history.replaceState(null, "", `#env=${envId}`);
   $("area").hidden = false;
@@ -196,9 +205,9 @@ async function refreshMaps(force = false) {
   state.mapLast = Date.now();
   const env = state.env;
   try {
-    const newest = state.missions[state.missions.length - 1];
-    const [frames, ...blobs] = await Promise.all([
-      newest ? getJson(`/missions/${newest.id}/frames?limit=${PAGE}`) : Promise.resolve([]),
+    const drawn = drawnMissions();
+    const [paths, ...blobs] = await Promise.all([
+      Promise.all(drawn.map(async (mission) => ({ mission, frames: await missionFrames(mission) }))),
       ...["semantics", "uncertainty", "coverage"].map(async (layer) =>
         (await api("GET", `/environments/${env.id}/maps/${layer}.png?paths=false`)).blob()),
     ]);
@@ -206,6 +215,9 @@ async function refreshMaps(force = false) {
     showMapsOrWhatToDo(env);
     blobs[0] = await inPalette(blobs[0], env);
     if (!state.env || state.env.id !== env.id) return;
+    drawMapKeys(env);
+    drawPathKey(paths);
+    const frames = paths.reduce((n, p) => n + p.frames.length, 0);
     ["semantics", "uncertainty", "coverage"].forEach((layer, i) => {
       const figure = document.querySelector(`figure[data-layer="${layer}"]`);
       const img = figure.querySelector("img");
@@ -214,16 +226,100 @@ async function refreshMaps(force = false) {
       const old = state.mapUrls.get(layer);
       img.onload = () => {
         if (old) URL.revokeObjectURL(old);
-        drawPath(figure.querySelector("canvas"), env, newest, frames);
+        drawPaths(figure.querySelector("canvas"), env, paths);
       };
       img.src = url;
       state.mapUrls.set(layer, url);
-      figure.dataset.frames = frames.length;
+      figure.dataset.frames = frames;
       figure.dataset.updated = String(Date.now());
     });
   } finally {
     state.mapBusy = false;
   }
+}
+
+// ---- what the maps mean: class key, colour bars, scale bars, flown paths ----
+
+// The missions whose paths the selector asks for (all of them unless one is chosen).
+function drawnMissions() {
+  const choice = $("path-mission").value;
+  if (choice === "none") return [];
+  const chosen = state.missions.filter((m) => String(m.id) === choice);
+  return chosen.length ? chosen : state.missions;
+}
+
+async function missionFrames(mission) {
+  const kept = state.frames.get(mission.id);
+  if (kept && kept.final) return kept.frames;
+  const frames = await getJson(`/missions/${mission.id}/frames?limit=${PAGE}`);
+  const final = !["flying", "completing"].includes(mission.status);
+  state.frames.set(mission.id, { frames, final });
+  return frames;
+}
+
+// The selector's options follow the area's missions; the choice stays while it exists.
+function updatePathSelect() {
+  const select = $("path-mission");
+  const was = select.value || "all";
+  select.replaceChildren(el("option", { value: "all" }, "all missions"),
+    ...[...state.missions].reverse().map((m) =>
+      el("option", { value: String(m.id) }, `mission ${m.index} (#${m.id})`)),
+    el("option", { value: "none" }, "none"));
+  select.value = [...select.options].some((o) => o.value === was) ? was : "all";
+}
+
+const pathColour = (mission) => PATH_COLOURS[(mission.index - 1) % PATH_COLOURS.length];
+
+// A round length (1, 2 or 5 × 10^k m) about a quarter of the area's width.
+function scaleBarMetres(widthM) {
+  const target = widthM / 4;
+  const step = 10 ** Math.floor(Math.log10(target));
+  return [5, 2, 1].map((f) => f * step).find((m) => m <= target) || step;
+}
+
+function drawMapKeys(env) {
+  const metres = scaleBarMetres(env.width_m);
+  for (const bar of document.querySelectorAll(".maps .scale-bar")) {
+    bar.style.width = `${(100 * metres) / env.width_m}%`;
+    bar.dataset.metres = String(metres);
+    bar.querySelector(".label").textContent = `${metres} m`;
+  }
+  const key = document.querySelector('figure[data-layer="semantics"] .class-key');
+  key.replaceChildren(...env.classes.filter((c) => c.id !== env.void_id).map((c) => {
+    const [r, g, b] = IPP.classStyle(c).color;
+    const swatch = el("span", { class: "swatch" });
+    swatch.style.background = `rgb(${r}, ${g}, ${b})`;
+    return el("li", { dataset: { classId: c.id, rgb: `${r},${g},${b}` } }, swatch, c.name);
+  }));
+  const bound = Math.log(env.classes.length);
+  const uncertainty = document.querySelector('figure[data-layer="uncertainty"] .colour-bar');
+  uncertainty.dataset.min = "0";
+  uncertainty.dataset.max = bound.toFixed(4);
+  setTicks(uncertainty, ["0", (bound / 2).toFixed(2),
+    `${bound.toFixed(2)} nats (ln ${env.classes.length})`]);
+  const coverage = document.querySelector('figure[data-layer="coverage"] .colour-bar');
+  coverage.dataset.min = "1";
+  coverage.dataset.max = String(COVERAGE_MAX_HITS);
+  setTicks(coverage, ["1 view", Math.sqrt(COVERAGE_MAX_HITS).toFixed(1),
+    `≥ ${COVERAGE_MAX_HITS} views`]);
+}
+
+function setTicks(bar, labels) {
+  [...bar.querySelectorAll(".ticks span")].forEach((span, i) => { span.textContent = labels[i]; });
+}
+
+function drawPathKey(paths) {
+  const items = paths.map(({ mission, frames }) => {
+    const line = el("span", { class: "line" });
+    line.style.background = pathColour(mission);
+    return el("li", { dataset: { missionId: mission.id, colour: pathColour(mission) } }, line,
+      `mission ${mission.index} (#${mission.id}): ${frames.length} ` +
+      `frame${frames.length === 1 ? "" : "s"}, ${mission.status}`);
+  });
+  if (paths.some(({ mission }) => mission.status === "flying")) {
+    items.push(el("li", { class: "next" }, "◎ next waypoint of a flying mission"));
+  }
+  $("path-key").replaceChildren(...items);
 }
 
 // The semantic map in the chosen palette: the server draws the area's class colours (the
@@ -267,43 +363,52 @@ function showMapsOrWhatToDo(env) {
     "uncertainty and coverage maps fill in as its frames arrive.";
 }
 
-function drawPath(canvas, env, mission, frames) {
+function drawPaths(canvas, env, paths) {
   const scale = Math.max(1, Math.floor(480 / Math.max(env.cols, env.rows)));
   canvas.width = env.cols * scale;
   canvas.height = env.rows * scale;
   canvas.parentElement.style.aspectRatio = `${env.cols} / ${env.rows}`;
   const ctx = canvas.getContext("2d");
   ctx.clearRect(0, 0, canvas.width, canvas.height);
-  if (!mission) return;
   const px = (pose) => [pose.x / env.width_m * canvas.width, pose.y / env.height_m * canvas.height];
-  ctx.lineWidth = 2;
-  ctx.strokeStyle = "#ff00ff";
-  ctx.beginPath();
-  frames.forEach((f, i) => (i ? ctx.lineTo(...px(f.pose)) : ctx.moveTo(...px(f.pose))));
-  ctx.stroke();
-  for (const f of frames) {
-    const [x, y] = px(f.pose);
-    ctx.fillStyle = f.kind === "waypoint" ? "#ff00ff" : "#ffffff";
-    ctx.beginPath();
-    ctx.arc(x, y, f.kind === "waypoint" ? 4 : 2, 0, 2 * Math.PI);
-    ctx.fill();
-  }
-  // The next waypoint: granted to the vehicle, not reached yet (no frame there).
-  const granted = mission.waypoints[mission.waypoints.length - 1];
-  const last = frames[frames.length - 1];
-  if (mission.status === "flying" && granted &&
-      (!last || Math.hypot(granted.x - last.pose.x, granted.y - last.pose.y) > 1e-6)) {
-    const [x, y] = px(granted);
-    ctx.strokeStyle = "#ffea00";
-    ctx.lineWidth = 3;
-    ctx.beginPath();
-    ctx.arc(x, y, 9, 0, 2 * Math.PI);
-    ctx.moveTo(x - 13, y); ctx.lineTo(x + 13, y);
-    ctx.moveTo(x, y - 13); ctx.lineTo(x, y + 13);
-    ctx.stroke();
-    canvas.dataset.next = `${granted.x.toFixed(1)},${granted.y.toFixed(1)}`;
-  } else {
-    delete canvas.dataset.next;
+  delete canvas.dataset.next;
+  canvas.dataset.paths = paths.map(({ mission }) => mission.id).join(",");
+  for (const { mission, frames } of paths) {
+    const colour = pathColour(mission);
+    for (const [width, stroke] of [[4, "#000"], [2, colour]]) {
+      ctx.lineWidth = width;
+      ctx.strokeStyle = stroke;
+      ctx.beginPath();
+      frames.forEach((f, i) => (i ? ctx.lineTo(...px(f.pose)) : ctx.moveTo(...px(f.pose))));
+      ctx.stroke();
+    }
+    for (const f of frames) {
+      const [x, y] = px(f.pose);
+      ctx.fillStyle = colour;
+      ctx.strokeStyle = "#000";
+      ctx.lineWidth = 1;
+      ctx.beginPath();
+      ctx.arc(x, y, f.kind === "waypoint" ? 4 : 2, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.stroke();
+    }
+    // The next waypoint: granted to the vehicle, not reached yet (no frame there).
+    const granted = mission.waypoints[mission.waypoints.length - 1];
+    const last = frames[frames.length - 1];
+    if (mission.status === "flying" && granted &&
+        (!last || Math.hypot(granted.x - last.pose.x, granted.y - last.pose.y) > 1e-6)) {
+      const [x, y] = px(granted);
+      for (const [width, stroke] of [[5, "#000"], [3, colour]]) {
+        ctx.strokeStyle = stroke;
+        ctx.lineWidth = width;
+        ctx.beginPath();
+        ctx.arc(x, y, 9, 0, 2 * Math.PI);
+        ctx.moveTo(x - 13, y); ctx.lineTo(x + 13, y);
+        ctx.moveTo(x, y - 13); ctx.lineTo(x, y + 13);
+        ctx.stroke();
+      }
+      canvas.dataset.next = `${granted.x.toFixed(1)},${granted.y.toFixed(1)}`;
+    }
   }
 }
 
@@ -343,6 +448,7 @@ async function refreshMissions() {
         "Start a mission"),
       " (then fly it with `mission-sim fly --mission ID`, or any vehicle on the REST API)."));
   }
+  updatePathSelect();
   showMapsOrWhatToDo(state.env);
 }
 
@@ -853,6 +959,7 @@ function dispatchBlock(block) {
 
 IPP.setUp({ key: TOKEN_KEY, signedOut });
 IPP.paletteSelect(() => refreshMaps(true));
+$("path-mission").addEventListener("change", () => refreshMaps(true));
 const reason = sessionStorage.getItem(REASON_KEY);
 sessionStorage.removeItem(REASON_KEY);
 if (IPP.token()) signIn(IPP.token());
