@@ -323,7 +323,7 @@ def run_demo(
             phases.update({f"mission {i + 1}": s for i, s in enumerate(clock.seconds)})
             seconds = time.monotonic() - started
             report = write_report(
-                out, operator, env_id, rows, station_env, profile, seconds, budgets
+                out, operator, env_id, rows, station_env, profile, seconds, budgets, world
             )
             history = operator.history(env_id)
             if annotators > 1:

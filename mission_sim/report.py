@@ -3,15 +3,38 @@ first) and each mission's maps, written as ``report.md``."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+import numpy.typing as npt
 
 from mission_sim.campaign import CampaignRow
 from mission_sim.client import GroundStation, JSONObject, ServiceError
 from mission_sim.station import ipp
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from mission_sim.demo import DemoProfile
+    from mission_sim.world import World
+
+LAYERS = ("semantics", "uncertainty", "coverage")
+# The service's fixed scales of its map pictures (service/maps/render.py; the simulator
+# talks REST only, so they are restated here and a test holds the two equal): uncertainty
+# 0 to ln K nats for K classes, coverage 1 to COVERAGE_MAX_HITS views on a log scale.
+COVERAGE_MAX_HITS = 32
+CAPTIONS = {
+    "ground truth": "ground truth: the world's labels, what the semantic map should become",
+    "semantics": "semantics: the most likely class of each cell, fused from every frame so "
+    "far; black: not seen yet",
+    "uncertainty": "uncertainty: mutual information of the MC-dropout samples, in nats "
+    "(fixed scale 0 to ln K); grey: not seen yet",
+    "coverage": f"coverage: how many frames saw each cell (log scale, 1 to {COVERAGE_MAX_HITS}"
+    " views); grey: not seen yet",
+}
 
 
 def budget_line(profile: DemoProfile, step_cap: int | None) -> str:
@@ -80,17 +103,144 @@ def _wait_table(history: list[JSONObject]) -> list[str]:
     return lines
 
 
-def _mission_maps(client: GroundStation, env_id: int, r: CampaignRow, pictures: Path) -> list[str]:
-    lines = [f"## Mission {r.mission_index}", ""]
-    for layer in ("semantics", "uncertainty", "coverage"):
+def map_pictures(
+    client: GroundStation, env_id: int, mission_id: int | None
+) -> dict[str, npt.NDArray[np.uint8] | str]:
+    """Each layer's picture (RGB) as it stood after ``mission_id`` (the live maps if None),
+    or the service's reason there is none."""
+    pictures: dict[str, npt.NDArray[np.uint8] | str] = {}
+    for layer in LAYERS:
         try:
-            picture = client.map_png(env_id, layer, mission_id=r.mission_id)
+            png = client.map_png(env_id, layer, mission_id=mission_id)
         except ServiceError as exc:
-            lines.append(f"({layer}: {exc.detail})")
+            pictures[layer] = exc.detail
             continue
-        name = f"mission{r.mission_index}-{layer}.png"
-        (pictures / name).write_bytes(picture)
-        lines.append(f"![{layer} map after mission {r.mission_index}](maps/{name})")
+        bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            pictures[layer] = "the service's picture could not be decoded"
+            continue
+        pictures[layer] = np.ascontiguousarray(bgr[:, :, ::-1], np.uint8)
+    return pictures
+
+
+def scale_bar_metres(width_m: float) -> float:
+    """A round length (1, 2 or 5 x 10^k m) about a quarter of ``width_m`` (the console's)."""
+    target = width_m / 4
+    step = 10.0 ** math.floor(math.log10(target))
+    return float(next((f * step for f in (5, 2, 1) if f * step <= target), step))
+
+
+def maps_figure(
+    pictures: dict[str, npt.NDArray[np.uint8] | str],
+    env: JSONObject,
+    world: World | None = None,
+    title: str = "",
+) -> Figure:
+    """One figure of the maps, each with what it means: the world's ground truth (when
+    given) beside the semantic map, a class key under both, the uncertainty and coverage
+    maps with colour bars of their fixed scales, a scale bar in metres on every map."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    classes = [c for c in env["classes"] if c["id"] != env["void_id"]]
+    colours = {int(c["id"]): tuple(int(v) for v in c["color"]) for c in env["classes"]}
+    panels: dict[str, npt.NDArray[np.uint8] | str] = {}
+    if world is not None:
+        lut = np.zeros((256, 3), np.uint8)
+        for cls_id, rgb in colours.items():
+            lut[cls_id] = rgb
+        panels["ground truth"] = lut[world.labels]
+    panels.update(pictures)
+    width_m, height_m = float(env["width_m"]), float(env["height_m"])
+    metres = scale_bar_metres(width_m)
+    fig = Figure(figsize=(3.6 * len(panels), 5.0), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (name, picture) in zip(axes, panels.items(), strict=True):
+        ax.set_title(name)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if isinstance(picture, str):
+            ax.text(0.5, 0.5, picture, ha="center", va="center", wrap=True, fontsize=8)
+            continue
+        ax.imshow(picture, extent=(0, width_m, height_m, 0), interpolation="nearest")
+        ax.add_artist(
+            AnchoredSizeBar(
+                ax.transData,
+                metres,
+                f"{metres:g} m",
+                "lower left",
+                pad=0.4,
+                sep=3,
+                color="white",
+                frameon=True,
+                size_vertical=height_m / 150,
+            )
+        ).patch.set(facecolor="black", alpha=0.6)
+        if name == "uncertainty":
+            bound = math.log(len(env["classes"]))
+            bar = fig.colorbar(
+                ScalarMappable(Normalize(0.0, bound), cmap="inferno"),
+                ax=ax,
+                orientation="horizontal",
+                shrink=0.9,
+            )
+            bar.set_label(f"mutual information, nats (0 to ln {len(env['classes'])})")
+        elif name == "coverage":
+            bar = fig.colorbar(
+                ScalarMappable(LogNorm(1, COVERAGE_MAX_HITS), cmap="viridis"),
+                ax=ax,
+                orientation="horizontal",
+                shrink=0.9,
+            )
+            ticks = [2**k for k in range(int(math.log2(COVERAGE_MAX_HITS)) + 1)]
+            bar.set_ticks(ticks, labels=[str(t) for t in ticks])
+            bar.minorticks_off()
+            bar.set_label(f"frames that saw the cell (≥ {COVERAGE_MAX_HITS} at the top)")
+    keyed = [
+        ax for ax, name in zip(axes, panels, strict=True) if name in ("ground truth", "semantics")
+    ]
+    if keyed:
+        handles = [
+            Patch(
+                facecolor=np.array(colours[int(c["id"])]) / 255,
+                edgecolor="black",
+                label=str(c["name"]),
+            )
+            for c in classes
+        ]
+        fig.legend(
+            handles=handles,
+            loc="outside lower left",
+            ncols=min(len(handles), 6),
+            title="classes",
+            fontsize=8,
+            title_fontsize=8,
+            frameon=False,
+        )
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _mission_maps(
+    client: GroundStation,
+    env: JSONObject,
+    r: CampaignRow,
+    pictures: Path,
+    world: World | None,
+) -> list[str]:
+    lines = [f"## Mission {r.mission_index}", ""]
+    shown = map_pictures(client, int(env["id"]), r.mission_id)
+    name = f"mission{r.mission_index}-maps.png"
+    fig = maps_figure(shown, env, world, title=f"after mission {r.mission_index}")
+    fig.savefig(pictures / name, dpi=110)
+    lines.append(f"![maps after mission {r.mission_index}](maps/{name})")
+    lines.append("")
+    names = (["ground truth"] if world is not None else []) + list(LAYERS)
+    lines += [f"- {CAPTIONS[n]}" for n in names]
     return [*lines, ""]
 
 
@@ -103,9 +253,11 @@ def write_report(
     profile: DemoProfile,
     seconds: float,
     budgets: str,
+    world: World | None = None,
 ) -> Path:
     """``report.md`` in ``out``: the run's set-up and budgets, the per-mission table, the mIoU
-    plot and each mission's maps; returns its path."""
+    plot and each mission's maps (beside the ``world``'s ground truth when given); returns
+    its path."""
     pictures = out / "maps"
     pictures.mkdir(parents=True, exist_ok=True)
     ipp(["history", str(env_id), "--plot", str(out / "miou.png")], station_env)
@@ -126,8 +278,9 @@ def write_report(
         "![mIoU over missions and labelled pixels](miou.png)",
         "",
     ]
+    env = client.get_environment(env_id)
     for r in rows:
-        lines += _mission_maps(client, env_id, r, pictures)
+        lines += _mission_maps(client, env, r, pictures, world)
     report = out / "report.md"
     report.write_text("\n".join(lines))
     return report
