@@ -104,10 +104,11 @@ def _wait_table(history: list[JSONObject]) -> list[str]:
 
 
 def map_pictures(
-    client: GroundStation, env_id: int, mission_id: int | None
+    client: GroundStation, env_id: int, mission_id: int | None, keep: Path | None = None
 ) -> dict[str, npt.NDArray[np.uint8] | str]:
     """Each layer's picture (RGB) as it stood after ``mission_id`` (the live maps if None),
-    or the service's reason there is none."""
+    or the service's reason there is none; with ``keep``, the service's PNG of each layer is
+    written to ``keep`` + ``-{layer}.png`` too."""
     pictures: dict[str, npt.NDArray[np.uint8] | str] = {}
     for layer in LAYERS:
         try:
@@ -115,6 +116,8 @@ def map_pictures(
         except ServiceError as exc:
             pictures[layer] = exc.detail
             continue
+        if keep is not None:
+            keep.with_name(f"{keep.name}-{layer}.png").write_bytes(png)
         bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
             pictures[layer] = "the service's picture could not be decoded"
@@ -233,14 +236,21 @@ def _mission_maps(
     world: World | None,
 ) -> list[str]:
     lines = [f"## Mission {r.mission_index}", ""]
-    shown = map_pictures(client, int(env["id"]), r.mission_id)
-    name = f"mission{r.mission_index}-maps.png"
+    stem = f"mission{r.mission_index}"
+    shown = map_pictures(client, int(env["id"]), r.mission_id, keep=pictures / stem)
     fig = maps_figure(shown, env, world, title=f"after mission {r.mission_index}")
-    fig.savefig(pictures / name, dpi=110)
-    lines.append(f"![maps after mission {r.mission_index}](maps/{name})")
+    fig.savefig(pictures / f"{stem}-maps.png", dpi=110)
+    lines.append(f"![maps after mission {r.mission_index}](maps/{stem}-maps.png)")
     lines.append("")
     names = (["ground truth"] if world is not None else []) + list(LAYERS)
     lines += [f"- {CAPTIONS[n]}" for n in names]
+    full = [
+        f"[{layer}](maps/{stem}-{layer}.png)"
+        for layer in LAYERS
+        if isinstance(shown[layer], np.ndarray)
+    ]
+    if full:
+        lines.append(f"- the service's pictures at full size: {', '.join(full)}")
     return [*lines, ""]
 
 

@@ -69,6 +69,10 @@ def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.Monke
         for layer in ("semantics", "uncertainty", "coverage"):
             picture = result.report.parent / "maps" / f"mission{mission}-{layer}.png"
             assert picture.read_bytes().startswith(b"\x89PNG")
+        # the report shows one figure per mission: the maps with their keys and the truth
+        assert f"(maps/mission{mission}-maps.png)" in report
+        assert (result.report.parent / "maps" / f"mission{mission}-maps.png").stat().st_size
+    assert "uncertainty: mutual information of the MC-dropout samples, in nats" in report
     assert (result.report.parent / "miou.png").stat().st_size > 1000
 
 
