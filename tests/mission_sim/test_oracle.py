@@ -201,7 +201,7 @@ def test_three_annotators_with_repeats_outvote_the_one_always_wrong(
     assert stats.answers == sum(n for _q, n, _d in votes)
     # Each task finished once; before that, at least one annotator answered it in part.
     assert stats.tasks == log.waypoint_frames and stats.shares >= log.waypoint_frames
-    assert [j.kind for j in jobs] == ["train"]
+    assert [j.kind for j in jobs] == ["complete", "train"]  # its completion, one training
     with GroundStation(server.base_url, server.token("operator")) as operator:
         quality = {q["name"]: q for q in operator.annotators() if q["name"] in names}
         assert operator.get_mission(log.mission_id)["status"] == "training"
