@@ -37,7 +37,7 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.models import Frame
-from tests.seed import seed_labelling_mission, truth_class
+from tests.support.seed import seed_labelling_mission, truth_class
 
 TARGET_ANSWERS_PER_S = 2000.0
 TARGET_P99_S = 0.200

@@ -43,7 +43,7 @@ from service.core.images import encode_png
 from service.core.migrate import upgrade
 from service.core.models import Frame, PixelAnswer, Principal
 from service.core.processes import stop_process
-from tests.seed import seed_labelling_mission, truth_class
+from tests.support.seed import seed_labelling_mission, truth_class
 
 ENV = {"width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
 MISSION = {"budget_s": 100_000.0, "altitude_m": 14.4, "camera_px": 48, "step_px": 24}

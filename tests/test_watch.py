@@ -23,8 +23,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.core.events import record_event
 from service.watch import Watcher, summary
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.live_server import LiveServer, live_server
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.servers import LiveServer, live_server
 
 
 def cli(*args: str) -> list[str]:
@@ -150,7 +150,7 @@ def test_an_outage_is_said_once_with_its_time_not_at_every_retry(
 ) -> None:
     """"connection lost" was printed at every retry (every 5 s), without a time."""
     import service.watch
-    from tests.live_server import free_port
+    from tests.support.servers import free_port
 
     monkeypatch.setattr(service.watch, "RECONNECT_S", (0.01,))
     out = io.StringIO()

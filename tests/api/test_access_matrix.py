@@ -15,8 +15,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 import service.core.auth as auth
 from service.core.models import Principal
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.seed import seed_labelling_mission
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.seed import seed_labelling_mission
 
 Headers = dict[str, str]
 ANY = frozenset({"operator", "vehicle", "annotator"})

@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
-from tests.helpers import TINY_ENV, TINY_MISSION, db_state, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, db_state, meta, png
 
 Headers = dict[str, str]
 

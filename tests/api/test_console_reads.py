@@ -8,7 +8,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from service.core import queue
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
 
 pytestmark = pytest.mark.postgres
 

@@ -24,8 +24,8 @@ from service.core.db import make_engine, unit_of_work
 from service.core.events import record_event
 from service.core.models import Environment
 from service.core.settings import Settings
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.live_server import LiveServer, free_port, live_server
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.servers import LiveServer, free_port, live_server
 
 Headers = dict[str, str]
 

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.app import create_app
 from service.core.settings import Settings
-from tests.helpers import TINY_ENV
+from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 
@@ -80,7 +80,7 @@ def test_next_waypoint_refuses_a_mission_done_flying_without_touching_the_map(
 ) -> None:
     """Under fuzz load the 409 took 10-14 s: it came after waiting for the area's fusion."""
     from service.runtime import Runtime
-    from tests.seed import seed_labelling_mission
+    from tests.support.seed import seed_labelling_mission
 
     with db_sessions() as session:
         seeded = seed_labelling_mission(session)

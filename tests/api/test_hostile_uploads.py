@@ -23,10 +23,10 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.settings import Settings
-from tests.helpers import TINY_ENV, TINY_MISSION, db_state, meta, png
-from tests.live_server import free_port
-from tests.pngs import bomb, header_only_bomb, jpeg, lying_png, random_png
-from tests.seed import seed_labelling_mission
+from tests.support.api import TINY_ENV, TINY_MISSION, db_state, meta, png
+from tests.support.pngs import bomb, header_only_bomb, jpeg, lying_png, random_png
+from tests.support.seed import seed_labelling_mission
+from tests.support.servers import free_port
 
 pytestmark = pytest.mark.slow
 

@@ -17,7 +17,7 @@ from service.core.settings import Settings
 from service.jobs.versions import JobRun, LabelsUsed, evaluate_and_promote
 from service.perception.registry import initial_model, save_checkpoint
 from service.profiles import settings_profile
-from tests.helpers import TINY_ENV, db_state
+from tests.support.api import TINY_ENV, db_state
 
 pytestmark = pytest.mark.postgres
 
@@ -246,7 +246,7 @@ def test_ipp_history_lists_rollbacks_between_the_missions(
     from service.core.db import make_engine
     from service.core.migrate import upgrade
     from service.core.models import Evaluation, Principal
-    from tests.seed import new_mission
+    from tests.support.seed import new_mission
 
     monkeypatch.setenv("IPP_DATA_DIR", str(tmp_path / "data"))
     settings = Settings()
@@ -310,7 +310,7 @@ def test_the_rebuild_of_an_activation_leaves_a_training_mission_training(
     from service.core.models import MapSnapshot, Mission, Principal
     from service.jobs.tasks import run_rebuild_maps
     from service.jobs.versions import activate_version
-    from tests.seed import seed_labelled_area
+    from tests.support.seed import seed_labelled_area
 
     with db_sessions() as session:
         seeded = seed_labelled_area(session, frames=2, queries=5, status="training")
@@ -356,7 +356,7 @@ def test_each_version_names_its_parent_and_why_it_was_promoted(
 ) -> None:
     """The console showed the parent's id, and nothing said why v2 was promoted with a
     lower val mIoU than v1: the rule (every training's model is promoted) is in the list."""
-    from tests.helpers import TINY_MISSION
+    from tests.support.api import TINY_MISSION
 
     env_id = _area(client, operator)
     mission = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION,

@@ -21,8 +21,8 @@ from service.api.deps import MAX_ID
 from service.core.errors import Unprocessable
 from service.core.images import decode_label_png, decode_rgb_png, inspect_png, png_header
 from service.maps.cache import LruBytes, map_bytes
-from tests.helpers import TINY_ENV, TINY_MISSION, db_state, meta, png
-from tests.pngs import bomb, header_only_bomb, random_png
+from tests.support.api import TINY_ENV, TINY_MISSION, db_state, meta, png
+from tests.support.pngs import bomb, header_only_bomb, random_png
 
 Headers = dict[str, str]
 
@@ -287,7 +287,7 @@ def test_inspect_refuses_pixel_data_of_the_wrong_size_or_filter() -> None:
     import struct
     import zlib
 
-    from tests.pngs import chunk
+    from tests.support.pngs import chunk
 
     ihdr = chunk(b"IHDR", struct.pack(">IIBBBBB", 4, 4, 8, 2, 0, 0, 0))
     end = chunk(b"IEND", b"")
@@ -320,7 +320,7 @@ def test_inspect_agrees_with_zlib_on_damaged_pixel_data(
     size the header promises."""
     import zlib
 
-    from tests.pngs import chunk
+    from tests.support.pngs import chunk
 
     good = random_png(24, 17, seed=3)
     start, body = _idat_stream(good)
@@ -364,7 +364,7 @@ def test_inspect_judges_a_stream_the_same_however_it_is_cut_into_chunks(
     damaged, must not depend on where the chunks end."""
     import itertools
 
-    from tests.pngs import chunk
+    from tests.support.pngs import chunk
 
     good = random_png(24, 17, seed=5)
     _start, body = _idat_stream(good)
@@ -520,7 +520,7 @@ def test_page_parameters_out_of_range_are_422(
 def test_the_lease_pages_its_queries(
     client: TestClient, annotator: Headers, db_sessions: Any
 ) -> None:
-    from tests.seed import seed_labelling_mission
+    from tests.support.seed import seed_labelling_mission
 
     with db_sessions() as session:
         seed_labelling_mission(session, tasks=1, queries_per_task=25, size=16)

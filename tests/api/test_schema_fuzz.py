@@ -34,8 +34,8 @@ from schemathesis.checks import (
 
 from service.app import create_app
 from service.core.settings import Settings
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.live_server import LiveServer, live_server
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.servers import LiveServer, live_server
 
 pytestmark = pytest.mark.fuzz
 

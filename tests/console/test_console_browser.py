@@ -32,9 +32,9 @@ from mission_sim.vehicle import MissionSpec
 from mission_sim.world import generate_world
 from service.core.models import Environment, Job, Mission, ModelActivation, ModelVersion
 from service.jobs.worker import Worker
-from tests.browser import chromium_page, needs_chromium
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.live_server import LiveServer, live_server
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.browser import chromium_page, needs_chromium
+from tests.support.servers import LiveServer, live_server
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -668,7 +668,7 @@ def test_charts_say_their_units_epochs_from_1_the_baseline_interval_and_each_cla
 
     from service.core.events import record_job
     from service.core.models import Evaluation
-    from tests.seed import new_mission
+    from tests.support.seed import new_mission
 
     operator = server.token("operator", name="console-operator")
     with httpx.Client(base_url=server.base_url, timeout=60,

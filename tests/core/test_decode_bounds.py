@@ -10,7 +10,7 @@ import pytest
 
 from service.core.errors import Unprocessable
 from service.core.images import decode_label_png, decode_rgb_png
-from tests.pngs import lying_png
+from tests.support.pngs import lying_png
 
 
 @pytest.mark.parametrize("decode", [decode_rgb_png, decode_label_png])

@@ -23,7 +23,7 @@ from service.core.lifecycle import (
     move_mission,
 )
 from service.core.models import Event, Job, Mission
-from tests.seed import new_mission, seed_labelled_area
+from tests.support.seed import new_mission, seed_labelled_area
 
 ALLOWED = {
     ("flying", "completing"),

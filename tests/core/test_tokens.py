@@ -18,7 +18,7 @@ from service.cli import app as cli_app
 from service.core.auth import Role, create_token, parse_expiry, revoke_token
 from service.core.db import make_engine, make_sessionmaker
 from service.core.models import PixelAnswer, Principal, utcnow
-from tests.seed import seed_labelling_mission
+from tests.support.seed import seed_labelling_mission
 
 Sessions = sessionmaker[Session]
 

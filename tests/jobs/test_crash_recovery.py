@@ -35,9 +35,9 @@ from service.core.models import (
     Principal,
 )
 from service.core.settings import Settings
-from tests.helpers import TINY_ENV, TINY_MISSION, png
-from tests.live_server import free_port
-from tests.seed import seed_labelled_area, seed_labelling_mission
+from tests.support.api import TINY_ENV, TINY_MISSION, png
+from tests.support.seed import seed_labelled_area, seed_labelling_mission
+from tests.support.servers import free_port
 
 pytestmark = pytest.mark.slow
 

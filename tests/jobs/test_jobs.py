@@ -31,7 +31,7 @@ from service.core.models import (
 from service.core.settings import Settings
 from service.jobs.worker import Worker
 from service.learning.history import rows as history_rows
-from tests.seed import seed_labelled_area
+from tests.support.seed import seed_labelled_area
 
 
 def test_claim_is_exclusive_and_oldest_first(db_session: Session) -> None:

@@ -31,8 +31,8 @@ from service.core.db import engine_from_settings, make_sessionmaker, unit_of_wor
 from service.core.migrate import upgrade
 from service.core.models import Job
 from service.core.settings import Settings
-from tests.live_server import free_port
-from tests.seed import seed_labelled_area
+from tests.support.seed import seed_labelled_area
+from tests.support.servers import free_port
 
 pytestmark = [
     pytest.mark.slow,

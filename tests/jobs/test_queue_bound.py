@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from service.core import queue
 from service.core.models import Job
-from tests.helpers import TINY_ENV
+from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 

@@ -13,8 +13,8 @@ from sqlalchemy.orm import Session
 from service.core import queue
 from service.core.models import Job, LabelTask, Mission
 from service.jobs import versions
-from tests.helpers import TINY_ENV
-from tests.seed import seed_labelled_area, seed_labelling_mission
+from tests.support.api import TINY_ENV
+from tests.support.seed import seed_labelled_area, seed_labelling_mission
 
 Headers = dict[str, str]
 

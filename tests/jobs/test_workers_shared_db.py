@@ -18,8 +18,8 @@ from service.core.migrate import upgrade
 from service.core.models import Job
 from service.core.settings import Settings
 from tests.conftest import BACKENDS, fresh_database_url
-from tests.live_server import free_port
-from tests.seed import seed_labelled_area
+from tests.support.seed import seed_labelled_area
+from tests.support.servers import free_port
 
 
 @pytest.mark.slow

@@ -29,7 +29,7 @@ from service.core.models import (
 from service.core.settings import Settings
 from service.jobs.training_data import human_images
 from tests.labeling_api.test_labeling_api import error_of, principal_id, truth
-from tests.seed import SeededMission, seed_labelling_mission
+from tests.support.seed import SeededMission, seed_labelling_mission
 
 Headers = dict[str, str]
 Sessions = sessionmaker[Session]

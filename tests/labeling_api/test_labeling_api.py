@@ -29,8 +29,8 @@ from service.core.models import (
     PseudoLabel,
     utcnow,
 )
-from tests.helpers import db_state
-from tests.seed import SeededMission, oracle_answers, seed_labelling_mission
+from tests.support.api import db_state
+from tests.support.seed import SeededMission, oracle_answers, seed_labelling_mission
 
 Headers = dict[str, str]
 Sessions = sessionmaker[Session]

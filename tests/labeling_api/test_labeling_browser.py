@@ -15,9 +15,9 @@ import pytest
 from sqlalchemy import func, select, update
 
 from service.core.models import Job, LabelTask, Mission, PixelAnswer, PixelQuery, utcnow
-from tests.browser import chromium_page, needs_chromium
-from tests.live_server import LiveServer, live_server
-from tests.seed import seed_labelling_mission
+from tests.support.browser import chromium_page, needs_chromium
+from tests.support.seed import seed_labelling_mission
+from tests.support.servers import LiveServer, live_server
 
 pytestmark = pytest.mark.browser
 

@@ -30,7 +30,7 @@ from service.core.db import make_engine
 from service.core.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from service.core.settings import Settings
 from tests.conftest import BACKENDS
-from tests.seed import SeededMission, seed_labelling_mission, truth_class
+from tests.support.seed import SeededMission, seed_labelling_mission, truth_class
 
 pytestmark = pytest.mark.slow
 

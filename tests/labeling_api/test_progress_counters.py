@@ -21,7 +21,7 @@ from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade
 from service.core.models import LabelTask, PixelAnswer, PixelQuery, Principal
-from tests.seed import seed_labelling_mission
+from tests.support.seed import seed_labelling_mission
 
 Headers = dict[str, str]
 T0 = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)

@@ -23,7 +23,7 @@ from service.core.settings import Settings
 from service.labels import after_flight
 from service.profiles import settings_profile
 from service.runtime import Runtime
-from tests.seed import seed_labelled_area
+from tests.support.seed import seed_labelled_area
 
 ALPHA = 1500
 FRAMES = 3

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 from service.core.models import Environment, Frame
 from service.labels.pseudo import PseudoSpec, render_pseudo_labels
 from service.maps.semantic_map import _P_MAX, _P_MIN, footprint_window
-from tests.helpers import TINY_ENV, TINY_MISSION, fuse_independently, meta, png, readme_window
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.maps import fuse_independently, readme_window
 
 Headers = dict[str, str]
 

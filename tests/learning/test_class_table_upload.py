@@ -19,7 +19,7 @@ from service.core.images import encode_png
 from service.core.settings import Settings
 from service.jobs.pretraining import uploaded_dataset_dir
 from service.learning.datasets import read_class_table, read_dataset
-from tests.helpers import TINY_ENV
+from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 STREET = {

@@ -92,7 +92,7 @@ def test_the_history_row_carries_the_interval(client, operator, db_session) -> N
     from service.jobs.versions import evaluation_row
     from service.learning.evaluation import EvalResult
     from service.learning.history import rows
-    from tests.helpers import TINY_ENV
+    from tests.support.api import TINY_ENV
 
     env_id = client.post("/environments", json=TINY_ENV, headers=operator).json()["id"]
     version = ModelVersion(environment_id=env_id, version=1, checkpoint_path="x.ckpt",

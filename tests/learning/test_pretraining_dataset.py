@@ -22,7 +22,7 @@ from service.core.settings import Settings
 from service.jobs.pretraining import pretrained_checkpoint, uploaded_dataset_dir
 from service.learning.datasets import VAL_EVERY, DatasetError, read_dataset
 from service.profiles import load_profile
-from tests.helpers import TINY_ENV
+from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 CLASSES = set(range(7))

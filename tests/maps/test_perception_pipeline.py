@@ -21,7 +21,8 @@ from service.maps.area import AreaMap, fuse_stored_frames, new_area_map
 from service.perception.mc_dropout import predict_image, predict_images
 from service.perception.registry import initial_model
 from service.runtime import Runtime
-from tests.helpers import TINY_ENV, TINY_MISSION, assert_same_map, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.maps import assert_same_map
 
 Headers = dict[str, str]
 

@@ -12,7 +12,8 @@ from sqlalchemy.orm import Session
 from service.core.models import Environment, ModelVersion
 from service.maps.area import fuse_stored_frames, new_area_map
 from service.maps.semantic_map import _P_MAX, _P_MIN, EVIDENCE_SCALE
-from tests.helpers import TINY_ENV, TINY_MISSION, assert_same_map, fuse_independently, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.maps import assert_same_map, fuse_independently
 
 Headers = dict[str, str]
 

@@ -16,7 +16,7 @@ from mission_sim.oracle import answer_labels, noise_rates, run_oracle
 from mission_sim.vehicle import FlightLog, MissionSpec, fly_mission
 from mission_sim.world import REAL_CLASSES, VOID, World, generate_world
 from service.core.models import Frame, Job, LabelTask, PixelAnswer, PixelQuery, QueryVote
-from tests.live_server import LiveServer, live_server
+from tests.support.servers import LiveServer, live_server
 
 RES = 0.6
 CAMERA_PX = 48

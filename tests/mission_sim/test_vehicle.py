@@ -27,7 +27,7 @@ from mission_sim.vehicle import (
 )
 from mission_sim.world import World, generate_world
 from service.core.models import Frame
-from tests.live_server import LiveServer, live_server
+from tests.support.servers import LiveServer, live_server
 
 # One image pixel is one world cell: 48 px over 2 * 14.4 m * tan(45°) = 28.8 m = 48 cells.
 RES = 0.6
@@ -336,7 +336,7 @@ def test_refused_mission_raises_before_flying(server: LiveServer, world: World) 
 
 def test_unreachable_service_gives_up_after_bounded_retries(tmp_path: Path) -> None:
     # Nothing listens on this port: connection refused on every try.
-    from tests.live_server import free_port
+    from tests.support.servers import free_port
 
     client = GroundStation(f"http://127.0.0.1:{free_port()}", "t", retries=3, backoff_s=0.001)
     with client, pytest.raises(httpx.ConnectError):

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from service.missions.baselines import coverage_pattern, coverage_waypoints, start_pose_rc
 from service.profiles import PROFILES
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
 
 Headers = dict[str, str]
 

@@ -7,7 +7,7 @@
   row, col) alone and a person sees plausible regions (labelling tests, the labelling
   benchmark, trying the annotator page by hand)::
 
-      python -m tests.seed --database-url sqlite:///data/ipp.sqlite3 --tasks 3
+      python -m tests.support.seed --database-url sqlite:///data/ipp.sqlite3 --tasks 3
 """
 
 from __future__ import annotations

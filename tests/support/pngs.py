@@ -25,7 +25,9 @@ def zeros_zlib(size: int, piece: int = 1 << 20) -> bytes:
     head = compressor.compress(bytes(piece)) + compressor.flush(zlib.Z_FULL_FLUSH)
     body = compressor.compress(bytes(piece)) + compressor.flush(zlib.Z_FULL_FLUSH)
     rest = size % piece
-    tail_body = compressor.compress(bytes(rest)) + compressor.flush(zlib.Z_FULL_FLUSH) if rest else b""
+    tail_body = b""
+    if rest:
+        tail_body = compressor.compress(bytes(rest)) + compressor.flush(zlib.Z_FULL_FLUSH)
     end = compressor.flush(zlib.Z_FINISH)[:-4]
     pieces = size // piece
     if pieces == 0:
@@ -34,7 +36,13 @@ def zeros_zlib(size: int, piece: int = 1 << 20) -> bytes:
     return head + body * (pieces - 1) + tail_body + end + struct.pack(">I", adler)
 
 
-def bomb(width: int, height: int, *, channels: int = 3, depth: int = 8, interlaced: bool = False) -> bytes:
+def _png(ihdr: bytes, idat: bytes) -> bytes:
+    return PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def bomb(
+    width: int, height: int, *, channels: int = 3, depth: int = 8, interlaced: bool = False
+) -> bytes:
     """A valid PNG of zeros: tiny on the wire, ``width * height * channels`` bytes decoded."""
     ihdr = struct.pack(">IIBBBBB", width, height, depth, _COLOUR[channels], 0, 0, int(interlaced))
     if interlaced:
@@ -47,16 +55,18 @@ def bomb(width: int, height: int, *, channels: int = 3, depth: int = 8, interlac
                 size += rows * (1 + (cols * channels * depth + 7) // 8)
     else:
         size = height * (1 + (width * channels * depth + 7) // 8)
-    return PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zeros_zlib(size)) + chunk(b"IEND", b"")
+    return _png(ihdr, zeros_zlib(size))
 
 
 def header_only_bomb(width: int, height: int) -> bytes:
     """The issue's 'zero IDAT' bomb: a huge header and almost no pixel data."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+    return _png(ihdr, zlib.compress(b""))
 
 
-def random_png(width: int, height: int, *, channels: int = 3, depth: int = 8, seed: int = 0) -> bytes:
+def random_png(
+    width: int, height: int, *, channels: int = 3, depth: int = 8, seed: int = 0
+) -> bytes:
     """A real image of noise (``cv2`` writes 16-bit and grey/RGBA too)."""
     import cv2
 
@@ -80,5 +90,4 @@ def lying_png(inflated: int, *, width: int = 1, height: int = 1) -> bytes:
     """A PNG whose header says ``width`` x ``height`` (RGB) while its image data inflates to
     ``inflated`` bytes: a bomb that no header check sees."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return (PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zeros_zlib(inflated))
-            + chunk(b"IEND", b""))
+    return _png(ihdr, zeros_zlib(inflated))
