@@ -1,9 +1,10 @@
 """Shared fixtures.
 
 Databases: every test that asks for ``db_sessions`` runs on a migrated SQLite file, and
-also on PostgreSQL when ``IPP_TEST_DATABASE_URL`` is set (``.ci/run`` sets it). Each test's
-work happens inside an outer transaction that is rolled back afterwards; the code under
-test commits to a SAVEPOINT (``join_transaction_mode="create_savepoint"``).
+also on PostgreSQL when ``IPP_TEST_DATABASE_URL`` is set (``.ci/run`` sets it; the URLs come
+from ``tests/support/databases.py``). Each test's work happens inside an outer transaction
+that is rolled back afterwards; the code under test commits to a SAVEPOINT
+(``join_transaction_mode="create_savepoint"``).
 
 Workers: the suite runs under pytest-xdist (``-n auto``, at most four workers); each worker has
 a PostgreSQL database of its own and its share of the cores for torch.
@@ -18,8 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 from fastapi.testclient import TestClient
-from sqlalchemy import Connection, Engine, create_engine, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import Connection, Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.app import create_app
@@ -27,24 +27,7 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.settings import Settings
-
-
-
-def _worker_database(url: str) -> str:
-    """The PostgreSQL database of this pytest-xdist worker: ``<name>_<worker>`` on the same
-    server, created on first use, so no worker drops the schema another one is using."""
-    worker = os.environ.get("PYTEST_XDIST_WORKER")
-    if not url or not worker:
-        return url
-    base = make_url(url)
-    name = f"{base.database}_{worker}"
-    admin = create_engine(base, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        found = conn.execute(text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": name})
-        if found.first() is None:
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    return base.set(database=name).render_as_string(hide_password=False)
+from tests.support.databases import BACKENDS, fresh_database_url
 
 
 def _share_the_cores() -> None:
@@ -65,37 +48,11 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     it starts, holds about a GiB)."""
     return max(1, min(4, os.cpu_count() or 1))
 
-POSTGRES_URL = _worker_database(os.environ.get("IPP_TEST_DATABASE_URL", ""))
-if POSTGRES_URL:  # tests and the processes they start read the variable too
-    os.environ["IPP_TEST_DATABASE_URL"] = POSTGRES_URL
-# Without a server the PostgreSQL runs are reported as skipped, not silently left out.
-BACKENDS = [
-    "sqlite",
-    pytest.param(
-        "postgres",
-        marks=pytest.mark.skipif(not POSTGRES_URL, reason="IPP_TEST_DATABASE_URL is unset"),
-    ),
-]
-
-
-def reset_postgres(url: str) -> None:
-    """Drop everything in the test database's public schema."""
-    engine = make_engine(url)
-    with engine.begin() as conn:
-        conn.execute(text("DROP SCHEMA public CASCADE"))
-        conn.execute(text("CREATE SCHEMA public"))
-    engine.dispose()
-
-
-def fresh_database_url(backend: str, directory: Path) -> str:
-    if backend == "sqlite":
-        return f"sqlite:///{directory / 'test.sqlite3'}"
-    reset_postgres(POSTGRES_URL)
-    return POSTGRES_URL
-
 
 @pytest.fixture(scope="session", params=BACKENDS)
-def db_engine(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
+def db_engine(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Engine]:
     url = fresh_database_url(request.param, tmp_path_factory.mktemp(f"db-{request.param}"))
     upgrade(url)
     engine = make_engine(url)
@@ -170,6 +127,3 @@ def vehicle(make_token: Callable[[str], str]) -> dict[str, str]:
 def annotator(make_token: Callable[[str], str]) -> dict[str, str]:
     return {"Authorization": f"Bearer {make_token('annotator')}"}
 
-
-def database_backend(url: str) -> str:
-    return make_url(url).get_backend_name()

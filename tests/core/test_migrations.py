@@ -12,7 +12,7 @@ from sqlalchemy import inspect, text
 from service.core.db import make_engine
 from service.core.migrate import downgrade, upgrade
 from service.core.models import Base
-from tests.conftest import BACKENDS, POSTGRES_URL, fresh_database_url
+from tests.support.databases import BACKENDS, POSTGRES_URL, fresh_database_url
 
 
 @pytest.fixture(params=BACKENDS)

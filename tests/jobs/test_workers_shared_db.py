@@ -17,7 +17,7 @@ from service.core.db import make_engine, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Job
 from service.core.settings import Settings
-from tests.conftest import BACKENDS, fresh_database_url
+from tests.support.databases import BACKENDS, fresh_database_url
 from tests.support.seed import seed_labelled_area
 from tests.support.servers import free_port
 

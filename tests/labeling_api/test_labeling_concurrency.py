@@ -29,7 +29,7 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from service.core.settings import Settings
-from tests.conftest import BACKENDS
+from tests.support.databases import BACKENDS
 from tests.support.seed import SeededMission, seed_labelling_mission, truth_class
 
 pytestmark = pytest.mark.slow
