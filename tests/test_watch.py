@@ -150,7 +150,7 @@ def test_an_outage_is_said_once_with_its_time_not_at_every_retry(
 ) -> None:
     """"connection lost" was printed at every retry (every 5 s), without a time."""
     import service.watch
-    from tests.support.servers import free_port
+    from mission_sim.station import free_port
 
     monkeypatch.setattr(service.watch, "RECONNECT_S", (0.01,))
     out = io.StringIO()

@@ -7,8 +7,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,13 +17,14 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
+from mission_sim.station import free_port, wait_for_health
 from service.core.auth import Role, create_token
 from service.core.db import make_engine, unit_of_work
 from service.core.events import record_event
 from service.core.models import Environment
 from service.core.settings import Settings
 from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
-from tests.support.servers import LiveServer, free_port, live_server
+from tests.support.servers import LiveServer, live_server, spawn_serve
 
 Headers = dict[str, str]
 
@@ -395,32 +394,15 @@ def test_an_unfiltered_stream_sends_every_area_and_ends_when_the_server_stops(
     assert took < 5, f"the server took {took:.1f} s to stop with a stream open"
 
 
-def wait_health(url: str, process: subprocess.Popen[bytes], timeout_s: float = 90) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert process.poll() is None, "ipp serve exited during startup"
-        try:
-            if httpx.get(f"{url}/health", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise AssertionError("ipp serve did not answer /health")
-
-
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
 def test_ipp_serve_with_an_open_stream_exits_promptly(tmp_path: Path, how: int) -> None:
     port = free_port()
     settings = Settings(data_dir=tmp_path / "data", profile="tiny", embedded_worker=False)
     log = tmp_path / "serve.log"
-    with log.open("wb") as out:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-            env={**os.environ, **settings.as_env()},
-            stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    process = spawn_serve(settings, port, log=log, worker=True, new_session=True)
     try:
         url = f"http://127.0.0.1:{port}"
-        wait_health(url, process)
+        wait_for_health(url, process, log, timeout_s=90)
         engine = make_engine(settings.effective_database_url)
         with Session(engine) as session:
             _principal, token = create_token(session=session, role=Role.operator, name="watch")

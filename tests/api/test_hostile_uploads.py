@@ -8,8 +8,6 @@ its baseline."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -19,14 +17,16 @@ import httpx
 import pytest
 from sqlalchemy.orm import Session
 
+from mission_sim.station import free_port
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
+from service.core.processes import stop_process
 from service.core.settings import Settings
 from tests.support.api import TINY_ENV, TINY_MISSION, db_state, meta, png
 from tests.support.pngs import bomb, header_only_bomb, jpeg, lying_png, random_png
 from tests.support.seed import seed_labelling_mission
-from tests.support.servers import free_port
+from tests.support.servers import start_serve
 
 pytestmark = pytest.mark.slow
 
@@ -82,31 +82,12 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         session.commit()
     engine.dispose()
     port = free_port()
-    env = {**os.environ, "IPP_DATA_DIR": str(data), "IPP_PROFILE": "tiny",
-           "IPP_EMBEDDED_WORKER": "false"}
-    ipp = Path(sys.executable).parent / "ipp"
-    child = subprocess.Popen([str(ipp), "serve", "--no-worker", "--port", str(port)], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
+    settings = Settings(data_dir=data, profile="tiny", embedded_worker=False)
+    child = start_serve(settings, port, data / "serve.log")
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{base}/health", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert child.poll() is None, "ipp serve exited during startup"
-            assert time.monotonic() < deadline, "ipp serve did not start in 120 s"
-            time.sleep(0.2)
-        yield Service(base, child.pid, url, tokens)
+        yield Service(f"http://127.0.0.1:{port}", child.pid, url, tokens)
     finally:
-        child.terminate()
-        try:
-            child.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
+        stop_process(child, timeout_s=30)
 
 
 def test_hostile_uploads_are_4xx_store_nothing_and_cost_no_memory(service: Service) -> None:

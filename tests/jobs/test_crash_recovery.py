@@ -21,6 +21,7 @@ from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from mission_sim.client import GroundStation, Pose, ServiceError
+from mission_sim.station import free_port
 from service.core import queue
 from service.core.auth import Role, create_token
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
@@ -37,7 +38,7 @@ from service.core.models import (
 from service.core.settings import Settings
 from tests.support.api import TINY_ENV, TINY_MISSION, png
 from tests.support.seed import seed_labelled_area, seed_labelling_mission
-from tests.support.servers import free_port
+from tests.support.servers import start_serve
 
 pytestmark = pytest.mark.slow
 
@@ -61,24 +62,6 @@ def sessions(settings: Settings) -> Iterator[sessionmaker[Session]]:
     engine.dispose()
 
 
-def serve(settings: Settings, port: int) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--no-worker", "--port", str(port)],
-        env={**os.environ, **settings.as_env()},
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/health", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    proc.kill()
-    raise AssertionError("the service did not start")
-
-
 def integrity(sessions: sessionmaker[Session]) -> str:
     with sessions() as session:
         return str(session.execute(text("PRAGMA integrity_check")).scalar())
@@ -94,7 +77,7 @@ def test_kill_9_of_the_service_mid_burst(settings: Settings,
             _p, tokens[name] = create_token(session=session, role=Role(role), name=name)
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = serve(settings, port)
+    proc = start_serve(settings, port, settings.data_dir / "serve.log")
     try:
         with GroundStation(url, tokens["op"]) as operator:
             env = operator.create_environment(**TINY_ENV)
@@ -166,7 +149,7 @@ def test_kill_9_of_the_service_mid_burst(settings: Settings,
     assert answers_acked <= given
 
     # The clients retry: every frame again (the stored ones are a no-op), complete, label.
-    proc = serve(settings, port)
+    proc = start_serve(settings, port, settings.data_dir / "serve.log")
     try:
         with GroundStation(url, tokens["uav"]) as uav:
             for seq in range(FRAMES):

@@ -26,13 +26,14 @@ import pytest
 from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
+from mission_sim.station import free_port
 from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
 from service.core.models import Job
 from service.core.settings import Settings
 from tests.support.seed import seed_labelled_area
-from tests.support.servers import free_port
+from tests.support.servers import spawn_serve
 
 pytestmark = [
     pytest.mark.slow,
@@ -138,13 +139,7 @@ def fitting(sessions: sessionmaker[Session], job_id: int) -> bool:
 
 def start_serve(settings: Settings, mark: str, port: int,
                 group: bool = False) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-        env={**os.environ, **settings.as_env(), MARK: mark},
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=group,
-    )
+    return spawn_serve(settings, port, worker=True, env={MARK: mark}, new_session=group)
 
 
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGINT", "SIGKILL", "Ctrl-C"])

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from mission_sim.station import wait_for_health
+from mission_sim.station import free_port, wait_for_health
 from service.core import queue
 from service.core.db import make_engine, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
@@ -19,7 +19,7 @@ from service.core.models import Job
 from service.core.settings import Settings
 from tests.support.databases import BACKENDS, fresh_database_url
 from tests.support.seed import seed_labelled_area
-from tests.support.servers import free_port
+from tests.support.servers import spawn_serve
 
 
 @pytest.mark.slow
@@ -38,9 +38,7 @@ def test_two_workers_share_the_queue(backend: str, tmp_path: Path) -> None:
     env = {**os.environ, **settings.as_env()}
     port = free_port()
     log = tmp_path / "service.log"
-    with log.open("w") as service_log:
-        service = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-worker",
-                                    "--port", str(port)], env=env, stderr=service_log)
+    service = spawn_serve(settings, port, log=log)
     workers = [subprocess.Popen([sys.executable, "-m", "service.cli", "worker",
                                  "--idle-exit", "4"], env=env) for _ in range(2)]
     try:

@@ -8,29 +8,25 @@ from __future__ import annotations
 
 import itertools
 import os
-import socket
 import threading
 import time
 from collections import Counter, defaultdict
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 from sqlalchemy import Engine, func, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
-from service.app import create_app
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
-from service.core.settings import Settings
 from tests.support.databases import BACKENDS
 from tests.support.seed import SeededMission, seed_labelling_mission, truth_class
+from tests.support.servers import live_server
 
 pytestmark = pytest.mark.slow
 
@@ -61,33 +57,6 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str
         with admin.begin() as conn:
             conn.execute(text(f"DROP SCHEMA IF EXISTS {SCHEMA} CASCADE"))
         admin.dispose()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-@contextmanager
-def serve(settings: Settings) -> Iterator[str]:
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started:
-        assert thread.is_alive(), "the server stopped during startup"
-        assert time.monotonic() < deadline, "the server did not start within 60 s"
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)
 
 
 @dataclass
@@ -212,16 +181,12 @@ def seed(
 def test_sixteen_annotators_label_a_mission_without_stepping_on_each_other(
     database_url: str, tmp_path: Path
 ) -> None:
-    settings = Settings(
-        data_dir=tmp_path / "data",
-        database_url=database_url,
-        profile="tiny",
-        embedded_worker=False,
-        lease_ttl_s=LEASE_TTL_S,
-    )
     log = Log()
     errors: list[BaseException] = []
-    with serve(settings) as base_url:
+    with live_server(
+        tmp_path / "data", database_url=database_url, lease_ttl_s=LEASE_TTL_S
+    ) as live:
+        base_url = live.base_url
         engine = make_engine(database_url)
         try:
             seeded, seqs, people = seed(engine)
@@ -321,16 +286,13 @@ def test_sixteen_annotators_vote_on_repeated_queries_without_a_5xx(
     write several annotators' counters and complete tasks run side by side. On PostgreSQL
     they deadlocked (7 of 91 batches answered 500) until the counters were written in one
     order (labeling_api.counters.write_annotator_counts)."""
-    settings = Settings(
-        data_dir=tmp_path / "data",
-        database_url=database_url,
-        profile="tiny",
-        embedded_worker=False,
-        lease_ttl_s=30.0,  # no lease runs out here: this is about concurrent writers
-    )
+    lease_ttl_s = 30.0  # no lease runs out here: this is about concurrent writers
     log = Log()
     errors: list[BaseException] = []
-    with serve(settings) as base_url:
+    with live_server(
+        tmp_path / "data", database_url=database_url, lease_ttl_s=lease_ttl_s
+    ) as live:
+        base_url = live.base_url
         engine = make_engine(database_url)
         try:
             seeded, seqs, people = seed(engine, rng_seed=8, repeated=QUERIES, name="voter")
@@ -369,14 +331,11 @@ def test_concurrent_leases_of_one_annotator_hold_one_task(
 ) -> None:
     """Ten lease requests at once with one token: one task, leased once (PostgreSQL gave
     eight different tasks, each held until its lease ran out)."""
-    settings = Settings(
-        data_dir=tmp_path / "data",
-        database_url=database_url,
-        profile="tiny",
-        embedded_worker=False,
-        lease_ttl_s=60.0,
-    )
-    with serve(settings) as base_url:
+    lease_ttl_s = 60.0
+    with live_server(
+        tmp_path / "data", database_url=database_url, lease_ttl_s=lease_ttl_s
+    ) as live:
+        base_url = live.base_url
         engine = make_engine(database_url)
         try:
             with Session(engine) as session:

@@ -336,7 +336,7 @@ def test_refused_mission_raises_before_flying(server: LiveServer, world: World) 
 
 def test_unreachable_service_gives_up_after_bounded_retries(tmp_path: Path) -> None:
     # Nothing listens on this port: connection refused on every try.
-    from tests.support.servers import free_port
+    from mission_sim.station import free_port
 
     client = GroundStation(f"http://127.0.0.1:{free_port()}", "t", retries=3, backoff_s=0.001)
     with client, pytest.raises(httpx.ConnectError):
