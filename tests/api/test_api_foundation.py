@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
-from tests.support.api import TINY_ENV, TINY_MISSION, db_state, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, assert_error, db_state, meta, png
 
 Headers = dict[str, str]
 
@@ -36,14 +36,6 @@ def post_frame(client: TestClient, headers: Headers, mission_id: int, image: byt
                meta_json: str) -> Any:
     return client.post(f"/missions/{mission_id}/frames", headers=headers,
                        files={"image": ("f.png", image, "image/png")}, data={"meta": meta_json})
-
-
-def assert_error(response: Any, status: int, *needles: str) -> None:
-    assert response.status_code == status, response.text
-    body = response.json()
-    assert set(body) == {"error", "detail"}
-    for needle in needles:
-        assert needle in body["detail"], body["detail"]
 
 
 def test_health_needs_no_token(client: TestClient) -> None:

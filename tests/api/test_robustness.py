@@ -21,19 +21,10 @@ from service.api.deps import MAX_ID
 from service.core.errors import Unprocessable
 from service.core.images import decode_label_png, decode_rgb_png, inspect_png, png_header
 from service.maps.cache import LruBytes, map_bytes
-from tests.support.api import TINY_ENV, TINY_MISSION, db_state, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, assert_error, db_state, meta, png
 from tests.support.pngs import bomb, header_only_bomb, random_png
 
 Headers = dict[str, str]
-
-
-def assert_error(response: Any, status: int | tuple[int, ...], *needles: str) -> None:
-    statuses = (status,) if isinstance(status, int) else status
-    assert response.status_code in statuses, response.text
-    body = response.json()
-    assert set(body) == {"error", "detail"}
-    for needle in needles:
-        assert needle in body["detail"], body["detail"]
 
 
 @pytest.fixture

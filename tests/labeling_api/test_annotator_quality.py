@@ -28,23 +28,12 @@ from service.core.models import (
 )
 from service.core.settings import Settings
 from service.jobs.training_data import human_images
-from tests.labeling_api.test_labeling_api import error_of, principal_id, truth
-from tests.support.seed import SeededMission, seed_labelling_mission
+from tests.support.api import error_of, principal_id
+from tests.support.seed import SeededMission, truth
 
 Headers = dict[str, str]
 Sessions = sessionmaker[Session]
 REAL = (1, 2, 3, 4, 5, 6)
-
-
-@pytest.fixture
-def seed(db_sessions: Sessions) -> Callable[..., SeededMission]:
-    def make(**kwargs: Any) -> SeededMission:
-        with db_sessions() as session:
-            seeded = seed_labelling_mission(session, **kwargs)
-            session.commit()
-        return seeded
-
-    return make
 
 
 @pytest.fixture

@@ -15,7 +15,6 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.core.auth import hash_token
 from service.core.images import decode_label_png, encode_png
 from service.core.models import (
     Event,
@@ -25,39 +24,19 @@ from service.core.models import (
     Mission,
     PixelAnswer,
     PixelQuery,
-    Principal,
     PseudoLabel,
     utcnow,
 )
-from tests.support.api import db_state
-from tests.support.seed import SeededMission, oracle_answers, seed_labelling_mission
+from tests.support.api import db_state, error_of, principal_id
+from tests.support.seed import SeededMission, truth
 
 Headers = dict[str, str]
 Sessions = sessionmaker[Session]
 
 
 @pytest.fixture
-def seed(db_sessions: Sessions) -> Callable[..., SeededMission]:
-    def make(**kwargs: Any) -> SeededMission:
-        with db_sessions() as session:
-            seeded = seed_labelling_mission(session, **kwargs)
-            session.commit()
-        return seeded
-
-    return make
-
-
-@pytest.fixture
 def other_annotator(make_token: Callable[[str], str]) -> Headers:
     return {"Authorization": f"Bearer {make_token('annotator')}"}
-
-
-def principal_id(db_sessions: Sessions, headers: Headers) -> int:
-    token = headers["Authorization"].removeprefix("Bearer ")
-    with db_sessions() as session:
-        pid = session.scalar(select(Principal.id).where(Principal.token_hash == hash_token(token)))
-    assert pid is not None
-    return pid
 
 
 @contextmanager
@@ -87,24 +66,11 @@ def expire_lease(db_sessions: Sessions, task_id: int) -> None:
         session.commit()
 
 
-def truth(db_sessions: Sessions, task_id: int) -> dict[int, int]:
-    with db_sessions() as session:
-        return oracle_answers(session, task_id)
-
-
 def answer_all(client: TestClient, headers: Headers, task_id: int, answers: dict[int, int]) -> Any:
     body = [{"query_id": q, "class_id": c} for q, c in answers.items()]
     response = client.post(f"/labeling/tasks/{task_id}/answers", json=body, headers=headers)
     assert response.status_code == 200, response.text
     return response.json()
-
-
-def error_of(response: Any, status: int) -> str:
-    assert response.status_code == status, response.text
-    body = response.json()
-    assert set(body) == {"error", "detail"}
-    detail: str = body["detail"]
-    return detail
 
 
 # ---- leasing ----

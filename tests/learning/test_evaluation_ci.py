@@ -3,8 +3,6 @@ confusion matrices, and test predictions as the MC-dropout mean."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
 import torch
@@ -13,15 +11,9 @@ from hypothesis import strategies as st
 
 from service.learning.evaluation import bootstrap_miou_ci, evaluate, metrics_from_confusion
 from service.learning.module import SegmentationModule
-from tests.learning.test_learning import grid_image
+from tests.support.images import grid_image
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _random_confusions(rng: np.random.Generator, n: int, k: int = 4) -> np.ndarray:

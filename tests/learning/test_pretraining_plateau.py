@@ -4,12 +4,10 @@ estimate of the time left."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -20,15 +18,9 @@ from mission_sim.eta import (
     format_duration,
 )
 from service.learning.train import TrainConfig, fit
-from tests.learning.test_learning import grid_image
+from tests.support.images import grid_image
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _fit_steps(

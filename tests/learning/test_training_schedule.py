@@ -5,7 +5,6 @@ loader, the reference's joint loss as an option, and the paper profile's values.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,15 +15,9 @@ from service.learning.data import MixedBatchSampler
 from service.learning.module import HUMAN, PSEUDO, one_cycle_factors, semi_supervised_loss
 from service.learning.train import TrainConfig, fit, warmup_epochs
 from service.profiles import PROFILES
-from tests.learning.test_learning import grid_image
+from tests.support.images import grid_image
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_one_cycle_runs_from_the_initial_over_the_peak_to_the_final_rate() -> None:

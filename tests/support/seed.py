@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from sqlalchemy import insert, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from mission_sim.world import generate_world
 from service.core.images import encode_png, sha256
@@ -229,6 +229,12 @@ def oracle_answers(session: Session, task_id: int) -> dict[int, int]:
         .where(PixelQuery.task_id == task_id)
     )
     return {qid: truth_class(seq, row, col) for qid, row, col, seq in rows}
+
+
+def truth(sessions: sessionmaker[Session], task_id: int) -> dict[int, int]:
+    """:func:`oracle_answers` in a session of its own."""
+    with sessions() as session:
+        return oracle_answers(session, task_id)
 
 
 def main(argv: list[str] | None = None) -> None:
