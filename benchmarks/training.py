@@ -22,7 +22,8 @@ TARGET_GIB = 6.0
 
 
 def rss_child(mode: str, width: str, size: int, batch_size: int, steps: int) -> None:
-    from benchmarks.lightning_overhead import (
+    from service.learning.train import build_data
+    from tests.support.fits import (
         Setup,
         fresh,
         lightning_fit,
@@ -30,7 +31,6 @@ def rss_child(mode: str, width: str, size: int, batch_size: int, steps: int) -> 
         make_images,
         plain_fit,
     )
-    from service.learning.train import build_data
 
     logging.getLogger("lightning").setLevel(logging.ERROR)
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)

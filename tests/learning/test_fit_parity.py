@@ -1,5 +1,6 @@
 """The fit's Trainer does the plain loop's work, no more (``benchmarks/lightning_overhead.py``
-times the two against each other, so the comparison is only fair if this holds)."""
+times the two of ``tests/support/fits.py`` against each other, so the comparison is only fair
+if this holds)."""
 
 from __future__ import annotations
 
@@ -13,15 +14,6 @@ import torch
 from lightning.pytorch.callbacks import ModelSummary, ProgressBar
 from torch.profiler import ProfilerActivity, profile
 
-from benchmarks.lightning_overhead import (
-    Setup,
-    Width,
-    fresh,
-    lightning_fit,
-    make_config,
-    make_images,
-    plain_fit,
-)
 from service.learning.module import SegmentationModule
 from service.learning.train import (
     _load_net_weights,
@@ -29,6 +21,15 @@ from service.learning.train import (
     build_module,
     fit,
     trainer_flags,
+)
+from tests.support.fits import (
+    Setup,
+    Width,
+    fresh,
+    lightning_fit,
+    make_config,
+    make_images,
+    plain_fit,
 )
 
 
