@@ -33,16 +33,11 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from benchmarks.live import cpu_seconds, live_server
 from benchmarks.machine import print_machine
 
 HERE = Path(__file__).resolve().parents[1]
 PER_TOKEN = 8
-
-
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def ipp(tree: Path, env: dict[str, str], *args: str) -> str:
@@ -170,37 +165,17 @@ def run_tree(tree: Path, label: str, streams: list[int], seconds: float) -> None
             ipp(tree, env, "token", "create", "--role", "annotator", "--name", f"bench-{i}")
             for i in range(max(streams) // PER_TOKEN + 1)
         ]
-        port = 18000 + os.getpid() % 1000
-        server = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--no-worker", "--port", str(port)],
-            env={**env, "PYTHONPATH": str(tree)},
-            cwd=tree,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(f"{url}/health", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise RuntimeError(f"{label}: the server did not start")
-                time.sleep(0.2)
+        with live_server({**env, "PYTHONPATH": str(tree)}, cwd=tree, timeout_s=60) as server:
             uploads = make_mission(
-                url,
+                server.url,
                 ipp(tree, env, "token", "create", "--role", "operator", "--name", "bench-op"),
                 ipp(tree, env, "token", "create", "--role", "vehicle", "--name", "bench-uav"),
             )
             for n in (0, *streams):
-                figures = asyncio.run(measure(url, server.pid, tokens, n, seconds, uploads))
+                figures = asyncio.run(
+                    measure(server.url, server.pid, tokens, n, seconds, uploads)
+                )
                 print(f"{label}: {figures}", flush=True)
-        finally:
-            server.terminate()
-            server.wait(timeout=60)
 
 
 def main() -> None:

@@ -77,7 +77,8 @@ def main() -> None:
         fstype = filesystem(os.path.realpath(tmp))
         settings = Settings(data_dir=Path(tmp), profile="quick", perception=args.perception,
                             embedded_worker=False)
-        with live_server(settings) as url:
+        with live_server(settings) as server:
+            url = server.url
             op = {"Authorization": f"Bearer {token(settings, 'operator')}"}
             with httpx.Client(base_url=url, headers=op, timeout=60) as c:
                 env = c.post("/environments", json={"name": "bench", "width_m": 900,

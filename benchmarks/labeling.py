@@ -15,14 +15,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +26,7 @@ import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
-from benchmarks.live import wait_for_health
+from benchmarks.live import UVICORN_FACTORY, Server, live_server, tiny_env
 from benchmarks.machine import print_machine
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
@@ -60,55 +55,6 @@ class Samples:
             self.recorded += recorded
             self.requests += 1
             self.failures += not 200 <= status < 300
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` so far (Linux /proc; NaN elsewhere)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
-    except OSError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-@dataclass(frozen=True)
-class Server:
-    base_url: str
-    pid: int
-
-    def cpu_s(self) -> float:
-        return cpu_seconds(self.pid)
-
-
-@contextmanager
-def server(database_url: str, data_dir: Path) -> Iterator[Server]:
-    """``uvicorn service.app:create_app --factory`` in a child process, configured through
-    the IPP_ environment like a deployment."""
-    port = free_port()
-    env = {
-        **os.environ,
-        "IPP_DATABASE_URL": database_url,
-        "IPP_DATA_DIR": str(data_dir),
-        "IPP_PROFILE": "tiny",
-        "IPP_EMBEDDED_WORKER": "false",
-    }
-    command = [sys.executable, "-m", "uvicorn", "service.app:create_app", "--factory"]
-    command += ["--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"]
-    process = subprocess.Popen(command, env=env)
-    base_url = f"http://127.0.0.1:{port}"
-    try:
-        wait_for_health(process, base_url)
-        yield Server(base_url, process.pid)
-    finally:
-        process.terminate()
-        process.wait(timeout=30)
 
 
 def annotate(base_url: str, token: str, seqs: dict[int, int], batch: int, samples: Samples) -> None:
@@ -163,7 +109,7 @@ def run_level(
     seqs = seed_level(engine, tasks=max(4, 2 * level), queries=queries, seed=level)
     samples = Samples()
     threads = [
-        threading.Thread(target=annotate, args=(live.base_url, token, seqs, batch, samples))
+        threading.Thread(target=annotate, args=(live.url, token, seqs, batch, samples))
         for token in tokens[:level]
     ]
     cpu_start = live.cpu_s()
@@ -220,7 +166,9 @@ def main(argv: list[str] | None = None) -> None:
         )
         results = {}
         try:
-            with server(url, data_dir) as live:
+            with live_server(
+                tiny_env(url, data_dir), command=UVICORN_FACTORY, stdout=None, stderr=None
+            ) as live:
                 for level in args.levels:
                     results[level] = run_level(
                         live, engine, tokens, level, args.queries, args.batch

@@ -18,15 +18,11 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,14 +31,13 @@ import numpy as np
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
-from benchmarks.live import wait_for_health
+from benchmarks.live import live_server, tiny_env
 from benchmarks.machine import describe
 from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade
 from service.core.models import Frame, PixelAnswer, Principal
-from service.core.processes import stop_process
 from tests.support.seed import seed_labelling_mission, truth_class
 
 ENV = {"width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
@@ -74,33 +69,6 @@ class Record:
             if response.status_code >= 500:
                 self.failures.append(f"{endpoint}: {response.status_code} {response.text[:300]}")
         return response
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-@contextmanager
-def service(url: str, data_dir: Path) -> Iterator[str]:
-    port = free_port()
-    env = {
-        **os.environ,
-        "IPP_DATABASE_URL": url,
-        "IPP_DATA_DIR": str(data_dir),
-        "IPP_PROFILE": "tiny",
-        "IPP_EMBEDDED_WORKER": "false",
-    }
-    command = [sys.executable, "-m", "service.cli", "serve", "--no-worker", "--port", str(port)]
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        wait_for_health(process, base)
-        yield base
-    finally:
-        stop_process(process, timeout_s=30)
 
 
 def fly(
@@ -331,7 +299,8 @@ def main(argv: list[str] | None = None) -> int:
         upgrade(url)
         engine = make_engine(url)
         tag = f"load{int(time.time())}"
-        with service(url, data_dir) as base:
+        with live_server(tiny_env(url, data_dir), stderr=None) as server:
+            base = server.url
             print(
                 f"service on {engine.dialect.name}; {args.vehicles} vehicles, "
                 f"{args.annotators} annotators, {args.batch} answers per POST, "
