@@ -1,7 +1,9 @@
 """The arrows between packages run one way (docs/design.md §3): the service imports neither the
 simulator nor the labelling API (they plug in through entry points), the simulator never
 imports the service (it talks REST and runs `ipp` commands), and the plugins compose into
-the application and the CLI; a plugin that is installed but broken fails loudly."""
+the application and the CLI; a plugin that is installed but broken fails loudly. Beside them,
+tests take shared code from ``tests/support`` only (no test module imports another, a
+``conftest`` or ``benchmarks``), and benchmarks take nothing of ``tests`` but that package."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import os
 import re
 import subprocess
 import sys
+from collections.abc import Callable
 from importlib import invalidate_caches
 from pathlib import Path
 
@@ -164,10 +167,10 @@ def _type_checking_nodes(tree: ast.Module) -> set[int]:
     return nodes
 
 
-def service_imports(source: str, module: str) -> set[str]:
-    """Every ``service.*`` module that ``source`` (the module named ``module``, e.g.
-    ``service.maps.view``) imports, in any form: ``import service.x``, ``from service.x
-    import y``, ``from service import x``, relative imports, ``importlib.import_module``
+def module_imports(source: str, module: str) -> set[str]:
+    """Every module that ``source`` (the module named ``module``, e.g. ``service.maps.view``)
+    imports, in any form: ``import a.x``, ``from a.x import y``, ``from a import x``
+    (both ``a`` and ``a.x``: a submodule or not), relative imports, ``importlib.import_module``
     with a constant name, and imports under ``if TYPE_CHECKING:`` (types are a dependency
     too)."""
     package = module.split(".")[:-1]
@@ -191,6 +194,12 @@ def service_imports(source: str, module: str) -> set[str]:
             and isinstance(node.args[0].value, str)
         ):
             names.add(node.args[0].value)
+    return names
+
+
+def service_imports(source: str, module: str) -> set[str]:
+    """Every ``service.*`` module that ``source`` imports (:func:`module_imports`)."""
+    names = module_imports(source, module)
     return {n for n in names if n == "service" or n.startswith("service.")}
 
 
@@ -278,3 +287,98 @@ def test_the_labelling_api_imports_only_what_the_map_allows() -> None:
         if extra:
             bad[str(path.relative_to(ROOT))] = extra
     assert bad == {}, f"labeling_api may import only {allowed} (README's map of rooms)"
+
+
+# -- tests and benchmarks: helpers come from tests/support, never from a test module ---------
+
+
+def _dotted(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _is_test_module(name: str) -> bool:
+    parts = name.split(".")
+    return parts[0] == "tests" and any(p.startswith("test_") or p == "conftest" for p in parts)
+
+
+def offences_in_tests(source: str, module: str) -> list[str]:
+    """What a file of ``tests/`` may not import: a test module (``tests.**.test_*``) or a
+    ``conftest`` (fixtures reach a test through pytest; shared code is in ``tests.support``),
+    or anything of ``benchmarks``."""
+    return sorted(
+        n for n in module_imports(source, module)
+        if _is_test_module(n) or n.split(".")[0] == "benchmarks"
+    )
+
+
+def offences_in_benchmarks(source: str, module: str) -> list[str]:
+    """What a benchmark may not import: anything of ``tests`` but ``tests.support`` (the
+    seeders and the two fits it shares with the tests)."""
+    return sorted(
+        n for n in module_imports(source, module)
+        if n.split(".")[0] == "tests" and n.split(".")[:2] != ["tests", "support"]
+        and n != "tests"
+    )
+
+
+def _offences(folder: str, check: Callable[[str, str], list[str]]) -> dict[str, list[str]]:
+    bad = {}
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        found = check(path.read_text(), _dotted(path))
+        if found:
+            bad[str(path.relative_to(ROOT))] = found
+    return bad
+
+
+def test_no_test_module_imports_another_or_a_benchmark() -> None:
+    assert _offences("tests", offences_in_tests) == {}
+
+
+def test_benchmarks_import_only_the_tests_support_package() -> None:
+    assert _offences("benchmarks", offences_in_benchmarks) == {}
+
+
+@pytest.mark.parametrize(
+    "source",
+    [
+        "from tests.learning.test_learning import grid_image\n",
+        "import tests.learning.test_learning\n",
+        "from tests.learning import test_learning\n",
+        "from . import test_learning\n",
+        "from .test_learning import grid_image\n",
+        "from tests.conftest import BACKENDS\n",
+        "from benchmarks.lightning_overhead import plain_fit\n",
+        "import benchmarks.machine\n",
+        "from benchmarks import live\n",
+        "import importlib\nimportlib.import_module('tests.learning.test_learning')\n",
+        "import typing\nif typing.TYPE_CHECKING:\n    from benchmarks.live import Server\n",
+    ],
+)
+def test_the_test_check_sees_every_form_of_import(source: str) -> None:
+    # As if written in tests/learning/test_evaluation_ci.py.
+    assert offences_in_tests(source, "tests.learning.test_evaluation_ci")
+
+
+@pytest.mark.parametrize(
+    "source",
+    ["from tests.support.images import grid_image\n", "from tests.support import seed\n",
+     "from . import conftest_helpers\n", "from mission_sim.station import free_port\n"],
+)
+def test_the_test_check_lets_tests_support_through(source: str) -> None:
+    assert offences_in_tests(source, "tests.learning.test_evaluation_ci") == []
+
+
+@pytest.mark.parametrize(
+    ("source", "bad"),
+    [
+        ("from tests.support.images import grid_image\n", False),
+        ("from tests.support import seed\n", False),
+        ("from service.learning.train import fit\n", False),
+        ("from tests.api.test_events import read_events\n", True),
+        ("from tests.conftest import BACKENDS\n", True),
+        ("import tests.seed\n", True),
+    ],
+)
+def test_the_benchmark_check_lets_only_tests_support_through(source: str, bad: bool) -> None:
+    assert bool(offences_in_benchmarks(source, "benchmarks.labeling")) is bad
