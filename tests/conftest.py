@@ -27,6 +27,7 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.settings import Settings
+from tests.support.api import TINY_ENV
 from tests.support.databases import BACKENDS, fresh_database_url
 
 
@@ -127,3 +128,11 @@ def vehicle(make_token: Callable[[str], str]) -> dict[str, str]:
 def annotator(make_token: Callable[[str], str]) -> dict[str, str]:
     return {"Authorization": f"Bearer {make_token('annotator')}"}
 
+
+
+@pytest.fixture
+def env_id(client: TestClient, operator: dict[str, str]) -> int:
+    """An area (``TINY_ENV``) made by the operator through the API."""
+    response = client.post("/environments", json=TINY_ENV, headers=operator)
+    assert response.status_code == 201, response.text
+    return int(response.json()["id"])

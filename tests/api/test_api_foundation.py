@@ -18,13 +18,6 @@ Headers = dict[str, str]
 
 
 @pytest.fixture
-def env_id(client: TestClient, operator: Headers) -> int:
-    r = client.post("/environments", json=TINY_ENV, headers=operator)
-    assert r.status_code == 201, r.text
-    return int(r.json()["id"])
-
-
-@pytest.fixture
 def mission(client: TestClient, operator: Headers, env_id: int) -> dict[str, Any]:
     r = client.post(f"/environments/{env_id}/missions", json=TINY_MISSION, headers=operator)
     assert r.status_code == 201, r.text

@@ -27,13 +27,6 @@ from tests.support.pngs import bomb, header_only_bomb, random_png
 Headers = dict[str, str]
 
 
-@pytest.fixture
-def env_id(client: TestClient, operator: Headers) -> int:
-    r = client.post("/environments", json=TINY_ENV, headers=operator)
-    assert r.status_code == 201, r.text
-    return int(r.json()["id"])
-
-
 # --- ids out of the database's range: 404/422, never 500 -----------------------------------
 
 

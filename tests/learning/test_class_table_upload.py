@@ -19,7 +19,6 @@ from service.core.images import encode_png
 from service.core.settings import Settings
 from service.jobs.pretraining import uploaded_dataset_dir
 from service.learning.datasets import read_class_table, read_dataset
-from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 STREET = {
@@ -30,13 +29,6 @@ STREET = {
         {"id": 9, "name": "sky", "area": None},
     ],
 }
-
-
-@pytest.fixture
-def env_id(client: TestClient, operator: Headers) -> int:
-    response = client.post("/environments", json=TINY_ENV, headers=operator)
-    assert response.status_code == 201
-    return int(response.json()["id"])
 
 
 def _image(client: TestClient, headers: Headers, env_id: int, name: str, top: int) -> Any:

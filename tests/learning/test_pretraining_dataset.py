@@ -22,7 +22,6 @@ from service.core.settings import Settings
 from service.jobs.pretraining import pretrained_checkpoint, uploaded_dataset_dir
 from service.learning.datasets import VAL_EVERY, DatasetError, read_dataset
 from service.profiles import load_profile
-from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 CLASSES = set(range(7))
@@ -123,13 +122,6 @@ def _upload(client: TestClient, headers: Headers, env_id: int, name: str, **kw: 
     return client.post(
         f"/environments/{env_id}/pretraining-images", headers=headers, files=files, data=data
     )
-
-
-@pytest.fixture
-def env_id(client: TestClient, operator: Headers) -> int:
-    response = client.post("/environments", json=TINY_ENV, headers=operator)
-    assert response.status_code == 201
-    return int(response.json()["id"])
 
 
 def test_upload_builds_the_area_dataset(
