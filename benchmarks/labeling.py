@@ -32,7 +32,7 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.migrate import upgrade
 from service.core.models import Frame
-from tests.support.seed import seed_labelling_mission, truth_class
+from tests.support.seed import seed_labelling_mission, true_answers
 
 TARGET_ANSWERS_PER_S = 2000.0
 TARGET_P99_S = 0.200
@@ -68,11 +68,7 @@ def annotate(base_url: str, token: str, seqs: dict[int, int], batch: int, sample
             if response.status_code != 200:
                 return  # 204: the mission is labelled (anything else counts as a failure)
             task = response.json()
-            seq = seqs[task["frame_id"]]
-            answers = [
-                {"query_id": q["id"], "class_id": truth_class(seq, q["row"], q["col"])}
-                for q in task["queries"]
-            ]
+            answers = true_answers(task, seqs)
             for i in range(0, len(answers), batch):
                 start = time.perf_counter()
                 response = client.post(

@@ -38,7 +38,7 @@ from service.core.db import make_engine
 from service.core.images import encode_png
 from service.core.migrate import upgrade
 from service.core.models import Frame, PixelAnswer, Principal
-from tests.support.seed import seed_labelling_mission, truth_class
+from tests.support.seed import seed_labelling_mission, true_answers
 
 ENV = {"width_m": 115.2, "height_m": 115.2, "resolution_m": 0.6}
 MISSION = {"budget_s": 100_000.0, "altitude_m": 14.4, "camera_px": 48, "step_px": 24}
@@ -128,11 +128,7 @@ def annotate(
             if response.status_code != 200:
                 return  # 204: nothing left to label
             task = response.json()
-            seq = seqs[task["frame_id"]]
-            answers = [
-                {"query_id": q["id"], "class_id": truth_class(seq, q["row"], q["col"])}
-                for q in task["queries"]
-            ]
+            answers = true_answers(task, seqs)
             for i in range(0, len(answers), batch):
                 if stop.is_set():
                     return

@@ -25,7 +25,7 @@ from service.core.auth import Role, create_token
 from service.core.db import make_engine
 from service.core.models import Frame, Job, LabelTask, Mission, PixelAnswer, PixelQuery
 from tests.support.databases import BACKENDS
-from tests.support.seed import SeededMission, seed_labelling_mission, truth_class
+from tests.support.seed import SeededMission, seed_labelling_mission, true_answers, truth_class
 from tests.support.servers import live_server
 
 pytestmark = pytest.mark.slow
@@ -125,11 +125,7 @@ def _annotate(
         assert response.status_code == 200, response.text
         task = response.json()
         hold = Hold(task["id"], principal_id, sent, time.monotonic())
-        seq = seq_of_frame[task["frame_id"]]
-        answers = [
-            {"query_id": q["id"], "class_id": truth_class(seq, q["row"], q["col"])}
-            for q in task["queries"]
-        ]
+        answers = true_answers(task, seq_of_frame)
         for i in range(0, len(answers), BATCH):
             if quitter and i > 0:
                 quitter = False

@@ -231,6 +231,16 @@ def oracle_answers(session: Session, task_id: int) -> dict[int, int]:
     return {qid: truth_class(seq, row, col) for qid, row, col, seq in rows}
 
 
+def true_answers(task: dict[str, Any], seqs: dict[int, int]) -> list[dict[str, int]]:
+    """The oracle's answer to every query of a leased task (its JSON), as the answers POST
+    takes them; ``seqs`` maps each seeded frame's id to its seq."""
+    seq = seqs[task["frame_id"]]
+    return [
+        {"query_id": q["id"], "class_id": truth_class(seq, q["row"], q["col"])}
+        for q in task["queries"]
+    ]
+
+
 def truth(sessions: sessionmaker[Session], task_id: int) -> dict[int, int]:
     """:func:`oracle_answers` in a session of its own."""
     with sessions() as session:
