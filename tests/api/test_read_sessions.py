@@ -20,7 +20,7 @@ from service.api.deps import SessionDep, get_read_session, get_session
 from service.app import create_app
 from service.core.auth import Role, create_token
 from service.core.settings import Settings
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
 
 
 def _calls(dependant: Dependant) -> set[object]:

@@ -14,9 +14,9 @@ import httpx
 import pytest
 
 from service.core import queue
-from tests.browser import chromium_page, needs_chromium
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.live_server import LiveServer, live_server
+from tests.support.browser import chromium_page, needs_chromium
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.servers import LiveServer, live_server
 
 pytestmark = [pytest.mark.browser]
 

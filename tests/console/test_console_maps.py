@@ -15,10 +15,10 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.browser import chromium_page, needs_chromium
-from tests.helpers import TINY_ENV, TINY_MISSION, meta, png
-from tests.live_server import LiveServer, live_server
-from tests.pages.test_palette import DISPLAY, POTSDAM
+from tests.support.api import TINY_ENV, TINY_MISSION, meta, png
+from tests.support.browser import chromium_page, needs_chromium
+from tests.support.palettes import DISPLAY, POTSDAM
+from tests.support.servers import LiveServer, live_server
 
 pytestmark = [pytest.mark.browser]
 

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from service.core import queue
 from service.core.models import Job
-from tests.helpers import TINY_ENV
+from tests.support.api import TINY_ENV
 
 Headers = dict[str, str]
 
@@ -119,7 +119,7 @@ def test_a_cancelled_training_fails_its_mission_saying_so(
     """A mission waiting on its training is not left 'training' for ever when the run is
     cancelled: queued (the request cancels it) or running (its process ends it)."""
     from service.missions import lifecycle
-    from tests.seed import new_mission, seed_labelled_area
+    from tests.support.seed import new_mission, seed_labelled_area
 
     seeded = seed_labelled_area(db_session, frames=1, queries=5)
     queued = queue.enqueue(db_session, kind="train", environment_id=seeded.env_id,

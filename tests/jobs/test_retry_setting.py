@@ -14,8 +14,8 @@ from service.core import queue
 from service.core.models import Job, LabelTask, Mission
 from service.jobs import versions
 from service.missions import lifecycle
-from tests.helpers import TINY_ENV
-from tests.seed import seed_labelled_area, seed_labelling_mission
+from tests.support.api import TINY_ENV
+from tests.support.seed import seed_labelled_area, seed_labelling_mission
 
 Headers = dict[str, str]
 

@@ -28,7 +28,7 @@ from service.labels import after_flight
 from service.missions import lifecycle
 from service.profiles import settings_profile
 from service.runtime import Runtime
-from tests.seed import seed_labelled_area
+from tests.support.seed import seed_labelled_area
 
 ALPHA = 1500
 FRAMES = 3

@@ -20,7 +20,7 @@ from service.maps import render
 from service.maps.area import AreaMap
 from service.maps.semantic_map import SemanticMap
 from service.maps.view import render_layer
-from tests.helpers import TINY_ENV
+from tests.support.api import TINY_ENV
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -19,8 +19,8 @@ from mission_sim import report
 from mission_sim.client import GroundStation, Pose
 from mission_sim.world import generate_world
 from service.maps import render
-from tests.helpers import png
-from tests.live_server import LiveServer, live_server
+from tests.support.api import png
+from tests.support.servers import LiveServer, live_server
 
 RES = 0.6
 

@@ -14,7 +14,6 @@ of /static/ipp.js by default.
 from __future__ import annotations
 
 import itertools
-import json
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,12 +22,9 @@ from typing import Any
 import pytest
 
 from mission_sim.world.classes import CLASS_COLORS
-from service.core.schemas import POTSDAM_CLASSES
-from tests.browser import chromium_page, needs_chromium
 from tests.pages.colour import VISIONS, ciede2000, contrast, over, parse, simulate
-
-ROOT = Path(__file__).resolve().parents[2]
-SHARED = ROOT / "service/static/shared"
+from tests.support.browser import chromium_page, needs_chromium
+from tests.support.palettes import DISPLAY, POTSDAM, css_colours, display_palette
 
 AA_TEXT, AA_NON_TEXT = 4.5, 3.0
 # CIEDE2000 of 15 is well past "clearly different" (about 5 for side-by-side patches, 10
@@ -37,27 +33,8 @@ AA_TEXT, AA_NON_TEXT = 4.5, 3.0
 MIN_DELTA_E = 15.0
 
 
-def display_palette() -> dict[str, dict[str, Any]]:
-    """The display palette as the pages have it (the JSON block of /static/ipp.js)."""
-    text = (SHARED / "ipp.js").read_text()
-    block = re.search(r"/\* palettes: JSON \*/(.*?)/\* end palettes \*/", text, re.S)
-    assert block is not None, "ipp.js has no palettes block"
-    palette: dict[str, dict[str, Any]] = json.loads(block.group(1))["display"]
-    return palette
-
-
-def css_colours() -> dict[str, str]:
-    """The custom properties of the shared base stylesheet, by name (without ``--``)."""
-    text = (SHARED / "base.css").read_text()
-    return dict(re.findall(r"--([a-z-]+):\s*(#[0-9a-fA-F]{3,6})\s*;", text))
-
-
 def real_classes(colours: dict[str, Any]) -> dict[str, Any]:
     return {name: rgb for name, rgb in colours.items() if name != "void"}
-
-
-POTSDAM = {c["name"]: tuple(c["color"]) for c in POTSDAM_CLASSES}
-DISPLAY = {name: tuple(entry["color"]) for name, entry in display_palette().items()}
 
 
 def ink_on(rgb: Any) -> str:
@@ -162,7 +139,7 @@ def test_the_class_table_keeps_the_potsdam_colours_for_exported_labels() -> None
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[Any]:
-    from tests.live_server import live_server
+    from tests.support.servers import live_server
 
     with live_server(tmp_path / "data") as live:
         yield live
@@ -177,7 +154,7 @@ def _rgb(css: str) -> tuple[int, int, int]:
 def test_the_pages_draw_the_chosen_palette_with_readable_labels_and_ring(server: Any) -> None:
     from playwright.sync_api import expect
 
-    from tests.seed import seed_labelling_mission
+    from tests.support.seed import seed_labelling_mission
 
     with server.session() as session:
         seed_labelling_mission(session, tasks=1, queries_per_task=3, size=32)

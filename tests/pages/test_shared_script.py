@@ -21,10 +21,10 @@ from sqlalchemy import select, update
 
 from service.core.auth import revoke_token
 from service.core.models import Principal
-from tests.browser import chromium_page, needs_chromium
-from tests.helpers import TINY_ENV
-from tests.live_server import LiveServer, live_server
-from tests.seed import seed_labelling_mission
+from tests.support.browser import chromium_page, needs_chromium
+from tests.support.api import TINY_ENV
+from tests.support.servers import LiveServer, live_server
+from tests.support.seed import seed_labelling_mission
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE_SCRIPTS = {

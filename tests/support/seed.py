@@ -7,7 +7,7 @@
   row, col) alone and a person sees plausible regions (labelling tests, the labelling
   benchmark, trying the annotator page by hand)::
 
-      python -m tests.seed --database-url sqlite:///data/ipp.sqlite3 --tasks 3
+      python -m tests.support.seed --database-url sqlite:///data/ipp.sqlite3 --tasks 3
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from sqlalchemy import insert, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from mission_sim.world import generate_world
 from service.core.images import encode_png, sha256
@@ -229,6 +229,22 @@ def oracle_answers(session: Session, task_id: int) -> dict[int, int]:
         .where(PixelQuery.task_id == task_id)
     )
     return {qid: truth_class(seq, row, col) for qid, row, col, seq in rows}
+
+
+def true_answers(task: dict[str, Any], seqs: dict[int, int]) -> list[dict[str, int]]:
+    """The oracle's answer to every query of a leased task (its JSON), as the answers POST
+    takes them; ``seqs`` maps each seeded frame's id to its seq."""
+    seq = seqs[task["frame_id"]]
+    return [
+        {"query_id": q["id"], "class_id": truth_class(seq, q["row"], q["col"])}
+        for q in task["queries"]
+    ]
+
+
+def truth(sessions: sessionmaker[Session], task_id: int) -> dict[int, int]:
+    """:func:`oracle_answers` in a session of its own."""
+    with sessions() as session:
+        return oracle_answers(session, task_id)
 
 
 def main(argv: list[str] | None = None) -> None:
