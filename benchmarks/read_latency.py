@@ -6,7 +6,7 @@ threads read the mission, its list and its frames. Prints p50/p99 of the reads a
 uploads per side and the ratio current / baseline.
 
     .venv/bin/python -m benchmarks.read_latency [--baseline REF] [--seconds 30]
-        [--vehicles 4] [--readers 4]
+        [--vehicles 4] [--readers 4] [--rounds 3] [--other-writer HOLD_S,PAUSE_S]
 
 ``--baseline`` (default ``HEAD~1``) is checked out into a temporary git worktree and served
 with this checkout's Python environment; ``--baseline none`` measures this checkout only.
@@ -15,7 +15,9 @@ with this checkout's Python environment; ``--baseline none`` measures this check
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -56,12 +58,17 @@ def served(tree: Path, data_dir: Path) -> Iterator[tuple[str, str]]:
     subprocess.run([*cli, "db", "upgrade"], env=env, cwd=tree, check=True, capture_output=True)
     made = subprocess.run(
         [*cli, "token", "create", "--role", "operator", "--name", "bench"],
-        env=env, cwd=tree, check=True, capture_output=True, text=True,
+        env=env,
+        cwd=tree,
+        check=True,
+        capture_output=True,
+        text=True,
     )
     token = made.stdout.strip().split()[-1]
     command = [*cli, "serve", "--no-worker", "--port", str(port)]
-    process = subprocess.Popen(command, env=env, cwd=tree, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        command, env=env, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         wait_for_health(process, base)
@@ -70,7 +77,17 @@ def served(tree: Path, data_dir: Path) -> Iterator[tuple[str, str]]:
         stop_process(process, timeout_s=30)
 
 
-def measure(base: str, token: str, seconds: float, vehicles: int, readers: int) -> dict[str, list[float]]:
+def measure(
+    base: str,
+    token: str,
+    seconds: float,
+    vehicles: int,
+    readers: int,
+    other_writer: tuple[Path, float, float] | None = None,
+) -> dict[str, list[float]]:
+    """``other_writer``: (the database file, hold s, pause s): another process's writes (the
+    worker storing a model version, a rebuild's snapshot) hold SQLite's write lock that long,
+    then let go for the pause, over and over."""
     headers = {"Authorization": f"Bearer {token}"}
     latency: dict[str, list[float]] = defaultdict(list)
     statuses: dict[int, int] = defaultdict(int)
@@ -80,7 +97,9 @@ def measure(base: str, token: str, seconds: float, vehicles: int, readers: int) 
         missions = []
         for k in range(vehicles):  # one area per vehicle: one flying mission per area
             area = client.post("/environments", json={**ENV, "name": f"reads-{k}"}).json()
-            missions.append(client.post(f"/environments/{area['id']}/missions", json=MISSION).json())
+            missions.append(
+                client.post(f"/environments/{area['id']}/missions", json=MISSION).json()
+            )
         del env
     stop = threading.Event()
     rng = np.random.default_rng(0)
@@ -99,9 +118,16 @@ def measure(base: str, token: str, seconds: float, vehicles: int, readers: int) 
             seq = 0
             while not stop.is_set():
                 x = 14.4 + (seq % 20) * 4.0
-                meta = f'{{"seq": {seq}, "kind": "in_between", "pose": {{"x": {x}, "y": 14.4, "z": 14.4}}}}'
-                timed(client, "POST frame", "POST", f"/missions/{mission['id']}/frames",
-                      files={"image": ("f.png", image, "image/png")}, data={"meta": meta})
+                pose = {"x": x, "y": 14.4, "z": 14.4}
+                meta = json.dumps({"seq": seq, "kind": "in_between", "pose": pose})
+                timed(
+                    client,
+                    "POST frame",
+                    "POST",
+                    f"/missions/{mission['id']}/frames",
+                    files={"image": ("f.png", image, "image/png")},
+                    data={"meta": meta},
+                )
                 seq += 1
 
     def read(k: int) -> None:
@@ -117,7 +143,21 @@ def measure(base: str, token: str, seconds: float, vehicles: int, readers: int) 
                 timed(client, "GET", "GET", paths[i % len(paths)])
                 i += 1
 
+    def write_elsewhere(path: Path, hold_s: float, pause_s: float) -> None:
+        other = sqlite3.connect(str(path), timeout=30, isolation_level=None)
+        try:
+            while not stop.is_set():
+                other.execute("BEGIN IMMEDIATE")
+                other.execute("UPDATE principal SET name = name")
+                time.sleep(hold_s)
+                other.execute("COMMIT")
+                time.sleep(pause_s)
+        finally:
+            other.close()
+
     threads = [threading.Thread(target=fly, args=(m,)) for m in missions]
+    if other_writer is not None:
+        threads.append(threading.Thread(target=write_elsewhere, args=other_writer))
     threads += [threading.Thread(target=read, args=(k,)) for k in range(readers)]
     for t in threads:
         t.start()
@@ -133,8 +173,11 @@ def measure(base: str, token: str, seconds: float, vehicles: int, readers: int) 
 
 def baseline_tree(ref: str, tmp: Path) -> Path:
     tree = tmp / "baseline"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), ref],
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), ref],
+        check=True,
+        capture_output=True,
+    )
     return tree
 
 
@@ -144,25 +187,62 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--vehicles", type=int, default=4)
     parser.add_argument("--readers", type=int, default=4)
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="the sides alternate this many times (ABAB...): a load that "
+        "drifts over the run falls on both",
+    )
+    parser.add_argument(
+        "--other-writer",
+        default=None,
+        metavar="HOLD_S,PAUSE_S",
+        help="also hold the write lock from another connection HOLD_S seconds out of every "
+        "HOLD_S + PAUSE_S (as the worker's writes do)",
+    )
     args = parser.parse_args()
     print(describe(), flush=True)
-    results: dict[str, dict[str, list[float]]] = {}
+    results: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    rounds: dict[str, list[float]] = defaultdict(list)  # GET p99 of each round, per side
     with tempfile.TemporaryDirectory(prefix="ipp-reads-") as tmp_name:
         tmp = Path(tmp_name)
         sides = [("current", ROOT)]
         if args.baseline != "none":
             sides.insert(0, (f"baseline {args.baseline}", baseline_tree(args.baseline, tmp)))
         try:
-            for name, tree in sides:
-                with served(tree, tmp / name.replace(" ", "-")) as (base, token):
-                    print(f"{name}: {args.vehicles} vehicles upload, {args.readers} readers, "
-                          f"{args.seconds:.0f} s", flush=True)
-                    results[name] = measure(base, token, args.seconds, args.vehicles,
-                                            args.readers)
+            for k in range(args.rounds):
+                for name, tree in sides:
+                    data_dir = tmp / f"{name.replace(' ', '-')}-{k}"
+                    other = None
+                    if args.other_writer:
+                        hold, pause = (float(v) for v in args.other_writer.split(","))
+                        other = (data_dir / "ipp.sqlite3", hold, pause)
+                    with served(tree, data_dir) as (base, token):
+                        got = measure(base, token, args.seconds, args.vehicles, args.readers, other)
+                    for what, values in got.items():
+                        results[name][what] += values
+                    rounds[name].append(float(np.percentile(got["GET"], 99)))
+                    print(
+                        f"round {k + 1} {name}: {args.vehicles} vehicles upload, "
+                        f"{args.readers} readers, {args.seconds:.0f} s: GET p99 "
+                        f"{rounds[name][-1]:.1f} ms",
+                        flush=True,
+                    )
         finally:
             if args.baseline != "none":
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                                str(tmp / "baseline")], capture_output=True)
+                subprocess.run(
+                    [
+                        "git",
+                        "-C",
+                        str(ROOT),
+                        "worktree",
+                        "remove",
+                        "--force",
+                        str(tmp / "baseline"),
+                    ],
+                    capture_output=True,
+                )
     print(f"\n{'side':<24}{'what':<12}{'n':>7}{'p50 ms':>9}{'p99 ms':>9}")
     for name, latency in results.items():
         for what in sorted(latency):
@@ -172,7 +252,10 @@ def main() -> int:
         (_, before), (_, after) = results.items()
         for what in ("GET", "POST frame"):
             b99, a99 = np.percentile(before[what], 99), np.percentile(after[what], 99)
-            print(f"{what}: p99 current / baseline = {a99 / b99:.2f}")
+            print(f"{what}: p99 current / baseline = {a99 / b99:.2f} (pooled over rounds)")
+        (_, b_rounds), (_, a_rounds) = rounds.items()
+        ratios = [a / b for a, b in zip(a_rounds, b_rounds, strict=True)]
+        print("GET p99 current / baseline per round: " + ", ".join(f"{r:.2f}" for r in ratios))
     return 0
 
 
