@@ -28,7 +28,7 @@ from service.maps.area import (
     new_area_map,
 )
 from service.maps.cache import LruBytes, map_bytes
-from service.maps.pipeline import PerceptionPipeline
+from service.maps.pipeline import Backlog, PerceptionPipeline
 from service.perception.registry import CheckpointError, LoadedModel, ModelRegistry, initial_model
 from service.profiles import Profile
 
@@ -141,6 +141,16 @@ class Runtime:
                 )
                 self.areas[env.id] = area
         return area
+
+    def fused_area(self, env: Environment, mission_id: int, frame_id: int) -> AreaMap | Backlog:
+        """The live maps of ``env`` with every frame up to ``frame_id`` fused: fused here
+        without a pipeline; with one, waited for up to ``waypoint_wait_s``, else the mission's
+        backlog (what a vehicle is told to wait)."""
+        if self.pipeline is None:
+            return self.refresh_area(env)
+        return self.pipeline.fused_or_backlog(
+            env, mission_id, frame_id, self.settings.waypoint_wait_s
+        )
 
     def refresh_area(self, env: Environment) -> AreaMap:
         """The live maps of ``env`` with every stored frame fused (reads in short sessions):

@@ -36,9 +36,9 @@ from service.core.schemas import (
     NextWaypoint,
     Pose,
 )
+from service.maps.pipeline import Backlog
 from service.missions import lifecycle as mission_lifecycle
 from service.missions import service as missions
-from service.runtime import Runtime
 
 router = APIRouter(tags=["missions"], responses=ERROR_RESPONSES)
 
@@ -196,13 +196,9 @@ def next_waypoint(
         env = lookup.get_environment(session, mission.environment_id)
         missions.refuse_waypoint(mission)  # before waiting for fusion, not after
         newest = missions.newest_frame_id(session, mission)
-    if runtime.pipeline is None:
-        area = runtime.refresh_area(env)
-    else:
-        waited = runtime.pipeline.wait_fused(env, newest, runtime.settings.waypoint_wait_s)
-        if waited is None:
-            return _fusion_pending(runtime, mission_id)
-        area = waited
+    area = runtime.fused_area(env, mission_id, newest)
+    if isinstance(area, Backlog):
+        return _fusion_pending(mission_id, area)
     with runtime.unit_of_work() as session:
         mission = lookup.get_mission(session, mission_id, for_update=True)
         missions.fly_as(session, mission, who)
@@ -223,16 +219,8 @@ def next_waypoint(
         )
 
 
-def _fusion_pending(runtime: Runtime, mission_id: int) -> JSONResponse:
-    with runtime.readers() as session:
-        mission = lookup.get_mission(session, mission_id)
-        env = lookup.get_environment(session, mission.environment_id)
-        area = runtime.area(session, env)
-        pending = missions.frames_after(session, mission, area.last_frame_id)
-    assert runtime.pipeline is not None
-    stats = runtime.pipeline.stats
-    per_frame = stats.busy_s / stats.frames if stats.frames else 1.0
-    retry = round(min(30.0, max(0.5, pending * per_frame)), 1)
+def _fusion_pending(mission_id: int, backlog: Backlog) -> JSONResponse:
+    pending, retry = backlog.frames_pending, backlog.retry_after_s
     body = FusionPending(
         frames_pending=pending,
         retry_after_s=retry,

@@ -28,11 +28,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
-from service.core.models import Environment, Mission
+from service.core.models import Environment, Frame, Mission
 from service.maps.area import AreaMap, FusedFrames, fuse_next_batch
 
 log = logging.getLogger(__name__)
@@ -55,6 +55,14 @@ def _lower_priority(nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
     except OSError as exc:
         log.warning("perception thread keeps its priority: %s", exc)
+
+
+@dataclass(frozen=True)
+class Backlog:
+    """Frames of a mission not fused yet, and when to ask again."""
+
+    frames_pending: int
+    retry_after_s: float
 
 
 @dataclass
@@ -153,6 +161,28 @@ class PerceptionPipeline:
                 self._workers[env_id] = worker
                 worker.thread.start()
         worker.wake.put(True)
+
+    def fused_or_backlog(
+        self, env: Environment, mission_id: int, frame_id: int, timeout_s: float
+    ) -> AreaMap | Backlog:
+        """The area's live map once every frame up to ``frame_id`` is fused into it; after
+        ``timeout_s``, how many of the mission's frames are still waiting and when to ask
+        again (their count times the pipeline's seconds per frame so far, 0.5 to 30 s)."""
+        area = self.wait_fused(env, frame_id, timeout_s)
+        if area is not None:
+            return area
+        with self._sessions() as session:
+            last = self._area(session, env).last_frame_id
+            pending = int(
+                session.scalar(
+                    select(func.count(Frame.id)).where(
+                        Frame.mission_id == mission_id, Frame.id > last
+                    )
+                )
+                or 0
+            )
+        per_frame = self.stats.busy_s / self.stats.frames if self.stats.frames else 1.0
+        return Backlog(pending, round(min(30.0, max(0.5, pending * per_frame)), 1))
 
     def wait_fused(self, env: Environment, frame_id: int, timeout_s: float) -> AreaMap | None:
         """The area's live map once every frame up to ``frame_id`` is fused into it, or None

@@ -280,14 +280,6 @@ def newest_frame_id(session: Session, mission: Mission) -> int:
     return int(newest or 0)
 
 
-def frames_after(session: Session, mission: Mission, frame_id: int) -> int:
-    """How many of the mission's frames have an id above ``frame_id`` (not fused yet)."""
-    count = session.scalar(
-        select(func.count(Frame.id)).where(Frame.mission_id == mission.id, Frame.id > frame_id)
-    )
-    return int(count or 0)
-
-
 def _same_or_conflict(existing: Frame, digest: str, meta: FrameMeta) -> Frame:
     if existing.sha256 != digest:
         raise Conflict(
