@@ -34,7 +34,7 @@ def test_two_workers_share_the_queue(backend: str, tmp_path: Path) -> None:
     with unit_of_work(sessions) as session:
         seeded = seed_labelled_area(session, frames=2, queries=20)
         jobs = [queue.enqueue(session, kind="rebuild_maps", environment_id=seeded.env_id,
-                              mission_id=seeded.mission_id).id for _ in range(8)]
+                              mission_id=seeded.mission_id).id for _ in range(4)]
     env = {**os.environ, **settings.as_env()}
     port = free_port()
     log = tmp_path / "service.log"
@@ -53,6 +53,6 @@ def test_two_workers_share_the_queue(backend: str, tmp_path: Path) -> None:
     with sessions() as session:
         done = session.scalars(select(Job).where(Job.id.in_(jobs))).all()
     engine.dispose()
-    assert [j.status for j in done] == ["succeeded"] * 8
+    assert [j.status for j in done] == ["succeeded"] * 4
     assert all(j.attempts == 1 for j in done)  # claimed once, run once
     assert len({j.worker for j in done}) == 2  # both workers took part

@@ -1,6 +1,7 @@
 """`ipp study` against the real service: studies/tiny.yaml's two campaigns, each a real
-`ipp serve` with its worker on loopback; run again, nothing is redone; a run without its
-done.json is redone from scratch; SIGTERM leaves no service or worker behind."""
+`ipp serve` with its worker on loopback, flown by two shards at once and merged; run again,
+nothing is redone; a run without its done.json is redone from scratch; SIGTERM leaves no
+service or worker behind."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import pytest
 from rich.console import Console
 
 from mission_sim.study.config import load_study_config
+from mission_sim.study.grid import expand
 from mission_sim.study.runner import run_study
 
 REPO = Path(__file__).resolve().parents[2]
@@ -48,22 +50,54 @@ def _processes_using(directory: Path) -> list[int]:
     return found
 
 
+def _fly_in_two_shards(study: Path, out: Path, env: dict[str, str]) -> list[str]:
+    """`--shard K/N` as a cluster's job array would run it: two processes at once on one
+    results folder, each flying its half; then `--summary-only` merges what they wrote.
+    Returns the shards' outputs."""
+    shards = [
+        subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "study", str(study), "--shard", f"{k}/2"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for k in (1, 2)
+    ]
+    outputs = [proc.communicate(timeout=1800)[0] for proc in shards]
+    assert [proc.returncode for proc in shards] == [0, 0], outputs
+    merged = subprocess.run(
+        [sys.executable, "-m", "service.cli", "study", str(study), "--summary-only"],
+        env=env, capture_output=True, text=True, timeout=300, check=False,
+    )
+    assert merged.returncode == 0, merged.stdout + merged.stderr
+    return outputs
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(2400)  # three tiny campaigns; minutes alone, far more on a busy machine
-def test_tiny_study_runs_resumes_and_redoes_a_killed_run(
+def test_tiny_study_flies_in_shards_resumes_and_redoes_a_killed_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("IPP_CACHE_DIR", str(tmp_path / "cache"))
-    config = load_study_config(REPO / "studies" / "tiny.yaml")
     out = tmp_path / "results"
+    study = tmp_path / "study.yaml"
+    study.write_text((REPO / "studies" / "tiny.yaml").read_text() + f"output_dir: {out}\n")
+    config = load_study_config(study)
+    runs = expand(config)
+    assert len(runs) == 2
+    env = {**os.environ, "COLUMNS": "200"}
 
-    first = run_study(config, out=out, console=_quiet())
-    assert not first.failed and not first.interrupted and not first.skipped
-    assert len(first.runs) == 2 and sorted(first.ran) == sorted(r.run_id for r in first.runs)
+    outputs = _fly_in_two_shards(study, out, env)
+    # Each shard flew its own run and only that one.
+    assert "1 run(s) flown" in outputs[0] and "1 run(s) flown" in outputs[1]
+    assert f"finished {runs[0].run_id}" in outputs[0] and runs[0].run_id not in outputs[1]
+    assert f"finished {runs[1].run_id}" in outputs[1]
     with (out / "runs.csv").open() as handle:
         rows = list(csv.DictReader(handle))
+    assert {r["run_id"] for r in rows} == {r.run_id for r in runs}
     assert len(rows) == 2 * 3  # two runs x (pretrained + two missions)
-    for run in first.runs:
+    for run in runs:
         done = json.loads((out / "runs" / run.run_id / "done.json").read_text())
         mine = [r for r in rows if r["run_id"] == run.run_id]
         assert [r["mission"] for r in mine] == ["0", "1", "2"]
@@ -85,19 +119,21 @@ def test_tiny_study_runs_resumes_and_redoes_a_killed_run(
     assert (out / "miou.png").read_bytes().startswith(b"\x89PNG")
     assert (out / "plots" / "method.png").read_bytes().startswith(b"\x89PNG")
 
-    # Again: every run finished, nothing is flown, the results stay as they were.
+    # Again, in one process: every run finished, nothing is flown, the results stay.
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/done.json")}
     again = run_study(config, out=out, console=_quiet())
-    assert again.ran == [] and sorted(again.skipped) == sorted(first.ran)
+    assert not again.failed and not again.interrupted
+    assert again.ran == [] and sorted(again.skipped) == sorted(r.run_id for r in runs)
     assert {p: p.stat().st_mtime_ns for p in out.glob("runs/*/done.json")} == stamps
     assert (out / "runs.csv").read_text().count("\n") == 1 + 6
 
     # A run killed midway leaves a directory without done.json: it is redone from scratch.
-    kept, killed = first.runs
+    kept, killed = runs
     victim = out / "runs" / killed.run_id
     (victim / "done.json").unlink()
     (victim / "half-written.sqlite3").write_bytes(b"left by a killed run")
     third = run_study(config, out=out, console=_quiet())
+    assert not third.failed and not third.interrupted
     assert third.ran == [killed.run_id] and third.skipped == [kept.run_id]
     assert not (victim / "half-written.sqlite3").exists() and (victim / "done.json").exists()
     kept_done = out / "runs" / kept.run_id / "done.json"
@@ -132,43 +168,3 @@ def test_sigterm_ends_the_runs_service_and_worker(tmp_path: Path) -> None:
     assert b"interrupted" in output
     assert _processes_using(runs) == []
     assert not list(runs.glob("*/done.json"))  # the interrupted run is not finished
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(2400)
-def test_two_shards_sharing_a_folder_fly_the_grid_once_and_merge(tmp_path: Path) -> None:
-    """`--shard K/N` as a cluster's job array would run it: two processes at once on one
-    results folder, each flying its half; `--summary-only` merges what they wrote."""
-    study = tmp_path / "study.yaml"
-    out = tmp_path / "results"
-    study.write_text((REPO / "studies" / "tiny.yaml").read_text() + f"output_dir: {out}\n")
-    env = {**os.environ, "IPP_CACHE_DIR": str(tmp_path / "cache"), "COLUMNS": "200"}
-    shards = [
-        subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "study", str(study), "--shard", f"{k}/2"],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for k in (1, 2)
-    ]
-    outputs = [proc.communicate(timeout=1800)[0] for proc in shards]
-    assert [proc.returncode for proc in shards] == [0, 0], outputs
-    runs = load_study_config(study).model_copy(update={"output_dir": out})
-    from mission_sim.study.grid import expand
-
-    first, second = expand(runs)
-    # Each shard flew its own run and only that one.
-    assert "1 run(s) flown" in outputs[0] and "1 run(s) flown" in outputs[1]
-    assert f"finished {first.run_id}" in outputs[0] and first.run_id not in outputs[1]
-    assert f"finished {second.run_id}" in outputs[1]
-    merged = subprocess.run(
-        [sys.executable, "-m", "service.cli", "study", str(study), "--summary-only"],
-        env=env, capture_output=True, text=True, timeout=300, check=False,
-    )
-    assert merged.returncode == 0, merged.stdout + merged.stderr
-    with (out / "runs.csv").open() as handle:
-        rows = list(csv.DictReader(handle))
-    assert {r["run_id"] for r in rows} == {first.run_id, second.run_id}
-    assert len(rows) == 2 * 3
