@@ -13,6 +13,7 @@ from service.core.events import JOB_FINAL, record_job, record_job_by_id
 from service.core.lifecycle import JOB_ACTIVE, JobStatus, check_job_move
 from service.core.models import Job, ModelVersion, utcnow
 from service.core.settings import Settings
+from service.core.wake import on_commit as wake_workers_on_commit
 
 ACTIVE = JOB_ACTIVE
 
@@ -68,6 +69,7 @@ def enqueue(
     session.add(job)
     session.flush()
     record_job(session, "job.queued", job, mission_id=mission_id)
+    wake_workers_on_commit(session)
     return job
 
 
@@ -195,6 +197,7 @@ def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
     if done.rowcount != 1:  # type: ignore[attr-defined]
         return False
     record_job_by_id(session, "job.queued", job_id, retry=True, error=_short(error))
+    wake_workers_on_commit(session)
     return True
 
 
@@ -253,6 +256,7 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[Job]:
             check_job_move(job.id, job.status, JobStatus.QUEUED)
             job.status, job.worker = JobStatus.QUEUED, None
             record_job(session, "job.queued", job, retry=True, error="stale heartbeat")
+            wake_workers_on_commit(session)
         moved.append(job)
     session.flush()
     return moved

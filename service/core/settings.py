@@ -170,7 +170,13 @@ class Settings(BaseSettings):
         default=1.0,
         gt=0,
         description="How often an idle worker looks for a queued job (the first backoff "
-        "when the database is busy).",
+        "when the database is busy); a job queued in between wakes it at once.",
+    )
+    job_spare_process: bool = Field(
+        default=True,
+        description="An idle worker keeps one job process started ahead, its imports made "
+        "(Python, torch, Lightning: seconds, and about 300 MiB of memory), so that the next "
+        "job starts without them.",
     )
 
     repeat_share: float = Field(

@@ -1,4 +1,6 @@
-"""Entry point of one job's process: ``python -m service.jobs.run JOB_ID WORKER``."""
+"""Entry point of one job's process: ``python -m service.jobs.run JOB_ID WORKER``, or
+``--wait WORKER``: a spare process that has made its imports and reads the job's id from its
+stdin (it exits quietly at the end of its input: its worker no longer needs it)."""
 
 from __future__ import annotations
 
@@ -125,12 +127,34 @@ def _run_job(settings: Settings, sessions: sessionmaker[Session], job_id: int, w
     return 0
 
 
+def _wait_for_job() -> int | None:
+    try:
+        line = sys.stdin.readline()
+    except KeyboardInterrupt:  # Ctrl-C on the service: its worker stops too
+        return None
+    return int(line) if line.strip() else None
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    job_id, worker = int(sys.argv[1]), sys.argv[2]
     watch_parent(lambda: os._exit(1))  # the worker is gone: so is this job's claim
     keep_freed_memory()  # one fit per process: reuse its freed activations, no page faults
-    sys.exit(run_job(Settings(), job_id, worker))
+    if sys.argv[1] == "--wait":
+        worker = sys.argv[2]
+        job_id = _wait_for_job()
+        if job_id is None:
+            sys.exit(0)
+        # DDP starts its other ranks with this process's argv: they must get the job's id.
+        sys.argv[1:] = [str(job_id), worker]
+    job_id, worker = int(sys.argv[1]), sys.argv[2]
+    code = run_job(Settings(), job_id, worker)
+    # Everything is committed and the engine disposed of: skip the interpreter's teardown
+    # (a second or more of freeing torch's memory and modules), for which the worker, and
+    # the next job, would wait.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":

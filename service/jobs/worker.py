@@ -8,6 +8,11 @@ stops (its worker was killed) is put back in the queue by any worker, up to its 
 A busy or unreachable database never kills the worker: a claim, heartbeat or finish that
 fails is retried (a heartbeat on the next tick, the rest with backoff). A stopped worker
 (SIGTERM, SIGINT, its parent gone) ends its job's process and puts the job back.
+
+An idle worker waits for a job's wake (``core.wake``: LISTEN/NOTIFY, a FIFO on SQLite) as well
+as polling, and a worker keeps one spare job process started ahead (``--wait``: Python, torch
+and Lightning imported, blocked on its stdin for the job's id; a new one as each job starts),
+so that a queued job neither waits for the next poll nor for those imports.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from service.core.lifecycle import JobStatus
 from service.core.models import Job
 from service.core.processes import child_env, die_with_parent, stop_process, watch_parent
 from service.core.settings import Settings
+from service.core.wake import Waker
 from service.missions import lifecycle as mission_lifecycle
 
 log = logging.getLogger(__name__)
@@ -55,6 +61,8 @@ class Worker:
         self.engine = engine_from_settings(self.settings)
         self.sessions: sessionmaker[Session] = make_sessionmaker(self.engine)
         self._stop = False
+        self._waker = Waker(self.engine)
+        self._spare: subprocess.Popen[bytes] | None = None
 
     def stop(self, *_args: object) -> None:
         self._stop = True
@@ -62,6 +70,14 @@ class Worker:
     def run(self, *, max_jobs: int | None = None, idle_exit_s: float | None = None) -> int:
         """Claim and run jobs until stopped; returns how many ran."""
         watch_parent(self.stop)
+        try:
+            return self._run(max_jobs, idle_exit_s)
+        finally:
+            self._drop_spare()
+            self._waker.close()
+            self.engine.dispose()
+
+    def _run(self, max_jobs: int | None, idle_exit_s: float | None) -> int:
         ran, idle_since = 0, time.monotonic()
         backoff = self.settings.job_poll_s
         while not self._stop and (max_jobs is None or ran < max_jobs):
@@ -81,12 +97,21 @@ class Worker:
             if job_id is None:
                 if idle_exit_s is not None and time.monotonic() - idle_since > idle_exit_s:
                     break
-                self._sleep(self.settings.job_poll_s)
+                if self.settings.job_spare_process:
+                    self._start_spare()
+                self._idle(self.settings.job_poll_s)
                 continue
-            self.run_claimed(job_id)
+            last = max_jobs is not None and ran + 1 >= max_jobs
+            self.run_claimed(job_id, next_spare=self.settings.job_spare_process and not last)
             ran, idle_since = ran + 1, time.monotonic()
-        self.engine.dispose()
         return ran
+
+    def _idle(self, seconds: float) -> None:
+        """Wait for the next poll, or less: until a job is queued (its wake) or a stop."""
+        deadline = time.monotonic() + seconds
+        while not self._stop and (left := deadline - time.monotonic()) > 0:
+            if self._waker.wait(min(0.2, left)):
+                return
 
     def _sleep(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
@@ -104,16 +129,65 @@ class Worker:
             job = queue.claim(session, worker=self.name)
             return job.id if job else None
 
-    def run_claimed(self, job_id: int) -> None:
-        """Run one claimed job in a child process, heartbeating until it exits."""
-        log.info("worker %s runs job %s", self.name, job_id)
-        child = subprocess.Popen(
-            [sys.executable, "-m", "service.jobs.run", str(job_id), self.name],
+    def _spawn(self, *args: str, stdin: int | None = None) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            [sys.executable, "-m", "service.jobs.run", *args],
             env=child_env({**os.environ, **self.settings.as_env()}),
             preexec_fn=die_with_parent(signal.SIGKILL),
+            stdin=stdin,
         )
+
+    def _start_spare(self) -> None:
+        if self._spare is None or self._spare.poll() is not None:
+            self._spare = self._spawn("--wait", self.name, stdin=subprocess.PIPE)
+
+    def _drop_spare(self) -> None:
+        spare, self._spare = self._spare, None
+        if spare is None:
+            return
+        try:
+            assert spare.stdin is not None
+            spare.stdin.close()  # end of input: a waiting spare exits at once
+            spare.wait(timeout=2)
+        except (OSError, subprocess.TimeoutExpired):  # still importing, or gone
+            stop_process(spare, timeout_s=2)
+
+    def _job_process(self, job_id: int) -> tuple[subprocess.Popen[bytes], bool]:
+        """The spare process, told its job; a new process where there is none (or it died).
+        The flag: whether it is the spare."""
+        spare, self._spare = self._spare, None
+        if spare is not None and spare.poll() is None:
+            try:
+                assert spare.stdin is not None
+                spare.stdin.write(f"{job_id}\n".encode())
+                spare.stdin.close()
+                return spare, True
+            except OSError:  # it died between the poll and the write
+                stop_process(spare, timeout_s=2)
+        return self._spawn(str(job_id), self.name), False
+
+    def run_claimed(self, job_id: int, *, next_spare: bool = False) -> None:
+        """Run one claimed job in a child process (the spare where there is one), heartbeating
+        until it exits. ``next_spare``: start the next job's spare beside it (a worker's loop;
+        not a one-off such as ``ipp pretrain``, which runs no next job)."""
+        child, spare = self._job_process(job_id)
+        log.info(
+            "worker %s runs job %s in %s %s",
+            self.name,
+            job_id,
+            "its spare process" if spare else "a new process",
+            child.pid,
+        )
+        if next_spare:
+            # The next job's process imports now, beside this one (whose first seconds read
+            # its data on one core), not after it, while the next job waits.
+            self._start_spare()
         while child.poll() is None:
-            time.sleep(min(self.settings.job_heartbeat_s, 0.5))
+            try:  # returns as soon as the process exits: the next job is claimed at once
+                child.wait(timeout=min(self.settings.job_heartbeat_s, 0.5))
+                break
+            except subprocess.TimeoutExpired:
+                pass
             if self._stop:
                 self._give_back(job_id, child)
                 return
