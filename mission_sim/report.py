@@ -88,16 +88,17 @@ def _wait_table(history: list[JSONObject]) -> list[str]:
         return []
     lines = [
         "Seconds from each mission's last answer to its training job queued, started, past "
-        "its first epoch, and its model promoted (the wait before the next mission plans):",
+        "its first epoch, its model promoted, and the maps re-fused with that model (the "
+        "wait before the next mission plans):",
         "",
-        "| mission | queued | started | first epoch | promoted |",
-        "|---:|---:|---:|---:|---:|",
+        "| mission | queued | started | first epoch | promoted | maps rebuilt |",
+        "|---:|---:|---:|---:|---:|---:|",
     ]
     for h in waited:
         w = h["wait"]
         cells = [
             "-" if w.get(k) is None else f"{float(w[k]):.1f}"
-            for k in ("queued_s", "started_s", "first_epoch_s", "promoted_s")
+            for k in ("queued_s", "started_s", "first_epoch_s", "promoted_s", "maps_rebuilt_s")
         ]
         lines.append(f"| {h['mission_index']} | " + " | ".join(cells) + " |")
     return lines

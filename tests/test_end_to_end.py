@@ -53,10 +53,11 @@ def test_tiny_demo_runs_the_loop_twice(tmp_path: Path, monkeypatch: pytest.Monke
     # The wait from each mission's last answer to its model, step by step, in order.
     for row in [h for h in result.history if h["mission_id"] is not None]:
         wait = row["wait"]
-        steps = [wait[k] for k in ("queued_s", "started_s", "first_epoch_s", "promoted_s")]
+        steps = [wait[k] for k in ("queued_s", "started_s", "first_epoch_s", "promoted_s",
+                                   "maps_rebuilt_s")]
         assert all(s is not None for s in steps), wait
-        assert 0 <= steps[0] <= steps[1] <= steps[2] <= steps[3] < 600, wait
-    assert "| mission | queued | started | first epoch | promoted |" in report
+        assert 0 <= steps[0] <= steps[1] <= steps[2] <= steps[3] <= steps[4] < 600, wait
+    assert "| mission | queued | started | first epoch | promoted | maps rebuilt |" in report
     monkeypatch.setenv("IPP_DATA_DIR", str(tmp_path / "out" / "data"))
     shown = CliRunner().invoke(ipp_app, ["history", "1"])
     said = " ".join(shown.output.split())

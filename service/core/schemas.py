@@ -296,14 +296,16 @@ class EpochOut(BaseModel):
 
 class WaitTimes(BaseModel):
     """From a mission's last answer (its last labelling task done) to the model trained on
-    it: seconds until its training job was queued, started, finished its first epoch, and
-    until the evaluated model was promoted (null where a step has no time)."""
+    it: seconds until its training job was queued, started, finished its first epoch, until
+    the evaluated model was promoted, and until the area's maps were re-fused with it (its
+    map rebuild done: the next mission plans on those maps). Null where a step has no time."""
 
     labels_done_at: dt.datetime
     queued_s: float | None
     started_s: float | None
     first_epoch_s: float | None
     promoted_s: float | None
+    maps_rebuilt_s: float | None = None
 
 
 class HistoryRow(BaseModel):

@@ -7,6 +7,7 @@ import datetime as dt
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
+from service.core.lifecycle import JobStatus
 from service.core.models import (
     Environment,
     Evaluation,
@@ -60,7 +61,8 @@ def _waits(
     session: Session, env: Environment, evaluations: list[tuple[Evaluation, dt.datetime]]
 ) -> dict[int, WaitTimes]:
     """Per evaluation of a mission's model: the wait from the mission's last answer (its
-    last task done) to its training job queued, started, past its first epoch, promoted."""
+    last task done) to its training job queued, started, past its first epoch, promoted, and
+    the maps rebuilt with it."""
     labels_done = dict(
         session.execute(
             select(LabelTask.mission_id, func.max(LabelTask.completed_at))
@@ -93,6 +95,7 @@ def _waits(
                 first_epochs[job_id] = event.created_at
                 if len(first_epochs) == len(jobs):
                     break
+    rebuilt = _maps_rebuilt(session, env, min(j.created_at for j in jobs.values())) if jobs else {}
     out = {}
     for evaluation, promoted in evaluations:
         done = labels_done.get(evaluation.mission_id) if evaluation.mission_id else None
@@ -109,7 +112,28 @@ def _waits(
             started_s=since(job.started_at) if job else None,
             first_epoch_s=since(first_epochs.get(job.id)) if job else None,
             promoted_s=since(promoted),
+            maps_rebuilt_s=since(rebuilt.get(evaluation.model_version_id)),
         )
+    return out
+
+
+def _maps_rebuilt(session: Session, env: Environment, since: dt.datetime) -> dict[int, dt.datetime]:
+    """Per model version: when the area's maps were first rebuilt with it (its rebuild job
+    succeeded; the next mission plans on those maps). Only rebuilds queued from ``since``."""
+    out: dict[int, dt.datetime] = {}
+    for rebuild in session.scalars(
+        select(Job)
+        .where(
+            Job.environment_id == env.id,
+            Job.kind == "rebuild_maps",
+            Job.status == JobStatus.SUCCEEDED,
+            Job.created_at >= since,
+        )
+        .order_by(Job.id)
+    ):
+        version = rebuild.payload.get("model_version_id")
+        if isinstance(version, int) and version not in out and rebuild.finished_at is not None:
+            out[version] = rebuild.finished_at
     return out
 
 

@@ -733,7 +733,9 @@ async function refreshHistory() {
     const w = r.wait;
     const wait = w && w.promoted_s !== null ? `; ${w.promoted_s.toFixed(0)} s from its last answer ` +
       `to this model (job started ${w.started_s?.toFixed(1) ?? "–"} s, first epoch ` +
-      `${w.first_epoch_s?.toFixed(1) ?? "–"} s)` : "";
+      `${w.first_epoch_s?.toFixed(1) ?? "–"} s` +
+      (w.maps_rebuilt_s != null ? `; maps rebuilt with it ${w.maps_rebuilt_s.toFixed(0)} s)` : ")")
+      : "";
     const ci = r.miou_ci_low !== null && r.miou_ci_high !== null
       ? ` (95 % interval ${pct(r.miou_ci_low)} – ${pct(r.miou_ci_high)})` : "";
     dot.append(svg("title", {}, `mission ${r.mission_index ?? "–"}, v${r.model_version}: mIoU ` +
