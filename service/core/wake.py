@@ -2,7 +2,7 @@
 
 PostgreSQL: ``NOTIFY ipp_jobs`` in the transaction that inserts the job (the server delivers
 it at commit, and drops it on rollback); each idle worker LISTENs on its own connection.
-SQLite (one machine): a FIFO beside the database file (``ipp.db-wake``, as ``-wal`` and
+SQLite (one machine): a FIFO beside the database file (``ipp.sqlite3-wake``, as ``-wal`` and
 ``-shm``); after the commit a byte is written to it without blocking, and an idle worker
 waiting on it reads it. A worker keeps polling every ``job_poll_s`` as well, so a lost wake
 (no worker listening, a full FIFO, a dropped connection) only costs the poll it saves.

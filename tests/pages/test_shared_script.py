@@ -10,6 +10,7 @@ role may not do this) is said where it happened, and the page stays signed in.""
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,10 +22,10 @@ from sqlalchemy import select, update
 
 from service.core.auth import revoke_token
 from service.core.models import Principal
-from tests.support.browser import chromium_page, needs_chromium
 from tests.support.api import TINY_ENV
-from tests.support.servers import LiveServer, live_server
+from tests.support.browser import chromium_page, needs_chromium
 from tests.support.seed import seed_labelling_mission
+from tests.support.servers import LiveServer, live_server
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE_SCRIPTS = {
@@ -159,6 +160,7 @@ def _revoke(server: LiveServer, name: str) -> None:
 @needs_chromium
 @pytest.mark.browser
 def test_the_console_says_a_403_and_signs_out_on_a_401(server: LiveServer) -> None:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import expect
 
     operator = server.token("operator", name="op-403")
@@ -184,7 +186,11 @@ def test_the_console_says_a_403_and_signs_out_on_a_401(server: LiveServer) -> No
         # 401: the token is revoked: signed out, saying why, the token gone from the tab.
         _set_role(server, "op-403", "operator")
         _revoke(server, "op-403")
-        page.click("#train-queue")
+        # The click meets the 401, unless the page met it first: its event stream ends with
+        # the token and the page re-reads the area (CI saw that under load). Either way it
+        # must end signed out, saying why.
+        with contextlib.suppress(PlaywrightTimeout):
+            page.locator("#train-queue").click(timeout=3000)
         expect(page.locator("#login")).to_be_visible()
         expect(page.locator("#app")).to_be_hidden()
         expect(page.locator("#login-error")).to_contain_text("was revoked")
