@@ -28,7 +28,6 @@ import argparse
 import json
 import math
 import statistics
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,6 +35,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from benchmarks.machine import describe
+from benchmarks.perception import median_time
 from benchmarks.training_floor import service_steps, step_flops
 from service.learning.data import MixedBatchSampler
 from service.missions.flight_time import flight_time
@@ -74,17 +74,6 @@ def steps_per_epoch(frames: int, batch_size: int, epoch_over: str) -> int:
     return len(MixedBatchSampler(sources, batch_size, epoch=epoch_over))  # type: ignore[arg-type]
 
 
-def timed(fn: object, runs: int) -> float:
-    assert callable(fn)
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def flops_of(fn: object) -> float:
     assert callable(fn)
     counter = FlopCounterMode(display=False)
@@ -112,11 +101,15 @@ def measure(frames: int, steps: int | None, runs: int) -> Costs:
         with torch.inference_mode():
             net(val_batch)
 
-    val_s = timed(val, runs) * val_batches
+    val_s = median_time(val, runs, warmup=1) * val_batches
     frame = torch.rand(1, 3, p.camera_px, p.camera_px)
     test = torch.rand(1, 3, size, size)
-    frame_mc_s = timed(lambda: mc_predict(net, frame, p.mc_samples, fast=True, bf16=False), runs)
-    test_mc_s = timed(lambda: mc_predict(net, test, p.test_mc_samples, fast=True, bf16=False), runs)
+    frame_mc_s = median_time(
+        lambda: mc_predict(net, frame, p.mc_samples, fast=True, bf16=False), runs, warmup=1
+    )
+    test_mc_s = median_time(
+        lambda: mc_predict(net, test, p.test_mc_samples, fast=True, bf16=False), runs, warmup=1
+    )
     print(
         f"  validation {val_s:.1f} s per epoch; MC T={p.mc_samples} {frame_mc_s:.2f} s per "
         f"400² frame, {test_mc_s:.2f} s per {size}² test image",
