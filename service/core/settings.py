@@ -174,9 +174,9 @@ class Settings(BaseSettings):
     )
     job_spare_process: bool = Field(
         default=True,
-        description="An idle worker keeps one job process started ahead, its imports made "
+        description="Each worker keeps one job process started ahead, its imports made "
         "(Python, torch, Lightning: seconds, and about 300 MiB of memory), so that the next "
-        "job starts without them.",
+        "job starts without them; the next one starts as a job starts or the worker idles.",
     )
 
     repeat_share: float = Field(
