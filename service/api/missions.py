@@ -240,8 +240,9 @@ def complete_mission(
     picks the human pixels per waypoint frame (Eq. 4) as labelling tasks, renders pseudo
     labels from the map and snapshots the maps; 202 with the mission and its
     `completion_job_id`, and the mission moves to 'labelling' when the tasks exist (its
-    events say so). Asking again while it completes answers the same job. Its vehicle or an
-    operator only; 409 once it is past completing."""
+    events say so). Asking again answers the same completion, while it runs and after it has
+    made the tasks. Its vehicle or an operator only; 409 for a mission that was not completed
+    (aborted, or not flying)."""
     mission = lookup.get_mission(session, mission_id, for_update=True)
     missions.fly_as(session, mission, who)
     mission_lifecycle.start_completion(session, mission)

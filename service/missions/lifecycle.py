@@ -25,6 +25,13 @@ __all__ = [
 ]
 
 COMPLETE = "complete"  # the job kind that makes a flown mission's labelling tasks
+# Where a mission is once its completion job has made its tasks.
+_COMPLETED = (
+    MissionStatus.LABELLING,
+    MissionStatus.TRAINING,
+    MissionStatus.DONE,
+    MissionStatus.FAILED,
+)
 
 
 def completion_job(session: Session, mission_id: int) -> Job | None:
@@ -38,13 +45,30 @@ def completion_job(session: Session, mission_id: int) -> Job | None:
 
 def start_completion(session: Session, mission: Mission) -> Job:
     """End the flight of ``mission`` (under its row lock): ``flying`` → ``completing`` and its
-    ``complete`` job queued, in the caller's transaction. Asking again while it completes
-    answers the same job (a vehicle that retries after a lost answer is not refused); 409
-    for a mission past that."""
+    ``complete`` job queued, in the caller's transaction. Asking again answers the same job,
+    while it completes and after it has (a vehicle that retries after a lost answer is not
+    refused); a mission left 'completing' without a job (a database from before completion
+    was a job) gets one. 409 for a mission that was not completed (aborted, not flown)."""
     if mission.status == MissionStatus.COMPLETING:
         job = completion_job(session, mission.id)
         if job is not None:
             return job
+        return queue.enqueue(
+            session, kind=COMPLETE, environment_id=mission.environment_id, mission_id=mission.id
+        )
+    if mission.status in _COMPLETED:
+        done = session.scalar(
+            select(Job)
+            .where(
+                Job.mission_id == mission.id,
+                Job.kind == COMPLETE,
+                Job.status == JobStatus.SUCCEEDED,
+            )
+            .order_by(Job.id.desc())
+            .limit(1)
+        )
+        if done is not None:
+            return done
     if mission.status != MissionStatus.FLYING:
         raise Conflict(
             f"Mission {mission.id} is {mission.status!r}; only a flying mission can be completed."
@@ -58,10 +82,11 @@ def start_completion(session: Session, mission: Mission) -> Job:
 def labels_done(session: Session, mission: Mission) -> Job | None:
     """Call in the transaction that finished one of the mission's tasks (or opened them).
     When every task is done and the mission is still 'labelling', it moves to 'training' and
-    its training run is queued — exactly once, because the status change and the check happen
-    under the mission row's lock (SQLite: the write transaction; PostgreSQL: FOR NO KEY
-    UPDATE, which queues other completions but not the KEY SHARE locks that rows referring to
-    the mission take: counters and tasks written earlier in the same transactions)."""
+    its training run is queued (even beside another training of the area: see below), exactly
+    once, because the status change and the check happen under the mission row's lock
+    (SQLite: the write transaction; PostgreSQL: FOR NO KEY UPDATE, which queues other
+    completions but not the KEY SHARE locks that rows referring to the mission take: counters
+    and tasks written earlier in the same transactions)."""
     session.refresh(mission, with_for_update={"key_share": True})
     if mission.status != MissionStatus.LABELLING:
         return None
@@ -73,8 +98,13 @@ def labels_done(session: Session, mission: Mission) -> Job | None:
     if open_task is not None:
         return None
     move_mission(session, mission, MissionStatus.TRAINING)
-    if queue.active_training(session, mission.environment_id) is not None:
-        return None  # a hand-queued run will include these labels
+    active = queue.active_training(session, mission.environment_id)
+    if active is not None and active.status == JobStatus.QUEUED and active.mission_id is None:
+        # A run queued by hand and not started reads these labels when it starts, and its
+        # rebuild finishes the area's newest mission: this one.
+        return None
+    # Any other active run has read its labels already (running) or finishes only its own
+    # mission (queued for another): this mission gets a run of its own.
     return queue.enqueue(
         session, kind="train", environment_id=mission.environment_id, mission_id=mission.id
     )

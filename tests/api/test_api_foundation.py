@@ -122,8 +122,9 @@ def test_completed_mission_refuses_frames(
     before = db_state(db_session)
     assert_error(post_frame(client, vehicle, mission["id"], png(seed=5), meta(1)), 409,
                  "accepted only while it is 'flying'")
-    assert_error(client.post(f"/missions/{mission['id']}/complete", headers=vehicle), 409,
-                 "only a flying mission")
+    # Completing it again (a vehicle whose answer was lost) answers the same completion.
+    again = client.post(f"/missions/{mission['id']}/complete", headers=vehicle)
+    assert again.status_code == 202 and again.json()["status"] in ("labelling", "training")
     assert_error(client.get(f"/missions/{mission['id']}/next-waypoint", headers=vehicle), 409)
     assert db_state(db_session) == before
 

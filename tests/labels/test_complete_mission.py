@@ -304,3 +304,33 @@ def test_the_repeated_queries_are_a_seeded_draw_of_the_missions_share(
     assert len(per_task) == FRAMES and all(c == twice for c, twice in per_task.values())
     share = sum(twice for _c, twice in per_task.values()) / (FRAMES * ALPHA)
     assert 0.45 < share < 0.55
+
+
+def test_asked_again_after_its_tasks_exist_answers_the_finished_completion(
+    runtime: Runtime, mission_id: int
+) -> None:
+    """A vehicle whose 202 was lost asks again after a quick completion: the same completion
+    answers, nothing is queued again (it got 409, and the client gave up)."""
+    job_id = start(runtime, mission_id)
+    assert run_attempts(runtime) == [0]
+    assert counts(runtime.sessions, mission_id)[0] == "labelling"
+    assert start(runtime, mission_id) == job_id
+    assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
+    with runtime.sessions() as session:
+        assert session.scalar(select(func.count()).select_from(Job)) == 1
+
+
+def test_a_mission_left_completing_without_its_job_is_completed_when_asked_again(
+    runtime: Runtime, mission_id: int
+) -> None:
+    """A database from before completion was a job: a request that died mid-completion left
+    the mission 'completing' with no job, and its whole area could fly no mission again."""
+    with unit_of_work(runtime.sessions) as session:
+        session.execute(update(Mission).where(Mission.id == mission_id)
+                        .values(status="completing", completed_at=utcnow()))
+    job_id = start(runtime, mission_id)
+    assert run_attempts(runtime) == [0]
+    assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
+    with runtime.sessions() as session:
+        job = session.get(Job, job_id)
+        assert job is not None and (job.kind, job.status) == ("complete", "succeeded")
