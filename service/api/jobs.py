@@ -76,7 +76,7 @@ def list_training_runs(
     return jobs_out(session, env.id, paging.of_query(session, query))
 
 
-JobKind = Literal["train", "pretrain", "rebuild_maps"]
+JobKind = Literal["complete", "train", "pretrain", "rebuild_maps"]  # lifecycle.JOB_KINDS
 
 
 @router.get("/environments/{env_id}/jobs", responses=PAGE_RESPONSES, tags=["jobs"])
@@ -87,8 +87,9 @@ def list_jobs(
     _who: AnyRole,
     kind: Annotated[JobKind | None, Query(description="only jobs of this kind")] = None,
 ) -> list[JobOut]:
-    """Every job of the area (training runs, pretraining, map rebuilds), oldest first, a page
-    at a time: status, progress, result, error, and its `number` among its kind."""
+    """Every job of the area (completions, training runs, pretraining, map rebuilds), oldest
+    first, a page at a time: status, progress, result, error, and its `number` among its
+    kind."""
     env = get_environment(session, env_id)
     query = select(Job).where(Job.environment_id == env.id).order_by(Job.id)
     if kind is not None:

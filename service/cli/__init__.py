@@ -20,6 +20,7 @@ import typer
 
 from service.cli.base import _settings, app, console, open_database
 from service.cli.tokens import token_app
+from service.core.lifecycle import JOB_KINDS
 from service.core.settings import TrainingBudget
 
 db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
@@ -63,20 +64,37 @@ def serve(
     signal.signal(signal.SIGTERM, shut_down)
     signal.signal(signal.SIGINT, shut_down)
     watch_parent(shut_down)
-    supervisor = None
+    supervisors: list[WorkerSupervisor] = []
     try:
         if worker and settings.embedded_worker:
             from service.core.migrate import upgrade
 
             settings.data_dir.mkdir(parents=True, exist_ok=True)
             upgrade(settings.effective_database_url)
-            supervisor = WorkerSupervisor(
-                {**os.environ, **settings.as_env()}, restart=lambda: not server.should_exit
-            )
-            supervisor.start()
+            env = {**os.environ, **settings.as_env()}
+            supervisors.append(WorkerSupervisor(env, restart=lambda: not server.should_exit))
+            if settings.completion_worker:
+                # Completions only: annotators wait on them, so one does not wait for a
+                # training the other worker runs (hours on the paper profile).
+                supervisors.append(
+                    WorkerSupervisor(
+                        env,
+                        command=[
+                            sys.executable,
+                            "-m",
+                            "service.cli",
+                            "worker",
+                            "--kinds",
+                            "complete",
+                        ],
+                        restart=lambda: not server.should_exit,
+                    )
+                )
+            for supervisor in supervisors:
+                supervisor.start()
         server.run()
     finally:
-        if supervisor is not None:
+        for supervisor in supervisors:
             supervisor.stop()
 
 
@@ -145,14 +163,28 @@ def worker_command(
     idle_exit: Annotated[
         float | None, typer.Option(help="Exit after this many idle seconds")
     ] = None,
+    kinds: Annotated[
+        str | None,
+        typer.Option(help=f"Claim only these job kinds, comma-separated ({', '.join(JOB_KINDS)})"),
+    ] = None,
 ) -> None:
-    """Claim and run jobs (training, map rebuilds, pretraining) from the shared database."""
+    """Claim and run jobs (completions, training, map rebuilds, pretraining) from the shared
+    database."""
     from service.jobs.worker import Worker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    only = tuple(k.strip() for k in kinds.split(",") if k.strip()) if kinds is not None else None
+    unknown = [k for k in only or () if k not in JOB_KINDS]
+    if only is not None and (unknown or not only):
+        console.print(
+            f"[red]--kinds {kinds!r}: {', '.join(unknown) or 'no kind'} is not a job kind; "
+            f"the kinds are {', '.join(JOB_KINDS)}[/red]",
+            highlight=False,
+        )
+        raise typer.Exit(2)
     settings = _settings()
     open_database(settings).dispose()  # a wrong IPP_DATA_DIR: one line, not a traceback
-    worker = Worker(settings)
+    worker = Worker(settings, kinds=only)
     signal.signal(signal.SIGTERM, worker.stop)
     signal.signal(signal.SIGINT, worker.stop)
     ran = worker.run(max_jobs=max_jobs, idle_exit_s=idle_exit)

@@ -42,6 +42,10 @@ class MissionStatus(StrEnum):
     ABORTED = "aborted"
 
 
+# Every kind of job a worker runs (``service.jobs.tasks.HANDLERS`` has one handler each).
+JOB_KINDS = ("complete", "train", "rebuild_maps", "pretrain")
+
+
 class JobStatus(StrEnum):
     QUEUED = "queued"
     RUNNING = "running"

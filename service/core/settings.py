@@ -131,6 +131,11 @@ class Settings(BaseSettings):
     embedded_worker: bool = Field(
         default=True, description="`ipp serve` starts one job worker process beside the server."
     )
+    completion_worker: bool = Field(
+        default=True,
+        description="With the embedded worker, `ipp serve` starts a second one that runs only "
+        "mission completions, so that annotators get a mission's tasks while a training runs.",
+    )
     job_heartbeat_s: float = Field(
         default=5.0,
         gt=0,

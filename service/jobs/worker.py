@@ -55,6 +55,7 @@ def worker_name() -> str:
 class Worker:
     settings: Settings
     name: str = ""
+    kinds: tuple[str, ...] | None = None  # claim only these job kinds (None: every kind)
 
     def __post_init__(self) -> None:
         self.name = self.name or worker_name()
@@ -126,7 +127,7 @@ class Worker:
             if stale:
                 log.warning("requeued or failed stale jobs %s", stale)
         with unit_of_work(self.sessions) as session:
-            job = queue.claim(session, worker=self.name)
+            job = queue.claim(session, worker=self.name, kinds=self.kinds)
             return job.id if job else None
 
     def _spawn(self, *args: str, stdin: int | None = None) -> subprocess.Popen[bytes]:

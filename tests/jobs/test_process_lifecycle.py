@@ -23,15 +23,16 @@ from pathlib import Path
 
 import httpx
 import pytest
-from sqlalchemy import update
+from sqlalchemy import delete, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from mission_sim.station import free_port
 from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.migrate import upgrade
-from service.core.models import Job
+from service.core.models import Job, LabelTask, Mission
 from service.core.settings import Settings
+from service.missions import lifecycle as mission_lifecycle
 from tests.support.seed import seed_labelled_area
 from tests.support.servers import spawn_serve
 
@@ -166,14 +167,21 @@ def test_serve_worker_and_job_end_with_the_server(
     assert job.attempts == 1
 
 
-def test_a_killed_worker_is_restarted_by_serve(
+def test_a_killed_worker_is_restarted_by_serve_and_completions_run_beside_its_training(
     long_settings: Settings, sessions: sessionmaker[Session], mark: str
 ) -> None:
     port = free_port()
     serve = start_serve(long_settings, mark, port)
     try:
-        def workers() -> list[int]:
-            return [p for p in marked(mark) if p != serve.pid and parent_of(p) == serve.pid]
+        def children() -> dict[int, str]:
+            return {p: describe([p]) for p in marked(mark)
+                    if p != serve.pid and parent_of(p) == serve.pid}
+
+        def workers() -> list[int]:  # the worker of every kind (the other runs completions)
+            return [p for p, args in children().items() if "--kinds" not in args]
+
+        wait_for(lambda: any("--kinds complete" in a for a in children().values()), 60,
+                 "serve started no completion worker")
 
         seen: list[int] = []
 
@@ -188,6 +196,20 @@ def test_a_killed_worker_is_restarted_by_serve(
         # The new worker really works: it takes a job.
         job_id = queue_training(sessions)
         wait_for(lambda: fitting(sessions, job_id), 120, "the restarted worker ran nothing")
+        # While it trains (for ever), another area's mission is completed: the completion
+        # worker makes its tasks at once instead of queueing them behind the training.
+        with unit_of_work(sessions) as session:
+            flown = seed_labelled_area(session, frames=2, queries=0, status="flying",
+                                       name="flown meanwhile")
+            session.execute(delete(LabelTask).where(LabelTask.mission_id == flown.mission_id))
+            mission = session.get_one(Mission, flown.mission_id, with_for_update=True)
+            completion = mission_lifecycle.start_completion(session, mission).id
+        wait_for(lambda: job_of(sessions, completion).status == "succeeded", 120,
+                 lambda: f"the completion waited: {job_of(sessions, completion).status}")
+        assert fitting(sessions, job_id)
+        with sessions() as session:
+            # past completing (with no queries its tasks are done at once: 'training')
+            assert session.get_one(Mission, flown.mission_id).status in ("labelling", "training")
         wait_for(lambda: httpx.get(f"http://127.0.0.1:{port}/health").status_code == 200, 30,
                  "the server stopped answering")
         serve.terminate()

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import uuid
 from dataclasses import dataclass
 from typing import Any
@@ -64,13 +65,17 @@ class Seeded:
 
 
 def seed_labelled_area(session: Session, *, frames: int = 4, queries: int = 300,
-                       status: str = "training") -> Seeded:
+                       status: str = "training", name: str = "seeded") -> Seeded:
     """An area with one mission whose waypoint frames are fully answered from ground truth,
-    plus dense test and val images; the mission is left in ``status``."""
+    plus dense test and val images; the mission is left in ``status``. ``name``: the area's
+    (another name seeds a second area in the same database)."""
     world = generate_world(size=192, seed=3, style="target", resolution_m=RES)
-    env = Environment(name="seeded", width_m=192 * RES, height_m=192 * RES, resolution_m=RES,
+    env = Environment(name=name, width_m=192 * RES, height_m=192 * RES, resolution_m=RES,
                       classes=POTSDAM_CLASSES, void_id=0)
-    annotator = Principal(name="oracle", role="annotator", token_hash="x" * 64)
+    default = name == "seeded"
+    annotator = Principal(name="oracle" if default else f"oracle of {name}", role="annotator",
+                          token_hash="x" * 64 if default
+                          else hashlib.sha256(name.encode()).hexdigest())
     session.add_all([env, annotator])
     session.flush()
     mission = new_mission(session, env.id, status=status, human_alpha=queries,
