@@ -176,9 +176,9 @@ def worker_command(
     only = tuple(k.strip() for k in kinds.split(",") if k.strip()) if kinds is not None else None
     unknown = [k for k in only or () if k not in JOB_KINDS]
     if only is not None and (unknown or not only):
+        what = f"{', '.join(unknown)} is not a job kind" if unknown else "names no job kind"
         console.print(
-            f"[red]--kinds {kinds!r}: {', '.join(unknown) or 'no kind'} is not a job kind; "
-            f"the kinds are {', '.join(JOB_KINDS)}[/red]",
+            f"[red]--kinds {kinds!r}: {what}; the kinds are {', '.join(JOB_KINDS)}[/red]",
             highlight=False,
         )
         raise typer.Exit(2)
