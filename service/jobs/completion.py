@@ -9,6 +9,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.core import queue
+from service.core.db import read_only, read_sessions
 from service.core.lookup import get_environment, get_mission
 from service.core.models import LabelTask
 from service.jobs.versions import JobCancelled, JobRun
@@ -30,13 +31,14 @@ def run_complete(run: JobRun) -> dict[str, Any]:
         if not queue.heartbeat(session, job.id, worker):
             raise JobCancelled(f"job {job.id} is no longer this attempt's")
 
-    with run.sessions() as session:
+    # Reads (the checkpoint, the snapshot, every frame) never hold SQLite's write lock.
+    with read_only(run.sessions) as session:
         env = get_environment(session, job.environment_id)
         model = load_area_model(session, env, profile.model_width, profile.dropout_p)
     deps = CompletionDeps(
         sessions=run.sessions,
         live_area=lambda env: up_to_date_area(
-            run.sessions,
+            read_sessions(run.sessions),
             env,
             model,
             profile.mc_samples,
@@ -48,7 +50,7 @@ def run_complete(run: JobRun) -> dict[str, Any]:
         then=labels_done,
     )
     complete_mission(deps=deps, mission_id=job.mission_id)
-    with run.sessions() as session:
+    with read_only(run.sessions) as session:
         mission = get_mission(session, job.mission_id)
         tasks, queries = session.execute(
             select(
