@@ -32,19 +32,20 @@ def console_page() -> FileResponse:
     return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
 
+def _named_file(directory: Path, types: dict[str, str], name: str, what: str) -> FileResponse:
+    # Only the listed files, by name: no path from the URL ever reaches the filesystem.
+    media_type = types.get(name)
+    if media_type is None:
+        raise NotFound(f"No {what} file {name!r}; there are {sorted(types)}.")
+    return FileResponse(directory / name, media_type=media_type)
+
+
 @router.get("/console/static/{name}")
 def console_static(name: str) -> FileResponse:
-    # Only the page's own files, by name: no path from the URL ever reaches the filesystem.
-    media_type = STATIC_TYPES.get(name)
-    if media_type is None:
-        raise NotFound(f"No console file {name!r}; there are {sorted(STATIC_TYPES)}.")
-    return FileResponse(STATIC_DIR / name, media_type=media_type)
+    return _named_file(STATIC_DIR, STATIC_TYPES, name, "console")
 
 
 @router.get("/static/{name}")
 def shared_static(name: str) -> FileResponse:
     """A file both pages load; by name only, like the pages' own."""
-    media_type = SHARED_TYPES.get(name)
-    if media_type is None:
-        raise NotFound(f"No shared file {name!r}; there are {sorted(SHARED_TYPES)}.")
-    return FileResponse(SHARED_DIR / name, media_type=media_type)
+    return _named_file(SHARED_DIR, SHARED_TYPES, name, "shared")

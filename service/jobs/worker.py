@@ -91,7 +91,7 @@ class Worker:
                     exc.orig,
                     backoff,
                 )
-                self._sleep(backoff)
+                self._idle(backoff)
                 backoff = min(2 * backoff, 30.0)
                 continue
             backoff = self.settings.job_poll_s
@@ -108,16 +108,12 @@ class Worker:
         return ran
 
     def _idle(self, seconds: float) -> None:
-        """Wait for the next poll, or less: until a job is queued (its wake) or a stop."""
+        """Wait for the next poll or backoff, or less: until a job is queued (its wake: the
+        database took a write, so it is not busy either) or a stop."""
         deadline = time.monotonic() + seconds
         while not self._stop and (left := deadline - time.monotonic()) > 0:
             if self._waker.wait(min(0.2, left)):
                 return
-
-    def _sleep(self, seconds: float) -> None:
-        deadline = time.monotonic() + seconds
-        while not self._stop and time.monotonic() < deadline:
-            time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
 
     def _claim_next(self) -> int | None:
         with unit_of_work(self.sessions) as session:
