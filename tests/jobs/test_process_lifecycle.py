@@ -33,6 +33,7 @@ from service.core.migrate import upgrade
 from service.core.models import Job, LabelTask, Mission
 from service.core.settings import Settings
 from service.missions import lifecycle as mission_lifecycle
+from tests.support.processes import parent_of
 from tests.support.seed import seed_labelled_area
 from tests.support.servers import spawn_serve
 
@@ -60,10 +61,6 @@ def marked(mark: str) -> list[int]:
         if state != "Z":
             found.append(int(entry.name))
     return sorted(found)
-
-
-def parent_of(pid: int) -> int:
-    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
 
 def describe(pids: list[int]) -> str:
