@@ -22,10 +22,10 @@ keep_data: false            # keep each run's database, checkpoints and world (l
 ```
 
 An axis a grid leaves out takes the profile's value (after ``overrides``). A repeat changes
-the seeds of the missions' draws (pixel selection, random planner); the training seed is
-the service's own (its job id), so with a fresh database per run it is the same in every
-repeat: repeats measure the spread from what is flown and labelled, world seeds the spread
-from the terrain.
+the seeds of the missions' draws (pixel selection, random planner) and, through the
+mission's seed, the re-training's seed (service/jobs/tasks.py: ``training_seed``): repeats
+measure the spread from what is flown, labelled and trained, world seeds the spread from
+the terrain.
 """
 
 from __future__ import annotations

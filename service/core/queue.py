@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import case, func, or_, select, update
@@ -201,28 +202,49 @@ def requeue(session: Session, job_id: int, worker: str, *, error: str) -> bool:
     return True
 
 
+# What a job left behind when its work committed before its attempt ended (None: not done).
+DoneCheck = Callable[[Session, Job], "dict[str, Any] | None"]
+
+
+def promoted(session: Session, job: Job) -> dict[str, Any] | None:
+    """A job whose model version was promoted did its work (the promotion and the rebuild it
+    queues commit together)."""
+    made = session.scalar(select(ModelVersion).where(ModelVersion.job_id == job.id))
+    if made is None:
+        return None
+    return {"model_version": made.version, "model_version_id": made.id}
+
+
+def _succeed_if_done(session: Session, job: Job, worker: str, done: DoneCheck, error: str) -> bool:
+    """End ``job`` as succeeded where ``done`` finds its work committed; True if it did."""
+    result = done(session, job)
+    if result is None:
+        return False
+    result["recovered"] = f"its work committed before the attempt ended: {_short(error)}"
+    finish(session, job.id, worker, status=JobStatus.SUCCEEDED, result=result)
+    return True
+
+
 def fail_attempt(
-    session: Session, job_id: int, worker: str, *, error: str, retry: bool = True
+    session: Session,
+    job_id: int,
+    worker: str,
+    *,
+    error: str,
+    retry: bool = True,
+    done: DoneCheck = promoted,
 ) -> str | None:
     """One attempt of a job this worker runs has failed (its handler raised, or its process
     died: a signal, the OOM killer). The job goes back to the queue, or after its last attempt
     (or at once where ``retry`` is false: its input is wrong, another attempt fails the same
     way) fails (the caller tells its mission: ``missions.lifecycle.job_ended``, in the same
-    transaction). A job whose model version was
-    promoted before its process died did its work: it succeeds, whatever the attempt (the
-    promotion and the rebuild it queues commit together). Returns the job's new status, or
+    transaction). A job whose work committed before its process died (``done``: by default a
+    promoted model version) succeeds, whatever the attempt. Returns the job's new status, or
     None when the job was no longer this worker's."""
     job = session.get(Job, job_id, populate_existing=True)
     if job is None or job.status != JobStatus.RUNNING or job.worker != worker:
         return None
-    made = session.scalar(select(ModelVersion).where(ModelVersion.job_id == job_id))
-    if made is not None:
-        result = {
-            "model_version": made.version,
-            "model_version_id": made.id,
-            "recovered": f"promoted before the attempt ended: {_short(error)}",
-        }
-        finish(session, job_id, worker, status=JobStatus.SUCCEEDED, result=result)
+    if _succeed_if_done(session, job, worker, done, error):
         return JobStatus.SUCCEEDED
     if retry and job.attempts < job.max_attempts:
         requeue(session, job_id, worker, error=error)
@@ -232,9 +254,12 @@ def fail_attempt(
     return JobStatus.FAILED
 
 
-def requeue_stale(session: Session, *, stale_after_s: float) -> list[Job]:
-    """Jobs whose heartbeat stopped go back to the queue, or fail after their last attempt;
-    returns them (the caller tells the missions of those that failed)."""
+def requeue_stale(
+    session: Session, *, stale_after_s: float, done: DoneCheck = promoted
+) -> list[Job]:
+    """Jobs whose heartbeat stopped go back to the queue, or fail after their last attempt,
+    or succeed where their work committed (``done``); returns them (the caller tells the
+    missions of those that failed)."""
     cutoff = utcnow() - dt.timedelta(seconds=stale_after_s)
     stale = session.scalars(
         select(Job).where(
@@ -244,7 +269,11 @@ def requeue_stale(session: Session, *, stale_after_s: float) -> list[Job]:
     ).all()
     moved = []
     for job in stale:
-        if job.attempts >= job.max_attempts:
+        if job.worker is not None and _succeed_if_done(
+            session, job, job.worker, done, "stale heartbeat"
+        ):
+            session.refresh(job)
+        elif job.attempts >= job.max_attempts:
             check_job_move(job.id, job.status, JobStatus.FAILED)
             job.status, job.error = (
                 JobStatus.FAILED,
@@ -277,6 +306,7 @@ def cancel(session: Session, job: Job) -> Job:
 
 
 __all__ = [
+    "DoneCheck",
     "cancel",
     "claim",
     "enqueue",
@@ -284,5 +314,6 @@ __all__ = [
     "fail_attempt",
     "finish",
     "heartbeat",
+    "promoted",
     "requeue_stale",
 ]

@@ -5,6 +5,8 @@ on it, saying why. The moves themselves are :mod:`service.core.lifecycle`'s tabl
 
 from __future__ import annotations
 
+from typing import Any
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -137,12 +139,21 @@ def job_id_ended(session: Session, job_id: int) -> None:
     job_ended(session, session.get_one(Job, job_id, populate_existing=True))
 
 
+def _work_done(session: Session, job: Job) -> dict[str, Any] | None:
+    """What a job left when its work committed before its attempt ended: a training's promoted
+    model version; a completion's tasks, once its last commit moved the mission on."""
+    if job.kind != COMPLETE:
+        return queue.promoted(session, job)
+    status = session.scalar(select(Mission.status).where(Mission.id == job.mission_id))
+    return {"mission_status": str(status)} if status in _COMPLETED else None
+
+
 def fail_attempt(
     session: Session, job_id: int, worker: str, *, error: str, retry: bool = True
 ) -> str | None:
     """:func:`service.core.queue.fail_attempt`, and where that ends the job, its mission is
     told (same transaction). What the worker and a job's process call."""
-    status = queue.fail_attempt(session, job_id, worker, error=error, retry=retry)
+    status = queue.fail_attempt(session, job_id, worker, error=error, retry=retry, done=_work_done)
     if status == JobStatus.FAILED:
         job_id_ended(session, job_id)
     return status
@@ -151,7 +162,7 @@ def fail_attempt(
 def requeue_stale(session: Session, *, stale_after_s: float) -> list[int]:
     """:func:`service.core.queue.requeue_stale`, and the missions of the jobs that failed for
     good are told (same transaction); returns the ids of the jobs it moved."""
-    moved = queue.requeue_stale(session, stale_after_s=stale_after_s)
+    moved = queue.requeue_stale(session, stale_after_s=stale_after_s, done=_work_done)
     for job in moved:
         job_ended(session, job)
     return [job.id for job in moved]

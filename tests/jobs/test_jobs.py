@@ -27,11 +27,13 @@ from service.core.models import (
     Mission,
     ModelVersion,
     PseudoLabel,
+    utcnow,
 )
 from service.core.settings import Settings
 from service.jobs.worker import Worker
 from service.missions import lifecycle as mission_lifecycle
 from service.learning.history import rows as history_rows
+from tests.support.processes import job_process
 from tests.support.seed import seed_labelled_area
 
 
@@ -123,6 +125,32 @@ def test_an_attempt_killed_after_its_promotion_succeeded(db_session: Session) ->
     db_session.refresh(job)
     assert job.status == "succeeded" and job.result["model_version_id"] == version.id
     assert "killed" in job.result["recovered"]
+
+
+def test_a_completion_that_died_after_opening_its_tasks_succeeded(db_session: Session) -> None:
+    """The completion's last commit (tasks open, the mission moved on) went in before its
+    process died, or before its worker stopped heart-beating: the job did its work. It
+    succeeds and is not retried (a retry fails on a mission that is no longer completing)."""
+    seeded = seed_labelled_area(db_session, frames=1, queries=5)
+    mission = db_session.get_one(Mission, seeded.mission_id)
+    assert mission.status == "training"  # its tasks were made and answered
+    died = queue.enqueue(db_session, kind="complete", environment_id=seeded.env_id,
+                         mission_id=seeded.mission_id)
+    assert queue.claim(db_session, worker="w", kinds=("complete",)) is not None
+    assert mission_lifecycle.fail_attempt(db_session, died.id, "w", error="killed") == "succeeded"
+    db_session.refresh(died)
+    assert died.status == "succeeded" and died.attempts == 1
+    assert died.result["mission_status"] == "training" and "killed" in died.result["recovered"]
+    stale = queue.enqueue(db_session, kind="complete", environment_id=seeded.env_id,
+                          mission_id=seeded.mission_id)
+    assert queue.claim(db_session, worker="w", kinds=("complete",)) is not None
+    stale.heartbeat_at = utcnow() - dt.timedelta(hours=1)
+    db_session.flush()
+    assert mission_lifecycle.requeue_stale(db_session, stale_after_s=60) == [stale.id]
+    db_session.refresh(stale)
+    assert stale.status == "succeeded" and "heartbeat" in stale.result["recovered"]
+    db_session.refresh(mission)
+    assert mission.status == "training" and mission.error is None
 
 
 # --- real processes on a SQLite file --------------------------------------------------------
@@ -325,20 +353,6 @@ def test_a_rebuild_for_a_version_no_longer_current_stores_nothing(
         assert rebuilt["model_version_id"] == versions[1]
 
 
-def _job_process(job_id: int) -> int:
-    """The pid of ``python -m service.jobs.run JOB_ID ...``."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            args = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"service.jobs.run" in args and str(job_id).encode() in args:
-            return int(entry.name)
-    raise AssertionError(f"no process runs job {job_id}")
-
-
 @pytest.mark.slow
 def test_a_killed_job_process_is_retried_and_its_mission_goes_on(
     file_settings: Settings, file_sessions: sessionmaker[Session]
@@ -353,7 +367,7 @@ def test_a_killed_job_process_is_retried_and_its_mission_goes_on(
     worker = subprocess.Popen(command, env={**os.environ, **file_settings.as_env()})
     try:
         _wait(file_sessions, job.id, {"running"}, stage="fitting")
-        os.kill(_job_process(job.id), signal.SIGKILL)
+        os.kill(job_process(job.id, worker.pid), signal.SIGKILL)
         done = _wait(file_sessions, job.id, {"succeeded", "failed"}, timeout=180)
     finally:
         worker.terminate()
