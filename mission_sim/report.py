@@ -24,14 +24,16 @@ if TYPE_CHECKING:
 LAYERS = ("semantics", "uncertainty", "coverage")
 # The service's fixed scales of its map pictures (service/maps/render.py; the simulator
 # talks REST only, so they are restated here and a test holds the two equal): uncertainty
-# 0 to ln K nats for K classes, coverage 1 to COVERAGE_MAX_HITS views on a log scale.
+# 0 to ln K nats for K classes on a square-root scale (UNCERTAINTY_GAMMA), coverage 1 to
+# COVERAGE_MAX_HITS views on a log scale.
 COVERAGE_MAX_HITS = 32
+UNCERTAINTY_GAMMA = 0.5
 CAPTIONS = {
     "ground truth": "ground truth: the world's labels, what the semantic map should become",
     "semantics": "semantics: the most likely class of each cell, fused from every frame so "
     "far; black: not seen yet",
     "uncertainty": "uncertainty: mutual information of the MC-dropout samples, in nats "
-    "(fixed scale 0 to ln K); grey: not seen yet",
+    "(fixed square-root scale 0 to ln K); grey: not seen yet",
     "coverage": f"coverage: how many frames saw each cell (log scale, 1 to {COVERAGE_MAX_HITS}"
     " views); grey: not seen yet",
 }
@@ -144,7 +146,7 @@ def maps_figure(
     given) beside the semantic map, a class key under both, the uncertainty and coverage
     maps with colour bars of their fixed scales, a scale bar in metres on every map."""
     from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.colors import LogNorm, PowerNorm
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
     from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
@@ -186,12 +188,17 @@ def maps_figure(
         if name == "uncertainty":
             bound = math.log(len(env["classes"]))
             bar = fig.colorbar(
-                ScalarMappable(Normalize(0.0, bound), cmap="inferno"),
+                ScalarMappable(PowerNorm(UNCERTAINTY_GAMMA, 0.0, bound), cmap="inferno"),
                 ax=ax,
                 orientation="horizontal",
                 shrink=0.9,
             )
-            bar.set_label(f"mutual information, nats (0 to ln {len(env['classes'])})")
+            ticks = [0.0, bound / 4, bound]  # the middle of a square-root scale is ln K / 4
+            bar.set_ticks(ticks, labels=[f"{t:.2f}" if t else "0" for t in ticks])
+            bar.minorticks_off()
+            bar.set_label(
+                f"mutual information, nats (0 to ln {len(env['classes'])}, square-root scale)"
+            )
         elif name == "coverage":
             bar = fig.colorbar(
                 ScalarMappable(LogNorm(1, COVERAGE_MAX_HITS), cmap="viridis"),

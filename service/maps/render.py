@@ -15,9 +15,12 @@ RGB = tuple[int, int, int]
 # The fixed scales of the pictures, the same in every render (a rollback or a new frame
 # never re-colours the cells that did not change) and the same in the console's and the
 # report's colour bars. Uncertainty: the mutual information of the MC-dropout samples, in
-# nats, which for K classes is at most ln K (:func:`uncertainty_bound`). Coverage: views per
-# cell on a log scale, 1 to COVERAGE_MAX_HITS (more saturate).
+# nats, which for K classes is at most ln K (:func:`uncertainty_bound`), on a square-root
+# scale: a trained model's cells mostly lie far below ln K, and on a linear scale its map
+# was nearly black (a tenth of ln K is a third of the way up). Coverage: views per cell on
+# a log scale, 1 to COVERAGE_MAX_HITS (more saturate).
 COVERAGE_MAX_HITS = 32
+UNCERTAINTY_GAMMA = 0.5  # colour position = (value / ln K) ** gamma
 
 
 def uncertainty_bound(num_classes: int) -> float:
@@ -39,9 +42,12 @@ def colorize_semantics(
 
 
 def _colormap(
-    values: npt.NDArray[np.floating], vmax: float, colormap: int
+    values: npt.NDArray[np.floating], vmax: float, colormap: int, gamma: float = 1.0
 ) -> npt.NDArray[np.uint8]:
+    """``colormap`` over 0..``vmax`` (higher saturates), at position (value / vmax) ** gamma."""
     scaled = np.clip(values * (255.0 / vmax) if vmax > 0 else values * 0.0, 0.0, 255.0)
+    if gamma != 1.0:
+        scaled = 255.0 * (scaled / 255.0) ** gamma
     bgr = cv2.applyColorMap(scaled.astype(np.uint8), colormap)
     return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
@@ -51,12 +57,13 @@ def colorize_uncertainty(
     observed: npt.NDArray[np.bool_],
     vmax: float,
 ) -> npt.NDArray[np.uint8]:
-    """Uncertainty heat map (inferno, 0..``vmax``, higher values saturate); unobserved cells
-    grey. ``vmax`` is a fixed bound (:func:`uncertainty_bound` of the area's classes), never
-    the map's own maximum: a cell's colour depends on its value only."""
+    """Uncertainty heat map (inferno, 0..``vmax`` on a square-root scale, higher values
+    saturate); unobserved cells grey. ``vmax`` is a fixed bound (:func:`uncertainty_bound` of
+    the area's classes), never the map's own maximum: a cell's colour depends on its value
+    only."""
     if not vmax > 0:
         raise ValueError(f"vmax must be positive, got {vmax}")
-    rgb = _colormap(np.asarray(unc, np.float32), vmax, cv2.COLORMAP_INFERNO)
+    rgb = _colormap(np.asarray(unc, np.float32), vmax, cv2.COLORMAP_INFERNO, UNCERTAINTY_GAMMA)
     rgb[~observed] = UNOBSERVED_GREY
     return rgb
 

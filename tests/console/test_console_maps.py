@@ -129,11 +129,12 @@ def test_every_map_has_its_key_caption_colour_bar_and_scale_bar(
             IMAGE_COLOURS, semantics.locator("img").element_handle())}
         assert shown and shown <= set(POTSDAM.values()), shown
 
-        # The colour bars' fixed scales: 0 to ln 7 nats, 1 to 32 views.
+        # The colour bars' fixed scales: 0 to ln 7 nats (square root: ln 7 / 4 in the
+        # middle), 1 to 32 views.
         uncertainty = page.locator('figure[data-layer="uncertainty"] .colour-bar')
         expect(uncertainty).to_have_attribute("data-max", f"{math.log(7):.4f}")
         expect(uncertainty.locator(".ticks span")).to_have_text(
-            ["0", f"{math.log(7) / 2:.2f}", f"{math.log(7):.2f} nats (ln 7)"])
+            ["0", f"{math.log(7) / 4:.2f}", f"{math.log(7):.2f} nats (ln 7)"])
         coverage = page.locator('figure[data-layer="coverage"] .colour-bar')
         expect(coverage).to_have_attribute("data-max", "32")
         expect(coverage.locator(".ticks span")).to_have_text(["1 view", "5.7", "≥ 32 views"])

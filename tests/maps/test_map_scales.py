@@ -49,6 +49,23 @@ def test_a_cells_colour_does_not_change_when_the_maximum_does() -> None:
     assert np.array_equal(many[0, 1], render.colorize_coverage(np.array([[32]], np.uint16))[0, 0])
 
 
+def test_the_uncertainty_scale_is_a_square_root() -> None:
+    """A trained model's cells lie far below ln K: on the square-root scale a quarter of ln K
+    is the colour map's middle and a hundredth a tenth of the way up, where a linear scale
+    left them nearly black."""
+    seen = np.ones((1, 4), bool)
+    bound = render.uncertainty_bound(7)
+    values = np.array([[0.0, bound / 100, bound / 4, bound]], np.float32)
+    got = render.colorize_uncertainty(values, seen, bound)
+    inferno = cv2.cvtColor(
+        cv2.applyColorMap(np.arange(256, dtype=np.uint8)[None], cv2.COLORMAP_INFERNO),
+        cv2.COLOR_BGR2RGB,
+    )[0]
+    positions = [int(np.argmin(np.abs(inferno.astype(int) - px).sum(1))) for px in got[0]]
+    assert positions[0] == 0 and positions[3] == 255
+    assert abs(positions[1] - 25.5) <= 1 and abs(positions[2] - 127.5) <= 1
+
+
 def _decode(png: bytes) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))

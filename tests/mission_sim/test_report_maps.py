@@ -33,6 +33,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 def test_the_report_states_the_services_fixed_scales() -> None:
     assert report.COVERAGE_MAX_HITS == render.COVERAGE_MAX_HITS
+    assert report.UNCERTAINTY_GAMMA == render.UNCERTAINTY_GAMMA
     assert "mutual information of the MC-dropout samples, in nats" in report.CAPTIONS[
         "uncertainty"]
     assert report.scale_bar_metres(115.2) == 20 and report.scale_bar_metres(1000) == 200
@@ -68,12 +69,14 @@ def test_the_maps_figure_has_its_keys_colour_bars_and_scale_bars(
              for h in legend.legend_handles]
     assert faces == [tuple(c["color"]) for c in classes]
 
-    # The colour bars, with the fixed scales: 0..ln 7 nats (linear), 1..32 views (log).
+    # The colour bars, with the fixed scales: 0..ln 7 nats (square root), 1..32 views (log).
     bars = {ax.get_xlabel(): ax for ax in fig.axes if ax.get_label() == "<colorbar>"}
     assert len(bars) == 2, list(bars)
     nats = next(ax for label, ax in bars.items() if "nats" in label)
     views = next(ax for label, ax in bars.items() if "frames" in label)
     assert nats.get_xlim() == pytest.approx((0.0, math.log(7)))
+    assert [t.get_text() for t in nats.get_xticklabels()] == [
+        "0", f"{math.log(7) / 4:.2f}", f"{math.log(7):.2f}"]
     assert views.get_xlim() == pytest.approx((1.0, 32.0)) and views.get_xscale() == "log"
 
     # A 10 m scale bar (about a quarter of 57.6 m) on each of the four maps.

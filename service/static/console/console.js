@@ -17,7 +17,8 @@ const POLL_MS = 3000;         // without a live event stream, everything is re-r
 const RECONNECT_MS = [1000, 2000, 5000, 10000];
 const SVG = "http://www.w3.org/2000/svg";
 // The maps' fixed scales, the server's (service/maps/render.py): uncertainty 0 to ln K nats
-// for K classes, coverage 1 to COVERAGE_MAX_HITS views on a log scale.
+// for K classes on a square-root scale (the bar's middle is ln K / 4), coverage 1 to
+// COVERAGE_MAX_HITS views on a log scale.
 const COVERAGE_MAX_HITS = 32;
 // One colour per mission's flown path (by its number, so it keeps it), drawn over a black
 // casing so it shows on every map colour.
@@ -295,7 +296,7 @@ function drawMapKeys(env) {
   const uncertainty = document.querySelector('figure[data-layer="uncertainty"] .colour-bar');
   uncertainty.dataset.min = "0";
   uncertainty.dataset.max = bound.toFixed(4);
-  setTicks(uncertainty, ["0", (bound / 2).toFixed(2),
+  setTicks(uncertainty, ["0", (bound / 4).toFixed(2),
     `${bound.toFixed(2)} nats (ln ${env.classes.length})`]);
   const coverage = document.querySelector('figure[data-layer="coverage"] .colour-bar');
   coverage.dataset.min = "1";
