@@ -26,6 +26,7 @@ from types import SimpleNamespace
 from typing import Any, cast
 
 import numpy as np
+import torch
 
 from benchmarks.machine import describe
 from mission_sim.dataset import oblique_crops, world_crops
@@ -112,6 +113,17 @@ def pretrained(profile: Profile, cache: Path) -> Path:
     return area_ckpt
 
 
+def untrained(profile: Profile, cache: Path) -> Path:
+    """A randomly initialised network in the area's classes: no pretraining at all (the
+    bound of a start that transfers nothing)."""
+    path = cache / f"label-binding-random-{profile.model_width}-{profile.source_seed}.ckpt"
+    if not path.exists():
+        cache.mkdir(parents=True, exist_ok=True)
+        model = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
+        save_checkpoint(model, path)
+    return path
+
+
 def retrain(
     profile: Profile, init: Path, train: list[LabelledImage], val: list[LabelledImage],
     test: list[LabelledImage], seed: int,
@@ -125,6 +137,32 @@ def retrain(
     return scores.miou, dict(scores.per_class_iou), time.perf_counter() - started
 
 
+def head_only(
+    init: Path, train: list[LabelledImage], test: list[LabelledImage], seed: int,
+    steps: int = 400,
+) -> tuple[float, dict[int, float], float]:  # fmt: skip
+    """A fresh output layer trained on the frozen features of ``init`` (full-batch Adam):
+    how far the start's own features take the labels, without re-training the network."""
+    started = time.perf_counter()
+    model = load_checkpoint(init).eval()
+    torch.manual_seed(seed)
+    model.output_conv.reset_parameters()
+    rgb = torch.from_numpy(np.stack([image.rgb for image in train])).permute(0, 3, 1, 2)
+    x = model.pad_input(rgb.float() / 255).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        features = model.decoder(model.encoder(x))
+    target = torch.from_numpy(np.stack([image.mask for image in train])).long()
+    optimizer = torch.optim.Adam(model.output_conv.parameters(), lr=0.02)
+    for _ in range(steps):
+        logits = model.head(features, (int(rgb.shape[-2]), int(rgb.shape[-1])))
+        loss = torch.nn.functional.cross_entropy(logits, target, ignore_index=0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    scores = evaluate(checkpoint_or_module=model, images=test, num_classes=7)
+    return scores.miou, dict(scores.per_class_iou), time.perf_counter() - started
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--profile", default="bench")
@@ -133,6 +171,17 @@ def main() -> None:
     parser.add_argument("--test", type=int, default=200)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/label-binding"))
     parser.add_argument("--set", nargs="*", default=[], help="profile overrides FIELD=JSON")
+    parser.add_argument(
+        "--init",
+        choices=("pretrained", "random"),
+        default="pretrained",
+        help="start from the profile's pretraining, or from random weights",
+    )
+    parser.add_argument(
+        "--head-only",
+        action="store_true",
+        help="train only a fresh output layer on the start's frozen features",
+    )
     args = parser.parse_args()
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
     print(describe())
@@ -154,18 +203,24 @@ def main() -> None:
         pool = frames(world, max(counts), px, (0, split), seed=3)
         colour, _ = colour_only_miou(world)
         started = time.perf_counter()
-        init = pretrained(profile, args.cache)
+        init = (pretrained if args.init == "pretrained" else untrained)(profile, args.cache)
         zero = evaluate(checkpoint_or_module=init, images=test, num_classes=7).miou
         took = time.perf_counter() - started
         print(f"\n{args.profile} world {seed} ({profile.world_style}, {world.width}², "
-              f"pretrained on {profile.pretraining_view} views, {took:.0f} s): "
+              f"{args.init} ({profile.pretraining_view} views), {took:.0f} s): "
               f"mission 0 {100 * zero:.1f} %, colour-only {colour:.3f}")  # fmt: skip
         print(f"  {'frames':>6} {'dense':>7} {'random':>7} {'R/D':>6}   per class dense | random")
         for n in counts:
-            dense, dense_pc, t_d = retrain(profile, init, pool[:n], val, test, seed)
-            rand, rand_pc, t_r = retrain(
-                profile, init, sparse(pool[:n], profile.alpha, seed), val, test, seed
-            )
+            if args.head_only:
+                dense, dense_pc, t_d = head_only(init, pool[:n], test, seed)
+                rand, rand_pc, t_r = head_only(
+                    init, sparse(pool[:n], profile.alpha, seed), test, seed
+                )
+            else:
+                dense, dense_pc, t_d = retrain(profile, init, pool[:n], val, test, seed)
+                rand, rand_pc, t_r = retrain(
+                    profile, init, sparse(pool[:n], profile.alpha, seed), val, test, seed
+                )
             summary[n].append(rand / dense)
             per = " ".join(f"{100 * dense_pc.get(c, float('nan')):.0f}" for c in REAL_CLASSES)
             per_r = " ".join(f"{100 * rand_pc.get(c, float('nan')):.0f}" for c in REAL_CLASSES)
