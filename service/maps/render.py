@@ -17,8 +17,8 @@ RGB = tuple[int, int, int]
 # report's colour bars. Uncertainty: the mutual information of the MC-dropout samples, in
 # nats, which for K classes is at most ln K (:func:`uncertainty_bound`), on a square-root
 # scale: a trained model's cells mostly lie far below ln K, and on a linear scale its map
-# was nearly black (a tenth of ln K is a third of the way up). Coverage: views per cell on
-# a log scale, 1 to COVERAGE_MAX_HITS (more saturate).
+# was nearly black; on this one a tenth of ln K is a third of the way up. Coverage: views
+# per cell on a log scale, 1 to COVERAGE_MAX_HITS (more saturate).
 COVERAGE_MAX_HITS = 32
 UNCERTAINTY_GAMMA = 0.5  # colour position = (value / ln K) ** gamma
 
