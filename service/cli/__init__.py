@@ -43,7 +43,7 @@ def serve(
 
     from service.app import Server, create_app
     from service.core.processes import watch_parent
-    from service.jobs.supervisor import WorkerSupervisor
+    from service.jobs.supervisor import WORKER_COMMAND, WorkerSupervisor
 
     settings = _settings()
     updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
@@ -79,14 +79,7 @@ def serve(
                 supervisors.append(
                     WorkerSupervisor(
                         env,
-                        command=[
-                            sys.executable,
-                            "-m",
-                            "service.cli",
-                            "worker",
-                            "--kinds",
-                            "complete",
-                        ],
+                        command=[*WORKER_COMMAND, "--kinds", "complete"],
                         restart=lambda: not server.should_exit,
                     )
                 )

@@ -18,6 +18,8 @@ log = logging.getLogger(__name__)
 
 # A worker that stayed up this long was healthy: its next restart starts the backoff over.
 _HEALTHY_S = 60.0
+# The supervised command: `ipp worker` (its options follow it).
+WORKER_COMMAND = (sys.executable, "-m", "service.cli", "worker")
 
 
 class WorkerSupervisor:
@@ -31,7 +33,7 @@ class WorkerSupervisor:
         first_backoff_s: float = 1.0,
         max_backoff_s: float = 30.0,
     ) -> None:
-        self.command = command or [sys.executable, "-m", "service.cli", "worker"]
+        self.command = command or list(WORKER_COMMAND)
         self.env = env
         self.restart = restart  # asked before each restart: False once the server is stopping
         self.check_s, self.first_backoff_s, self.max_backoff_s = (
