@@ -10,15 +10,18 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import TypeVar
 
+from sqlalchemy import func, select
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
 from service.core.db import read_sessions, retry_conflicts, unit_of_work
 from service.core.events import record_event
-from service.core.models import Environment
+from service.core.lifecycle import MissionStatus
+from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.core.settings import Settings
 from service.maps.area import (
+    FLIGHT_END,
     INITIAL_MODEL_SEED,
     AreaMap,
     area_from_snapshot,
@@ -26,6 +29,8 @@ from service.maps.area import (
     latest_snapshot,
     load_area_model,
     new_area_map,
+    snapshot,
+    stored_up_to,
 )
 from service.maps.cache import LruBytes, map_bytes
 from service.maps.pipeline import Backlog, PerceptionPipeline
@@ -33,6 +38,9 @@ from service.perception.registry import CheckpointError, LoadedModel, ModelRegis
 from service.profiles import Profile
 
 T = TypeVar("T")
+# How long ending a flight waits for the pipeline to fuse the mission's last frames before it
+# snapshots the live maps (Runtime.flight_map): the completion job fuses what is still left.
+FLIGHT_MAP_WAIT_S = 5.0
 log = logging.getLogger(__name__)
 
 
@@ -167,6 +175,34 @@ class Runtime:
             fused_frames=self.frames_fused,
         )
         return area
+
+    def flight_map(self, mission_id: int) -> MapSnapshot | None:
+        """The live maps of a flying mission's area as a ``flight_end`` snapshot, for the
+        completion job to adopt: the job runs in a process of its own, which holds no maps, and
+        would otherwise run MC inference over every frame of the mission a second time. None
+        where this process holds no maps of the area newer than its stored snapshot of the same
+        model (a map loaded only to be stored adds nothing). With a pipeline, waits up to
+        ``FLIGHT_MAP_WAIT_S`` for it to fuse the mission's frames; the job fuses what is left.
+        Call outside any transaction: compressing the maps takes about 0.3 s at 1200² cells."""
+        with self.readers() as session:
+            mission = session.get(Mission, mission_id)
+            if mission is None or mission.status != MissionStatus.FLYING:
+                return None
+            env = session.get(Environment, mission.environment_id)
+            last = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission_id))
+        if env is None or last is None:
+            return None
+        if self.pipeline is not None:
+            self.pipeline.wait_fused(env, last, FLIGHT_MAP_WAIT_S)
+        with self._lock:
+            area = self.areas.get(env.id)
+        if area is None:
+            return None
+        with self.readers() as session:
+            stored = stored_up_to(session, env.id, area.model_id)
+        if area.last_frame_id <= stored:
+            return None
+        return snapshot(area, mission_id=mission_id, kind=FLIGHT_END)
 
     def frames_fused(self, area: AreaMap, frames: list[tuple[int, int]]) -> None:
         """Record ``frame.fused`` (one event per mission) for frames just fused into the live

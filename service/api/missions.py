@@ -234,7 +234,7 @@ def _fusion_pending(mission_id: int, backlog: Backlog) -> JSONResponse:
 
 @router.post("/missions/{mission_id}/complete", status_code=202)
 def complete_mission(
-    mission_id: IdPath, session: SessionDep, who: OperatorOrVehicle, response: Response
+    mission_id: IdPath, runtime: RuntimeDep, who: OperatorOrVehicle, response: Response
 ) -> MissionOut:
     """End the flight: the mission is 'completing' and its `complete` job is queued, which
     picks the human pixels per waypoint frame (Eq. 4) as labelling tasks, renders pseudo
@@ -243,11 +243,14 @@ def complete_mission(
     events say so). Asking again answers the same completion, while it runs and after it has
     made the tasks. Its vehicle or an operator only; 409 for a mission that was not completed
     (aborted, or not flying)."""
-    mission = lookup.get_mission(session, mission_id, for_update=True)
-    missions.fly_as(session, mission, who)
-    mission_lifecycle.start_completion(session, mission)
-    response.headers["Location"] = f"/missions/{mission_id}"
-    return missions.mission_out(session, mission)
+    # The live maps, compressed before the write transaction, go in with the job it queues.
+    flight_map = runtime.flight_map(mission_id)
+    with runtime.unit_of_work() as session:
+        mission = lookup.get_mission(session, mission_id, for_update=True)
+        missions.fly_as(session, mission, who)
+        mission_lifecycle.start_completion(session, mission, flight_map=flight_map)
+        response.headers["Location"] = f"/missions/{mission_id}"
+        return missions.mission_out(session, mission)
 
 
 @router.post("/missions/{mission_id}/abort")

@@ -354,14 +354,16 @@ class EvaluationImage(Base):
 
 
 class MapSnapshot(Base):
-    """The maps as they stood when a mission completed (for history and pictures)."""
+    """The maps with one model up to a frame: as they stood when a mission completed (for
+    history and pictures), as a rebuild after a re-training made them, or as the service held
+    them when a flight ended (its completion job adopts them; removed when it succeeds)."""
 
     __tablename__ = "map_snapshot"
     id: Mapped[int] = mapped_column(primary_key=True)
     environment_id: Mapped[int] = mapped_column(ForeignKey("environment.id"), index=True)
     mission_id: Mapped[int] = mapped_column(ForeignKey("mission.id"))
     model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_version.id"))
-    kind: Mapped[str] = mapped_column(String(20))  # mission_end | rebuild
+    kind: Mapped[str] = mapped_column(String(20))  # mission_end | rebuild | flight_end
     last_frame_id: Mapped[int] = mapped_column(Integer)  # every frame up to it is fused
     data_npz: Mapped[bytes] = mapped_column(LargeBinary)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

@@ -20,8 +20,9 @@ from service.missions.lifecycle import labels_done
 
 def run_complete(run: JobRun) -> dict[str, Any]:
     """Bring the area's maps up to date in this process (the service's live maps are its
-    own), then select, store and open the mission's tasks; the mission moves to labelling
-    (or straight on to training where no query was asked)."""
+    own; it stored them as the flight ended, so this fuses only what they lacked), then
+    select, store and open the mission's tasks; the mission moves to labelling (or straight on
+    to training where no query was asked)."""
     job, profile = run.job, run.profile
     assert job.mission_id is not None and job.worker is not None
     worker = job.worker
@@ -35,14 +36,16 @@ def run_complete(run: JobRun) -> dict[str, Any]:
     with read_only(run.sessions) as session:
         env = get_environment(session, job.environment_id)
         model = load_area_model(session, env, profile.model_width, profile.dropout_p)
+    fused = [0]  # frames this job ran MC inference on to catch up (none after a flight map)
+
+    def progress(n: int) -> None:
+        fused[0] = n
+        run.progress({"frames_fused": n})
+
     deps = CompletionDeps(
         sessions=run.sessions,
         live_area=lambda env: up_to_date_area(
-            read_sessions(run.sessions),
-            env,
-            model,
-            profile.mc_samples,
-            progress=lambda fused: run.progress({"frames_fused": fused}),
+            read_sessions(run.sessions), env, model, profile.mc_samples, progress=progress
         ),
         model=lambda _session, _env: model,
         mc_samples=profile.mc_samples,
@@ -57,4 +60,9 @@ def run_complete(run: JobRun) -> dict[str, Any]:
                 func.count(LabelTask.id), func.coalesce(func.sum(LabelTask.query_count), 0)
             ).where(LabelTask.mission_id == mission.id)
         ).one()
-        return {"mission_status": mission.status, "tasks": int(tasks), "queries": int(queries)}
+        return {
+            "mission_status": mission.status,
+            "tasks": int(tasks),
+            "queries": int(queries),
+            "frames_fused": fused[0],
+        }

@@ -34,7 +34,7 @@ from service.labels.after_flight import pseudo_chunks
 from service.labels.pseudo import pseudo_spec, render_pseudo_labels, store_pseudo_labels
 from service.learning.data import resize_labelled
 from service.learning.train import TrainConfig, fit
-from service.maps.area import fuse_stored_frames, new_area_map, snapshot
+from service.maps.area import REBUILD, fuse_stored_frames, new_area_map, snapshot
 from service.perception.registry import initial_model, load_checkpoint
 from service.profiles import Profile
 
@@ -251,7 +251,7 @@ def run_rebuild_maps(run: JobRun) -> dict[str, Any]:
                 if newer is None:
                     # Locked before the snapshot refers to it (see the chunks above).
                     session.get(Mission, mission.id, with_for_update=True)
-                    session.add(snapshot(area, mission_id=mission.id, kind="rebuild"))
+                    session.add(snapshot(area, mission_id=mission.id, kind=REBUILD))
                     record_event(
                         session,
                         kind="maps.rebuilt",

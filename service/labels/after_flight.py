@@ -38,7 +38,7 @@ from service.labels.pseudo import (
     store_pseudo_labels,
 )
 from service.labels.selection import select_human_pixels
-from service.maps.area import AreaMap, snapshot
+from service.maps.area import FLIGHT_END, MISSION_END, AreaMap, snapshot
 from service.perception.mc_dropout import predict_image
 
 log = logging.getLogger(__name__)
@@ -128,6 +128,12 @@ def complete_mission(*, deps: CompletionDeps, mission_id: int) -> None:
             .values(status=TaskStatus.OPEN)
         )
         session.add(snap)
+        # It holds the maps the flight's snapshot held (and what the job fused after it).
+        session.execute(
+            delete(MapSnapshot).where(
+                MapSnapshot.mission_id == mission_id, MapSnapshot.kind == FLIGHT_END
+            )
+        )
         move_mission(
             session,
             mission,
@@ -207,7 +213,7 @@ def _select(
             with unit_of_work(deps.sessions) as session:
                 claim.renew(session)
     pseudo = render_pseudo_labels(deps.sessions, env, area, pseudo_spec(mission))
-    snap = snapshot(area, mission_id=mission.id, kind="mission_end")
+    snap = snapshot(area, mission_id=mission.id, kind=MISSION_END)
     return queries, pseudo, snap, version
 
 

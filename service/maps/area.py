@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
@@ -227,8 +227,9 @@ def _fuse_next_batch(
             ).all()
         if not rows:
             return 0
-        # Seeded by frame id: a rebuild with the same model reproduces the live map exactly,
-        # batched or not (each image draws its own masks).
+        # Seeded by frame id: a rebuild with the same model reproduces the live map, batched
+        # or not (each image draws its own masks), to the float rounding of the kernels a
+        # batch and a single frame take (one unit of the fixed-point evidence at most).
         predictions = predict_images(
             model, [decode_rgb_png(row.image_png) for row in rows], samples, [r.id for r in rows]
         )
@@ -241,6 +242,12 @@ def _fuse_next_batch(
         with area.lock:
             area.refresh_tables()  # the planner's tables follow the map, off the request path
         return len(rows)
+
+
+# Snapshot kinds: the maps as a completion left them (history and pictures), as the rebuild
+# after a re-training made them, and as the service held them when a flight ended (for the
+# completion job to adopt instead of running MC inference over the mission's frames again).
+MISSION_END, REBUILD, FLIGHT_END = "mission_end", "rebuild", "flight_end"
 
 
 def snapshot(area: AreaMap, *, mission_id: int, kind: str) -> MapSnapshot:
@@ -265,6 +272,18 @@ def latest_snapshot(session: Session, env_id: int, model_id: int | None) -> MapS
         else MapSnapshot.model_version_id == model_id
     )
     return session.scalar(query.order_by(MapSnapshot.last_frame_id.desc(), MapSnapshot.id.desc()))
+
+
+def stored_up_to(session: Session, env_id: int, model_id: int | None) -> int:
+    """The newest frame id a stored snapshot of ``env_id``'s maps with ``model_id`` holds
+    (0: none is stored), without loading one."""
+    query = select(func.max(MapSnapshot.last_frame_id)).where(
+        MapSnapshot.environment_id == env_id,
+        MapSnapshot.model_version_id.is_(None)
+        if model_id is None
+        else MapSnapshot.model_version_id == model_id,
+    )
+    return session.scalar(query) or 0
 
 
 def area_from_snapshot(env: Environment, snap: MapSnapshot) -> AreaMap:

@@ -12,7 +12,7 @@ from service.core.images import encode_png
 from service.core.lookup import get_environment
 from service.core.models import Environment, Frame, MapSnapshot, Mission
 from service.maps import render as map_render
-from service.maps.area import AreaMap, area_from_snapshot
+from service.maps.area import MISSION_END, AreaMap, area_from_snapshot
 from service.maps.semantic_map import pose_cell
 
 # One colour per mission, chosen to stand out from the Potsdam class colours.
@@ -59,7 +59,7 @@ def render_layer(
                 .where(
                     MapSnapshot.environment_id == env_id,
                     MapSnapshot.mission_id == mission_id,
-                    MapSnapshot.kind == "mission_end",
+                    MapSnapshot.kind == MISSION_END,
                 )
                 .order_by(MapSnapshot.id.desc())
             )

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from service.core import queue
 from service.core.errors import Conflict
 from service.core.lifecycle import JOB_ACTIVE, JobStatus, MissionStatus, TaskStatus, move_mission
-from service.core.models import Job, LabelTask, Mission, utcnow
+from service.core.models import Job, LabelTask, MapSnapshot, Mission, utcnow
 
 __all__ = [
     "cancelled",
@@ -45,10 +45,13 @@ def completion_job(session: Session, mission_id: int) -> Job | None:
     )
 
 
-def start_completion(session: Session, mission: Mission) -> Job:
+def start_completion(
+    session: Session, mission: Mission, *, flight_map: MapSnapshot | None = None
+) -> Job:
     """End the flight of ``mission`` (under its row lock): ``flying`` → ``completing`` and its
-    ``complete`` job queued, in the caller's transaction. Asking again answers the same job,
-    while it completes and after it has (a vehicle that retries after a lost answer is not
+    ``complete`` job queued, in the caller's transaction, with ``flight_map`` (the live maps
+    as the flight left them, which the job adopts) where given. Asking again answers the same
+    job, while it completes and after it has (a vehicle that retries after a lost answer is not
     refused); a mission left 'completing' without a job (a database from before completion
     was a job) gets one. 409 for a mission that was not completed (aborted, not flown)."""
     if mission.status == MissionStatus.COMPLETING:
@@ -76,6 +79,8 @@ def start_completion(session: Session, mission: Mission) -> Job:
             f"Mission {mission.id} is {mission.status!r}; only a flying mission can be completed."
         )
     move_mission(session, mission, MissionStatus.COMPLETING, completed_at=utcnow(), error=None)
+    if flight_map is not None:
+        session.add(flight_map)
     return queue.enqueue(
         session, kind=COMPLETE, environment_id=mission.environment_id, mission_id=mission.id
     )

@@ -21,13 +21,25 @@ from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
 from service.core.errors import Conflict
 from service.core.migrate import upgrade
-from service.core.models import Frame, Job, LabelTask, Mission, PixelQuery, utcnow
+from service.core.models import (
+    Environment,
+    Frame,
+    Job,
+    LabelTask,
+    MapSnapshot,
+    Mission,
+    PixelQuery,
+    utcnow,
+)
 from service.core.settings import Settings
 from service.jobs.run import run_job
 from service.labels import after_flight
+from service.maps.area import AreaMap, fuse_next_batch, fuse_stored_frames, new_area_map
+from service.maps.semantic_map import SemanticMap
 from service.missions import lifecycle
 from service.profiles import settings_profile
 from service.runtime import Runtime
+from tests.support.maps import assert_same_map
 from tests.support.seed import seed_labelled_area
 
 ALPHA = 1500
@@ -334,3 +346,86 @@ def test_a_mission_left_completing_without_its_job_is_completed_when_asked_again
     with runtime.sessions() as session:
         job = session.get(Job, job_id)
         assert job is not None and (job.kind, job.status) == ("complete", "succeeded")
+
+
+def completion_result(runtime: Runtime, mission_id: int) -> dict[str, Any]:
+    with runtime.sessions() as session:
+        job = session.scalar(select(Job).where(Job.mission_id == mission_id,
+                                               Job.kind == "complete"))
+        assert job is not None and job.status == "succeeded", job and job.error
+        return dict(job.result or {})
+
+
+def fused_afresh(runtime: Runtime, mission_id: int) -> SemanticMap:
+    """The area's maps as a process that holds none makes them: every frame fused from empty."""
+    with runtime.sessions() as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        env = session.get(Environment, mission.environment_id)
+        assert env is not None
+        version, model = runtime.model(session, env)
+    area = new_area_map(env, version)
+    fuse_stored_frames(runtime.sessions, env, area, model, runtime.profile.mc_samples)
+    return area.map
+
+
+def snapshots(runtime: Runtime, mission_id: int) -> dict[str, MapSnapshot]:
+    with runtime.sessions() as session:
+        rows = session.scalars(select(MapSnapshot).where(MapSnapshot.mission_id == mission_id))
+        return {snap.kind: snap for snap in rows}
+
+
+@pytest.mark.parametrize("held", [FRAMES, 1])
+def test_the_completion_adopts_the_maps_the_flight_left(
+    runtime: Runtime, mission_id: int, held: int
+) -> None:
+    """Ending the flight stores the service's live maps with the job it queues: the job, in
+    a process of its own, fuses only the frames they lack (none once every frame is fused)
+    instead of running MC inference over the whole mission again, and its maps are the ones a
+    fusion from scratch makes. Its own snapshot replaces the flight's."""
+    with runtime.sessions() as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        env = session.get(Environment, mission.environment_id)
+        assert env is not None
+        area = runtime.area(session, env)
+        _version, model = runtime.model(session, env)
+    for _ in range(held):  # the live maps hold the mission's first `held` frames
+        fuse_next_batch(runtime.sessions, env, area, model, runtime.profile.mc_samples, batch=1)
+    flight_map = runtime.flight_map(mission_id)
+    assert flight_map is not None and flight_map.kind == "flight_end"
+    with unit_of_work(runtime.sessions) as session:
+        mission = session.get(Mission, mission_id, with_for_update=True)
+        assert mission is not None
+        lifecycle.start_completion(session, mission, flight_map=flight_map)
+    assert set(snapshots(runtime, mission_id)) == {"flight_end"}
+    assert run_attempts(runtime) == [0]
+    assert completion_result(runtime, mission_id)["frames_fused"] == FRAMES - held
+    assert counts(runtime.sessions, mission_id) == ("labelling", FRAMES, FRAMES * ALPHA)
+    stored = snapshots(runtime, mission_id)
+    assert set(stored) == {"mission_end"}
+    adopted = SemanticMap.from_npz_bytes(stored["mission_end"].data_npz)
+    afresh = fused_afresh(runtime, mission_id)
+    assert_same_map(AreaMap(0, None, adopted), AreaMap(0, None, afresh))
+    # Evidence is fixed-point: float rounding of a batch against one frame is one unit at most.
+    assert np.abs(adopted.evidence.astype(np.int64) - afresh.evidence).max() <= 1
+
+
+def test_no_flight_map_where_the_service_holds_nothing_newer(
+    runtime: Runtime, mission_id: int
+) -> None:
+    """Maps the service never fused (or holds no newer than what is stored) are not stored
+    again; the job fuses the whole mission itself, as before."""
+    assert runtime.flight_map(mission_id) is None  # no live maps of the area in this process
+    with runtime.sessions() as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        env = session.get(Environment, mission.environment_id)
+        assert env is not None
+        runtime.area(session, env)  # held, but nothing fused into it
+    assert runtime.flight_map(mission_id) is None
+    start(runtime, mission_id)
+    assert run_attempts(runtime) == [0]
+    assert completion_result(runtime, mission_id)["frames_fused"] == FRAMES
+    runtime.refresh_area(env)  # the mission is no longer flying: nothing to store for it
+    assert runtime.flight_map(mission_id) is None

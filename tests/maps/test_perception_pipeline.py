@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import select
 
 from service.app import create_app
 from service.core.auth import Role, create_token
-from service.core.models import Environment
+from service.core.models import Environment, MapSnapshot
 from service.core.settings import Settings
 from service.maps.area import AreaMap, fuse_stored_frames, new_area_map
 from service.perception.mc_dropout import predict_image, predict_images
@@ -226,3 +227,23 @@ def test_read_sessions_do_not_take_the_sqlite_write_lock(tmp_path: Path) -> None
         writer.commit()
         writer.close()
         engine.dispose()
+
+
+def test_ending_a_flight_stores_the_live_maps_for_its_completion(
+    served: tuple[TestClient, Headers],
+) -> None:
+    """POST .../complete waits for the pipeline to fuse the mission's last frames and stores
+    the live maps with the job it queues (the job adopts them: see
+    tests/labels/test_complete_mission.py); asking again stores nothing more."""
+    client, headers = served
+    runtime: Runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    env_id, mission_id = _start(client, headers)
+    ids = _upload(client, headers, mission_id, range(5))  # no next-waypoint: not waited for
+    for _ in range(2):
+        r = client.post(f"/missions/{mission_id}/complete", headers=headers)
+        assert r.status_code == 202, r.text
+    with runtime.sessions() as session:
+        snaps = session.scalars(select(MapSnapshot).where(MapSnapshot.mission_id == mission_id))
+        stored = [(s.kind, s.last_frame_id, s.model_version_id) for s in snaps]
+    assert stored == [("flight_end", max(ids), None)]
+    assert runtime.areas[env_id].last_frame_id == max(ids)
