@@ -41,9 +41,12 @@ class _State:
     def u(self, lo_hi: tuple[float, float]) -> float:
         return float(self.rng.uniform(lo_hi[0], lo_hi[1]))
 
-    def pick(self, pal: tuple[RGB, ...], jitter: float = 9.0) -> RGB:
-        base = pal[int(self.rng.integers(len(pal)))]
-        j = self.rng.normal(0.0, jitter * 0.5, 3) + self.rng.normal(0.0, jitter)
+    def pick(
+        self, pal: tuple[RGB, ...], jitter: float = 9.0, rng: np.random.Generator | None = None
+    ) -> RGB:
+        rng = self.rng if rng is None else rng
+        base = pal[int(rng.integers(len(pal)))]
+        j = rng.normal(0.0, jitter * 0.5, 3) + rng.normal(0.0, jitter)
         c = np.clip(np.array(base, np.float64) + j, 0, 255).astype(int)
         return (int(c[0]), int(c[1]), int(c[2]))
 

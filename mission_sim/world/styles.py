@@ -112,6 +112,9 @@ class _Style:
     veg_dry_colour: RGB = (150, 136, 92)
     cloud_dark: float = 0.0
     cloud_cover: float = 0.0
+    # The long tail of looks inside a class (mission_sim/world/details.py): one detail per
+    # this many m² of building, impervious surface and low vegetation (0: none).
+    details_m2: float = 0.0
 
 
 # Palettes overlap across classes on purpose: grey roofs ~ concrete, light crowns ~
@@ -296,6 +299,7 @@ _BENCH = _Style(
     veg_dry=0.35,
     cloud_dark=0.35,
     cloud_cover=0.3,
+    details_m2=80.0,
 )  # fmt: skip
 
 _STYLES: Final[dict[str, _Style]] = {"target": _TARGET, "source": _SOURCE, "bench": _BENCH}

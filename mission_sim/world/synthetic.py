@@ -21,6 +21,7 @@ from mission_sim.world.classes import (
     LOW_VEGETATION,
     VOID,
 )
+from mission_sim.world.details import _Details
 from mission_sim.world.drawing import (
     _Block,
     _Canvas,
@@ -65,7 +66,7 @@ __all__ = [
 ]
 
 
-class _Generator(_Roads, _Housing, _OpenLand, _Industry, _Render):
+class _Generator(_Roads, _Housing, _OpenLand, _Industry, _Details, _Render):
     """One world being drawn: roads, then blocks filled by kind, objects, the image."""
 
     def blocks(self) -> None:
@@ -184,6 +185,7 @@ def generate_world(
     edges = gen.roads()
     gen.street_furniture(edges)
     gen.blocks()
+    gen.details(np.random.default_rng(np.random.SeedSequence([seed, _STYLE_IDS[style], 1])))
     gen.objects()
     rgb = gen.render()
     labels = gen.cv.lab

@@ -3,11 +3,14 @@ a soft lens) and the oblique street-taxonomy views that stand in for Cityscapes.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from mission_sim.world.measures import colour_only_miou
-from mission_sim.world import CAR, REAL_CLASSES, World, generate_world
+from mission_sim.world import CAR, REAL_CLASSES, World, generate_world, styles
+from mission_sim.world.classes import BUILDING, IMPERVIOUS, LOW_VEGETATION, TREE
 from mission_sim.world.oblique import (
     STREET_CLASSES,
     ObliqueCamera,
@@ -55,6 +58,23 @@ def test_bench_edges_are_soft_where_labels_are_crisp(bench: World, target: World
         return float(step[boundary].mean() / step[~boundary].mean())
 
     assert edge_sharpness(bench) < edge_sharpness(target)
+
+
+def test_bench_details_change_each_host_look_and_no_label(
+    bench: World, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Solar panels, markings, shrubs and the like repaint a few per cent of building,
+    impervious and low vegetation with other classes' looks; the label map is exactly the
+    one drawn without them, and the other classes' pixels keep their looks (but for the
+    shadows the new shrubs cast)."""
+    plain = dataclasses.replace(styles._STYLES["bench"], details_m2=0.0)
+    monkeypatch.setitem(styles._STYLES, "bench", plain)
+    without = generate_world(size=800, seed=0, style="bench", resolution_m=0.3)
+    assert without.labels.tobytes() == bench.labels.tobytes()
+    changed = np.abs(bench.rgb.astype(np.int16) - without.rgb).max(axis=2) > 40
+    for host in (BUILDING, IMPERVIOUS, LOW_VEGETATION):
+        assert 0.01 < changed[bench.labels == host].mean() < 0.25, host
+    assert changed[bench.labels == TREE].mean() < 0.02
 
 
 def test_an_oblique_camera_sees_sky_above_and_ground_below(target: World) -> None:
