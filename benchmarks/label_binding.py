@@ -17,6 +17,7 @@ Pretrained checkpoints are cached under ``--cache`` by their inputs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import tempfile
@@ -30,7 +31,7 @@ import torch
 
 from benchmarks.machine import describe
 from mission_sim.dataset import oblique_crops, world_crops
-from mission_sim.world import REAL_CLASSES, StyleName, World, generate_world
+from mission_sim.world import REAL_CLASSES, StyleName, World, generate_world, styles
 from mission_sim.world.measures import colour_only_miou
 from mission_sim.world.oblique import STREET_CLASSES, STREET_VOID
 from service.core.settings import Settings
@@ -163,6 +164,13 @@ def head_only(
     return scores.miou, dict(scores.per_class_iou), time.perf_counter() - started
 
 
+def _style_value(value: Any) -> Any:
+    """JSON lists as the style's tuples (palettes and ranges are tuples of tuples)."""
+    if isinstance(value, list):
+        return tuple(_style_value(v) for v in value)
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--profile", default="bench")
@@ -171,6 +179,13 @@ def main() -> None:
     parser.add_argument("--test", type=int, default=200)
     parser.add_argument("--cache", type=Path, default=Path("/tmp/label-binding"))
     parser.add_argument("--set", nargs="*", default=[], help="profile overrides FIELD=JSON")
+    parser.add_argument(
+        "--style",
+        nargs="*",
+        default=[],
+        help="overrides FIELD=JSON of the profile's world style (mission_sim/world/styles.py), "
+        "to rank a draft before it is written into the style",
+    )
     parser.add_argument(
         "--init",
         choices=("pretrained", "random"),
@@ -184,6 +199,8 @@ def main() -> None:
     )
     args = parser.parse_args()
     overrides = {k: json.loads(v) for k, v in (item.split("=", 1) for item in args.set)}
+    style_overrides = {k: _style_value(json.loads(v)) for k, v in
+                       (item.split("=", 1) for item in args.style)}  # fmt: skip
     print(describe())
     counts = [int(n) for n in args.frames.split(",")]
     summary: dict[int, list[float]] = {n: [] for n in counts}
@@ -191,6 +208,10 @@ def main() -> None:
         # One pretraining for every world seed, as a study's runs share it.
         profile = load_profile(args.profile, overrides={**overrides, "world_seed": seed})
         px = profile.camera_px
+        if style_overrides:  # this process's world style only (the pretraining's is another)
+            base = styles._STYLES[profile.world_style]
+            styles._STYLES[profile.world_style] = dataclasses.replace(base, **style_overrides)
+            print(f"style {profile.world_style} with {style_overrides}")
         world = generate_world(
             size=profile.world_size_px,
             seed=seed,
