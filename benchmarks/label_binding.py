@@ -72,8 +72,9 @@ def sparse(images: list[LabelledImage], alpha: int, seed: int) -> list[LabelledI
     return out
 
 
-def pretrained(profile: Profile, cache: Path) -> Path:
-    """The area-ready checkpoint of version 0 (its head re-initialised for oblique views)."""
+def pretrained(profile: Profile, cache: Path, rows: dict[int, int] | None = None) -> Path:
+    """The area-ready checkpoint of version 0 (its head re-initialised for oblique views, but
+    for ``rows``: area class -> street class, whose head rows are carried over)."""
     oblique = profile.pretraining_view == "oblique"
     key_fields = {
         k: getattr(profile, k)
@@ -83,8 +84,15 @@ def pretrained(profile: Profile, cache: Path) -> Path:
                   "val_smoothing", "pretraining_view")
     }  # fmt: skip
     key = hashlib.sha256(json.dumps(key_fields, sort_keys=True).encode()).hexdigest()[:12]
-    area_ckpt = cache / f"label-binding-{key}-area.ckpt"
+    mapped = "".join(f"-{to}from{frm}" for to, frm in sorted((rows or {}).items()))
+    area_ckpt = cache / f"label-binding-{key}-area{mapped}.ckpt"
+    source_ckpt = cache / f"label-binding-{key}-source.ckpt"
     if area_ckpt.exists():
+        return area_ckpt
+    target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
+    if oblique and source_ckpt.exists():
+        transfer_head(load_checkpoint(source_ckpt), target, rows or {})
+        save_checkpoint(target, area_ckpt)
         return area_ckpt
     crops = list(
         (oblique_crops if oblique else world_crops)(
@@ -104,12 +112,12 @@ def pretrained(profile: Profile, cache: Path) -> Path:
         )
         result = fit(config=config, train=train, val=val, init_checkpoint=None, out_dir=Path(tmp))
         source = load_checkpoint(result.checkpoint_path)
-    target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
+    cache.mkdir(parents=True, exist_ok=True)
     if oblique:
-        transfer_head(source, target, {})  # no street class is an area class
+        save_checkpoint(source, source_ckpt)  # other head transfers need no new pretraining
+        transfer_head(source, target, rows or {})  # by default no street class is an area's
     else:
         target = source
-    cache.mkdir(parents=True, exist_ok=True)
     save_checkpoint(target, area_ckpt)
     return area_ckpt
 
@@ -187,6 +195,13 @@ def main() -> None:
         "to rank a draft before it is written into the style",
     )
     parser.add_argument(
+        "--map",
+        nargs="*",
+        default=[],
+        help="AREA=STREET class ids whose head rows the oblique start carries over (e.g. 5=4: "
+        "car from vehicle); by default the head is re-initialised",
+    )
+    parser.add_argument(
         "--init",
         choices=("pretrained", "random"),
         default="pretrained",
@@ -224,7 +239,12 @@ def main() -> None:
         pool = frames(world, max(counts), px, (0, split), seed=3)
         colour, _ = colour_only_miou(world)
         started = time.perf_counter()
-        init = (pretrained if args.init == "pretrained" else untrained)(profile, args.cache)
+        rows = {int(k): int(v) for k, v in (item.split("=", 1) for item in args.map)}
+        init = (
+            pretrained(profile, args.cache, rows)
+            if args.init == "pretrained"
+            else untrained(profile, args.cache)
+        )
         zero = evaluate(checkpoint_or_module=init, images=test, num_classes=7).miou
         took = time.perf_counter() - started
         print(f"\n{args.profile} world {seed} ({profile.world_style}, {world.width}², "
