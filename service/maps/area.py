@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from sqlalchemy import func, select
+from sqlalchemy import ColumnElement, and_, func, select
 from sqlalchemy.orm import Session, sessionmaker
 from torch import nn
 
@@ -264,25 +264,25 @@ def snapshot(area: AreaMap, *, mission_id: int, kind: str) -> MapSnapshot:
     )
 
 
-def latest_snapshot(session: Session, env_id: int, model_id: int | None) -> MapSnapshot | None:
-    query = select(MapSnapshot).where(MapSnapshot.environment_id == env_id)
-    query = query.where(
+def _of_model(env_id: int, model_id: int | None) -> ColumnElement[bool]:
+    """The snapshots of ``env_id``'s maps made with ``model_id`` (None: the initial model)."""
+    model = (
         MapSnapshot.model_version_id.is_(None)
         if model_id is None
         else MapSnapshot.model_version_id == model_id
     )
+    return and_(MapSnapshot.environment_id == env_id, model)
+
+
+def latest_snapshot(session: Session, env_id: int, model_id: int | None) -> MapSnapshot | None:
+    query = select(MapSnapshot).where(_of_model(env_id, model_id))
     return session.scalar(query.order_by(MapSnapshot.last_frame_id.desc(), MapSnapshot.id.desc()))
 
 
 def stored_up_to(session: Session, env_id: int, model_id: int | None) -> int:
     """The newest frame id a stored snapshot of ``env_id``'s maps with ``model_id`` holds
     (0: none is stored), without loading one."""
-    query = select(func.max(MapSnapshot.last_frame_id)).where(
-        MapSnapshot.environment_id == env_id,
-        MapSnapshot.model_version_id.is_(None)
-        if model_id is None
-        else MapSnapshot.model_version_id == model_id,
-    )
+    query = select(func.max(MapSnapshot.last_frame_id)).where(_of_model(env_id, model_id))
     return session.scalar(query) or 0
 
 
