@@ -45,6 +45,10 @@ from service.perception.registry import initial_model, load_checkpoint, save_che
 from service.profiles import Profile, load_profile
 
 AREA_CLASSES = [{"id": i, "name": str(i)} for i in range(7)]
+# `--taxonomy merged`: nadir views labelled in a coarser taxonomy of their own (void,
+# ground, roof, vegetation, vehicle, other: low vegetation and tree are one class), as a
+# start that has seen aerial views but not the area's classes.
+MERGED = np.array([0, 1, 2, 3, 3, 4, 5], np.uint8)
 
 
 def frames(world: World, n: int, px: int, cols: tuple[int, int], seed: int) -> list[LabelledImage]:
@@ -72,10 +76,14 @@ def sparse(images: list[LabelledImage], alpha: int, seed: int) -> list[LabelledI
     return out
 
 
-def pretrained(profile: Profile, cache: Path, rows: dict[int, int] | None = None) -> Path:
-    """The area-ready checkpoint of version 0 (its head re-initialised for oblique views, but
-    for ``rows``: area class -> street class, whose head rows are carried over)."""
-    oblique = profile.pretraining_view == "oblique"
+def pretrained(
+    profile: Profile, cache: Path, rows: dict[int, int] | None = None, taxonomy: str = "area"
+) -> Path:
+    """The area-ready checkpoint of version 0 (its head re-initialised for oblique views or
+    the merged nadir taxonomy, but for ``rows``: area class -> source class, whose head rows
+    are carried over)."""
+    merged = taxonomy == "merged" and profile.pretraining_view == "nadir"
+    oblique = profile.pretraining_view == "oblique" or merged
     key_fields = {
         k: getattr(profile, k)
         for k in ("world_size_px", "resolution_m", "source_seed", "camera_px", "model_width",
@@ -83,6 +91,8 @@ def pretrained(profile: Profile, cache: Path, rows: dict[int, int] | None = None
                   "pretrain_eval_every", "pretrain_patience", "pretrain_min_steps",
                   "val_smoothing", "pretraining_view")
     }  # fmt: skip
+    if merged:
+        key_fields["taxonomy"] = taxonomy
     key = hashlib.sha256(json.dumps(key_fields, sort_keys=True).encode()).hexdigest()[:12]
     mapped = "".join(f"-{to}from{frm}" for to, frm in sorted((rows or {}).items()))
     area_ckpt = cache / f"label-binding-{key}-area{mapped}.ckpt"
@@ -95,7 +105,7 @@ def pretrained(profile: Profile, cache: Path, rows: dict[int, int] | None = None
         save_checkpoint(target, area_ckpt)
         return area_ckpt
     crops = list(
-        (oblique_crops if oblique else world_crops)(
+        (oblique_crops if profile.pretraining_view == "oblique" else world_crops)(
             style="source",
             size=profile.world_size_px,
             seed=profile.source_seed,
@@ -103,9 +113,10 @@ def pretrained(profile: Profile, cache: Path, rows: dict[int, int] | None = None
             crop_px=profile.camera_px,
         )
     )
-    train = [LabelledImage(rgb=c.rgb, mask=c.labels) for c in crops if c.split == "train"]
-    val = [LabelledImage(rgb=c.rgb, mask=c.labels) for c in crops if c.split == "val"]
-    num_classes = len(STREET_CLASSES) + 1 if oblique else 7
+    lut = MERGED if merged else np.arange(256, dtype=np.uint8)
+    train = [LabelledImage(rgb=c.rgb, mask=lut[c.labels]) for c in crops if c.split == "train"]
+    val = [LabelledImage(rgb=c.rgb, mask=lut[c.labels]) for c in crops if c.split == "val"]
+    num_classes = int(MERGED.max()) + 1 if merged else len(STREET_CLASSES) + 1 if oblique else 7
     with tempfile.TemporaryDirectory() as tmp:
         config = pretrain_config(
             Settings(), profile, num_classes, len(train), Path(tmp), STREET_VOID
@@ -130,6 +141,16 @@ def untrained(profile: Profile, cache: Path) -> Path:
         cache.mkdir(parents=True, exist_ok=True)
         model = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
         save_checkpoint(model, path)
+    return path
+
+
+def fresh_head(profile: Profile, init: Path) -> Path:
+    """``init`` with its head re-initialised as an area's head is where no class maps."""
+    path = init.with_name(init.stem + "-fresh-head.ckpt")
+    if not path.exists():
+        target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
+        transfer_head(load_checkpoint(init), target, {})
+        save_checkpoint(target, path)
     return path
 
 
@@ -208,6 +229,19 @@ def main() -> None:
         help="start from the profile's pretraining, or from random weights",
     )
     parser.add_argument(
+        "--taxonomy",
+        choices=("area", "merged"),
+        default="area",
+        help="the nadir pretraining's classes: the area's, or a merged taxonomy of its own "
+        "(low vegetation and tree one class) with the head re-initialised",
+    )
+    parser.add_argument(
+        "--reinit-head",
+        action="store_true",
+        help="re-initialise the start's head (a nadir start in the area's classes, its "
+        "features kept: a zero-shot start that has seen aerial views)",
+    )
+    parser.add_argument(
         "--head-only",
         action="store_true",
         help="train only a fresh output layer on the start's frozen features",
@@ -241,10 +275,12 @@ def main() -> None:
         started = time.perf_counter()
         rows = {int(k): int(v) for k, v in (item.split("=", 1) for item in args.map)}
         init = (
-            pretrained(profile, args.cache, rows)
+            pretrained(profile, args.cache, rows, args.taxonomy)
             if args.init == "pretrained"
             else untrained(profile, args.cache)
         )
+        if args.reinit_head:
+            init = fresh_head(profile, init)
         zero = evaluate(checkpoint_or_module=init, images=test, num_classes=7).miou
         took = time.perf_counter() - started
         print(f"\n{args.profile} world {seed} ({profile.world_style}, {world.width}², "

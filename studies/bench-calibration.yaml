@@ -1,7 +1,8 @@
 # Calibration of the benchmark world (issue: a world where labels bind) with the paper's
 # baselines only: dense labels flown by frontier and by coverage, and random human pixels at
-# α = 1000. No targeted or pseudo-label configuration flies on the bench world before its
-# freeze commit (docs/study.md). 3 configurations x 2 worlds = 6 ten-mission campaigns.
+# α = 1000 and at α = 100 (the proxy finds the bench world binds labels at a tenth of the
+# paper's budget: docs/study.md). No targeted or pseudo-label configuration flies on the
+# bench world before its freeze commit. 4 configurations x 2 worlds = 8 ten-mission campaigns.
 # Resumable: run it again after an interruption; niced and in the background:
 #   nice -n 10 .venv/bin/ipp study studies/bench-calibration.yaml
 name: bench-calibration
@@ -19,4 +20,4 @@ grids:
     human_strategy: [random]
     pseudo_strategy: [none]
     planner: [frontier]
-    alpha_per_400: [1000]
+    alpha_per_400: [1000, 100]
