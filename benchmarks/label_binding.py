@@ -41,6 +41,7 @@ from service.learning.data import LabelledImage
 from service.learning.evaluation import evaluate
 from service.learning.train import fit
 from service.learning.transfer import transfer_head
+from service.perception.erfnet import ERFNet
 from service.perception.registry import initial_model, load_checkpoint, save_checkpoint
 from service.profiles import Profile, load_profile
 
@@ -82,8 +83,9 @@ def pretrained(
     """The area-ready checkpoint of version 0 (its head re-initialised for oblique views or
     the merged nadir taxonomy, but for ``rows``: area class -> source class, whose head rows
     are carried over)."""
-    merged = taxonomy == "merged" and profile.pretraining_view == "nadir"
-    oblique = profile.pretraining_view == "oblique" or merged
+    oblique = profile.pretraining_view == "oblique"
+    merged = taxonomy == "merged" and not oblique
+    own_taxonomy = oblique or merged  # a source head of its own, re-initialised for the area
     key_fields = {
         k: getattr(profile, k)
         for k in ("world_size_px", "resolution_m", "source_seed", "camera_px", "model_width",
@@ -99,13 +101,11 @@ def pretrained(
     source_ckpt = cache / f"label-binding-{key}-source.ckpt"
     if area_ckpt.exists():
         return area_ckpt
-    target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
-    if oblique and source_ckpt.exists():
-        transfer_head(load_checkpoint(source_ckpt), target, rows or {})
-        save_checkpoint(target, area_ckpt)
+    if own_taxonomy and source_ckpt.exists():
+        save_checkpoint(_with_head(profile, load_checkpoint(source_ckpt), rows), area_ckpt)
         return area_ckpt
     crops = list(
-        (oblique_crops if profile.pretraining_view == "oblique" else world_crops)(
+        (oblique_crops if oblique else world_crops)(
             style="source",
             size=profile.world_size_px,
             seed=profile.source_seed,
@@ -113,9 +113,10 @@ def pretrained(
             crop_px=profile.camera_px,
         )
     )
-    lut = MERGED if merged else np.arange(256, dtype=np.uint8)
-    train = [LabelledImage(rgb=c.rgb, mask=lut[c.labels]) for c in crops if c.split == "train"]
-    val = [LabelledImage(rgb=c.rgb, mask=lut[c.labels]) for c in crops if c.split == "val"]
+    images = [(c.split, LabelledImage(rgb=c.rgb, mask=MERGED[c.labels] if merged else c.labels))
+              for c in crops]  # fmt: skip
+    train = [image for split, image in images if split == "train"]
+    val = [image for split, image in images if split == "val"]
     num_classes = int(MERGED.max()) + 1 if merged else len(STREET_CLASSES) + 1 if oblique else 7
     with tempfile.TemporaryDirectory() as tmp:
         config = pretrain_config(
@@ -124,13 +125,19 @@ def pretrained(
         result = fit(config=config, train=train, val=val, init_checkpoint=None, out_dir=Path(tmp))
         source = load_checkpoint(result.checkpoint_path)
     cache.mkdir(parents=True, exist_ok=True)
-    if oblique:
+    if own_taxonomy:
         save_checkpoint(source, source_ckpt)  # other head transfers need no new pretraining
-        transfer_head(source, target, rows or {})  # by default no street class is an area's
-    else:
-        target = source
-    save_checkpoint(target, area_ckpt)
+        source = _with_head(profile, source, rows)  # by default no source class is an area's
+    save_checkpoint(source, area_ckpt)
     return area_ckpt
+
+
+def _with_head(profile: Profile, source: ERFNet, rows: dict[int, int] | None) -> ERFNet:
+    """``source``'s weights in a network of the area's classes, whose head rows are copied
+    where ``rows`` (area class -> source class) says and freshly initialised elsewhere."""
+    target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
+    transfer_head(source, target, rows or {})
+    return target
 
 
 def untrained(profile: Profile, cache: Path) -> Path:
@@ -148,9 +155,7 @@ def fresh_head(profile: Profile, init: Path) -> Path:
     """``init`` with its head re-initialised as an area's head is where no class maps."""
     path = init.with_name(init.stem + "-fresh-head.ckpt")
     if not path.exists():
-        target = initial_model(profile.model_width, 7, profile.dropout_p, seed=profile.source_seed)
-        transfer_head(load_checkpoint(init), target, {})
-        save_checkpoint(target, path)
+        save_checkpoint(_with_head(profile, load_checkpoint(init), None), path)
     return path
 
 
