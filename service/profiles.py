@@ -182,8 +182,11 @@ PROFILES: dict[str, Profile] = {
         model_width="lite",
         dropout_p=0.1,
         mc_samples=8,
-        max_epochs=20,
-        patience=5,
+        # Re-training: the label-binding proxy's budget (benchmarks/label_binding.py), 1.5x
+        # the epochs of 20 at lr 0.001 that left dense at 33 % after mission 9 on world 21.
+        lr=4e-3,
+        max_epochs=30,
+        patience=8,
         pretrain_steps=1200,
         pretrain_lr=5e-3,
         pretrain_eval_every=50,
