@@ -109,6 +109,7 @@ def rows_for(record: RunRecord, classes: Sequence[tuple[str, str]]) -> list[Row]
             row[column] = None if value is None else float(value)
         row["mission_wall_s"] = _seconds_between(h.get("mission_started_at"), h.get("evaluated_at"))
         row["run_wall_s"] = record.seconds
+        row["code"] = record.code
         rows.append(row)
     return rows
 
@@ -136,6 +137,7 @@ def columns(axes: Sequence[str], classes: Sequence[tuple[str, str]]) -> list[str
         *(column for _cid, column in classes),
         "mission_wall_s",
         "run_wall_s",
+        "code",
     ]
 
 

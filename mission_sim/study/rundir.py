@@ -60,6 +60,9 @@ class RunRecord(BaseModel):
     class_names: dict[str, str]  # class id (as in per_class_iou) -> name
     history: list[dict[str, Any]]  # the area's GET /environments/{id}/history rows
     campaign: list[dict[str, Any]]  # one CampaignRow per mission, as flown
+    # The code it flew (provenance.code_version: a commit, "+dirty" where the code differed
+    # from it); None in runs finished before it was recorded.
+    code: str | None = None
 
 
 def run_dir(out: Path, run: RunSpec) -> Path:

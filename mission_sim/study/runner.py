@@ -46,6 +46,7 @@ from mission_sim.study.grid import (
     service_profile,
     shard_of,
 )
+from mission_sim.study.provenance import code_version
 from mission_sim.study.results import Row, write_runs_csv
 from mission_sim.study.rundir import (
     RunRecord,
@@ -184,6 +185,7 @@ def write_summary(
 def _run_one(config: StudyConfig, run: RunSpec, out: Path, resolve: Resolver) -> RunRecord:
     directory = fresh_run_dir(out, run)
     started = time.monotonic()
+    code = code_version()  # before the flight: what it flies, whatever changes meanwhile
     profile = run_profile(config, run, resolve)
     if profile.fields != run.fields:
         raise RunFailed(
@@ -224,6 +226,7 @@ def _run_one(config: StudyConfig, run: RunSpec, out: Path, resolve: Resolver) ->
             }
             for r in result.rows
         ],
+        code=code,
     )
     if not config.keep_data:
         for name in _BULKY:

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from mission_sim.study.config import StudyConfig, StudyConfigError, load_study_config
 from mission_sim.study.grid import RunSpec, expand, run_profile
+from mission_sim.study.provenance import code_version
 from mission_sim.study.results import write_runs_csv
 from mission_sim.study.rundir import (
     DONE,
@@ -490,3 +491,58 @@ def test_list_shows_one_shards_runs(tmp_path: Path) -> None:
     assert listed.returncode == 0, listed.stdout + listed.stderr
     assert "0 of 1 runs finished" in listed.stdout and "(shard 2/2)" in listed.stdout
     assert runs[1].run_id in listed.stdout and runs[0].run_id not in listed.stdout
+
+
+# --- provenance --------------------------------------------------------------------------
+
+
+def _git(root: Path, *args: str) -> str:
+    done = subprocess.run(
+        ["git", "-C", str(root), "-c", "user.name=t", "-c", "user.email=t@example.org", *args],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return done.stdout.strip()
+
+
+def test_a_run_names_the_commit_it_flew_and_whether_its_code_differed(tmp_path: Path) -> None:
+    (tmp_path / "service").mkdir()
+    (tmp_path / "service" / "profiles.py").write_text("EPOCHS = 20\n")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "runs.csv").write_text("run_id\n")
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "add", ".")
+    _git(tmp_path, "commit", "-q", "-m", "frozen")
+    commit = _git(tmp_path, "rev-parse", "HEAD")
+    assert code_version(tmp_path) == commit
+    (tmp_path / "results" / "runs.csv").write_text("run_id\nr0\n")  # a study writing results
+    (tmp_path / "results" / "new.png").write_bytes(b"png")
+    assert code_version(tmp_path) == commit
+    (tmp_path / "service" / "profiles.py").write_text("EPOCHS = 30\n")
+    assert code_version(tmp_path) == f"{commit}+dirty"
+    _git(tmp_path, "checkout", "-q", "--", "service")
+    (tmp_path / "service" / "helper.py").write_text("X = 1\n")  # a new module counts too
+    assert code_version(tmp_path) == f"{commit}+dirty"
+
+
+def test_without_its_own_checkout_a_run_names_the_installed_version(tmp_path: Path) -> None:
+    installed = code_version(tmp_path)  # no repository at all
+    assert installed is not None and installed.startswith("ipp-ground-station ")
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "commit", "-q", "--allow-empty", "-m", "someone else's project")
+    (tmp_path / "venv" / "site-packages").mkdir(parents=True)
+    # a package installed into an environment that lives inside some other checkout
+    assert code_version(tmp_path / "venv" / "site-packages") == installed
+
+
+def test_runs_csv_names_each_runs_code(tmp_path: Path) -> None:
+    runs = expand(_config(missions=1))[:2]
+    records = [
+        _record(runs[0], _history(1)).model_copy(update={"code": "abc123"}),
+        _record(runs[1], _history(1)),  # finished before runs recorded their code
+    ]
+    write_runs_csv(tmp_path / "runs.csv", records)
+    with (tmp_path / "runs.csv").open() as handle:
+        read = list(csv.DictReader(handle))
+    assert [r["code"] for r in read] == ["abc123", "abc123", "", ""]

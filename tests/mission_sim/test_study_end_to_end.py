@@ -20,6 +20,7 @@ from rich.console import Console
 
 from mission_sim.study.config import load_study_config
 from mission_sim.study.grid import expand
+from mission_sim.study.provenance import code_version
 from mission_sim.study.runner import run_study
 
 REPO = Path(__file__).resolve().parents[2]
@@ -96,6 +97,7 @@ def test_tiny_study_flies_in_shards_resumes_and_redoes_a_killed_run(
     with (out / "runs.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert {r["run_id"] for r in rows} == {r.run_id for r in runs}
+    assert {r["code"] for r in rows} == {code_version()}  # each run names the code it flew
     assert len(rows) == 2 * 3  # two runs x (pretrained + two missions)
     for run in runs:
         done = json.loads((out / "runs" / run.run_id / "done.json").read_text())
