@@ -19,6 +19,12 @@ grids:                      # the study is the union of these grids (duplicates 
     fields: {some_profile_field: [a, b]}   # any other profile field as an axis
 table_missions: [1, 3]      # missions of table.md (default: a third, two thirds, the last)
 keep_data: false            # keep each run's database, checkpoints and world (large)
+claims:                     # judged in table.md by the rule of mission_sim/study/claims.py
+  - name: targeted beats random
+    better: {human_strategy: impurity_random, pseudo_strategy: none}
+    than: {human_strategy: random, pseudo_strategy: none}
+    min_gain: 2.0           # points of mIoU the claim asserts at least
+    mission: 3              # default: the last
 ```
 
 An axis a grid leaves out takes the profile's value (after ``overrides``). A repeat changes
@@ -38,7 +44,15 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError,
 
 from mission_sim.vehicle import HumanStrategy, Planner, PseudoStrategy
 
-__all__ = ["AXES", "RESERVED", "GridBlock", "StudyConfig", "StudyConfigError", "load_study_config"]
+__all__ = [
+    "AXES",
+    "RESERVED",
+    "Claim",
+    "GridBlock",
+    "StudyConfig",
+    "StudyConfigError",
+    "load_study_config",
+]
 
 # The named axes of every grid, in the order run ids and tables list them.
 AXES: tuple[str, ...] = ("human_strategy", "pseudo_strategy", "planner", "alpha_per_400")
@@ -91,6 +105,26 @@ class GridBlock(BaseModel):
         return {**named, **self.fields}
 
 
+class Claim(BaseModel):
+    """A claim the study judges: configuration ``better`` beats ``than`` by ``min_gain``
+    points of test mIoU at ``mission`` (each side names axes; each must pick out one
+    configuration of the grid, checked when the study is expanded)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = Field(min_length=1)
+    better: dict[str, Any] = Field(min_length=1)
+    than: dict[str, Any] = Field(min_length=1)
+    min_gain: float = Field(gt=0)
+    mission: PositiveInt | None = None  # None: the study's last
+
+    @model_validator(mode="after")
+    def _two_configurations(self) -> Claim:
+        if self.better == self.than:
+            raise ValueError(f"claim {self.name!r} compares a configuration with itself")
+        return self
+
+
 class StudyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -106,6 +140,8 @@ class StudyConfig(BaseModel):
     table_missions: list[PositiveInt] | None = None
     # Keep each run's database, checkpoints and world (large) after it finished.
     keep_data: bool = False
+    # What the study judges, written down before it flies (claims.py has the rule).
+    claims: list[Claim] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _consistent(self) -> StudyConfig:
@@ -114,6 +150,17 @@ class StudyConfig(BaseModel):
             raise ValueError("give missions either as `missions:` or in overrides, not both")
         if len(set(self.world_seeds)) != len(self.world_seeds):
             raise ValueError(f"world_seeds {self.world_seeds} repeat a seed")
+        axes = {*AXES, *(name for block in self.grids for name in block.fields)}
+        for claim in self.claims:
+            unknown = sorted((set(claim.better) | set(claim.than)) - axes)
+            if unknown:
+                raise ValueError(
+                    f"claim {claim.name!r} names {unknown}, which are not axes of the study "
+                    f"(choose from {sorted(axes)})"
+                )
+        names = [claim.name for claim in self.claims]
+        if len(set(names)) != len(names):
+            raise ValueError(f"claim names {names} repeat a name")
         return self
 
     def profile_values(self) -> dict[str, Any]:

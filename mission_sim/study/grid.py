@@ -24,6 +24,7 @@ import yaml
 
 from mission_sim.demo import DemoProfile, resolve_profile
 from mission_sim.station import StationError
+from mission_sim.study.claims import matches
 from mission_sim.study.config import AXES, StudyConfig, StudyConfigError
 
 __all__ = [
@@ -191,4 +192,19 @@ def expand(config: StudyConfig, resolve: Resolver = service_profile) -> list[Run
                     fields={**base.fields, **values},
                     grids=(grid,),
                 )
+    _check_claims(config, list(runs.values()))
     return list(runs.values())
+
+
+def _check_claims(config: StudyConfig, runs: list[RunSpec]) -> None:
+    """Each side of each claim picks out exactly one configuration of the study."""
+    configurations = {run.config_id: dict(run.axes) for run in runs}
+    for claim in config.claims:
+        for side_name, side in (("better", claim.better), ("than", claim.than)):
+            found = sorted(c for c, axes in configurations.items() if matches(side, axes))
+            if len(found) != 1:
+                raise StudyConfigError(
+                    f"study {config.name!r}: claim {claim.name!r} {side_name} {side} matches "
+                    + (f"{len(found)} configurations {found}" if found else "no configuration")
+                    + "; it must pick out one configuration of the grid"
+                )

@@ -8,7 +8,8 @@ them; ``alpha_px``: human pixels asked per image), ``labelled_share``, the evalu
 (``miou`` with ``miou_ci_low``/``miou_ci_high`` where the service reports a bootstrap
 interval, ``accuracy``, ``iou_<class>`` per real class: blank where the class is in neither
 the test labels nor the predictions), and the wall time (``mission_wall_s``: mission created
-to model evaluated; ``run_wall_s``: the whole run, pretraining included).
+to model evaluated; ``run_wall_s``: the whole run, pretraining included), and ``code``, the
+commit the run flew (``provenance.code_version``; blank for runs that did not record it).
 
 ``labelled_share`` = human pixels / (waypoint frames flown so far × camera_px²): the share of
 the pixels of every image sent to the annotators that a human labelled (1.0 for ``dense``

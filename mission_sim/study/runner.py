@@ -36,6 +36,7 @@ from rich.progress import (
 from rich.text import Text
 
 from mission_sim.demo import run_demo
+from mission_sim.study.claims import claims_markdown, judge
 from mission_sim.study.config import AXES, StudyConfig
 from mission_sim.study.grid import (
     Resolver,
@@ -171,12 +172,24 @@ def write_summary(
         picture = Path("plots") / f"{_slug(grid)}.png"
         plot_miou(chosen, axes, out / picture, title=f"{config.name}: {grid}")
         sections.append((grid, chosen, picture))
+    judgements = [
+        judge(
+            claim.name,
+            claim.better,
+            claim.than,
+            rows,
+            mission=claim.mission or last,
+            min_gain=claim.min_gain,
+        )
+        for claim in config.claims
+    ]
     text = summary_markdown(
         rows,
         axes,
         config.missions_for_table(last),
         title=f"Study `{config.name}`",
         sections=sections,
+        claims=claims_markdown(judgements) if judgements else "",
     )
     write_atomically(out / "table.md", text)
     return rows

@@ -191,8 +191,10 @@ def summary_markdown(
     *,
     title: str,
     sections: Sequence[tuple[str, Sequence[Row], Path]] = (),
+    claims: str = "",
 ) -> str:
-    """table.md: per grid (``sections``: name, its rows, its plot) the plot and Table I,
+    """table.md: the judged claims (``claims``, claims.claims_markdown) where the study
+    names any, per grid (``sections``: name, its rows, its plot) the plot and Table I,
     then the final mIoU and labelled share of every configuration."""
     parts = [
         f"# {title}",
@@ -203,6 +205,8 @@ def summary_markdown(
         "of all waypoint images flown.",
         "",
     ]
+    if claims:
+        parts += [claims]
     for name, chosen, picture in sections:
         parts += [f"## {name}", "", f"![{name}]({picture.as_posix()})", ""]
         parts += [table_one(chosen, axes, missions), ""]

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -28,6 +29,7 @@ from mission_sim.study.rundir import (
     run_dir,
     write_done,
 )
+from mission_sim.study.runner import write_summary
 from mission_sim.study.summary import plot_miou, stat, table_one
 
 REPO = Path(__file__).resolve().parents[2]
@@ -402,6 +404,56 @@ def test_table_one_has_a_block_per_mission_with_dense_last(tmp_path: Path) -> No
     sparse = [[c.strip() for c in line.split("|")] for line in body[3:5]]
     assert sum(cells[-3].startswith("**") for cells in sparse) == 1
     assert "human only" in body[0] and "+ pseudo random" in table
+
+
+def test_table_md_judges_the_claims_the_study_file_names(tmp_path: Path) -> None:
+    claims = [
+        {"name": "dense beats random pixels", "better": {"human_strategy": "dense"},
+         "than": {"human_strategy": "random", "pseudo_strategy": "none"}, "min_gain": 5},
+        {"name": "random pseudo labels beat none", "min_gain": 1, "mission": 1,
+         "better": {"pseudo_strategy": "random"},
+         "than": {"human_strategy": "random", "pseudo_strategy": "none"}},
+    ]  # fmt: skip
+    config = _config(missions=2, claims=claims)
+    runs = expand(config)
+    records = {}
+    for i, run in enumerate(runs):
+        dense = run.axis("human_strategy") == "dense"
+        step = 0.2 if dense else 0.1 + 0.01 * i
+        records[run.run_id] = _record(run, _history(2, miou0=0.3 + 0.02 * (run.world_seed - 3),
+                                                    step=step))  # fmt: skip
+    write_summary(config, tmp_path, runs, records)
+    table = (tmp_path / "table.md").read_text()
+    assert "## Claims, judged by the study's pre-registered rule" in table
+    line = next(x for x in table.splitlines() if x.startswith("| dense beats random pixels"))
+    # mission 2: dense 70 / 72 %, random 54 / 58 %: d = 16 / 14, t_{0.975,1} = 12.706
+    assert "w3: +16.0 (70.0 / 54.0); w4: +14.0 (72.0 / 58.0)" in line
+    assert "+15.0 [+2.3, +27.7]" in line and "**holds**" in line
+    line = next(x for x in table.splitlines() if x.startswith("| random pseudo labels"))
+    # mission 1: random+random 44 / 47 %, random+none 42 / 45 %: d = 2 / 2 on both worlds
+    assert "| 1 |" in line and "+2.0 [+2.0, +2.0]" in line and "**holds**" in line
+
+
+@pytest.mark.parametrize(
+    ("claim", "message"),
+    [
+        ({"better": {"beta": 0.1}, "than": {"human_strategy": "dense"}}, "not axes of the study"),
+        ({"better": {"human_strategy": "dense"}, "than": {"human_strategy": "dense"}},
+         "with itself"),
+        ({"better": {"human_strategy": "impurity_random"}, "than": {"human_strategy": "dense"}},
+         "matches no configuration"),
+        ({"better": {"human_strategy": "random"}, "than": {"human_strategy": "dense"}},
+         "matches 2 configurations"),
+    ],
+)  # fmt: skip
+def test_a_claim_must_pick_out_one_configuration_each_side(
+    tmp_path: Path, claim: dict[str, Any], message: str
+) -> None:
+    text = yaml.safe_dump(
+        {**_config().model_dump(mode="json"), "claims": [{"name": "c", "min_gain": 1, **claim}]}
+    )
+    with pytest.raises(StudyConfigError, match=message):
+        expand(load_study_config(_write(tmp_path, text)))
 
 
 def test_plot_writes_a_png(tmp_path: Path) -> None:

@@ -1,0 +1,161 @@
+"""A study's claims, judged by the rule written into its file before the runs.
+
+A claim says configuration ``better`` beats configuration ``than`` by at least ``min_gain``
+points of test mIoU at a mission. Worlds differ by more than configurations do, so the
+comparison is paired by world: on each world seed flown by both, d_w = mean over repeats of
+``better`` minus that of ``than``. Over the n worlds, the mean of d with its 95 % Student-t
+interval (n - 1 degrees of freedom), and:
+
+- **holds**: d_w > 0 on every world and the interval's lower end is above 0;
+- **does not hold**: the interval's upper end is below ``min_gain`` (the data exclude a gain
+  of the size claimed, a reversal included);
+- **not shown**: anything else, and any claim flown on fewer than two worlds.
+
+Pure: rows (as ``runs.csv`` holds them) in, judgements out.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # results imports the run bookkeeping, which imports the grid, which us
+    from mission_sim.study.results import Row
+
+__all__ = ["Judgement", "claims_markdown", "judge", "matches", "t_quantile_975"]
+
+# t_{0.975, df} for df = 1..30.
+_T975 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+)  # fmt: skip
+_Z975 = 1.959964
+
+
+def t_quantile_975(df: int) -> float:
+    """The 97.5 % quantile of Student's t with ``df`` degrees of freedom: the table up to 30,
+    then the Cornish-Fisher expansion in 1/df (within 1e-3 there)."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, not {df}")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = _Z975
+    return (
+        z
+        + (z**3 + z) / (4 * df)
+        + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
+    )
+
+
+def _same(wanted: Any, value: Any) -> bool:
+    return bool(wanted == value or str(wanted) == str(value))
+
+
+def matches(side: Mapping[str, Any], row: Row) -> bool:
+    """Whether a run's row is of the configuration a claim's side names (by its axes)."""
+    return all(_same(v, row.get(k)) for k, v in side.items())
+
+
+@dataclass(frozen=True)
+class Judgement:
+    name: str
+    mission: int
+    min_gain: float  # points
+    worlds: tuple[tuple[int, float, float], ...]  # (world seed, better %, than %), paired
+    verdict: str  # "holds" | "does not hold" | "not shown"
+    why: str
+
+    @property
+    def differences(self) -> list[float]:
+        return [a - b for _w, a, b in self.worlds]
+
+    @property
+    def mean(self) -> float | None:
+        d = self.differences
+        return statistics.fmean(d) if d else None
+
+    @property
+    def interval(self) -> tuple[float, float] | None:
+        d = self.differences
+        if len(d) < 2:
+            return None
+        half = t_quantile_975(len(d) - 1) * statistics.stdev(d) / math.sqrt(len(d))
+        mean = statistics.fmean(d)
+        return mean - half, mean + half
+
+
+def _per_world(rows: Sequence[Row], side: Mapping[str, Any], mission: int) -> dict[int, float]:
+    """World seed -> mean test mIoU in % over that world's repeats of the side's runs."""
+    by_world: dict[int, list[float]] = {}
+    for row in rows:
+        if int(row["mission"]) == mission and matches(side, row):
+            by_world.setdefault(int(row["world_seed"]), []).append(100 * float(row["miou"]))
+    return {w: statistics.fmean(v) for w, v in sorted(by_world.items())}
+
+
+def judge(
+    name: str,
+    better: Mapping[str, Any],
+    than: Mapping[str, Any],
+    rows: Sequence[Row],
+    *,
+    mission: int,
+    min_gain: float,
+) -> Judgement:
+    """The claim "``better`` beats ``than`` by at least ``min_gain`` points at ``mission``"
+    judged on the finished runs in ``rows`` by the module's rule."""
+    a, b = _per_world(rows, better, mission), _per_world(rows, than, mission)
+    worlds = tuple((w, a[w], b[w]) for w in sorted(set(a) & set(b)))
+    found = Judgement(name, mission, min_gain, worlds, "not shown", "")
+    interval = found.interval
+    if interval is None:
+        why = f"flown on {len(worlds)} world(s) by both; the rule needs two or more"
+        return Judgement(name, mission, min_gain, worlds, "not shown", why)
+    low, high = interval
+    d = found.differences
+    if min(d) > 0 and low > 0:
+        verdict, why = "holds", "better on every world, and the interval is above 0"
+    elif high < min_gain:
+        verdict, why = "does not hold", f"the interval is below the claimed {min_gain:g} points"
+    else:
+        signs = sum(x > 0 for x in d)
+        why = f"better on {signs} of {len(d)} worlds; the interval holds 0 and {min_gain:g}"
+        verdict = "not shown"
+    return Judgement(name, mission, min_gain, worlds, verdict, why)
+
+
+def claims_markdown(judgements: Sequence[Judgement]) -> str:
+    """table.md's section of the claims: per claim the paired differences by world, their
+    mean and 95 % interval, and the verdict."""
+    lines = [
+        "## Claims, judged by the study's pre-registered rule",
+        "",
+        "d = better − than in test mIoU points, paired by world seed (mean over repeats); the "
+        "mean of d with its 95 % Student-t interval over worlds. **Holds**: d > 0 on every "
+        "world and the interval above 0; **does not hold**: the interval below the claimed "
+        "gain; **not shown**: otherwise, or fewer than two worlds.",
+        "",
+        "| claim | mission | d by world (better / than, %) | mean d [95 % interval] | "
+        "claimed gain | verdict |",
+        "|---|---:|---|---|---:|---|",
+    ]
+    for j in judgements:
+        by_world = "; ".join(f"w{w}: {a - b:+.1f} ({a:.1f} / {b:.1f})" for w, a, b in j.worlds)
+        interval = j.interval
+        mean = j.mean
+        summary = (
+            "–"
+            if mean is None
+            else f"{mean:+.1f}"
+            + ("" if interval is None else f" [{interval[0]:+.1f}, {interval[1]:+.1f}]")
+        )
+        lines.append(
+            f"| {j.name} | {j.mission} | {by_world or 'not flown yet'} | {summary} | "
+            f"{j.min_gain:g} | **{j.verdict}** ({j.why}) |"
+        )
+    return "\n".join(lines) + "\n"
