@@ -59,12 +59,23 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 
 def test_shipped_studies_load_and_expand() -> None:
-    for name in ("tiny", "quick", "paper"):
+    for name in ("tiny", "quick", "bench", "paper"):
         config = load_study_config(REPO / "studies" / f"{name}.yaml")
         assert config.name == name and config.profile == name
-        runs = expand(config)
+        runs = expand(config)  # every claim picks out one configuration of the grid
         assert len({r.run_id for r in runs}) == len(runs) > 1
         assert {r.world_seed for r in runs} == set(config.world_seeds)
+
+
+def test_the_bench_study_reuses_the_calibrations_baseline_runs() -> None:
+    """Its dense and random runs on the calibration's worlds are the calibration's own: the
+    same run ids and profiles, so their done.json count as finished in results/bench."""
+    bench = expand(load_study_config(REPO / "studies" / "bench.yaml"))
+    calibration = expand(load_study_config(REPO / "studies" / "bench-calibration.yaml"))
+    by_id = {r.run_id: r for r in bench}
+    assert all(by_id[r.run_id].fields == r.fields for r in calibration)
+    assert len(bench) == 30 and len(calibration) == 8
+    assert {r.world_seed for r in bench} - {r.world_seed for r in calibration} == {23}
 
 
 def test_study_runs_train_the_full_budgets() -> None:
