@@ -124,7 +124,10 @@ def judge(
         verdict, why = "does not hold", f"the interval is below the claimed {min_gain:g} points"
     else:
         signs = sum(x > 0 for x in d)
-        why = f"better on {signs} of {len(d)} worlds; the interval holds 0 and {min_gain:g}"
+        why = (
+            f"better on {signs} of {len(d)} worlds; the data neither show a gain nor exclude "
+            f"one of {min_gain:g} points"
+        )
         verdict = "not shown"
     return Judgement(name, mission, min_gain, worlds, verdict, why)
 

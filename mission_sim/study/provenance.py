@@ -35,9 +35,8 @@ def _git(root: Path, *args: str) -> str | None:
 def code_version(root: Path | None = None) -> str | None:
     """``"<commit>"`` of the git checkout at ``root`` (default: the one holding this
     package), ``"<commit>+dirty"`` where its code (CODE_PATHS, new files too) differs from
-    that commit;
-    ``"<distribution> <version>"`` where the package is installed from no checkout; None
-    where neither is known."""
+    that commit, ``"<distribution> <version>"`` where the package is installed from no
+    checkout, None where neither is known."""
     root = root or Path(__file__).resolve().parents[2]
     top = _git(root, "rev-parse", "--show-toplevel")
     commit = _git(root, "rev-parse", "--verify", "HEAD")
