@@ -7,14 +7,13 @@ world_seeds:
 - 22
 repeats: 1
 grids:
-- name: dense labels by each planner (Table I's upper bound)
+- name: dense labels (Table I's upper bound)
   human_strategy:
   - dense
   pseudo_strategy:
   - none
   planner:
   - frontier
-  - coverage
   alpha_per_400:
   - 1000
   fields: {}
@@ -30,5 +29,10 @@ grids:
   - 100
   fields: {}
 output_dir: results/bench-calibration
-table_missions: null
+table_missions:
+- 3
+- 6
+- 9
+- 10
 keep_data: false
+claims: []

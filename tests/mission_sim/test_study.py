@@ -74,7 +74,7 @@ def test_the_bench_study_reuses_the_calibrations_baseline_runs() -> None:
     calibration = expand(load_study_config(REPO / "studies" / "bench-calibration.yaml"))
     by_id = {r.run_id: r for r in bench}
     assert all(by_id[r.run_id].fields == r.fields for r in calibration)
-    assert len(bench) == 30 and len(calibration) == 8
+    assert len(bench) == 30 and len(calibration) == 6
     assert {r.world_seed for r in bench} - {r.world_seed for r in calibration} == {23}
 
 
