@@ -81,12 +81,16 @@ class Judgement:
 
     @property
     def interval(self) -> tuple[float, float] | None:
-        d = self.differences
-        if len(d) < 2:
-            return None
-        half = t_quantile_975(len(d) - 1) * statistics.stdev(d) / math.sqrt(len(d))
-        mean = statistics.fmean(d)
-        return mean - half, mean + half
+        return _t_interval(self.differences)
+
+
+def _t_interval(d: Sequence[float]) -> tuple[float, float] | None:
+    """The 95 % Student-t interval of the mean of ``d`` (None for fewer than two values)."""
+    if len(d) < 2:
+        return None
+    half = t_quantile_975(len(d) - 1) * statistics.stdev(d) / math.sqrt(len(d))
+    mean = statistics.fmean(d)
+    return mean - half, mean + half
 
 
 def _per_world(rows: Sequence[Row], side: Mapping[str, Any], mission: int) -> dict[int, float]:
@@ -111,13 +115,12 @@ def judge(
     judged on the finished runs in ``rows`` by the module's rule."""
     a, b = _per_world(rows, better, mission), _per_world(rows, than, mission)
     worlds = tuple((w, a[w], b[w]) for w in sorted(set(a) & set(b)))
-    found = Judgement(name, mission, min_gain, worlds, "not shown", "")
-    interval = found.interval
+    d = [x - y for _w, x, y in worlds]
+    interval = _t_interval(d)
     if interval is None:
         why = f"flown on {len(worlds)} world(s) by both; the rule needs two or more"
         return Judgement(name, mission, min_gain, worlds, "not shown", why)
     low, high = interval
-    d = found.differences
     if min(d) > 0 and low > 0:
         verdict, why = "holds", "better on every world, and the interval is above 0"
     elif high < min_gain:
@@ -149,14 +152,10 @@ def claims_markdown(judgements: Sequence[Judgement]) -> str:
     ]
     for j in judgements:
         by_world = "; ".join(f"w{w}: {a - b:+.1f} ({a:.1f} / {b:.1f})" for w, a, b in j.worlds)
-        interval = j.interval
-        mean = j.mean
-        summary = (
-            "–"
-            if mean is None
-            else f"{mean:+.1f}"
-            + ("" if interval is None else f" [{interval[0]:+.1f}, {interval[1]:+.1f}]")
-        )
+        interval, mean = j.interval, j.mean
+        summary = "–" if mean is None else f"{mean:+.1f}"
+        if interval is not None:
+            summary += f" [{interval[0]:+.1f}, {interval[1]:+.1f}]"
         lines.append(
             f"| {j.name} | {j.mission} | {by_world or 'not flown yet'} | {summary} | "
             f"{j.min_gain:g} | **{j.verdict}** ({j.why}) |"
