@@ -118,7 +118,11 @@ def judge(
     d = [x - y for _w, x, y in worlds]
     interval = _t_interval(d)
     if interval is None:
-        why = f"flown on {len(worlds)} world(s) by both; the rule needs two or more"
+        why = (
+            f"flown on {len(worlds)} world by both; the rule needs two or more"
+            if worlds
+            else "not flown yet: no world has finished runs of both sides"
+        )
         return Judgement(name, mission, min_gain, worlds, "not shown", why)
     low, high = interval
     if min(d) > 0 and low > 0:

@@ -148,11 +148,19 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-").lower() or "grid"
 
 
+def _write_study_file(config: StudyConfig, out: Path) -> None:
+    """study.yaml: the study file the results in ``out`` are of, as validated."""
+    write_atomically(
+        out / "study.yaml", yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+    )
+
+
 def write_summary(
     config: StudyConfig, out: Path, runs: list[RunSpec], records: dict[str, RunRecord | None]
 ) -> list[Row]:
-    """runs.csv, miou.png (every configuration), plots/<grid>.png (one per grid) and
-    table.md, from the finished runs."""
+    """study.yaml, runs.csv, miou.png (every configuration), plots/<grid>.png (one per grid)
+    and table.md, from the finished runs."""
+    _write_study_file(config, out)
     finished = [rec for r in runs if (rec := records.get(r.run_id)) is not None]
     axes = [*AXES, *extra_axes(config)]
     rows = write_runs_csv(out / "runs.csv", finished, extra_axes(config))
@@ -265,9 +273,7 @@ def run_study(
     out = (out or config.results_dir()).resolve()
     out.mkdir(parents=True, exist_ok=True)
     (out / ".gitignore").write_text(_GITIGNORE)
-    write_atomically(
-        out / "study.yaml", yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
-    )
+    _write_study_file(config, out)
     runs, records = study_state(config, out, resolve)
     mine = shard_of(runs, shard)
     outcome = StudyOutcome(out=out, runs=mine)

@@ -72,10 +72,13 @@ def test_one_world_is_not_enough_and_unpaired_worlds_are_left_out() -> None:
     j = judge("ours beats random", OURS, RANDOM, rows, mission=10, min_gain=2.0)
     assert [w for w, _a, _b in j.worlds] == [21]
     assert j.interval is None and j.verdict == "not shown"
-    assert "1 world(s)" in j.why
-    nothing = judge("none yet", OURS, RANDOM, [], mission=10, min_gain=2.0)
-    assert nothing.worlds == () and nothing.mean is None
-    assert "not flown yet" in claims_markdown([nothing])
+    assert "flown on 1 world by both" in j.why
+    nothing = judge("none yet", OURS, RANDOM, rows[:1], mission=10, min_gain=2.0)
+    assert nothing.worlds == () and nothing.mean is None and nothing.verdict == "not shown"
+    # A claim whose sides have not both flown says so, not "flown on 0 worlds".
+    assert nothing.why == "not flown yet: no world has finished runs of both sides"
+    line = claims_markdown([nothing]).splitlines()[-1]
+    assert line.count("not flown yet") == 2 and "0 world" not in line
 
 
 def test_repeats_are_averaged_within_a_world_before_pairing() -> None:

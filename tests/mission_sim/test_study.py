@@ -445,6 +445,18 @@ def test_table_md_judges_the_claims_the_study_file_names(tmp_path: Path) -> None
     assert "| 1 |" in line and "+2.0 [+2.0, +2.0]" in line and "**holds**" in line
 
 
+def test_the_summary_rewrites_the_study_file_it_summarises(tmp_path: Path) -> None:
+    """--summary-only (write_summary alone) records the study file the summary is of: a grid
+    that lost a configuration must not be summarised beside the old file."""
+    (tmp_path / "study.yaml").write_text("name: stale\n")
+    config = _config(missions=2)
+    runs = expand(config)
+    write_summary(config, tmp_path, runs, {r.run_id: None for r in runs})
+    written = yaml.safe_load((tmp_path / "study.yaml").read_text())
+    assert written == config.model_dump(mode="json")
+    assert StudyConfig.model_validate(written) == config
+
+
 @pytest.mark.parametrize(
     ("claim", "message"),
     [
