@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
 from service.core import queue
@@ -80,6 +80,12 @@ def start_completion(
         )
     move_mission(session, mission, MissionStatus.COMPLETING, completed_at=utcnow(), error=None)
     if flight_map is not None:
+        # one flight map per mission: an earlier failed completion's is older than this one
+        session.execute(
+            delete(MapSnapshot).where(
+                MapSnapshot.mission_id == mission.id, MapSnapshot.kind == flight_map.kind
+            )
+        )
         session.add(flight_map)
     return queue.enqueue(
         session, kind=COMPLETE, environment_id=mission.environment_id, mission_id=mission.id

@@ -29,6 +29,7 @@ from service.core.models import (
     MapSnapshot,
     Mission,
     PixelQuery,
+    Principal,
     utcnow,
 )
 from service.core.settings import Settings
@@ -37,6 +38,7 @@ from service.labels import after_flight
 from service.maps.area import AreaMap, fuse_next_batch, fuse_stored_frames, new_area_map
 from service.maps.semantic_map import SemanticMap
 from service.missions import lifecycle
+from service.missions.service import abort_mission
 from service.profiles import settings_profile
 from service.runtime import Runtime
 from tests.support.maps import assert_same_map
@@ -429,3 +431,42 @@ def test_no_flight_map_where_the_service_holds_nothing_newer(
     assert completion_result(runtime, mission_id)["frames_fused"] == FRAMES
     runtime.refresh_area(env)  # the mission is no longer flying: nothing to store for it
     assert runtime.flight_map(mission_id) is None
+
+
+def test_a_mission_keeps_one_flight_map_however_often_its_completion_fails(
+    runtime: Runtime, mission_id: int
+) -> None:
+    """A completion that fails for good puts the mission back to flying with the flight's
+    maps stored; ending the flight again (more frames fused) replaces them rather than adding
+    a second copy, and an abort then leaves the newest one: the area's maps, once."""
+    with unit_of_work(runtime.sessions) as session:  # the last frame's image is unreadable
+        last = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission_id))
+        session.execute(update(Frame).where(Frame.id == last).values(image_png=b"not a png"))
+    with runtime.sessions() as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        env = session.get(Environment, mission.environment_id)
+        assert env is not None
+        area = runtime.area(session, env)
+        _version, model = runtime.model(session, env)
+    for _attempt in range(2):  # each end of the flight holds one frame more
+        fuse_next_batch(runtime.sessions, env, area, model, runtime.profile.mc_samples, batch=1)
+        flight_map = runtime.flight_map(mission_id)
+        assert flight_map is not None
+        with unit_of_work(runtime.sessions) as session:
+            mission = session.get(Mission, mission_id, with_for_update=True)
+            assert mission is not None
+            lifecycle.start_completion(session, mission, flight_map=flight_map)
+        assert run_attempts(runtime) == [1]
+        assert counts(runtime.sessions, mission_id) == ("flying", 0, 0)
+    with unit_of_work(runtime.sessions) as session:
+        mission = session.get(Mission, mission_id, with_for_update=True)
+        assert mission is not None
+        abort_mission(session, mission, Principal(role="operator", name="op"))
+    with runtime.sessions() as session:
+        stored = session.execute(
+            select(MapSnapshot.kind, MapSnapshot.last_frame_id).where(
+                MapSnapshot.mission_id == mission_id
+            )
+        ).all()
+    assert [tuple(row) for row in stored] == [("flight_end", area.last_frame_id)]
