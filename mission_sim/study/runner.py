@@ -56,7 +56,7 @@ from mission_sim.study.rundir import (
     write_atomically,
     write_done,
 )
-from mission_sim.study.summary import plot_miou, summary_markdown
+from mission_sim.study.summary import duration, plot_miou, summary_markdown
 
 __all__ = ["RunFailed", "StudyOutcome", "run_study", "study_state", "write_summary"]
 
@@ -83,12 +83,6 @@ class StudyOutcome:
     rows: list[Row] = field(default_factory=list)
 
 
-def _duration(seconds: float) -> str:
-    minutes, s = divmod(round(seconds), 60)
-    hours, m = divmod(minutes, 60)
-    return f"{hours}:{m:02d}:{s:02d}"
-
-
 class RemainingColumn(ProgressColumn):
     """The time left: the median finished run's duration times the runs still to do, less
     what the current run has already taken (the median, so the one run that pretrains does
@@ -105,7 +99,7 @@ class RemainingColumn(ProgressColumn):
         started: float | None = task.fields.get("run_started")
         current = time.monotonic() - started if started is not None else 0.0
         remaining = typical * left - min(current, typical)
-        return Text(f"~{_duration(remaining)} left ({_duration(typical)} a run)", style="cyan")
+        return Text(f"~{duration(remaining)} left ({duration(typical)} a run)", style="cyan")
 
 
 class RunElapsedColumn(ProgressColumn):
@@ -113,7 +107,7 @@ class RunElapsedColumn(ProgressColumn):
         started: float | None = task.fields.get("run_started")
         if started is None or task.finished:
             return Text("")
-        return Text(f"this run {_duration(time.monotonic() - started)}", style="dim")
+        return Text(f"this run {duration(time.monotonic() - started)}", style="dim")
 
 
 def _raise_interrupt(_signum: int, _frame: FrameType | None) -> None:
@@ -316,7 +310,7 @@ def run_study(
                 outcome.ran.append(run.run_id)
                 bars.update(task, advance=1, run_started=None, durations=durations)
                 bars.console.print(
-                    f"finished {run.run_id} in {_duration(record.seconds)}: final mIoU "
+                    f"finished {run.run_id} in {duration(record.seconds)}: final mIoU "
                     f"{100 * record.history[-1]['miou']:.1f} %"
                 )
                 write_summary(config, out, runs, _with_others(out, runs, records))

@@ -19,6 +19,7 @@ from mission_sim.study.results import Row
 __all__ = [
     "Stat",
     "configurations",
+    "duration",
     "label",
     "plot_miou",
     "stat",
@@ -44,6 +45,40 @@ def stat(values: Sequence[float | None]) -> Stat | None:
         return None
     std = float(present.std(ddof=1)) if present.size > 1 else 0.0
     return Stat(float(present.mean()), std, int(present.size))
+
+
+def duration(seconds: float) -> str:
+    """h:mm:ss"""
+    minutes, s = divmod(round(seconds), 60)
+    hours, m = divmod(minutes, 60)
+    return f"{hours}:{m:02d}:{s:02d}"
+
+
+def machine_time(rows: Sequence[Row], axes: Sequence[str]) -> str:
+    """Each configuration's campaign wall time (one run's ``run_wall_s``) as mean ± sample
+    std, range and total over its runs, and the whole study's total."""
+    shown = varying_axes(rows, axes)
+    lines = [
+        "| Method | campaign, mean ± sd | range | runs | total |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    everything: list[float] = []
+    for config_id, by_mission in configurations(rows).items():
+        runs = {str(r["run_id"]): r["run_wall_s"] for r in by_mission[max(by_mission)]}
+        seconds = [float(v) for v in runs.values() if v is not None]
+        if not seconds:
+            continue
+        everything += seconds
+        name = label(next(iter(by_mission.values()))[0], shown) if shown else config_id
+        spread = stat(seconds)
+        assert spread is not None
+        lines.append(
+            f"| {name} | {duration(spread.mean)} ± {duration(spread.std)} | "
+            f"{duration(min(seconds))} – {duration(max(seconds))} | {len(seconds)} | "
+            f"{duration(sum(seconds))} |"
+        )
+    lines.append(f"| whole study | | | {len(everything)} | {duration(sum(everything))} |")
+    return "\n".join(lines) + "\n"
 
 
 def configurations(rows: Sequence[Row]) -> dict[str, dict[int, list[Row]]]:
@@ -229,4 +264,14 @@ def summary_markdown(
             f"| {name} | {miou.pct()} | {acc.pct()} | {human.mean:,.0f} | "
             f"{100 * share.mean:.3g} % | {pseudo.mean:,.0f} | {miou.n} |"
         )
+    parts += [
+        "",
+        "## Machine time",
+        "",
+        "Wall-clock time of each campaign (all its missions, from the world's generation to "
+        "the last evaluation) on the machine and under the load it was flown with: compare "
+        "only runs flown alike. A run that found no pretraining cache also pretrained.",
+        "",
+        machine_time(rows, axes),
+    ]
     return "\n".join(parts) + "\n"

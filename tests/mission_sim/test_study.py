@@ -445,6 +445,25 @@ def test_table_md_judges_the_claims_the_study_file_names(tmp_path: Path) -> None
     assert "| 1 |" in line and "+2.0 [+2.0, +2.0]" in line and "**holds**" in line
 
 
+def test_table_md_states_each_campaigns_machine_time_and_the_studys(tmp_path: Path) -> None:
+    config = _config(missions=2)
+    runs = expand(config)  # 3 configurations x worlds 3, 4
+    minutes = {"dense": [20, 30], "random+none": [10, 12], "random+random": [15, 15]}
+    records = {}
+    for run in runs:
+        key = "dense" if run.axis("human_strategy") == "dense" else run.config_id.split("--")[0]
+        seconds = 60.0 * minutes[key][run.world_seed - 3]
+        records[run.run_id] = _record(run, _history(2), seconds=seconds)
+    write_summary(config, tmp_path, runs, records)
+    table = (tmp_path / "table.md").read_text()
+    section = table.split("## Machine time", 1)[1]
+    lines = {x.split("|")[1].strip(): x for x in section.splitlines() if x.startswith("| ")}
+    # dense: 20 and 30 minutes: mean 25:00, sample sd 7:04, 50 minutes in all
+    assert "| 0:25:00 ± 0:07:04 | 0:20:00 – 0:30:00 | 2 | 0:50:00 |" in lines["dense, human only"]
+    assert "| 0:15:00 ± 0:00:00 |" in lines["random, + pseudo random"]
+    assert lines["whole study"].endswith("| 6 | 1:42:00 |")  # 50 + 22 + 30 minutes
+
+
 def test_the_summary_rewrites_the_study_file_it_summarises(tmp_path: Path) -> None:
     """--summary-only (write_summary alone) records the study file the summary is of: a grid
     that lost a configuration must not be summarised beside the old file."""
