@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from sqlalchemy import Engine, delete, event, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
+from torch import nn
 
 from service.core import queue
 from service.core.db import engine_from_settings, make_sessionmaker, unit_of_work
@@ -106,12 +107,12 @@ class RowsPerTransaction:
         self.current = 0
 
 
-def start(runtime: Runtime, mission_id: int) -> int:
+def start(runtime: Runtime, mission_id: int, flight_map: MapSnapshot | None = None) -> int:
     """What POST .../complete does: the mission is 'completing' and its job queued."""
     with unit_of_work(runtime.sessions) as session:
         mission = session.get(Mission, mission_id, with_for_update=True)
         assert mission is not None
-        return lifecycle.start_completion(session, mission).id
+        return lifecycle.start_completion(session, mission, flight_map=flight_map).id
 
 
 def run_attempts(runtime: Runtime, worker: str = "w") -> list[int]:
@@ -371,6 +372,18 @@ def fused_afresh(runtime: Runtime, mission_id: int) -> SemanticMap:
     return area.map
 
 
+def live_area(runtime: Runtime, mission_id: int) -> tuple[Environment, AreaMap, nn.Module]:
+    """The mission's area, its live maps in ``runtime`` and the model that fuses into them."""
+    with runtime.sessions() as session:
+        mission = session.get(Mission, mission_id)
+        assert mission is not None
+        env = session.get(Environment, mission.environment_id)
+        assert env is not None
+        area = runtime.area(session, env)
+        _version, model = runtime.model(session, env)
+    return env, area, model
+
+
 def snapshots(runtime: Runtime, mission_id: int) -> dict[str, MapSnapshot]:
     with runtime.sessions() as session:
         rows = session.scalars(select(MapSnapshot).where(MapSnapshot.mission_id == mission_id))
@@ -385,21 +398,12 @@ def test_the_completion_adopts_the_maps_the_flight_left(
     a process of its own, fuses only the frames they lack (none once every frame is fused)
     instead of running MC inference over the whole mission again, and its maps are the ones a
     fusion from scratch makes. Its own snapshot replaces the flight's."""
-    with runtime.sessions() as session:
-        mission = session.get(Mission, mission_id)
-        assert mission is not None
-        env = session.get(Environment, mission.environment_id)
-        assert env is not None
-        area = runtime.area(session, env)
-        _version, model = runtime.model(session, env)
+    env, area, model = live_area(runtime, mission_id)
     for _ in range(held):  # the live maps hold the mission's first `held` frames
         fuse_next_batch(runtime.sessions, env, area, model, runtime.profile.mc_samples, batch=1)
     flight_map = runtime.flight_map(mission_id)
     assert flight_map is not None and flight_map.kind == "flight_end"
-    with unit_of_work(runtime.sessions) as session:
-        mission = session.get(Mission, mission_id, with_for_update=True)
-        assert mission is not None
-        lifecycle.start_completion(session, mission, flight_map=flight_map)
+    start(runtime, mission_id, flight_map)
     assert set(snapshots(runtime, mission_id)) == {"flight_end"}
     assert run_attempts(runtime) == [0]
     assert completion_result(runtime, mission_id)["frames_fused"] == FRAMES - held
@@ -442,21 +446,12 @@ def test_a_mission_keeps_one_flight_map_however_often_its_completion_fails(
     with unit_of_work(runtime.sessions) as session:  # the last frame's image is unreadable
         last = session.scalar(select(func.max(Frame.id)).where(Frame.mission_id == mission_id))
         session.execute(update(Frame).where(Frame.id == last).values(image_png=b"not a png"))
-    with runtime.sessions() as session:
-        mission = session.get(Mission, mission_id)
-        assert mission is not None
-        env = session.get(Environment, mission.environment_id)
-        assert env is not None
-        area = runtime.area(session, env)
-        _version, model = runtime.model(session, env)
+    env, area, model = live_area(runtime, mission_id)
     for _attempt in range(2):  # each end of the flight holds one frame more
         fuse_next_batch(runtime.sessions, env, area, model, runtime.profile.mc_samples, batch=1)
         flight_map = runtime.flight_map(mission_id)
         assert flight_map is not None
-        with unit_of_work(runtime.sessions) as session:
-            mission = session.get(Mission, mission_id, with_for_update=True)
-            assert mission is not None
-            lifecycle.start_completion(session, mission, flight_map=flight_map)
+        start(runtime, mission_id, flight_map)
         assert run_attempts(runtime) == [1]
         assert counts(runtime.sessions, mission_id) == ("flying", 0, 0)
     with unit_of_work(runtime.sessions) as session:
