@@ -11,6 +11,11 @@ interval (n - 1 degrees of freedom), and:
   of the size claimed, a reversal included);
 - **not shown**: anything else, and any claim flown on fewer than two worlds.
 
+Pairing by world assumes both sides started from the same pretrained model. Where their
+mission-0 results (the pretrained model's, on the world's test images) differ, a rebuilt
+pretraining cache or another machine gave one side another start: the verdict stays the
+rule's, and the judgement names those worlds.
+
 Pure: rows (as ``runs.csv`` holds them) in, judgements out.
 """
 
@@ -69,6 +74,7 @@ class Judgement:
     worlds: tuple[tuple[int, float, float], ...]  # (world seed, better %, than %), paired
     verdict: str  # "holds" | "does not hold" | "not shown"
     why: str
+    mixed_starts: tuple[int, ...] = ()  # paired worlds whose sides' pretrained models differ
 
     @property
     def differences(self) -> list[float]:
@@ -102,6 +108,17 @@ def _per_world(rows: Sequence[Row], side: Mapping[str, Any], mission: int) -> di
     return {w: statistics.fmean(v) for w, v in sorted(by_world.items())}
 
 
+def _starts(rows: Sequence[Row], side: Mapping[str, Any]) -> dict[int, set[tuple[str, str]]]:
+    """World seed -> the mission-0 results (mIoU, accuracy) of the side's runs there: one
+    value per pretrained model they started from."""
+    by_world: dict[int, set[tuple[str, str]]] = {}
+    for row in rows:
+        if int(row["mission"]) == 0 and matches(side, row):
+            start = (f"{float(row['miou']):.9f}", f"{float(row.get('accuracy') or 0):.9f}")
+            by_world.setdefault(int(row["world_seed"]), set()).add(start)
+    return by_world
+
+
 def judge(
     name: str,
     better: Mapping[str, Any],
@@ -116,6 +133,8 @@ def judge(
     a, b = _per_world(rows, better, mission), _per_world(rows, than, mission)
     worlds = tuple((w, a[w], b[w]) for w in sorted(set(a) & set(b)))
     d = [x - y for _w, x, y in worlds]
+    sa, sb = _starts(rows, better), _starts(rows, than)
+    mixed = tuple(w for w, _a, _b in worlds if len(sa.get(w, set()) | sb.get(w, set())) > 1)
     interval = _t_interval(d)
     if interval is None:
         why = (
@@ -123,7 +142,7 @@ def judge(
             if worlds
             else "not flown yet: no world has finished runs of both sides"
         )
-        return Judgement(name, mission, min_gain, worlds, "not shown", why)
+        return Judgement(name, mission, min_gain, worlds, "not shown", why + _mixed(mixed), mixed)
     low, high = interval
     if min(d) > 0 and low > 0:
         verdict, why = "holds", "better on every world, and the interval is above 0"
@@ -136,7 +155,17 @@ def judge(
             f"one of {min_gain:g} points"
         )
         verdict = "not shown"
-    return Judgement(name, mission, min_gain, worlds, verdict, why)
+    return Judgement(name, mission, min_gain, worlds, verdict, why + _mixed(mixed), mixed)
+
+
+def _mixed(worlds: Sequence[int]) -> str:
+    if not worlds:
+        return ""
+    named = ", ".join(f"w{w}" for w in worlds)
+    return (
+        f"; the runs compared started from different pretrained models on {named} (their "
+        "mission-0 results differ): paired by world there, not by start"
+    )
 
 
 def claims_markdown(judgements: Sequence[Judgement]) -> str:

@@ -128,3 +128,31 @@ def test_a_claim_and_its_reverse_are_never_both_shown(
     mean = forward.mean
     assert interval is not None and mean is not None
     assert interval[0] - 1e-9 <= mean <= interval[1] + 1e-9
+
+
+def _start(rows: list[dict[str, Any]], side: dict[str, Any], world: int, miou: float) -> None:
+    """Mission 0 (the pretrained model) of ``side``'s runs on ``world``."""
+    rows.append(
+        {**side, "pseudo_strategy": "none", "world_seed": world, "repeat": 0, "mission": 0,
+         "miou": miou, "accuracy": 0.2}
+    )  # fmt: skip
+
+
+def test_a_world_whose_sides_started_from_different_pretrained_models_is_named() -> None:
+    # World 21's random run was flown from an earlier pretrained model (mission 0 differs):
+    # paired by world, not by start. The pre-registered verdict stands; the flag says so.
+    rows = _rows({21: [40.0], 22: [44.0], 23: [39.0]}, {21: [35.0], 22: [38.5], 23: [35.0]})
+    for world, ours, random in ((21, 0.0836, 0.0879), (22, 0.0838, 0.0838), (23, 0.0864, 0.0864)):
+        _start(rows, OURS, world, ours)
+        _start(rows, RANDOM, world, random)
+    j = judge("ours beats random", OURS, RANDOM, rows, mission=10, min_gain=2.0)
+    assert j.mixed_starts == (21,)
+    assert j.verdict == "holds"
+    assert "different pretrained models on w21" in j.why
+    assert "different pretrained models on w21" in claims_markdown([j])
+    same = _rows({21: [40.0], 22: [44.0]}, {21: [35.0], 22: [38.5]})
+    for world in (21, 22):
+        _start(same, OURS, world, 0.08)
+        _start(same, RANDOM, world, 0.08)
+    paired = judge("c", OURS, RANDOM, same, mission=10, min_gain=2.0)
+    assert paired.mixed_starts == () and "pretrained" not in paired.why
