@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # results imports the run bookkeeping, which imports the grid, which us
     from mission_sim.study.results import Row
 
-__all__ = ["Judgement", "claims_markdown", "judge", "matches", "t_quantile_975"]
+__all__ = ["Judgement", "claims_markdown", "judge", "matches", "start_key", "t_quantile_975"]
 
 # t_{0.975, df} for df = 1..30.
 _T975 = (
@@ -108,13 +108,19 @@ def _per_world(rows: Sequence[Row], side: Mapping[str, Any], mission: int) -> di
     return {w: statistics.fmean(v) for w, v in sorted(by_world.items())}
 
 
+def start_key(miou: Any, accuracy: Any) -> tuple[str, str]:
+    """What tells two runs' pretrained models apart on a world: their mission-0 test mIoU and
+    accuracy (400 test images agree to 9 digits only where the model is the same)."""
+    return f"{float(miou):.9f}", f"{float(accuracy or 0):.9f}"
+
+
 def _starts(rows: Sequence[Row], side: Mapping[str, Any]) -> dict[int, set[tuple[str, str]]]:
-    """World seed -> the mission-0 results (mIoU, accuracy) of the side's runs there: one
-    value per pretrained model they started from."""
+    """World seed -> the mission-0 results of the side's runs there: one value per
+    pretrained model they started from."""
     by_world: dict[int, set[tuple[str, str]]] = {}
     for row in rows:
         if int(row["mission"]) == 0 and matches(side, row):
-            start = (f"{float(row['miou']):.9f}", f"{float(row.get('accuracy') or 0):.9f}")
+            start = start_key(row["miou"], row.get("accuracy"))
             by_world.setdefault(int(row["world_seed"]), set()).add(start)
     return by_world
 

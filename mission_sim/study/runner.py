@@ -14,7 +14,7 @@ import signal
 import statistics
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -36,7 +36,7 @@ from rich.progress import (
 from rich.text import Text
 
 from mission_sim.demo import run_demo
-from mission_sim.study.claims import claims_markdown, judge
+from mission_sim.study.claims import claims_markdown, judge, start_key
 from mission_sim.study.config import AXES, StudyConfig
 from mission_sim.study.grid import (
     Resolver,
@@ -313,6 +313,14 @@ def run_study(
                     f"finished {run.run_id} in {duration(record.seconds)}: final mIoU "
                     f"{100 * record.history[-1]['miou']:.1f} %"
                 )
+                if others := other_starts(record, records.values()):
+                    bars.console.print(
+                        f"[yellow]{run.run_id} started from another pretrained model than "
+                        f"{len(others)} finished run(s) on world {record.world_seed} (mission "
+                        f"0 differs; e.g. {others[0].run_id}): pairs with them are paired by "
+                        "world, not by start. Keep the pretraining cache "
+                        "(IPP_CACHE_DIR) while a study flies.[/yellow]"
+                    )
                 write_summary(config, out, runs, _with_others(out, runs, records))
         except KeyboardInterrupt:
             outcome.interrupted = True
@@ -323,6 +331,27 @@ def run_study(
         bars.update(task, description="study", run_started=None)
     outcome.rows = write_summary(config, out, runs, _with_others(out, runs, records))
     return outcome
+
+
+def other_starts(record: RunRecord, records: Iterable[RunRecord | None]) -> list[RunRecord]:
+    """The finished runs on ``record``'s world that started from another pretrained model
+    (their mission-0 results differ): pairs with them are paired by world, not by start."""
+    mine = _start(record)
+    return [
+        other
+        for other in records
+        if other is not None
+        and other.run_id != record.run_id
+        and other.world_seed == record.world_seed
+        and _start(other) != mine
+    ]
+
+
+def _start(record: RunRecord) -> tuple[str, str] | None:
+    first = record.history[0] if record.history else None
+    if first is None or first.get("model_version") != 0:
+        return None
+    return start_key(first["miou"], first.get("accuracy"))
 
 
 def _with_others(

@@ -29,7 +29,7 @@ from mission_sim.study.rundir import (
     run_dir,
     write_done,
 )
-from mission_sim.study.runner import write_summary
+from mission_sim.study.runner import other_starts, write_summary
 from mission_sim.study.summary import plot_miou, stat, table_one
 
 REPO = Path(__file__).resolve().parents[2]
@@ -76,6 +76,20 @@ def test_the_bench_study_reuses_the_calibrations_baseline_runs() -> None:
     assert all(by_id[r.run_id].fields == r.fields for r in calibration)
     assert len(bench) == 30 and len(calibration) == 6
     assert {r.world_seed for r in bench} - {r.world_seed for r in calibration} == {23}
+
+
+def test_the_same_start_follow_up_is_the_bench_study_in_another_folder() -> None:
+    """Same runs, profiles, claims and rule as studies/bench.yaml: only its name and results
+    folder differ, so bench's done.json copied into it count as finished there."""
+    bench = load_study_config(REPO / "studies" / "bench.yaml")
+    again = load_study_config(REPO / "studies" / "bench-same-start.yaml")
+    assert again.output_dir == Path("results/bench-same-start")
+    assert again.model_dump(exclude={"name", "output_dir"}) == bench.model_dump(
+        exclude={"name", "output_dir"}
+    )
+    assert [(r.run_id, r.fields) for r in expand(again)] == [
+        (r.run_id, r.fields) for r in expand(bench)
+    ]
 
 
 def test_study_runs_train_the_full_budgets() -> None:
@@ -289,6 +303,18 @@ def _record(run: RunSpec, history: list[dict[str, Any]], seconds: float = 60.0) 
             if h["mission_index"]
         ],
     )
+
+
+def test_a_run_that_started_from_another_pretrained_model_is_told_apart() -> None:
+    runs = expand(_config(repeats=2))
+    on_3 = [r for r in runs if r.world_seed == 3]
+    first, same, other = (_record(r, _history(2)) for r in on_3[:3])
+    rebuilt = _record(on_3[3], _history(2, miou0=0.31))  # a rebuilt cache: another model
+    elsewhere = _record(next(r for r in runs if r.world_seed == 4), _history(2, miou0=0.31))
+    records = [first, same, other, rebuilt, elsewhere, None]
+    assert other_starts(first, records) == [rebuilt]
+    assert other_starts(rebuilt, records) == [first, same, other]
+    assert other_starts(elsewhere, records) == []  # another world is no pair
 
 
 def test_done_json_marks_a_finished_run_and_anything_else_is_wiped(tmp_path: Path) -> None:
