@@ -337,13 +337,15 @@ def other_starts(record: RunRecord, records: Iterable[RunRecord | None]) -> list
     """The finished runs on ``record``'s world that started from another pretrained model
     (their mission-0 results differ): pairs with them are paired by world, not by start."""
     mine = _start(record)
+    if mine is None:
+        return []
     return [
         other
         for other in records
         if other is not None
         and other.run_id != record.run_id
         and other.world_seed == record.world_seed
-        and _start(other) != mine
+        and _start(other) not in (None, mine)
     ]
 
 

@@ -315,6 +315,9 @@ def test_a_run_that_started_from_another_pretrained_model_is_told_apart() -> Non
     assert other_starts(first, records) == [rebuilt]
     assert other_starts(rebuilt, records) == [first, same, other]
     assert other_starts(elsewhere, records) == []  # another world is no pair
+    unknown = _record(on_3[4], _history(2)[1:])  # no mission 0: nothing to tell apart
+    assert other_starts(unknown, [*records, unknown]) == []
+    assert other_starts(first, [*records, unknown]) == [rebuilt]
 
 
 def test_done_json_marks_a_finished_run_and_anything_else_is_wiped(tmp_path: Path) -> None:
