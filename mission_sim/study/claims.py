@@ -114,12 +114,12 @@ def start_key(miou: Any, accuracy: Any) -> tuple[str, str]:
     return f"{float(miou):.9f}", f"{float(accuracy or 0):.9f}"
 
 
-def _starts(rows: Sequence[Row], side: Mapping[str, Any]) -> dict[int, set[tuple[str, str]]]:
-    """World seed -> the mission-0 results of the side's runs there: one value per
+def _starts(rows: Sequence[Row], *sides: Mapping[str, Any]) -> dict[int, set[tuple[str, str]]]:
+    """World seed -> the mission-0 results of the sides' runs there: one value per
     pretrained model they started from."""
     by_world: dict[int, set[tuple[str, str]]] = {}
     for row in rows:
-        if int(row["mission"]) == 0 and matches(side, row):
+        if int(row["mission"]) == 0 and any(matches(side, row) for side in sides):
             start = start_key(row["miou"], row.get("accuracy"))
             by_world.setdefault(int(row["world_seed"]), set()).add(start)
     return by_world
@@ -139,8 +139,8 @@ def judge(
     a, b = _per_world(rows, better, mission), _per_world(rows, than, mission)
     worlds = tuple((w, a[w], b[w]) for w in sorted(set(a) & set(b)))
     d = [x - y for _w, x, y in worlds]
-    sa, sb = _starts(rows, better), _starts(rows, than)
-    mixed = tuple(w for w, _a, _b in worlds if len(sa.get(w, set()) | sb.get(w, set())) > 1)
+    starts = _starts(rows, better, than)
+    mixed = tuple(w for w, _a, _b in worlds if len(starts.get(w, ())) > 1)
     interval = _t_interval(d)
     if interval is None:
         why = (
