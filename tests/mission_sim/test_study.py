@@ -16,6 +16,7 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
+from mission_sim.study.claims import start_key
 from mission_sim.study.config import StudyConfig, StudyConfigError, load_study_config
 from mission_sim.study.grid import RunSpec, expand, run_profile
 from mission_sim.study.provenance import code_version
@@ -90,6 +91,41 @@ def test_the_same_start_follow_up_is_the_bench_study_in_another_folder() -> None
     assert [(r.run_id, r.fields) for r in expand(again)] == [
         (r.run_id, r.fields) for r in expand(bench)
     ]
+
+
+def test_the_same_start_follow_up_re_flew_only_the_six_baselines_and_from_the_study_start() -> None:
+    """results/bench-same-start holds bench's runs copied byte for byte, except the six
+    calibration baselines on worlds 21 and 22, which it flew again: each of those starts
+    where every copied run on its world starts (docs/study.md, "The study's verdicts")."""
+    bench = REPO / "results" / "bench" / "runs"
+    again = REPO / "results" / "bench-same-start" / "runs"
+    runs = expand(load_study_config(REPO / "studies" / "bench-same-start.yaml"))
+    baselines = {
+        r.run_id
+        for r in runs
+        if r.axis("pseudo_strategy") == "none"
+        and r.axis("human_strategy") in ("dense", "random")
+        and r.axis("planner") == "frontier"
+        and r.world_seed in (21, 22)
+    }
+    assert len(baselines) == 6
+    starts: dict[int, set[tuple[str, str]]] = {}
+    reflown: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        done = again / run.run_id / DONE
+        assert done.is_file(), run.run_id  # every run of the grid has finished there
+        if run.run_id in baselines:
+            reflown[run.run_id] = json.loads(done.read_text())
+            continue
+        assert done.read_bytes() == (bench / run.run_id / DONE).read_bytes(), run.run_id
+        first = json.loads(done.read_text())["history"][0]
+        starts.setdefault(run.world_seed, set()).add(start_key(first["miou"], first["accuracy"]))
+    assert all(len(s) == 1 for s in starts.values())  # one start per world among the copies
+    for run_id, record in reflown.items():
+        first = record["history"][0]
+        assert {start_key(first["miou"], first["accuracy"])} == starts[record["world_seed"]]
+        old = json.loads((bench / run_id / DONE).read_text())["history"][0]
+        assert start_key(old["miou"], old["accuracy"]) not in starts[record["world_seed"]]
 
 
 def test_study_runs_train_the_full_budgets() -> None:
