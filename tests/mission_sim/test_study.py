@@ -109,23 +109,23 @@ def test_the_same_start_follow_up_re_flew_only_the_six_baselines_and_from_the_st
         and r.world_seed in (21, 22)
     }
     assert len(baselines) == 6
+
+    def start(done: Path) -> tuple[str, str]:
+        first = json.loads(done.read_text())["history"][0]
+        return start_key(first["miou"], first["accuracy"])
+
     starts: dict[int, set[tuple[str, str]]] = {}
-    reflown: dict[str, dict[str, Any]] = {}
     for run in runs:
         done = again / run.run_id / DONE
         assert done.is_file(), run.run_id  # every run of the grid has finished there
-        if run.run_id in baselines:
-            reflown[run.run_id] = json.loads(done.read_text())
-            continue
-        assert done.read_bytes() == (bench / run.run_id / DONE).read_bytes(), run.run_id
-        first = json.loads(done.read_text())["history"][0]
-        starts.setdefault(run.world_seed, set()).add(start_key(first["miou"], first["accuracy"]))
+        if run.run_id not in baselines:
+            assert done.read_bytes() == (bench / run.run_id / DONE).read_bytes(), run.run_id
+            starts.setdefault(run.world_seed, set()).add(start(done))
     assert all(len(s) == 1 for s in starts.values())  # one start per world among the copies
-    for run_id, record in reflown.items():
-        first = record["history"][0]
-        assert {start_key(first["miou"], first["accuracy"])} == starts[record["world_seed"]]
-        old = json.loads((bench / run_id / DONE).read_text())["history"][0]
-        assert start_key(old["miou"], old["accuracy"]) not in starts[record["world_seed"]]
+    for run in runs:
+        if run.run_id in baselines:
+            assert {start(again / run.run_id / DONE)} == starts[run.world_seed]
+            assert start(bench / run.run_id / DONE) not in starts[run.world_seed]
 
 
 def test_study_runs_train_the_full_budgets() -> None:
